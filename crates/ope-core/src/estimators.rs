@@ -1,0 +1,755 @@
+//! Off-policy estimators of ρ(πe) = E[g(H) | H ~ πe] from trajectories of a behavior policy πb.
+//!
+//! An estimator sees each step only through an [`OffPolicyStep`]: its reward, its log-ratio
+//! log πe(A_t|S_t) − log πb(A_t|S_t) and, for the doubly robust estimators, the model values
+//! v̂(S_t) and q̂(S_t, A_t). Weights are kept in log space until the moment they are used, and a
+//! dataset whose cumulative log-weight cannot be exponentiated is rejected when it is built
+//! ([`Error::WeightOverflow`]), so no estimate silently becomes infinite.
+//!
+//! With w_t = Π_{j≤t} πe(A_j|S_j)/πb(A_j|S_j) and g(H) = Σ_t γ^t R_t:
+//!
+//! | estimator | per trajectory | unbiased |
+//! |---|---|---|
+//! | MC | g(H) (on-policy data only) | yes, if πb = πe |
+//! | IS | g(H) · w_{T−1} | yes |
+//! | PDIS | Σ_t γ^t w_t R_t | yes |
+//! | DR | v̂(S_0) + Σ_t γ^t w_t (R_t − q̂(S_t,A_t) + γ v̂(S_{t+1})) | yes, for fixed v̂, q̂ |
+//! | WIS | Σ_j w_j g_j / Σ_j w_j | no (consistent) |
+//! | WPDIS | Σ_t γ^t Σ_j w_{j,t} R_{j,t} / Σ_j w_{j,t} | no (consistent) |
+//! | WDR | mean v̂(S_0) + Σ_t γ^t Σ_j w_{j,t} δ_{j,t} / Σ_j w_{j,t} | no (consistent) |
+//!
+//! In the weighted estimators a trajectory that has ended keeps its last weight and earns
+//! nothing (it sits in an absorbing state where πe and πb agree), so the normaliser at every
+//! time counts all n trajectories.
+
+use rand::RngExt;
+use serde::{Deserialize, Serialize};
+
+use crate::{Dataset, Error, Policy, Result, Trajectory};
+
+/// The largest log-weight whose exponential is a finite `f64`, with a margin for the products
+/// that follow it.
+pub const MAX_LOG_WEIGHT: f64 = 700.0;
+
+/// The 0.975 quantile of the standard normal distribution, for 95% intervals.
+pub const Z_95: f64 = 1.959_963_984_540_054;
+
+/// What an estimator needs to know about one step.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+pub struct OffPolicyStep {
+    /// R_t.
+    pub reward: f64,
+    /// log πe(A_t|S_t) − log πb(A_t|S_t). `-inf` when πe never takes A_t.
+    pub log_ratio: f64,
+    /// v̂(S_t) with L − t steps left (0 without a model).
+    pub v_hat: f64,
+    /// q̂(S_t, A_t) with L − t steps left (0 without a model).
+    pub q_hat: f64,
+}
+
+/// Time-indexed value estimates of the evaluation policy, for DR and WDR.
+///
+/// `steps_left` is the number of actions left before the horizon: at time t of an episode with
+/// horizon L it is L − t. Both values must be 0 when `steps_left` is 0 and at terminal states.
+/// DR is unbiased for any fixed model as long as v̂(o, n) = Σ_a πe(a|o) q̂(o, a, n), which holds
+/// when both come from one model by dynamic programming under πe.
+pub trait ValueModel<O, A>: Send + Sync {
+    /// v̂(o) with `steps_left` actions to go.
+    fn state_value(&self, observation: &O, steps_left: usize) -> f64;
+    /// q̂(o, a) with `steps_left` actions to go, the first being `action`.
+    fn action_value(&self, observation: &O, action: &A, steps_left: usize) -> f64;
+}
+
+/// Trajectories reduced to what the estimators need, stored flat: one allocation for all steps,
+/// reusable across batches with [`OffPolicyData::clear`].
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct OffPolicyData {
+    steps: Vec<OffPolicyStep>,
+    /// `bounds[j]..bounds[j + 1]` are the steps of trajectory j.
+    bounds: Vec<usize>,
+    discount: f64,
+}
+
+impl OffPolicyData {
+    /// An empty collection for returns discounted by `discount` (γ in \[0, 1\]).
+    pub fn new(discount: f64) -> Result<Self> {
+        if !(0.0..=1.0).contains(&discount) {
+            return Err(Error::InvalidParameter {
+                name: "discount",
+                reason: format!("must lie in [0, 1], got {discount}"),
+            });
+        }
+        Ok(Self {
+            steps: Vec::new(),
+            bounds: vec![0],
+            discount,
+        })
+    }
+
+    /// Removes every trajectory but keeps the allocations.
+    pub fn clear(&mut self) {
+        self.steps.clear();
+        self.bounds.truncate(1);
+    }
+
+    /// γ.
+    pub fn discount(&self) -> f64 {
+        self.discount
+    }
+
+    /// The number of trajectories.
+    pub fn len(&self) -> usize {
+        self.bounds.len() - 1
+    }
+
+    /// Whether there are no trajectories.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// The total number of steps.
+    pub fn n_steps(&self) -> usize {
+        self.steps.len()
+    }
+
+    /// The steps of trajectory `index`.
+    ///
+    /// # Panics
+    /// If `index >= self.len()`.
+    pub fn trajectory(&self, index: usize) -> &[OffPolicyStep] {
+        &self.steps[self.bounds[index]..self.bounds[index + 1]]
+    }
+
+    /// The trajectories in order.
+    pub fn trajectories(&self) -> impl ExactSizeIterator<Item = &[OffPolicyStep]> + '_ {
+        self.bounds.windows(2).map(|w| &self.steps[w[0]..w[1]])
+    }
+
+    /// All steps of all trajectories, concatenated in order.
+    pub fn all_steps(&self) -> &[OffPolicyStep] {
+        &self.steps
+    }
+
+    /// Appends one trajectory, after checking that rewards and model values are finite, that no
+    /// log-ratio is NaN or +inf, and that its cumulative log-weight stays below
+    /// [`MAX_LOG_WEIGHT`]. On error nothing is appended.
+    pub fn push(&mut self, steps: impl IntoIterator<Item = OffPolicyStep>) -> Result<()> {
+        let start = self.steps.len();
+        self.steps.extend(steps);
+        if let Err(error) = validate(&self.steps[start..], self.len()) {
+            self.steps.truncate(start);
+            return Err(error);
+        }
+        self.bounds.push(self.steps.len());
+        Ok(())
+    }
+
+    /// Appends a logged trajectory, with log-ratios from the evaluation policy and no model.
+    pub fn push_logged<O, A, P>(
+        &mut self,
+        trajectory: &Trajectory<O, A>,
+        evaluation_policy: &P,
+        workspace: &mut P::Workspace,
+    ) -> Result<()>
+    where
+        P: Policy<O, A>,
+    {
+        let steps = trajectory.steps.iter().map(|step| OffPolicyStep {
+            reward: step.reward,
+            log_ratio: evaluation_policy.log_prob(&step.observation, &step.action, workspace)
+                - step.behavior_log_prob,
+            v_hat: 0.0,
+            q_hat: 0.0,
+        });
+        self.push(steps)
+    }
+
+    /// Appends a logged trajectory with log-ratios from the evaluation policy and v̂, q̂ from
+    /// `model`, for an environment of horizon `horizon`.
+    pub fn push_logged_with_model<O, A, P, M>(
+        &mut self,
+        trajectory: &Trajectory<O, A>,
+        evaluation_policy: &P,
+        model: &M,
+        horizon: usize,
+        workspace: &mut P::Workspace,
+    ) -> Result<()>
+    where
+        P: Policy<O, A>,
+        M: ValueModel<O, A> + ?Sized,
+    {
+        if trajectory.len() > horizon {
+            return Err(Error::InvalidParameter {
+                name: "horizon",
+                reason: format!(
+                    "trajectory {} has {} steps, more than the horizon {horizon}",
+                    self.len(),
+                    trajectory.len()
+                ),
+            });
+        }
+        let steps = trajectory
+            .steps
+            .iter()
+            .enumerate()
+            .map(|(t, step)| OffPolicyStep {
+                reward: step.reward,
+                log_ratio: evaluation_policy.log_prob(&step.observation, &step.action, workspace)
+                    - step.behavior_log_prob,
+                v_hat: model.state_value(&step.observation, horizon - t),
+                q_hat: model.action_value(&step.observation, &step.action, horizon - t),
+            });
+        self.push(steps)
+    }
+
+    /// Reduces a whole dataset, without a model.
+    pub fn from_dataset<O, A, P>(
+        dataset: &Dataset<O, A>,
+        evaluation_policy: &P,
+        discount: f64,
+    ) -> Result<Self>
+    where
+        P: Policy<O, A>,
+    {
+        let mut data = Self::new(discount)?;
+        let mut workspace = evaluation_policy.workspace();
+        for trajectory in &dataset.trajectories {
+            data.push_logged(trajectory, evaluation_policy, &mut workspace)?;
+        }
+        Ok(data)
+    }
+
+    /// Reduces a whole dataset with v̂, q̂ from `model`.
+    pub fn from_dataset_with_model<O, A, P, M>(
+        dataset: &Dataset<O, A>,
+        evaluation_policy: &P,
+        model: &M,
+        horizon: usize,
+        discount: f64,
+    ) -> Result<Self>
+    where
+        P: Policy<O, A>,
+        M: ValueModel<O, A> + ?Sized,
+    {
+        let mut data = Self::new(discount)?;
+        let mut workspace = evaluation_policy.workspace();
+        for trajectory in &dataset.trajectories {
+            data.push_logged_with_model(
+                trajectory,
+                evaluation_policy,
+                model,
+                horizon,
+                &mut workspace,
+            )?;
+        }
+        Ok(data)
+    }
+}
+
+fn validate(steps: &[OffPolicyStep], trajectory: usize) -> Result<()> {
+    let mut log_weight = 0.0;
+    for (step, s) in steps.iter().enumerate() {
+        let finite = |what, value: f64| {
+            if value.is_finite() {
+                Ok(())
+            } else {
+                Err(Error::NonFinite {
+                    what,
+                    value,
+                    trajectory,
+                    step,
+                })
+            }
+        };
+        finite("reward", s.reward)?;
+        finite("v_hat", s.v_hat)?;
+        finite("q_hat", s.q_hat)?;
+        if s.log_ratio.is_nan() || s.log_ratio == f64::INFINITY {
+            return Err(Error::NonFinite {
+                what: "log-ratio",
+                value: s.log_ratio,
+                trajectory,
+                step,
+            });
+        }
+        log_weight += s.log_ratio;
+        if log_weight > MAX_LOG_WEIGHT {
+            return Err(Error::WeightOverflow {
+                trajectory,
+                step,
+                log_weight,
+            });
+        }
+    }
+    Ok(())
+}
+
+/// log w_{T−1} = Σ_t log πe(A_t|S_t)/πb(A_t|S_t): the log of the trajectory's importance weight,
+/// finite even where the weight itself is not representable.
+pub fn log_weight(steps: &[OffPolicyStep]) -> f64 {
+    steps.iter().map(|s| s.log_ratio).sum()
+}
+
+/// An estimator that is unbiased for ρ(πe) under any behavior policy that covers πe, with the
+/// derivative of its value with respect to the behavior policy's log-probabilities.
+///
+/// Writing ℓ_i = log πθ(A_i|S_i), the estimators here depend on θ only through the ℓ_i, so
+/// ∇θ OPE = Σ_i (∂OPE/∂ℓ_i) ∇θ ℓ_i. That derivative is all [`crate::gradient`] needs to build
+/// the gradient of the MSE (Lemma 1) for any of them.
+pub trait UnbiasedEstimator: Send + Sync {
+    /// The short name used on command lines (`"is"`, `"pdis"`, `"dr"`).
+    fn name(&self) -> &'static str;
+
+    /// OPE(H) for one trajectory.
+    fn value(&self, steps: &[OffPolicyStep], discount: f64) -> f64;
+
+    /// OPE(H), and ∂OPE(H)/∂ℓ_i for every step i written into `derivative`.
+    ///
+    /// # Panics
+    /// If `derivative.len() != steps.len()`.
+    fn value_and_derivative(
+        &self,
+        steps: &[OffPolicyStep],
+        discount: f64,
+        derivative: &mut [f64],
+    ) -> f64;
+}
+
+/// Ordinary importance sampling, IS(H) = g(H) · w_{T−1}; ∂IS/∂ℓ_i = −IS for every i.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct ImportanceSampling;
+
+/// Per-decision importance sampling, PDIS(H) = Σ_t γ^t w_t R_t;
+/// ∂PDIS/∂ℓ_i = −Σ_{t≥i} γ^t w_t R_t.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct PerDecisionImportanceSampling;
+
+/// The doubly robust estimator in the form of Jiang & Li (2016),
+/// DR(H) = v̂(S_0) + Σ_t γ^t w_t δ_t with δ_t = R_t − q̂(S_t,A_t) + γ v̂(S_{t+1}) and v̂ = 0
+/// after the last step; ∂DR/∂ℓ_i = −Σ_{t≥i} γ^t w_t δ_t.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct DoublyRobust;
+
+impl UnbiasedEstimator for ImportanceSampling {
+    fn name(&self) -> &'static str {
+        "is"
+    }
+
+    fn value(&self, steps: &[OffPolicyStep], discount: f64) -> f64 {
+        let g = crate::data::discounted_sum(steps.iter().map(|s| s.reward), discount);
+        g * log_weight(steps).exp()
+    }
+
+    fn value_and_derivative(
+        &self,
+        steps: &[OffPolicyStep],
+        discount: f64,
+        derivative: &mut [f64],
+    ) -> f64 {
+        assert_eq!(derivative.len(), steps.len(), "one derivative per step");
+        let value = self.value(steps, discount);
+        derivative.fill(-value);
+        value
+    }
+}
+
+/// Σ_t γ^t w_t X_t, and its suffix sums −Σ_{t≥i} γ^t w_t X_t into `derivative` when given.
+fn per_decision_sum(
+    steps: &[OffPolicyStep],
+    discount: f64,
+    term: impl Fn(usize) -> f64,
+    derivative: Option<&mut [f64]>,
+) -> f64 {
+    let mut log_w = 0.0;
+    let mut factor = 1.0;
+    let mut total = 0.0;
+    match derivative {
+        None => {
+            for (t, step) in steps.iter().enumerate() {
+                log_w += step.log_ratio;
+                total += factor * log_w.exp() * term(t);
+                factor *= discount;
+            }
+        }
+        Some(derivative) => {
+            assert_eq!(derivative.len(), steps.len(), "one derivative per step");
+            // First pass: store each term; second pass (backwards): suffix sums.
+            for (t, step) in steps.iter().enumerate() {
+                log_w += step.log_ratio;
+                derivative[t] = factor * log_w.exp() * term(t);
+                factor *= discount;
+            }
+            let mut suffix = 0.0;
+            for d in derivative.iter_mut().rev() {
+                suffix += *d;
+                *d = -suffix;
+            }
+            total = suffix;
+        }
+    }
+    total
+}
+
+/// δ_t = R_t − q̂_t + γ v̂_{t+1}, with v̂ = 0 after the last step.
+fn td_error(steps: &[OffPolicyStep], discount: f64, t: usize) -> f64 {
+    let next_v = steps.get(t + 1).map_or(0.0, |s| s.v_hat);
+    steps[t].reward - steps[t].q_hat + discount * next_v
+}
+
+impl UnbiasedEstimator for PerDecisionImportanceSampling {
+    fn name(&self) -> &'static str {
+        "pdis"
+    }
+
+    fn value(&self, steps: &[OffPolicyStep], discount: f64) -> f64 {
+        per_decision_sum(steps, discount, |t| steps[t].reward, None)
+    }
+
+    fn value_and_derivative(
+        &self,
+        steps: &[OffPolicyStep],
+        discount: f64,
+        derivative: &mut [f64],
+    ) -> f64 {
+        per_decision_sum(steps, discount, |t| steps[t].reward, Some(derivative))
+    }
+}
+
+impl UnbiasedEstimator for DoublyRobust {
+    fn name(&self) -> &'static str {
+        "dr"
+    }
+
+    fn value(&self, steps: &[OffPolicyStep], discount: f64) -> f64 {
+        let v0 = steps.first().map_or(0.0, |s| s.v_hat);
+        v0 + per_decision_sum(steps, discount, |t| td_error(steps, discount, t), None)
+    }
+
+    fn value_and_derivative(
+        &self,
+        steps: &[OffPolicyStep],
+        discount: f64,
+        derivative: &mut [f64],
+    ) -> f64 {
+        let v0 = steps.first().map_or(0.0, |s| s.v_hat);
+        v0 + per_decision_sum(
+            steps,
+            discount,
+            |t| td_error(steps, discount, t),
+            Some(derivative),
+        )
+    }
+}
+
+/// The estimators offered over a dataset, by name.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Estimator {
+    /// On-policy Monte Carlo: the mean return, ignoring the ratios. Unbiased only when the data
+    /// was collected by the evaluation policy itself.
+    Mc,
+    /// Importance sampling ([`ImportanceSampling`]).
+    Is,
+    /// Per-decision importance sampling ([`PerDecisionImportanceSampling`]).
+    Pdis,
+    /// Weighted (self-normalised) importance sampling. **Biased**, consistent; for logged data.
+    Wis,
+    /// Weighted per-decision importance sampling. **Biased**, consistent; for logged data.
+    Wpdis,
+    /// Doubly robust ([`DoublyRobust`]); needs v̂, q̂.
+    Dr,
+    /// Weighted doubly robust (Thomas & Brunskill 2016); needs v̂, q̂. **Biased**, consistent.
+    Wdr,
+}
+
+impl Estimator {
+    /// Every estimator, in the order of the table in the module docs.
+    pub const ALL: [Estimator; 7] = [
+        Estimator::Mc,
+        Estimator::Is,
+        Estimator::Pdis,
+        Estimator::Dr,
+        Estimator::Wis,
+        Estimator::Wpdis,
+        Estimator::Wdr,
+    ];
+
+    /// The short name (`"mc"`, `"is"`, ...).
+    pub fn name(self) -> &'static str {
+        match self {
+            Estimator::Mc => "mc",
+            Estimator::Is => "is",
+            Estimator::Pdis => "pdis",
+            Estimator::Wis => "wis",
+            Estimator::Wpdis => "wpdis",
+            Estimator::Dr => "dr",
+            Estimator::Wdr => "wdr",
+        }
+    }
+
+    /// The estimator with this short name.
+    pub fn from_name(name: &str) -> Option<Self> {
+        Self::ALL.into_iter().find(|e| e.name() == name)
+    }
+
+    /// Whether the estimator is unbiased (MC: only on-policy).
+    pub fn is_unbiased(self) -> bool {
+        !matches!(self, Estimator::Wis | Estimator::Wpdis | Estimator::Wdr)
+    }
+
+    /// Whether the estimator reads v̂ and q̂.
+    pub fn uses_model(self) -> bool {
+        matches!(self, Estimator::Dr | Estimator::Wdr)
+    }
+
+    /// The per-trajectory form of an unbiased importance-sampling estimator, for gradients.
+    pub fn as_unbiased(self) -> Option<&'static dyn UnbiasedEstimator> {
+        match self {
+            Estimator::Is => Some(&ImportanceSampling),
+            Estimator::Pdis => Some(&PerDecisionImportanceSampling),
+            Estimator::Dr => Some(&DoublyRobust),
+            _ => None,
+        }
+    }
+
+    /// The value of the estimator on each trajectory, for the unbiased estimators (MC, IS, PDIS,
+    /// DR). The weighted estimators have no per-trajectory form and give an error.
+    pub fn per_trajectory_values(self, data: &OffPolicyData) -> Result<Vec<f64>> {
+        let discount = data.discount();
+        if self == Estimator::Mc {
+            return Ok(data
+                .trajectories()
+                .map(|steps| crate::data::discounted_sum(steps.iter().map(|s| s.reward), discount))
+                .collect());
+        }
+        let estimator = self.as_unbiased().ok_or_else(|| Error::InvalidParameter {
+            name: "estimator",
+            reason: format!(
+                "{} is self-normalised and has no per-trajectory values",
+                self.name()
+            ),
+        })?;
+        Ok(data
+            .trajectories()
+            .map(|steps| estimator.value(steps, discount))
+            .collect())
+    }
+
+    /// The estimate of ρ(πe) from `data`. Unbiased estimators also give the standard error of
+    /// the mean of their per-trajectory values and a normal-approximation 95% interval (when
+    /// there are at least two trajectories); the weighted ones give neither.
+    ///
+    /// ```
+    /// use ope_core::{Estimator, OffPolicyData, OffPolicyStep};
+    /// let step = |reward: f64, ratio: f64| OffPolicyStep { reward, log_ratio: ratio.ln(), ..Default::default() };
+    /// let mut data = OffPolicyData::new(1.0).unwrap();
+    /// data.push([step(1.0, 2.0)]).unwrap();
+    /// data.push([step(3.0, 0.5)]).unwrap();
+    /// let is = Estimator::Is.estimate(&data).unwrap();
+    /// assert!((is.value - (2.0 + 1.5) / 2.0).abs() < 1e-12);
+    /// let wis = Estimator::Wis.estimate(&data).unwrap();
+    /// assert!((wis.value - (2.0 + 1.5) / 2.5).abs() < 1e-12);
+    /// assert!(wis.std_error.is_none());
+    /// ```
+    pub fn estimate(self, data: &OffPolicyData) -> Result<Estimate> {
+        if data.is_empty() {
+            return Err(Error::EmptyDataset);
+        }
+        let (value, std_error) = if self.is_unbiased() {
+            let values = self.per_trajectory_values(data)?;
+            let (mean, se) = mean_and_std_error(&values);
+            (mean, se)
+        } else {
+            let all: Vec<usize> = (0..data.len()).collect();
+            (self.weighted_value(data, &all)?, None)
+        };
+        if !value.is_finite() {
+            return Err(Error::NonFinite {
+                what: "estimate",
+                value,
+                trajectory: 0,
+                step: 0,
+            });
+        }
+        Ok(Estimate {
+            estimator: self,
+            value,
+            std_error,
+            ci95: std_error.map(|se| [value - Z_95 * se, value + Z_95 * se]),
+            n_trajectories: data.len(),
+        })
+    }
+
+    /// A percentile bootstrap interval at `level` (for example 0.95) from `n_resamples`
+    /// resamples of the trajectories with replacement, seeded by `seed`. Works for every
+    /// estimator, the weighted ones included.
+    pub fn bootstrap_ci(
+        self,
+        data: &OffPolicyData,
+        level: f64,
+        n_resamples: usize,
+        seed: u64,
+    ) -> Result<[f64; 2]> {
+        if data.is_empty() {
+            return Err(Error::EmptyDataset);
+        }
+        if !(level > 0.0 && level < 1.0) {
+            return Err(Error::InvalidParameter {
+                name: "level",
+                reason: format!("must lie strictly between 0 and 1, got {level}"),
+            });
+        }
+        if n_resamples < 2 {
+            return Err(Error::InvalidParameter {
+                name: "n_resamples",
+                reason: format!("need at least 2, got {n_resamples}"),
+            });
+        }
+        let n = data.len();
+        let per_trajectory = if self.is_unbiased() {
+            Some(self.per_trajectory_values(data)?)
+        } else {
+            None
+        };
+        let mut rng = crate::seeding::rng_for(seed, &[]);
+        let mut indices = vec![0usize; n];
+        let mut estimates = Vec::with_capacity(n_resamples);
+        for _ in 0..n_resamples {
+            for index in indices.iter_mut() {
+                *index = rng.random_range(0..n);
+            }
+            let estimate = match &per_trajectory {
+                Some(values) => indices.iter().map(|&i| values[i]).sum::<f64>() / n as f64,
+                None => self.weighted_value(data, &indices)?,
+            };
+            estimates.push(estimate);
+        }
+        estimates.sort_by(f64::total_cmp);
+        let alpha = (1.0 - level) / 2.0;
+        Ok([
+            quantile_sorted(&estimates, alpha),
+            quantile_sorted(&estimates, 1.0 - alpha),
+        ])
+    }
+
+    /// WIS, WPDIS or WDR over the trajectories listed in `indices` (repeats allowed).
+    fn weighted_value(self, data: &OffPolicyData, indices: &[usize]) -> Result<f64> {
+        let discount = data.discount();
+        match self {
+            Estimator::Wis => {
+                let (mut numerator, mut denominator) = (0.0, 0.0);
+                for &j in indices {
+                    let steps = data.trajectory(j);
+                    let w = log_weight(steps).exp();
+                    let g = crate::data::discounted_sum(steps.iter().map(|s| s.reward), discount);
+                    numerator += w * g;
+                    denominator += w;
+                }
+                if denominator > 0.0 {
+                    Ok(numerator / denominator)
+                } else {
+                    Err(all_weights_zero())
+                }
+            }
+            Estimator::Wpdis => weighted_per_decision(data, indices, false),
+            Estimator::Wdr => weighted_per_decision(data, indices, true),
+            _ => unreachable!("only the weighted estimators are self-normalised"),
+        }
+    }
+}
+
+fn all_weights_zero() -> Error {
+    Error::InvalidParameter {
+        name: "data",
+        reason: "every importance weight is zero: the evaluation policy never takes the logged \
+                 actions, so a self-normalised estimate is undefined"
+            .into(),
+    }
+}
+
+/// Σ_t γ^t Σ_j w_{j,t} X_{j,t} / Σ_j w_{j,t} with X = R (WPDIS) or X = δ plus the mean v̂(S_0)
+/// (WDR). Ended trajectories keep their last weight in the normaliser.
+fn weighted_per_decision(data: &OffPolicyData, indices: &[usize], doubly_robust: bool) -> Result<f64> {
+    let discount = data.discount();
+    let max_len = indices.iter().map(|&j| data.trajectory(j).len()).max().unwrap_or(0);
+    // Per time step: Σ_j w X over trajectories still running, Σ_j w over them, and the weight
+    // mass of trajectories that ended exactly there.
+    let mut numerator = vec![0.0; max_len];
+    let mut running_weight = vec![0.0; max_len];
+    let mut ended_weight = vec![0.0; max_len + 1];
+    let mut mean_v0 = 0.0;
+    for &j in indices {
+        let steps = data.trajectory(j);
+        let mut log_w = 0.0;
+        for (t, step) in steps.iter().enumerate() {
+            log_w += step.log_ratio;
+            let w = log_w.exp();
+            let x = if doubly_robust {
+                td_error(steps, discount, t)
+            } else {
+                step.reward
+            };
+            numerator[t] += w * x;
+            running_weight[t] += w;
+        }
+        ended_weight[steps.len()] += log_w.exp();
+        if doubly_robust {
+            mean_v0 += steps.first().map_or(0.0, |s| s.v_hat);
+        }
+    }
+    let mut total = if doubly_robust {
+        mean_v0 / indices.len() as f64
+    } else {
+        0.0
+    };
+    let mut ended = ended_weight[0];
+    let mut factor = 1.0;
+    for t in 0..max_len {
+        let normaliser = running_weight[t] + ended;
+        if numerator[t] != 0.0 {
+            if normaliser <= 0.0 {
+                return Err(all_weights_zero());
+            }
+            total += factor * numerator[t] / normaliser;
+        }
+        ended += ended_weight[t + 1];
+        factor *= discount;
+    }
+    Ok(total)
+}
+
+/// The sample mean and, for at least two values, the standard error of the mean
+/// (sample standard deviation with n − 1, over √n).
+pub fn mean_and_std_error(values: &[f64]) -> (f64, Option<f64>) {
+    let n = values.len() as f64;
+    let mean = values.iter().sum::<f64>() / n;
+    if values.len() < 2 {
+        return (mean, None);
+    }
+    let sum_sq: f64 = values.iter().map(|v| (v - mean) * (v - mean)).sum();
+    (mean, Some((sum_sq / (n - 1.0) / n).sqrt()))
+}
+
+/// Linear interpolation between order statistics of a sorted sample.
+fn quantile_sorted(sorted: &[f64], q: f64) -> f64 {
+    let position = q * (sorted.len() - 1) as f64;
+    let lower = position.floor() as usize;
+    let upper = position.ceil() as usize;
+    let fraction = position - lower as f64;
+    sorted[lower] + fraction * (sorted[upper] - sorted[lower])
+}
+
+/// An estimate of ρ(πe) with its uncertainty.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Estimate {
+    /// The estimator that produced it.
+    pub estimator: Estimator,
+    /// The estimate.
+    pub value: f64,
+    /// The standard error (unbiased estimators with at least two trajectories).
+    pub std_error: Option<f64>,
+    /// value ± 1.96 · std_error.
+    pub ci95: Option<[f64; 2]>,
+    /// The number of trajectories used.
+    pub n_trajectories: usize,
+}

@@ -1,0 +1,148 @@
+//! The policy traits: what an estimator, a roll-out and a behavior-policy search need from a
+//! policy, and nothing more.
+//!
+//! Every method takes a caller-owned [`Policy::Workspace`] so that a policy that needs scratch
+//! memory (a neural network's activations) allocates it once, in [`Policy::workspace`], and never
+//! per call. Policies without scratch use `()`.
+
+use rand::Rng;
+
+use crate::Result;
+
+/// A stochastic policy π(a | o) over observations `O` and actions `A`.
+///
+/// The batched methods have default implementations that loop over the single-sample ones; a
+/// policy whose evaluation is cheaper in bulk (a neural network, with one matrix product for many
+/// observations) overrides them. Implementations must give the same numbers from the batched and
+/// the single-sample methods, so results do not depend on how a caller groups its calls.
+pub trait Policy<O, A>: Send + Sync {
+    /// Scratch memory for one caller (one thread). Create it with [`Policy::workspace`].
+    type Workspace: Send;
+
+    /// Scratch memory sized for this policy.
+    fn workspace(&self) -> Self::Workspace;
+
+    /// log π(a | o): a log-probability for discrete actions, a log-density for continuous ones.
+    /// It is `-inf` for an action the policy never takes.
+    fn log_prob(&self, observation: &O, action: &A, workspace: &mut Self::Workspace) -> f64;
+
+    /// Draws an action from π(· | o) with the caller's random number generator, and returns it
+    /// with its log-probability.
+    fn sample<R: Rng + ?Sized>(
+        &self,
+        observation: &O,
+        rng: &mut R,
+        workspace: &mut Self::Workspace,
+    ) -> (A, f64);
+
+    /// Writes log π(actions\[i\] | observations\[i\]) into `log_probs[i]` for every i.
+    ///
+    /// # Panics
+    /// If the three slices differ in length.
+    fn log_prob_batch(
+        &self,
+        observations: &[O],
+        actions: &[A],
+        log_probs: &mut [f64],
+        workspace: &mut Self::Workspace,
+    ) {
+        assert_eq!(observations.len(), actions.len(), "one action per observation");
+        assert_eq!(observations.len(), log_probs.len(), "one output per observation");
+        for ((observation, action), out) in observations.iter().zip(actions).zip(log_probs) {
+            *out = self.log_prob(observation, action, workspace);
+        }
+    }
+
+    /// Samples one action for each observation, the i-th with `rngs[i]` (one generator per
+    /// trajectory keeps results independent of how trajectories are grouped), writing the actions
+    /// and their log-probabilities.
+    ///
+    /// # Panics
+    /// If the slices differ in length.
+    fn sample_batch<R: Rng>(
+        &self,
+        observations: &[O],
+        rngs: &mut [R],
+        actions: &mut [A],
+        log_probs: &mut [f64],
+        workspace: &mut Self::Workspace,
+    ) {
+        assert_eq!(observations.len(), rngs.len(), "one generator per observation");
+        assert_eq!(observations.len(), actions.len(), "one action per observation");
+        assert_eq!(observations.len(), log_probs.len(), "one output per observation");
+        for (i, observation) in observations.iter().enumerate() {
+            let (action, log_prob) = self.sample(observation, &mut rngs[i], workspace);
+            actions[i] = action;
+            log_probs[i] = log_prob;
+        }
+    }
+
+    /// KL(self(· | o) ‖ other(· | o)) at one observation, when the policy class has it in closed
+    /// form; `None` otherwise. Used only for reporting how far a behavior policy has moved.
+    fn kl_divergence(
+        &self,
+        _other: &Self,
+        _observation: &O,
+        _workspace: &mut Self::Workspace,
+    ) -> Option<f64>
+    where
+        Self: Sized,
+    {
+        None
+    }
+}
+
+/// A policy πθ with a flat real parameter vector θ and the gradient of its log-probability.
+///
+/// The gradient methods *add* into a caller-owned buffer of length [`n_parameters`], so a caller
+/// can accumulate Σ_i c_i ∇θ log πθ(a_i | o_i) over many samples without allocating.
+///
+/// [`n_parameters`]: DifferentiablePolicy::n_parameters
+pub trait DifferentiablePolicy<O, A>: Policy<O, A> {
+    /// θ, as one flat vector. Its layout is documented by each implementation.
+    fn parameters(&self) -> &[f64];
+
+    /// Replaces θ. Fails if the length is wrong or a value is not finite, leaving the policy as
+    /// it was.
+    fn set_parameters(&mut self, parameters: &[f64]) -> Result<()>;
+
+    /// The length of θ.
+    fn n_parameters(&self) -> usize {
+        self.parameters().len()
+    }
+
+    /// grad += weight · ∇θ log πθ(action | observation).
+    ///
+    /// # Panics
+    /// If `grad.len() != self.n_parameters()`.
+    fn add_grad_log_prob(
+        &self,
+        observation: &O,
+        action: &A,
+        weight: f64,
+        grad: &mut [f64],
+        workspace: &mut Self::Workspace,
+    );
+
+    /// grad += Σ_i weights\[i\] · ∇θ log πθ(actions\[i\] | observations\[i\]), in one pass.
+    ///
+    /// This is how a behavior-policy search applies the per-step coefficients of
+    /// [`crate::gradient`] and how a policy-gradient method forms its gradient.
+    ///
+    /// # Panics
+    /// If the slices differ in length or `grad.len() != self.n_parameters()`.
+    fn add_weighted_grad_log_probs(
+        &self,
+        observations: &[O],
+        actions: &[A],
+        weights: &[f64],
+        grad: &mut [f64],
+        workspace: &mut Self::Workspace,
+    ) {
+        assert_eq!(observations.len(), actions.len(), "one action per observation");
+        assert_eq!(observations.len(), weights.len(), "one weight per observation");
+        for ((observation, action), &weight) in observations.iter().zip(actions).zip(weights) {
+            self.add_grad_log_prob(observation, action, weight, grad, workspace);
+        }
+    }
+}
