@@ -42,7 +42,10 @@ struct JsonOutput {
 fn parse_estimator(name: &str) -> Result<Estimator, String> {
     Estimator::from_name(name).ok_or_else(|| {
         let names: Vec<_> = Estimator::ALL.iter().map(|e| e.name()).collect();
-        format!("unknown estimator {name:?}; expected one of {}", names.join(", "))
+        format!(
+            "unknown estimator {name:?}; expected one of {}",
+            names.join(", ")
+        )
     })
 }
 
@@ -89,8 +92,7 @@ fn parse(text: &str, needs_model: bool, gamma: f64) -> Result<OffPolicyData> {
         if line.trim().is_empty() {
             continue;
         }
-        let value: Value = serde_json::from_str(line)
-            .map_err(|e| anyhow::anyhow!("line {line_no}: not valid JSON ({e})"))?;
+        let value: Value = serde_json::from_str(line).map_err(|e| json_error(line, line_no, &e))?;
         let object = value
             .as_object()
             .ok_or_else(|| anyhow::anyhow!("line {line_no}: expected a JSON object"))?;
@@ -117,6 +119,26 @@ fn parse(text: &str, needs_model: bool, gamma: f64) -> Result<OffPolicyData> {
         bail!("no trajectories: the file holds no JSON lines");
     }
     Ok(data)
+}
+
+/// The message for a line serde_json rejects. A number too large for f64 (`1e999`, the only
+/// way JSON can spell a non-finite number) is reported with the field it belongs to.
+fn json_error(line: &str, line_no: usize, error: &serde_json::Error) -> anyhow::Error {
+    if error.to_string().starts_with("number out of range") {
+        let before = &line[..error.column().saturating_sub(1).min(line.len())];
+        if let Some(field) = last_key(before) {
+            return anyhow::anyhow!("line {line_no}: field \"{field}\" is not a finite number");
+        }
+    }
+    anyhow::anyhow!("line {line_no}: not valid JSON ({error})")
+}
+
+/// The last `"key":` in a JSON prefix.
+fn last_key(prefix: &str) -> Option<&str> {
+    let colon = prefix.rfind(':')?;
+    let head = prefix[..colon].trim_end().strip_suffix('"')?;
+    let start = head.rfind('"')?;
+    Some(&head[start + 1..])
 }
 
 fn parse_step(step: &Map<String, Value>, needs_model: bool, at: &str) -> Result<OffPolicyStep> {
@@ -163,7 +185,10 @@ fn number(step: &Map<String, Value>, field: &str, at: &str) -> Result<f64> {
 fn log_prob(step: &Map<String, Value>, who: &str, at: &str) -> Result<f64> {
     let prob_field = format!("{who}_prob");
     let log_field = format!("{who}_log_prob");
-    match (step.contains_key(&prob_field), step.contains_key(&log_field)) {
+    match (
+        step.contains_key(&prob_field),
+        step.contains_key(&log_field),
+    ) {
         (true, true) => bail!("{at}: give \"{prob_field}\" or \"{log_field}\", not both"),
         (false, false) => bail!("{at}: missing field \"{prob_field}\" (or \"{log_field}\")"),
         (false, true) => number(step, &log_field, at),
@@ -172,7 +197,7 @@ fn log_prob(step: &Map<String, Value>, who: &str, at: &str) -> Result<f64> {
             // The behavior policy took the action, so its probability cannot be 0; the target
             // policy may never take it (weight 0).
             let zero_allowed = who == "target";
-            if p > 1.0 || p < 0.0 || (p == 0.0 && !zero_allowed) {
+            if !(0.0..=1.0).contains(&p) || (p == 0.0 && !zero_allowed) {
                 let range = if zero_allowed { "[0, 1]" } else { "(0, 1]" };
                 bail!("{at}: field \"{prob_field}\" must lie in {range}, got {p}");
             }

@@ -8,7 +8,10 @@ use std::process::ExitCode;
 use clap::{Parser, Subcommand};
 
 #[derive(Parser)]
-#[command(name = "cargo xtask", about = "Build, test and reproduce the bps experiments")]
+#[command(
+    name = "cargo xtask",
+    about = "Build, test and reproduce the bps experiments"
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,

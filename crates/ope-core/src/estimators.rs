@@ -669,9 +669,17 @@ fn all_weights_zero() -> Error {
 
 /// Σ_t γ^t Σ_j w_{j,t} X_{j,t} / Σ_j w_{j,t} with X = R (WPDIS) or X = δ plus the mean v̂(S_0)
 /// (WDR). Ended trajectories keep their last weight in the normaliser.
-fn weighted_per_decision(data: &OffPolicyData, indices: &[usize], doubly_robust: bool) -> Result<f64> {
+fn weighted_per_decision(
+    data: &OffPolicyData,
+    indices: &[usize],
+    doubly_robust: bool,
+) -> Result<f64> {
     let discount = data.discount();
-    let max_len = indices.iter().map(|&j| data.trajectory(j).len()).max().unwrap_or(0);
+    let max_len = indices
+        .iter()
+        .map(|&j| data.trajectory(j).len())
+        .max()
+        .unwrap_or(0);
     // Per time step: Σ_j w X over trajectories still running, Σ_j w over them, and the weight
     // mass of trajectories that ended exactly there.
     let mut numerator = vec![0.0; max_len];

@@ -78,7 +78,7 @@ pub struct BatchCoefficients {
 }
 
 impl BatchCoefficients {
-    /// The uncentered variance (1/k) Σ_j OPE(H_j)², an estimate of E[OPE²] under the batch's
+    /// The uncentered variance (1/k) Σ_j OPE(H_j)², an estimate of E\[OPE²\] under the batch's
     /// behavior policy (SPEC §3, early stopping).
     pub fn uncentered_variance(&self) -> f64 {
         self.values.iter().map(|v| v * v).sum::<f64>() / self.values.len() as f64
@@ -150,7 +150,9 @@ pub fn batch_gradient_coefficients<E: UnbiasedEstimator + ?Sized>(
                 } else {
                     0.0
                 };
-                out.coefficients[start..end].iter_mut().for_each(|c| *c -= beta);
+                out.coefficients[start..end]
+                    .iter_mut()
+                    .for_each(|c| *c -= beta);
                 start = end;
             }
         }

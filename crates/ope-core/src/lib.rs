@@ -25,9 +25,9 @@
 //! // likely to take the first action and half as likely to take the second.
 //! let mut data = OffPolicyData::new(1.0)?;
 //! data.push([OffPolicyStep { reward: 1.0, log_ratio: 2f64.ln(), ..Default::default() }])?;
-//! data.push([OffPolicyStep { reward: 4.0, log_ratio: 0.5f64.ln(), ..Default::default() }])?;
+//! data.push([OffPolicyStep { reward: 6.0, log_ratio: 0.5f64.ln(), ..Default::default() }])?;
 //! let estimate = Estimator::Is.estimate(&data)?;
-//! assert!((estimate.value - 2.0).abs() < 1e-12); // (1·2 + 4·0.5) / 2
+//! assert!((estimate.value - 2.5).abs() < 1e-12); // (1·2 + 6·0.5) / 2
 //! let [lo, hi] = estimate.ci95.unwrap();
 //! assert!(lo < estimate.value && estimate.value < hi);
 //! # Ok::<(), ope_core::Error>(())

@@ -46,8 +46,16 @@ pub trait Policy<O, A>: Send + Sync {
         log_probs: &mut [f64],
         workspace: &mut Self::Workspace,
     ) {
-        assert_eq!(observations.len(), actions.len(), "one action per observation");
-        assert_eq!(observations.len(), log_probs.len(), "one output per observation");
+        assert_eq!(
+            observations.len(),
+            actions.len(),
+            "one action per observation"
+        );
+        assert_eq!(
+            observations.len(),
+            log_probs.len(),
+            "one output per observation"
+        );
         for ((observation, action), out) in observations.iter().zip(actions).zip(log_probs) {
             *out = self.log_prob(observation, action, workspace);
         }
@@ -67,9 +75,21 @@ pub trait Policy<O, A>: Send + Sync {
         log_probs: &mut [f64],
         workspace: &mut Self::Workspace,
     ) {
-        assert_eq!(observations.len(), rngs.len(), "one generator per observation");
-        assert_eq!(observations.len(), actions.len(), "one action per observation");
-        assert_eq!(observations.len(), log_probs.len(), "one output per observation");
+        assert_eq!(
+            observations.len(),
+            rngs.len(),
+            "one generator per observation"
+        );
+        assert_eq!(
+            observations.len(),
+            actions.len(),
+            "one action per observation"
+        );
+        assert_eq!(
+            observations.len(),
+            log_probs.len(),
+            "one output per observation"
+        );
         for (i, observation) in observations.iter().enumerate() {
             let (action, log_prob) = self.sample(observation, &mut rngs[i], workspace);
             actions[i] = action;
@@ -139,8 +159,16 @@ pub trait DifferentiablePolicy<O, A>: Policy<O, A> {
         grad: &mut [f64],
         workspace: &mut Self::Workspace,
     ) {
-        assert_eq!(observations.len(), actions.len(), "one action per observation");
-        assert_eq!(observations.len(), weights.len(), "one weight per observation");
+        assert_eq!(
+            observations.len(),
+            actions.len(),
+            "one action per observation"
+        );
+        assert_eq!(
+            observations.len(),
+            weights.len(),
+            "one weight per observation"
+        );
         for ((observation, action), &weight) in observations.iter().zip(actions).zip(weights) {
             self.add_grad_log_prob(observation, action, weight, grad, workspace);
         }
