@@ -21,8 +21,8 @@ pub struct Transition {
 pub trait Environment: Send + Sync {
     /// What a policy sees.
     type Observation: Clone + Send + Sync;
-    /// What a policy chooses.
-    type Action: Clone + Send + Sync;
+    /// What a policy chooses. `Default` gives batched samplers a value to overwrite.
+    type Action: Clone + Default + Send + Sync;
     /// The full state of one episode.
     type State: Clone + Send + Sync;
 
