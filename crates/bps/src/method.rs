@@ -1,0 +1,132 @@
+//! The interface between a behavior-search method and the executor that runs it, in the manner
+//! of argmin's solvers: a method advances one iteration at a time, and the executor owns the
+//! loop, the stopping rules, the observers and the accounting.
+
+use ope_core::{DifferentiablePolicy, Environment, Trajectory, ValueModel};
+use serde::{Deserialize, Serialize};
+
+use crate::Result;
+use crate::collect::{Batch, Collector};
+
+/// What a method needs to run an iteration: the problem and the shared collection buffers.
+pub struct Context<'a, E: Environment, P: DifferentiablePolicy<E::Observation, E::Action>> {
+    /// The environment trajectories are collected in.
+    pub environment: &'a E,
+    /// πe, whose value is estimated.
+    pub evaluation_policy: &'a P,
+    /// k, the trajectories collected (and counted) per iteration.
+    pub batch_size: usize,
+    /// The run's seed; every random number of the run derives from it.
+    pub seed: u64,
+    /// Collection buffers, reused across iterations.
+    pub collector: Collector<E, P>,
+    /// The last batch collected.
+    pub batch: Batch<E::Observation, E::Action>,
+}
+
+/// Seed streams: the first coordinate of every generator path, so that no two uses of the
+/// run's seed can draw the same numbers.
+pub(crate) mod stream {
+    /// The counted batch of an iteration: `[BATCH, iteration, trajectory]`.
+    pub(crate) const BATCH: u64 = 0;
+    /// Oracle-CEM's candidate draws: `[CEM_SAMPLE, iteration]`.
+    pub(crate) const CEM_SAMPLE: u64 = 1;
+    /// Oracle-CEM's scoring trajectories: `[CEM_SCORE, iteration, candidate, trajectory]`.
+    pub(crate) const CEM_SCORE: u64 = 2;
+}
+
+impl<'a, E, P> Context<'a, E, P>
+where
+    E: Environment,
+    P: DifferentiablePolicy<E::Observation, E::Action>,
+{
+    /// Collects the counted batch of `iteration` with `behavior` into `self.batch`.
+    pub fn collect_batch(
+        &mut self,
+        behavior: &P,
+        model: Option<&dyn ValueModel<E::Observation, E::Action>>,
+        iteration: usize,
+    ) -> Result<()> {
+        self.collector.collect(
+            self.environment,
+            behavior,
+            self.evaluation_policy,
+            model,
+            self.batch_size,
+            self.seed,
+            &[stream::BATCH, iteration as u64],
+            &mut self.batch,
+        )
+    }
+}
+
+/// How an iteration changed the behavior policy.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Update {
+    /// The method never changes it (on-policy MC and DR).
+    Fixed,
+    /// A step was taken.
+    Applied,
+    /// A stopping rule froze it; the iteration only collected data.
+    Frozen,
+    /// The step was refused because it made a parameter non-finite; the run ends.
+    RejectedNonFinite,
+    /// The step was refused because the new behavior policy gives (numerically) zero
+    /// probability to an action the evaluation policy takes; the run ends.
+    RejectedSupport,
+}
+
+/// What one iteration produced, for the executor to record.
+#[derive(Debug, Clone, PartialEq)]
+pub struct IterationOutcome {
+    /// OPE(H_j, θ_i) for each counted trajectory of the batch.
+    pub values: Vec<f64>,
+    /// Environment steps of the counted batch.
+    pub n_steps: usize,
+    /// Trajectories collected but not counted (Oracle-CEM's scoring roll-outs).
+    pub n_extra_trajectories: usize,
+    /// Environment steps of those.
+    pub n_extra_steps: usize,
+    /// ‖ĝ‖₂ of the MSE-gradient estimate, for gradient methods.
+    pub gradient_norm: Option<f64>,
+    /// Mean KL(πe ‖ πb) over visited states of the batch, when the policy class has it.
+    pub kl_divergence: Option<f64>,
+    /// What happened to the behavior policy.
+    pub update: Update,
+}
+
+/// A behavior-search method: each iteration collects k trajectories with the current behavior
+/// policy, estimates, and updates the behavior policy.
+pub trait BehaviorSearch<E, P>: Send
+where
+    E: Environment,
+    P: DifferentiablePolicy<E::Observation, E::Action>,
+{
+    /// The method's name as on the command line (`"mc"`, `"bpg"`, ...).
+    fn name(&self) -> &'static str;
+
+    /// Runs iteration `iteration` (0-based).
+    fn iterate(
+        &mut self,
+        context: &mut Context<'_, E, P>,
+        iteration: usize,
+    ) -> Result<IterationOutcome>;
+
+    /// The behavior policy the next iteration will collect with.
+    fn behavior_policy(&self) -> &P;
+
+    /// Stops changing the behavior policy; every later iteration collects with `parameters`.
+    fn freeze(&mut self, parameters: &[f64]) -> Result<()>;
+}
+
+/// A source of the doubly robust estimator's v̂ and q̂ that may learn from the trajectories of
+/// earlier iterations. The executor's methods call [`DrModel::values`] for an iteration's batch
+/// *before* passing that batch to [`DrModel::update`], so each iteration's DR estimate uses a
+/// model independent of its own trajectories and stays unbiased.
+pub trait DrModel<O, A>: Send {
+    /// The current v̂, q̂.
+    fn values(&self) -> &dyn ValueModel<O, A>;
+    /// Learns from a new batch of trajectories (a fixed model ignores them).
+    fn update(&mut self, trajectories: &[Trajectory<O, A>]) -> Result<()>;
+}

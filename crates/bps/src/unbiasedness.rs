@@ -1,0 +1,152 @@
+//! The unbiasedness check of SPEC §7.5 (the paper's Appendix B): over many independent trials,
+//! the mean of the running estimate at every iteration should agree with ρ(πe).
+
+use serde::{Deserialize, Serialize};
+
+use crate::executor::RunReport;
+use crate::{Error, Result};
+
+/// The test at one iteration.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct IterationTest {
+    /// The iteration.
+    pub iteration: usize,
+    /// Counted trajectories per trial by then.
+    pub n_trajectories: usize,
+    /// The mean over trials of the running estimate.
+    pub mean_estimate: f64,
+    /// Its standard error over trials, combined with the truth's: √(s²/M + se_truth²).
+    pub std_error: f64,
+    /// z = (mean − truth) / std_error.
+    pub z: f64,
+    /// The two-sided p-value of z under the standard normal.
+    pub p_value: f64,
+}
+
+/// The result of the check.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct UnbiasednessCheck {
+    /// The truth tested against.
+    pub truth: f64,
+    /// Its standard error (0 for an exact value).
+    pub truth_std_error: f64,
+    /// The number of trials M.
+    pub n_trials: usize,
+    /// The family-wise confidence level asked for, e.g. 0.99.
+    pub confidence_level: f64,
+    /// One test per iteration that every trial completed.
+    pub iterations: Vec<IterationTest>,
+    /// The smallest p-value.
+    pub min_p_value: f64,
+    /// Whether every iteration passes at the Bonferroni-corrected level
+    /// (p > (1 − confidence_level) / number of iterations).
+    pub passed: bool,
+}
+
+/// Tests, at every iteration all `reports` reached, whether the mean running estimate over the
+/// trials equals `truth`, with a family-wise confidence level `confidence_level` over the
+/// iterations (Bonferroni). The trials must be independent (distinct seeds).
+///
+/// # Errors
+/// Fewer than two reports, or a confidence level outside (0, 1).
+pub fn check_unbiasedness(
+    reports: &[RunReport],
+    truth: f64,
+    truth_std_error: f64,
+    confidence_level: f64,
+) -> Result<UnbiasednessCheck> {
+    if reports.len() < 2 {
+        return Err(Error::InvalidConfig {
+            name: "trials",
+            reason: format!("need at least two trials, got {}", reports.len()),
+        });
+    }
+    if !(confidence_level > 0.0 && confidence_level < 1.0) {
+        return Err(Error::InvalidConfig {
+            name: "confidence_level",
+            reason: format!("must lie strictly between 0 and 1, got {confidence_level}"),
+        });
+    }
+    let n_iterations = reports.iter().map(|r| r.records.len()).min().unwrap_or(0);
+    let m = reports.len() as f64;
+    let mut iterations = Vec::with_capacity(n_iterations);
+    for i in 0..n_iterations {
+        let estimates: Vec<f64> = reports.iter().map(|r| r.records[i].estimate).collect();
+        let mean = estimates.iter().sum::<f64>() / m;
+        let variance = estimates.iter().map(|e| (e - mean).powi(2)).sum::<f64>() / (m - 1.0);
+        let std_error = (variance / m + truth_std_error * truth_std_error).sqrt();
+        let z = if std_error > 0.0 {
+            (mean - truth) / std_error
+        } else if mean == truth {
+            0.0
+        } else {
+            f64::INFINITY
+        };
+        iterations.push(IterationTest {
+            iteration: i,
+            n_trajectories: reports[0].records[i].n_trajectories,
+            mean_estimate: mean,
+            std_error,
+            z,
+            p_value: two_sided_p_value(z),
+        });
+    }
+    let min_p_value = iterations.iter().map(|t| t.p_value).fold(1.0, f64::min);
+    let threshold = (1.0 - confidence_level) / n_iterations.max(1) as f64;
+    Ok(UnbiasednessCheck {
+        truth,
+        truth_std_error,
+        n_trials: reports.len(),
+        confidence_level,
+        passed: iterations.iter().all(|t| t.p_value > threshold),
+        min_p_value,
+        iterations,
+    })
+}
+
+/// P(|Z| ≥ |z|) for a standard normal Z: erfc(|z|/√2).
+pub fn two_sided_p_value(z: f64) -> f64 {
+    if z.is_nan() {
+        return f64::NAN;
+    }
+    erfc(z.abs() / std::f64::consts::SQRT_2)
+}
+
+/// The complementary error function, by the Chebyshev fit of Numerical Recipes (`erfcc`):
+/// relative error below 1.2e-7 everywhere, ample for p-values.
+pub fn erfc(x: f64) -> f64 {
+    let z = x.abs();
+    let t = 1.0 / (1.0 + 0.5 * z);
+    let poly = -z * z - 1.265_512_23
+        + t * (1.000_023_68
+            + t * (0.374_091_96
+                + t * (0.096_784_18
+                    + t * (-0.186_288_06
+                        + t * (0.278_868_07
+                            + t * (-1.135_203_98
+                                + t * (1.488_515_87 + t * (-0.822_152_23 + t * 0.170_872_77))))))));
+    let value = t * poly.exp();
+    if x >= 0.0 { value } else { 2.0 - value }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn erfc_matches_tabulated_values() {
+        // Abramowitz & Stegun, Table 7.1: erfc(0.5) = 0.4795001222, erfc(1) = 0.1572992071,
+        // erfc(2) = 0.004677734981.
+        for (x, expected) in [
+            (0.0, 1.0),
+            (0.5, 0.479_500_122_2),
+            (1.0, 0.157_299_207_1),
+            (2.0, 0.004_677_734_981),
+        ] {
+            assert!((erfc(x) - expected).abs() <= 1.2e-7 * expected, "erfc({x})");
+            assert!((erfc(-x) - (2.0 - expected)).abs() < 1e-6);
+        }
+        // z = 1.959964 is the two-sided 5% point.
+        assert!((two_sided_p_value(1.959_964) - 0.05).abs() < 1e-6);
+    }
+}
