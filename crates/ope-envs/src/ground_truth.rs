@@ -1,0 +1,192 @@
+//! Monte Carlo ground truth: the value of a policy in any domain, from many independent
+//! roll-outs in parallel, bit-identical for any number of threads.
+//!
+//! Roll-out i uses its own generator `rng_for(seed, &[i])`. Roll-outs are grouped in fixed
+//! chunks of [`CHUNK_SIZE`] consecutive indices; each chunk is reduced sequentially (Welford's
+//! running mean and sum of squared deviations), and the chunks are merged in index order (Chan
+//! et al.'s pairwise formula). Which thread runs which chunk therefore cannot change a bit of
+//! the result.
+
+use std::sync::atomic::{AtomicU64, Ordering};
+
+use ope_core::{Environment, Policy, Trajectory, rollout_into, seeding::rng_for};
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+use crate::error::{Error, Result, invalid};
+
+/// The number of roll-outs SPEC §6 asks for: 1,000,000.
+pub const DEFAULT_N_ROLLOUTS: usize = 1_000_000;
+
+/// Roll-outs per unit of parallel work (and per progress update).
+pub const CHUNK_SIZE: usize = 1024;
+
+/// A Monte Carlo estimate of ρ(π): the mean return over `n_rollouts` independent roll-outs and
+/// its standard error √(s² / n), s² the unbiased sample variance.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct MonteCarloValue {
+    /// The mean return.
+    pub value: f64,
+    /// The standard error of the mean.
+    pub std_error: f64,
+    /// The number of roll-outs.
+    pub n_rollouts: usize,
+}
+
+/// Running statistics of a set of returns: count, mean, and sum of squared deviations.
+#[derive(Debug, Clone, Copy)]
+struct Moments {
+    count: f64,
+    mean: f64,
+    sum_squared_deviations: f64,
+}
+
+impl Moments {
+    const EMPTY: Self = Self {
+        count: 0.0,
+        mean: 0.0,
+        sum_squared_deviations: 0.0,
+    };
+
+    /// Welford's update.
+    fn push(&mut self, value: f64) {
+        self.count += 1.0;
+        let delta = value - self.mean;
+        self.mean += delta / self.count;
+        self.sum_squared_deviations += delta * (value - self.mean);
+    }
+
+    /// Chan, Golub and LeVeque's merge of two disjoint sets.
+    fn merge(self, other: Self) -> Self {
+        if other.count == 0.0 {
+            return self;
+        }
+        if self.count == 0.0 {
+            return other;
+        }
+        let count = self.count + other.count;
+        let delta = other.mean - self.mean;
+        Self {
+            count,
+            mean: self.mean + delta * other.count / count,
+            sum_squared_deviations: self.sum_squared_deviations
+                + other.sum_squared_deviations
+                + delta * delta * self.count * other.count / count,
+        }
+    }
+}
+
+/// Estimates ρ(π) of `policy` in `environment` from `n_rollouts` roll-outs on rayon's current
+/// thread pool; roll-out i is seeded by `rng_for(seed, &[i])`. The result does not depend on
+/// the number of threads.
+///
+/// ```
+/// use ope_core::Policy;
+/// use ope_envs::{Gridworld, monte_carlo_value};
+/// use rand::{Rng, RngExt};
+///
+/// /// The uniform random policy over the four moves.
+/// struct Uniform;
+/// impl Policy<usize, usize> for Uniform {
+///     type Workspace = ();
+///     fn workspace(&self) {}
+///     fn log_prob(&self, _s: &usize, _a: &usize, _ws: &mut ()) -> f64 { 0.25f64.ln() }
+///     fn sample<R: Rng + ?Sized>(&self, _s: &usize, rng: &mut R, _ws: &mut ()) -> (usize, f64) {
+///         (rng.random_range(0..4), 0.25f64.ln())
+///     }
+/// }
+///
+/// let gridworld = Gridworld::deterministic();
+/// let estimate = monte_carlo_value(&gridworld, &Uniform, 20_000, 1)?;
+/// let exact = gridworld.evaluate_policy(&Uniform)?.value();
+/// // Five standard errors: a failure would be a 1-in-1.7-million event, and the seed is fixed.
+/// assert!((estimate.value - exact).abs() < 5.0 * estimate.std_error);
+/// # Ok::<(), ope_envs::Error>(())
+/// ```
+///
+/// # Errors
+/// [`Error::InvalidParameter`] if `n_rollouts < 2` (a standard error needs two);
+/// [`Error::Rollout`] with the lowest failing roll-out index if a roll-out fails (an invalid
+/// action, for example); [`Error::InvalidParameter`] if a return is not finite.
+pub fn monte_carlo_value<E, P>(
+    environment: &E,
+    policy: &P,
+    n_rollouts: usize,
+    seed: u64,
+) -> Result<MonteCarloValue>
+where
+    E: Environment,
+    P: Policy<E::Observation, E::Action>,
+{
+    monte_carlo_value_with_progress(environment, policy, n_rollouts, seed, &AtomicU64::new(0))
+}
+
+/// As [`monte_carlo_value`], also adding the number of finished roll-outs to `progress` after
+/// every chunk of [`CHUNK_SIZE`], so another thread can draw a progress bar.
+///
+/// # Errors
+/// As [`monte_carlo_value`].
+pub fn monte_carlo_value_with_progress<E, P>(
+    environment: &E,
+    policy: &P,
+    n_rollouts: usize,
+    seed: u64,
+    progress: &AtomicU64,
+) -> Result<MonteCarloValue>
+where
+    E: Environment,
+    P: Policy<E::Observation, E::Action>,
+{
+    if n_rollouts < 2 {
+        return Err(invalid(
+            "Monte Carlo",
+            "n_rollouts",
+            format!("a standard error needs at least 2 roll-outs, got {n_rollouts}"),
+        ));
+    }
+    let discount = environment.discount();
+    let n_chunks = n_rollouts.div_ceil(CHUNK_SIZE);
+    let chunks: Vec<Result<Moments>> = (0..n_chunks)
+        .into_par_iter()
+        .map(|chunk| {
+            let first = chunk * CHUNK_SIZE;
+            let last = (first + CHUNK_SIZE).min(n_rollouts);
+            let mut workspace = policy.workspace();
+            let mut trajectory = Trajectory::new();
+            let mut moments = Moments::EMPTY;
+            for index in first..last {
+                let rollout = index as u64;
+                let mut rng = rng_for(seed, &[rollout]);
+                rollout_into(
+                    environment,
+                    policy,
+                    &mut rng,
+                    &mut workspace,
+                    &mut trajectory,
+                )
+                .map_err(|source| Error::Rollout { rollout, source })?;
+                let discounted_return = trajectory.discounted_return(discount);
+                if !discounted_return.is_finite() {
+                    return Err(invalid(
+                        "Monte Carlo",
+                        "return",
+                        format!("roll-out {rollout} has a non-finite return {discounted_return}"),
+                    ));
+                }
+                moments.push(discounted_return);
+            }
+            progress.fetch_add((last - first) as u64, Ordering::Relaxed);
+            Ok(moments)
+        })
+        .collect();
+    let mut total = Moments::EMPTY;
+    for chunk in chunks {
+        total = total.merge(chunk?);
+    }
+    let variance = total.sum_squared_deviations / (total.count - 1.0);
+    Ok(MonteCarloValue {
+        value: total.mean,
+        std_error: (variance / total.count).sqrt(),
+        n_rollouts,
+    })
+}
