@@ -10,13 +10,14 @@ use ope_core::{Environment, ValueModel, seeding::rng_for};
 use ope_envs::{Error, Gridworld, GridworldConfig, Outcome, monte_carlo_value};
 use rand::RngExt;
 
-/// The uniform random policy's exact value on the 4x4 gridworld (horizon 100). Derived by this
-/// file's forward propagation and by the crate's backward induction (both asserted below), and
-/// by a separate Python script (forward propagation over a dictionary of cell probabilities)
-/// that printed -72.41272259825301.
+/// The uniform random policy's exact value on the 4x4 gridworld (horizon 100), as printed by a
+/// separate Python script (forward propagation over a dictionary of cell probabilities, the
+/// geometry written from SPEC §4). This file's forward propagation and the crate's backward
+/// induction (-72.41272259825371: the same terms summed in another order) agree within 1e-10.
 const UNIFORM_VALUE_4X4: f64 = -72.412_722_598_253_01;
 
-/// The same for the stochastic 10x10 gridworld; the Python script printed -126.04082121415023.
+/// The same for the stochastic 10x10 gridworld; the Python script printed -126.04082121415023,
+/// the crate's backward induction gives -126.0408212141468.
 const UNIFORM_VALUE_10X10: f64 = -126.040_821_214_150_23;
 
 const UNIFORM: Uniform = Uniform { n_actions: 4 };
