@@ -44,6 +44,16 @@ impl FiniteHorizonValues {
         self.horizon
     }
 
+    /// The number of states S.
+    pub fn n_states(&self) -> usize {
+        self.n_states
+    }
+
+    /// The number of actions A.
+    pub fn n_actions(&self) -> usize {
+        self.n_actions
+    }
+
     /// v_k(s) for every state s, with k = `steps_left`.
     ///
     /// # Panics

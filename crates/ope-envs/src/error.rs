@@ -1,11 +1,11 @@
 //! The error type of `ope-envs`.
 
-use thiserror::Error;
+use thiserror::Error as ThisError;
 
 /// Everything that can go wrong in `ope-envs`: a domain configured with impossible constants, an
 /// inconsistent tabular MDP, a policy table that is not a probability distribution, or an error
 /// of the layer below (an invalid action during a roll-out, for example).
-#[derive(Debug, Clone, PartialEq, Error)]
+#[derive(Debug, Clone, PartialEq, ThisError)]
 #[non_exhaustive]
 pub enum Error {
     /// An error from `ope-core`, for example [`ope_core::Error::InvalidAction`] raised by a step.
