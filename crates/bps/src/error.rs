@@ -10,6 +10,25 @@ pub enum Error {
     #[error(transparent)]
     Core(#[from] ope_core::Error),
 
+    /// An error from a domain or its dynamic programming (`ope-envs`).
+    #[error(transparent)]
+    Environment(#[from] ope_envs::Error),
+
+    /// The behavior policy gives probability zero to an action the evaluation policy takes, so
+    /// the importance-sampling estimators have no finite second moment.
+    #[error(
+        "the behavior policy never takes action {action} in state {state}, which the evaluation \
+         policy takes with probability {evaluation_probability}: the second moment is infinite"
+    )]
+    InfiniteSecondMoment {
+        /// The state.
+        state: usize,
+        /// The action.
+        action: usize,
+        /// πe(action | state).
+        evaluation_probability: f64,
+    },
+
     /// A configuration value is outside its valid range; checked before a run starts.
     #[error("invalid {name}: {reason}")]
     InvalidConfig {

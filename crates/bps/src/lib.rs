@@ -16,6 +16,7 @@ pub mod bpg;
 pub mod cem;
 pub mod collect;
 mod error;
+pub mod exact;
 pub mod executor;
 pub mod method;
 pub mod stopping;
