@@ -36,7 +36,7 @@ pub enum BaselineRule {
     /// No baseline.
     None,
     /// SPEC §3: the mean coefficient over the previous batch's steps (for IS, minus the mean of
-    /// IS² weighted by trajectory length, which is the paper's b_i = E[IS²] when all
+    /// IS² weighted by trajectory length, which is the paper's b_i = E\[IS²\] when all
     /// trajectories have the same length); at the first iteration, the leave-one-out mean over
     /// the current batch.
     PreviousBatchMean,

@@ -14,7 +14,7 @@
 //!   starts at v̂(S_0)): moments of W², WQ, Q² with Q the partial estimate:
 //!   n0' += uP n0,  n1' += P (e n1 + x u n0),  n2' += P (b n2 + 2x e n1 + x² u n0).
 //!
-//! Terminal states keep their mass. E[OPE²] is the sum of the last moment after L steps. The
+//! Terminal states keep their mass. E\[OPE²\] is the sum of the last moment after L steps. The
 //! map from one time step to the next is linear in the moments, and the gradient with respect
 //! to b comes from one reverse (adjoint) pass over the stored moments; the chain rule through
 //! the softmax then gives the gradient with respect to its logits.
@@ -32,7 +32,7 @@ pub struct ExactMse {
     pub value: f64,
     /// E_{H~πb}[OPE(H)²].
     pub second_moment: f64,
-    /// E[OPE²] − ρ²: the MSE of the estimator from one trajectory (divide by n for n).
+    /// E\[OPE²\] − ρ²: the MSE of the estimator from one trajectory (divide by n for n).
     pub mse_per_trajectory: f64,
 }
 
@@ -285,7 +285,7 @@ impl<'a> ExactOracle<'a> {
         Ok(moments)
     }
 
-    /// ∂E[OPE²]/∂πb(a|s) for every (s, a), by the adjoint of the forward recursion.
+    /// ∂E\[OPE²\]/∂πb(a|s) for every (s, a), by the adjoint of the forward recursion.
     fn backward(&self, behavior: &[f64], moments: &[[f64; 3]]) -> Vec<f64> {
         let (n_states, n_actions, horizon) = (
             self.mdp.n_states(),

@@ -112,7 +112,7 @@ pub struct IterationRecord {
     pub estimate: f64,
     /// The naive standard error of that mean (the terms are unbiased but not independent).
     pub std_error: f64,
-    /// (1/k) Σ OPE² over this batch: an estimate of E[OPE²] under this iteration's behavior
+    /// (1/k) Σ OPE² over this batch: an estimate of E\[OPE²\] under this iteration's behavior
     /// policy, which the search is lowering.
     pub uncentered_variance: f64,
     /// ‖ĝ‖₂, for gradient methods.
