@@ -123,7 +123,13 @@ fn draw<R: Rng + ?Sized>(how: Draw, thresholds: &[f64], rng: &mut R) -> usize {
 /// assert!((values.value() - 0.875).abs() < 1e-15);
 /// # Ok::<(), ope_envs::Error>(())
 /// ```
-#[derive(Debug, Clone, PartialEq)]
+///
+/// With serde it is written as its parts (shape, horizon, discount, start distribution,
+/// terminal states and the outcomes of every pair, row-major s·A + a) and read back through
+/// [`TabularMdpBuilder::build`], so a file that does not describe a valid MDP is rejected with
+/// the builder's error.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(try_from = "TabularMdpParts", into = "TabularMdpParts")]
 pub struct TabularMdp {
     n_states: usize,
     n_actions: usize,
@@ -226,6 +232,81 @@ impl TabularMdp {
         let range = self.offsets[pair]..self.offsets[pair + 1];
         let index = draw(self.draws[pair], &self.thresholds[range.clone()], rng);
         self.outcomes[range.start + index]
+    }
+}
+
+/// The serialised form of a [`TabularMdp`]: what the builder takes, nothing derived.
+#[derive(Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct TabularMdpParts {
+    n_states: usize,
+    n_actions: usize,
+    horizon: usize,
+    discount: f64,
+    start_distribution: Vec<f64>,
+    terminal_states: Vec<usize>,
+    /// The outcomes of pair s·n_actions + a (empty for terminal states).
+    outcomes: Vec<Vec<Outcome>>,
+}
+
+impl From<TabularMdp> for TabularMdpParts {
+    fn from(mdp: TabularMdp) -> Self {
+        let n_pairs = mdp.n_states * mdp.n_actions;
+        Self {
+            n_states: mdp.n_states,
+            n_actions: mdp.n_actions,
+            horizon: mdp.horizon,
+            discount: mdp.discount,
+            terminal_states: (0..mdp.n_states).filter(|&s| mdp.terminal[s]).collect(),
+            outcomes: (0..n_pairs)
+                .map(|p| mdp.outcomes[mdp.offsets[p]..mdp.offsets[p + 1]].to_vec())
+                .collect(),
+            start_distribution: mdp.start,
+        }
+    }
+}
+
+impl TryFrom<TabularMdpParts> for TabularMdp {
+    type Error = Error;
+
+    fn try_from(parts: TabularMdpParts) -> Result<Self> {
+        let n_pairs = parts.n_states.saturating_mul(parts.n_actions);
+        if parts.outcomes.len() != n_pairs {
+            return Err(Error::InvalidMdp {
+                reason: format!(
+                    "{} outcome lists given, one per state-action pair ({} states × {} actions \
+                     = {n_pairs}) expected",
+                    parts.outcomes.len(),
+                    parts.n_states,
+                    parts.n_actions
+                ),
+            });
+        }
+        // Checked before the builder allocates per-state buffers, so a hostile file cannot
+        // make it allocate more than the file's own size.
+        if parts.start_distribution.len() != parts.n_states {
+            return Err(Error::InvalidMdp {
+                reason: format!(
+                    "the start distribution has {} entries, one per state ({}) expected",
+                    parts.start_distribution.len(),
+                    parts.n_states
+                ),
+            });
+        }
+        let mut builder = TabularMdp::builder(parts.n_states, parts.n_actions);
+        builder
+            .horizon(parts.horizon)
+            .discount(parts.discount)
+            .start_distribution(parts.start_distribution);
+        for state in parts.terminal_states {
+            builder.terminal(state);
+        }
+        for (pair, outcomes) in parts.outcomes.into_iter().enumerate() {
+            if !outcomes.is_empty() {
+                builder.outcomes(pair / parts.n_actions, pair % parts.n_actions, outcomes);
+            }
+        }
+        builder.build()
     }
 }
 

@@ -272,3 +272,36 @@ fn invalid_policy_tables_are_errors() {
         "{error}"
     );
 }
+
+#[test]
+fn serde_round_trips_and_rejects_invalid_mdps() {
+    let mdp = small_mdp().build().unwrap();
+    let json = serde_json::to_string(&mdp).unwrap();
+    let back: TabularMdp = serde_json::from_str(&json).unwrap();
+    assert_eq!(back, mdp);
+    // The gridworld too: every outcome and the sampling thresholds rebuilt from them.
+    let grid = ope_envs::Gridworld::stochastic().mdp().clone();
+    let back: TabularMdp = serde_json::from_str(&serde_json::to_string(&grid).unwrap()).unwrap();
+    assert_eq!(back, grid);
+
+    // Deserialisation goes through the builder's checks.
+    let mut value: serde_json::Value = serde_json::from_str(&json).unwrap();
+    value["outcomes"][1][0]["probability"] = serde_json::json!(0.5);
+    let error = serde_json::from_value::<TabularMdp>(value).unwrap_err();
+    assert!(
+        error.to_string().contains("state 0, action 1") && error.to_string().contains("sum"),
+        "{error}"
+    );
+    let mut value: serde_json::Value = serde_json::from_str(&json).unwrap();
+    value["outcomes"].as_array_mut().unwrap().pop();
+    let error = serde_json::from_value::<TabularMdp>(value).unwrap_err();
+    assert!(error.to_string().contains("5 outcome lists"), "{error}");
+    let mut value: serde_json::Value = serde_json::from_str(&json).unwrap();
+    value["n_states"] = serde_json::json!(1_000_000_000_000usize);
+    let error = serde_json::from_value::<TabularMdp>(value).unwrap_err();
+    assert!(error.to_string().contains("outcome lists"), "{error}");
+    let mut value: serde_json::Value = serde_json::from_str(&json).unwrap();
+    value["terminal_states"] = serde_json::json!([0, 2]);
+    let error = serde_json::from_value::<TabularMdp>(value).unwrap_err();
+    assert!(error.to_string().contains("state 0 is terminal"), "{error}");
+}
