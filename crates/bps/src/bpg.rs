@@ -4,7 +4,9 @@ use ope_core::gradient::{Baseline, BatchCoefficients, batch_gradient_coefficient
 use ope_core::{DifferentiablePolicy, Environment, Estimator, UnbiasedEstimator};
 use serde::{Deserialize, Serialize};
 
-use crate::method::{BehaviorSearch, Context, DrModel, IterationOutcome, Update};
+use ope_models::LearnedModel;
+
+use crate::method::{BehaviorSearch, Context, IterationOutcome, Update};
 use crate::{Error, Result};
 
 /// The unbiased estimator whose MSE BPG descends.
@@ -15,7 +17,7 @@ pub enum BpgEstimator {
     Is,
     /// Per-decision importance sampling.
     Pdis,
-    /// Doubly robust: Corollary 1; needs a [`DrModel`].
+    /// Doubly robust: Corollary 1; needs a [`LearnedModel`].
     Dr,
 }
 
@@ -86,7 +88,7 @@ impl BpgConfig {
 pub struct Bpg<O, A, P> {
     config: BpgConfig,
     behavior: P,
-    model: Option<Box<dyn DrModel<O, A>>>,
+    model: Option<Box<dyn LearnedModel<O, A>>>,
     previous_mean_coefficient: Option<f64>,
     frozen: bool,
     coefficients: BatchCoefficients,
@@ -112,7 +114,7 @@ impl<O, A, P: Clone> Bpg<O, A, P> {
     pub fn with_model(
         evaluation_policy: &P,
         config: BpgConfig,
-        model: Box<dyn DrModel<O, A>>,
+        model: Box<dyn LearnedModel<O, A>>,
     ) -> Result<Self> {
         config.validate()?;
         Ok(Self::build(evaluation_policy, config, Some(model)))
@@ -121,7 +123,7 @@ impl<O, A, P: Clone> Bpg<O, A, P> {
     fn build(
         evaluation_policy: &P,
         config: BpgConfig,
-        model: Option<Box<dyn DrModel<O, A>>>,
+        model: Option<Box<dyn LearnedModel<O, A>>>,
     ) -> Self {
         Self {
             config,
@@ -154,7 +156,7 @@ where
         context: &mut Context<'_, E, P>,
         iteration: usize,
     ) -> Result<IterationOutcome> {
-        let model = self.model.as_ref().map(|m| m.values());
+        let model = self.model.as_ref().map(|m| m.value_model());
         context.collect_batch(&self.behavior, model, iteration)?;
         let baseline = match (self.config.baseline, self.previous_mean_coefficient) {
             (BaselineRule::None, _) => Baseline::None,
@@ -177,8 +179,10 @@ where
             context.batch_size,
             self.config.monitored_states,
         );
+        // The batch was estimated with a model of earlier batches only; now it may learn.
         if let Some(model) = self.model.as_mut() {
-            model.update(&context.batch.trajectories)?;
+            model.add_batch(&context.batch.trajectories)?;
+            model.refit()?;
         }
         let mut outcome = IterationOutcome {
             values: self.coefficients.values.clone(),
@@ -260,7 +264,7 @@ pub enum OnPolicyEstimator {
 pub struct OnPolicy<O, A, P> {
     estimator: OnPolicyEstimator,
     behavior: P,
-    model: Option<Box<dyn DrModel<O, A>>>,
+    model: Option<Box<dyn LearnedModel<O, A>>>,
 }
 
 impl<O, A, P: Clone> OnPolicy<O, A, P> {
@@ -274,7 +278,7 @@ impl<O, A, P: Clone> OnPolicy<O, A, P> {
     }
 
     /// On-policy DR with `model`, refitted after every iteration.
-    pub fn doubly_robust(evaluation_policy: &P, model: Box<dyn DrModel<O, A>>) -> Self {
+    pub fn doubly_robust(evaluation_policy: &P, model: Box<dyn LearnedModel<O, A>>) -> Self {
         Self {
             estimator: OnPolicyEstimator::Dr,
             behavior: evaluation_policy.clone(),
@@ -300,15 +304,17 @@ where
         context: &mut Context<'_, E, P>,
         iteration: usize,
     ) -> Result<IterationOutcome> {
-        let model = self.model.as_ref().map(|m| m.values());
+        let model = self.model.as_ref().map(|m| m.value_model());
         context.collect_batch(&self.behavior, model, iteration)?;
         let estimator = match self.estimator {
             OnPolicyEstimator::Mc => Estimator::Mc,
             OnPolicyEstimator::Dr => Estimator::Dr,
         };
         let values = estimator.per_trajectory_values(&context.batch.data)?;
+        // The batch was estimated with a model of earlier batches only; now it may learn.
         if let Some(model) = self.model.as_mut() {
-            model.update(&context.batch.trajectories)?;
+            model.add_batch(&context.batch.trajectories)?;
+            model.refit()?;
         }
         Ok(IterationOutcome {
             values,

@@ -38,9 +38,9 @@ pub enum Error {
         reason: String,
     },
 
-    /// The doubly robust model could not be refitted.
+    /// The doubly robust model rejected data or could not be refitted (`ope-models`).
     #[error("DR model: {0}")]
-    Model(String),
+    Model(#[from] ope_models::Error),
 }
 
 /// Shorthand for results whose error is [`enum@Error`].

@@ -26,5 +26,5 @@ pub use bpg::{BaselineRule, Bpg, BpgConfig, BpgEstimator, OnPolicy, OnPolicyEsti
 pub use cem::{OracleCem, OracleCemConfig};
 pub use error::{Error, Result};
 pub use executor::{Executor, IterationRecord, Observer, Problem, RunReport, Termination};
-pub use method::{BehaviorSearch, Context, DrModel, IterationOutcome, Update};
+pub use method::{BehaviorSearch, Context, IterationOutcome, Update};
 pub use unbiasedness::{UnbiasednessCheck, check_unbiasedness};

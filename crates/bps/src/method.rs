@@ -2,7 +2,7 @@
 //! of argmin's solvers: a method advances one iteration at a time, and the executor owns the
 //! loop, the stopping rules, the observers and the accounting.
 
-use ope_core::{DifferentiablePolicy, Environment, Trajectory, ValueModel};
+use ope_core::{DifferentiablePolicy, Environment, ValueModel};
 use serde::{Deserialize, Serialize};
 
 use crate::Result;
@@ -118,15 +118,4 @@ where
 
     /// Stops changing the behavior policy; every later iteration collects with `parameters`.
     fn freeze(&mut self, parameters: &[f64]) -> Result<()>;
-}
-
-/// A source of the doubly robust estimator's v̂ and q̂ that may learn from the trajectories of
-/// earlier iterations. The executor's methods call [`DrModel::values`] for an iteration's batch
-/// *before* passing that batch to [`DrModel::update`], so each iteration's DR estimate uses a
-/// model independent of its own trajectories and stays unbiased.
-pub trait DrModel<O, A>: Send {
-    /// The current v̂, q̂.
-    fn values(&self) -> &dyn ValueModel<O, A>;
-    /// Learns from a new batch of trajectories (a fixed model ignores them).
-    fn update(&mut self, trajectories: &[Trajectory<O, A>]) -> Result<()>;
 }
