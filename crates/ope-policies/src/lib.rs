@@ -1,4 +1,48 @@
 //! # ope-policies
 //!
-//! Policy classes implementing [`ope_core::DifferentiablePolicy`]: softmax tables and a Gaussian
-//! multilayer perceptron with hand-written backpropagation. (Filled by the ope-policies issue.)
+//! Policy classes for behavior policy search, implementing [`ope_core::Policy`] and
+//! [`ope_core::DifferentiablePolicy`]:
+//!
+//! - [`SoftmaxTable`]: π(a|s) = softmax(θ_s/τ) over a finite state and action space (the
+//!   gridworlds), with cached log-probabilities so that BPG's inner loop is a table lookup, and
+//!   the JSON file format of the specification.
+//! - [`GaussianMlp`]: a diagonal Gaussian whose mean is a multilayer perceptron (default two
+//!   hidden layers of 32 tanh units) and whose log standard deviation is a learnable vector;
+//!   gradients by hand-written backpropagation, batched over many observations, plus what
+//!   TRPO needs (means, the closed-form KL and its gradient, Fisher-vector products).
+//! - [`checkpoint`]: compact binary files (a versioned header and a bincode payload) for every
+//!   policy.
+//!
+//! ## Example: the weighted score of a batch
+//!
+//! BPG's gradient is Σ_i c_i ∇θ log πθ(a_i|s_i) for per-step coefficients c_i; one call
+//! accumulates it.
+//!
+//! ```
+//! use ope_core::DifferentiablePolicy;
+//! use ope_policies::SoftmaxTable;
+//!
+//! let policy = SoftmaxTable::uniform(3, 2)?;
+//! let (states, actions, coefficients) = ([0usize, 0, 2], [1usize, 0, 1], [2.0, 1.0, -1.0]);
+//! let mut grad = vec![0.0; policy.n_parameters()];
+//! policy.add_weighted_grad_log_probs(&states, &actions, &coefficients, &mut grad, &mut ());
+//! // State 0: 2·(e_1 − ½) + 1·(e_0 − ½) = (−1 + ½, 1 − ½) = (−0.5, 0.5).
+//! // State 2: −1·(e_1 − ½) = (0.5, −0.5). State 1 was never visited.
+//! assert_eq!(grad, vec![-0.5, 0.5, 0.0, 0.0, 0.5, -0.5]);
+//! # Ok::<(), ope_policies::Error>(())
+//! ```
+
+mod action;
+pub mod checkpoint;
+mod error;
+mod gaussian_mlp;
+mod kernels;
+mod softmax_table;
+
+pub use action::ContinuousAction;
+pub use error::{Error, Result};
+pub use gaussian_mlp::{
+    Activation, GAUSSIAN_MLP_KIND, GaussianMlp, GaussianMlpFile, MlpConfig, MlpWorkspace,
+};
+pub use kernels::{FAER_MIN_ROWS, MatmulKernel};
+pub use softmax_table::{SOFTMAX_TABLE_KIND, SoftmaxTable, SoftmaxTableFile};

@@ -1,0 +1,317 @@
+//! The numeric kernels of the Gaussian MLP: a fast, accurate tanh and the dense-layer products,
+//! in a portable plain-Rust form and through faer.
+//!
+//! Matrices are row-major slices. A layer's weights are stored input-major, `weights[i·out + j]`
+//! connecting input `i` to output `j`, so the portable forward product is a sequence of
+//! contiguous axpy updates the compiler vectorises without reordering any sum.
+
+use faer::linalg::matmul::matmul;
+use faer::{Accum, MatMut, MatRef, Par};
+
+/// How the dense-layer products of a batch are computed. Both give the same numbers up to
+/// rounding (a few ulp); they differ in speed and in reproducibility guarantees.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum MatmulKernel {
+    /// Plain Rust loops with a fixed order of operations: every row of a batch gets
+    /// bit-identical results whatever the batch size and grouping, and on every x86-64 CPU.
+    Portable,
+    /// faer's matrix products for batches of at least [`FAER_MIN_ROWS`] rows, portable loops
+    /// for smaller ones. Faster on large batches; faer picks CPU-specific kernels (FMA, AVX2,
+    /// AVX-512) at run time, so the last bits of results can depend on the machine.
+    #[default]
+    Faer,
+}
+
+/// Batches with fewer rows than this use the portable loops even with
+/// [`MatmulKernel::Faer`]: below it faer's dispatch costs more than it saves (see the crate's
+/// benchmark `gaussian_mlp`).
+pub const FAER_MIN_ROWS: usize = 8;
+
+const LOG2_E: f64 = std::f64::consts::LOG2_E;
+// Cody–Waite split of ln 2 (fdlibm): LN2_HI has trailing zero bits, so k · LN2_HI is exact for
+// the |k| ≤ 58 used here.
+const LN2_HI: f64 = f64::from_bits(0x3fe6_2e42_fee0_0000); // 6.93147180369123816490e-01
+const LN2_LO: f64 = f64::from_bits(0x3dea_39ef_3579_3c76); // 1.90821492927058770002e-10
+// 1.5 · 2^52: adding it rounds a number of magnitude < 2^51 to the nearest integer, which then
+// sits in the low bits of the sum's representation.
+const ROUND_MAGIC: f64 = 6_755_399_441_055_744.0;
+// tanh(20) rounds to 1 in f64 (1 − tanh 20 ≈ 8.5e-18 < ulp(1)/2), so 2|x| is clamped to 40.
+const MAX_TWICE_ABS: f64 = 40.0;
+
+/// tanh(x), to within a few ulp, in branch-free arithmetic that the compiler vectorises.
+///
+/// tanh|x| = u / (u + 2) with u = expm1(2|x|); expm1 is computed by the usual reduction
+/// 2|x| = k ln 2 + r, |r| ≤ ln 2 / 2, a degree-13 Taylor polynomial for expm1(r) (truncation
+/// below 1.2e-17 relative) and u = 2^k expm1(r) + (2^k − 1). NaN propagates.
+#[inline(always)]
+pub(crate) fn tanh(x: f64) -> f64 {
+    let y = 2.0 * x.abs();
+    let y = if y > MAX_TWICE_ABS { MAX_TWICE_ABS } else { y };
+    let t = y * LOG2_E + ROUND_MAGIC;
+    let k = t - ROUND_MAGIC;
+    let r = (y - k * LN2_HI) - k * LN2_LO;
+    // expm1(r) = r (1 + r/2 (1 + r/3 (1 + ... (1 + r/13)))), written with the 1/n! coefficients.
+    const C: [f64; 12] = [
+        1.0 / 2.0,
+        1.0 / 6.0,
+        1.0 / 24.0,
+        1.0 / 120.0,
+        1.0 / 720.0,
+        1.0 / 5040.0,
+        1.0 / 40320.0,
+        1.0 / 362_880.0,
+        1.0 / 3_628_800.0,
+        1.0 / 39_916_800.0,
+        1.0 / 479_001_600.0,
+        1.0 / 6_227_020_800.0,
+    ];
+    let mut p = C[11];
+    for &c in C[..11].iter().rev() {
+        p = p * r + c;
+    }
+    let expm1_r = r * (p * r + 1.0);
+    // 2^k from the integer k in the low bits of t: its exponent field is k + 1023.
+    let scale = f64::from_bits(t.to_bits().wrapping_add(1023) << 52);
+    let u = scale * expm1_r + (scale - 1.0);
+    (u / (u + 2.0)).copysign(x)
+}
+
+/// Applies tanh to every value in place.
+pub(crate) fn tanh_in_place(values: &mut [f64]) {
+    for v in values {
+        *v = tanh(*v);
+    }
+}
+
+/// output (n × out) = input (n × in) · weights (in × out) + bias, row by row.
+pub(crate) fn dense_forward(
+    kernel: MatmulKernel,
+    input: &[f64],
+    n: usize,
+    weights: &[f64],
+    bias: &[f64],
+    output: &mut [f64],
+) {
+    let d_out = bias.len();
+    for row in output.chunks_exact_mut(d_out) {
+        row.copy_from_slice(bias);
+    }
+    dense_accumulate(kernel, input, n, weights, d_out, output);
+}
+
+/// output (n × d_out) += input (n × in) · weights (in × d_out).
+pub(crate) fn dense_accumulate(
+    kernel: MatmulKernel,
+    input: &[f64],
+    n: usize,
+    weights: &[f64],
+    d_out: usize,
+    output: &mut [f64],
+) {
+    let d_in = weights.len() / d_out;
+    debug_assert_eq!(input.len(), n * d_in);
+    debug_assert_eq!(output.len(), n * d_out);
+    if kernel == MatmulKernel::Faer && n >= FAER_MIN_ROWS {
+        matmul(
+            MatMut::from_row_major_slice_mut(output, n, d_out),
+            Accum::Add,
+            MatRef::from_row_major_slice(input, n, d_in),
+            MatRef::from_row_major_slice(weights, d_in, d_out),
+            1.0,
+            Par::Seq,
+        );
+    } else {
+        for (x, y) in input.chunks_exact(d_in).zip(output.chunks_exact_mut(d_out)) {
+            for (&xi, w_row) in x.iter().zip(weights.chunks_exact(d_out)) {
+                for (yj, &wij) in y.iter_mut().zip(w_row) {
+                    *yj += xi * wij;
+                }
+            }
+        }
+    }
+}
+
+/// The backward pass of a dense layer for a batch whose upstream gradient with respect to the
+/// outputs is `delta` (n × out): adds inputᵀ · delta to `grad_weights` (in × out) and the column
+/// sums of `delta` to `grad_bias`; if `delta_input` is given, writes delta · weightsᵀ (n × in)
+/// into it.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn dense_backward(
+    kernel: MatmulKernel,
+    input: &[f64],
+    n: usize,
+    weights: &[f64],
+    delta: &[f64],
+    grad_weights: &mut [f64],
+    grad_bias: &mut [f64],
+    delta_input: Option<&mut [f64]>,
+) {
+    let d_out = grad_bias.len();
+    let d_in = weights.len() / d_out;
+    debug_assert_eq!(input.len(), n * d_in);
+    debug_assert_eq!(delta.len(), n * d_out);
+    for row in delta.chunks_exact(d_out) {
+        for (g, &d) in grad_bias.iter_mut().zip(row) {
+            *g += d;
+        }
+    }
+    if kernel == MatmulKernel::Faer && n >= FAER_MIN_ROWS {
+        let input = MatRef::from_row_major_slice(input, n, d_in);
+        let delta = MatRef::from_row_major_slice(delta, n, d_out);
+        matmul(
+            MatMut::from_row_major_slice_mut(grad_weights, d_in, d_out),
+            Accum::Add,
+            input.transpose(),
+            delta,
+            1.0,
+            Par::Seq,
+        );
+        if let Some(delta_input) = delta_input {
+            matmul(
+                MatMut::from_row_major_slice_mut(delta_input, n, d_in),
+                Accum::Replace,
+                delta,
+                MatRef::from_row_major_slice(weights, d_in, d_out).transpose(),
+                1.0,
+                Par::Seq,
+            );
+        }
+    } else {
+        for (x, d) in input.chunks_exact(d_in).zip(delta.chunks_exact(d_out)) {
+            for (&xi, g_row) in x.iter().zip(grad_weights.chunks_exact_mut(d_out)) {
+                for (g, &dj) in g_row.iter_mut().zip(d) {
+                    *g += xi * dj;
+                }
+            }
+        }
+        if let Some(delta_input) = delta_input {
+            for (d, out) in delta
+                .chunks_exact(d_out)
+                .zip(delta_input.chunks_exact_mut(d_in))
+            {
+                for (o, w_row) in out.iter_mut().zip(weights.chunks_exact(d_out)) {
+                    *o = dot(d, w_row);
+                }
+            }
+        }
+    }
+}
+
+/// Σ a_i b_i with four interleaved partial sums (a fixed order, so results are reproducible).
+#[inline]
+fn dot(a: &[f64], b: &[f64]) -> f64 {
+    let mut acc = [0.0; 4];
+    let (a4, a_tail) = a.split_at(a.len() / 4 * 4);
+    let (b4, b_tail) = b.split_at(a4.len());
+    for (x, y) in a4.chunks_exact(4).zip(b4.chunks_exact(4)) {
+        for k in 0..4 {
+            acc[k] += x[k] * y[k];
+        }
+    }
+    let mut sum = (acc[0] + acc[1]) + (acc[2] + acc[3]);
+    for (x, y) in a_tail.iter().zip(b_tail) {
+        sum += x * y;
+    }
+    sum
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The fast tanh agrees with the standard library's to a few ulp over a dense grid that
+    /// covers the reduction's branch points, tiny and huge arguments and both signs.
+    #[test]
+    fn fast_tanh_matches_std_to_a_few_ulp() {
+        let mut worst = 0.0f64;
+        let mut check = |x: f64| {
+            let (fast, exact) = (tanh(x), x.tanh());
+            let ulp = f64::EPSILON * exact.abs().max(f64::MIN_POSITIVE);
+            let err = (fast - exact).abs() / ulp;
+            worst = worst.max(err);
+            assert!(err <= 4.0, "tanh({x:e}) = {fast:e}, std gives {exact:e}");
+        };
+        for i in -200_000..=200_000 {
+            check(i as f64 * 1e-4); // [-20, 20] in steps of 1e-4
+        }
+        for e in -320..3 {
+            check(10f64.powi(e));
+            check(-10f64.powi(e));
+        }
+        for x in [
+            0.0,
+            -0.0,
+            19.0,
+            19.5,
+            20.0,
+            25.0,
+            1e300,
+            f64::MAX,
+            f64::INFINITY,
+        ] {
+            check(x);
+            check(-x);
+        }
+        assert!(tanh(f64::NAN).is_nan());
+        assert!(tanh(-0.0).is_sign_negative());
+        assert!(worst <= 4.0);
+    }
+
+    #[test]
+    fn dot_matches_naive_sum_on_integers() {
+        // Small integers: every partial sum is exact, so the order does not matter.
+        let a: Vec<f64> = (0..11).map(f64::from).collect();
+        let b: Vec<f64> = (0..11).map(|i| f64::from(2 * i - 3)).collect();
+        let naive: f64 = (0..11).map(|i| f64::from(i * (2 * i - 3))).sum();
+        assert_eq!(dot(&a, &b), naive);
+    }
+
+    /// Both kernels compute the same products (up to rounding) on a batch large enough for
+    /// faer; inputs are small integers divided by 8, so every product and sum is exact and
+    /// the results must be identical.
+    #[test]
+    fn portable_and_faer_kernels_agree_exactly_on_exact_arithmetic() {
+        let (n, d_in, d_out) = (13, 5, 7);
+        let value = |i: usize| ((i * 7919) % 17) as f64 / 8.0 - 1.0;
+        let input: Vec<f64> = (0..n * d_in).map(value).collect();
+        let weights: Vec<f64> = (0..d_in * d_out).map(|i| value(i + 3)).collect();
+        let bias: Vec<f64> = (0..d_out).map(|i| value(i + 5)).collect();
+        let delta: Vec<f64> = (0..n * d_out).map(|i| value(i + 11)).collect();
+        let mut results = Vec::new();
+        for kernel in [MatmulKernel::Portable, MatmulKernel::Faer] {
+            let mut output = vec![0.0; n * d_out];
+            dense_forward(kernel, &input, n, &weights, &bias, &mut output);
+            let mut grad_w = vec![0.5; d_in * d_out];
+            let mut grad_b = vec![0.25; d_out];
+            let mut delta_in = vec![0.0; n * d_in];
+            dense_backward(
+                kernel,
+                &input,
+                n,
+                &weights,
+                &delta,
+                &mut grad_w,
+                &mut grad_b,
+                Some(&mut delta_in),
+            );
+            results.push((output, grad_w, grad_b, delta_in));
+        }
+        // Check one entry of each against a hand-written sum as well.
+        let (output, grad_w, _, delta_in) = &results[0];
+        let y_2_3 = bias[3]
+            + (0..d_in)
+                .map(|i| input[2 * d_in + i] * weights[i * d_out + 3])
+                .sum::<f64>();
+        assert_eq!(output[2 * d_out + 3], y_2_3);
+        let gw_1_4 = 0.5
+            + (0..n)
+                .map(|r| input[r * d_in + 1] * delta[r * d_out + 4])
+                .sum::<f64>();
+        assert_eq!(grad_w[d_out + 4], gw_1_4);
+        let di_5_2 = (0..d_out)
+            .map(|j| delta[5 * d_out + j] * weights[2 * d_out + j])
+            .sum::<f64>();
+        assert_eq!(delta_in[5 * d_in + 2], di_5_2);
+        assert_eq!(results[0], results[1]);
+    }
+}
