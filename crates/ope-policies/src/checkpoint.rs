@@ -96,6 +96,17 @@ impl Checkpoint for GaussianMlp {
     const KIND: PolicyKind = PolicyKind::GaussianMlp;
 }
 
+/// The unvalidated serde form of a table has the same encoding as the table: writing one is
+/// harmless (reading validates), and lets tools and tests produce files of any shape.
+impl Checkpoint for crate::SoftmaxTableFile {
+    const KIND: PolicyKind = PolicyKind::SoftmaxTable;
+}
+
+/// See the impl for [`crate::SoftmaxTableFile`].
+impl Checkpoint for crate::GaussianMlpFile {
+    const KIND: PolicyKind = PolicyKind::GaussianMlp;
+}
+
 fn encode<P: Serialize>(policy: &P) -> Result<Vec<u8>> {
     bincode::serde::encode_to_vec(policy, bincode::config::standard()).map_err(|e| Error::Payload {
         reason: e.to_string(),

@@ -425,6 +425,26 @@ impl GaussianMlp {
         self.config.action_dim
     }
 
+    /// Checks that the policy maps observations of length `observation_dim` to actions of
+    /// length `action_dim`, for example after loading it from a file.
+    ///
+    /// # Errors
+    /// [`Error::InvalidPolicy`] naming both shapes.
+    pub fn check_dims(&self, observation_dim: usize, action_dim: usize) -> Result<()> {
+        let found = (self.config.observation_dim, self.config.action_dim);
+        if found != (observation_dim, action_dim) {
+            return Err(Error::InvalidPolicy {
+                policy: GAUSSIAN_MLP_KIND,
+                reason: format!(
+                    "expected observations of length {observation_dim} and actions of length \
+                     {action_dim}, the policy has {} and {}",
+                    found.0, found.1
+                ),
+            });
+        }
+        Ok(())
+    }
+
     /// log σ, one entry per action dimension.
     pub fn log_std(&self) -> &[f64] {
         &self.parameters[self.log_std_offset..]

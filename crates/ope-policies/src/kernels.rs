@@ -38,13 +38,15 @@ const ROUND_MAGIC: f64 = 6_755_399_441_055_744.0;
 // tanh(20) rounds to 1 in f64 (1 − tanh 20 ≈ 8.5e-18 < ulp(1)/2), so 2|x| is clamped to 40.
 const MAX_TWICE_ABS: f64 = 40.0;
 
-/// tanh(x), to within a few ulp, in branch-free arithmetic that the compiler vectorises.
+/// tanh(x), to within 4 ulp of the standard library's (checked over a dense grid), in
+/// branch-free arithmetic that the compiler vectorises: the Gaussian MLP's hidden layers use it,
+/// because `f64::tanh` over a batch costs more than the matrix products.
 ///
 /// tanh|x| = u / (u + 2) with u = expm1(2|x|); expm1 is computed by the usual reduction
 /// 2|x| = k ln 2 + r, |r| ≤ ln 2 / 2, a degree-13 Taylor polynomial for expm1(r) (truncation
 /// below 1.2e-17 relative) and u = 2^k expm1(r) + (2^k − 1). NaN propagates.
 #[inline(always)]
-pub(crate) fn tanh(x: f64) -> f64 {
+pub fn tanh(x: f64) -> f64 {
     let y = 2.0 * x.abs();
     let y = if y > MAX_TWICE_ABS { MAX_TWICE_ABS } else { y };
     let t = y * LOG2_E + ROUND_MAGIC;

@@ -44,5 +44,5 @@ pub use error::{Error, Result};
 pub use gaussian_mlp::{
     Activation, GAUSSIAN_MLP_KIND, GaussianMlp, GaussianMlpFile, MlpConfig, MlpWorkspace,
 };
-pub use kernels::{FAER_MIN_ROWS, MatmulKernel};
+pub use kernels::{FAER_MIN_ROWS, MatmulKernel, tanh as fast_tanh};
 pub use softmax_table::{SOFTMAX_TABLE_KIND, SoftmaxTable, SoftmaxTableFile};

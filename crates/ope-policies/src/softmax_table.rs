@@ -247,6 +247,21 @@ impl SoftmaxTable {
         self.temperature
     }
 
+    /// Checks that the table has the shape an environment expects, for example after loading
+    /// it from a file.
+    ///
+    /// # Errors
+    /// [`Error::InvalidPolicy`] naming both shapes.
+    pub fn check_shape(&self, n_states: usize, n_actions: usize) -> Result<()> {
+        if (self.n_states, self.n_actions) != (n_states, n_actions) {
+            return Err(invalid(format!(
+                "expected {n_states} states × {n_actions} actions, the table has {} × {}",
+                self.n_states, self.n_actions
+            )));
+        }
+        Ok(())
+    }
+
     /// θ as a flat row-major slice (θ\[s·A + a\]).
     pub fn theta(&self) -> &[f64] {
         &self.theta
