@@ -116,7 +116,14 @@ fn encode<P: Serialize>(policy: &P) -> Result<Vec<u8>> {
 fn decode<P: DeserializeOwned>(payload: &[u8]) -> Result<P> {
     let (policy, read) = bincode::serde::decode_from_slice(payload, bincode::config::standard())
         .map_err(|e| Error::Payload {
-            reason: e.to_string(),
+            reason: match e {
+                // The policy's own validation message, passed through serde.
+                bincode::error::DecodeError::OtherString(message) => message,
+                bincode::error::DecodeError::UnexpectedEnd { .. } => {
+                    "the payload ends before the policy does".to_owned()
+                }
+                other => other.to_string(),
+            },
         })?;
     if read != payload.len() {
         return Err(Error::Payload {

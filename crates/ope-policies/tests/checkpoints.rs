@@ -1,0 +1,294 @@
+//! Checkpoints: binary and JSON round trips give identical log-probabilities, and every kind
+//! of bad file (wrong magic, version, kind, shape, truncated, trailing bytes, non-finite
+//! values) is a clear error.
+
+use ope_core::Policy;
+use ope_core::seeding::rng_for;
+use ope_policies::checkpoint::{self, PolicyKind};
+use ope_policies::{
+    Error, GaussianMlp, GaussianMlpFile, MlpConfig, SoftmaxTable, SoftmaxTableFile,
+};
+use rand::RngExt;
+
+fn table() -> SoftmaxTable {
+    let mut rng = rng_for(1, &[]);
+    let theta = (0..16 * 4).map(|_| rng.random_range(-5.0..5.0)).collect();
+    SoftmaxTable::new(16, 4, 1.0, theta).unwrap()
+}
+
+fn mlp() -> GaussianMlp {
+    let mut rng = rng_for(2, &[]);
+    let mut policy = GaussianMlp::new(MlpConfig::new(6, 1), &mut rng).unwrap();
+    let mut theta = policy.parameters().to_vec();
+    theta
+        .iter_mut()
+        .for_each(|t| *t += rng.random_range(-0.1..0.1));
+    policy.set_parameters(&theta).unwrap();
+    policy
+}
+
+fn all_table_log_probs(table: &SoftmaxTable) -> Vec<f64> {
+    (0..table.n_states())
+        .flat_map(|s| (0..table.n_actions()).map(move |a| (s, a)))
+        .map(|(s, a)| table.log_prob(&s, &a, &mut ()))
+        .collect()
+}
+
+fn mlp_log_probs(policy: &GaussianMlp) -> Vec<f64> {
+    let mut rng = rng_for(3, &[]);
+    let observations: Vec<[f64; 6]> = (0..50)
+        .map(|_| [0.0; 6].map(|_| rng.random_range(-2.0..2.0)))
+        .collect();
+    let actions: Vec<[f64; 1]> = (0..50).map(|_| [rng.random_range(-2.0..2.0)]).collect();
+    let mut out = vec![0.0; 50];
+    policy.log_prob_batch(
+        &observations,
+        &actions,
+        &mut out,
+        &mut policy.new_workspace(),
+    );
+    out
+}
+
+fn temp_path(name: &str) -> std::path::PathBuf {
+    let dir = std::env::temp_dir().join(format!("ope-policies-tests-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    dir.join(name)
+}
+
+#[test]
+fn softmax_table_round_trips_through_json_and_binary() {
+    let original = table();
+    let expected = all_table_log_probs(&original);
+
+    let from_json = SoftmaxTable::from_json(&original.to_json()).unwrap();
+    assert_eq!(from_json.theta(), original.theta()); // float_roundtrip: the same bits
+    assert_eq!(all_table_log_probs(&from_json), expected);
+
+    let from_bytes: SoftmaxTable =
+        checkpoint::from_bytes(&checkpoint::to_bytes(&original).unwrap()).unwrap();
+    assert_eq!(all_table_log_probs(&from_bytes), expected);
+
+    let json_path = temp_path("table.json");
+    original.save_json(&json_path).unwrap();
+    assert_eq!(
+        all_table_log_probs(&SoftmaxTable::load_json(&json_path).unwrap()),
+        expected
+    );
+    let binary_path = temp_path("table.bin");
+    checkpoint::save(&original, &binary_path).unwrap();
+    let loaded: SoftmaxTable = checkpoint::load(&binary_path).unwrap();
+    assert_eq!(all_table_log_probs(&loaded), expected);
+    assert_eq!(loaded, original);
+}
+
+#[test]
+fn softmax_table_json_has_the_spec_format() {
+    let table =
+        SoftmaxTable::new(2, 4, 1.0, vec![0.0, 1.0, 2.0, 3.0, -1.0, 0.5, 0.0, 0.0]).unwrap();
+    let value: serde_json::Value = serde_json::from_str(&table.to_json()).unwrap();
+    let expected = serde_json::json!({
+        "kind": "softmax-table",
+        "n_states": 2,
+        "n_actions": 4,
+        "temperature": 1.0,
+        "theta": [[0.0, 1.0, 2.0, 3.0], [-1.0, 0.5, 0.0, 0.0]],
+    });
+    assert_eq!(value, expected);
+    // A hand-written file in that format reads back.
+    let written = r#"{"kind": "softmax-table", "n_states": 1, "n_actions": 2,
+                      "temperature": 0.5, "theta": [[1, -1]]}"#;
+    let read = SoftmaxTable::from_json(written).unwrap();
+    assert_eq!((read.temperature(), read.theta()), (0.5, &[1.0, -1.0][..]));
+}
+
+#[test]
+fn gaussian_mlp_round_trips_through_binary_and_json() {
+    let original = mlp();
+    let expected = mlp_log_probs(&original);
+    let bytes = checkpoint::to_bytes(&original).unwrap();
+    // Compact: the 20-byte header, 1 314 parameters of 8 bytes, a few bytes of configuration.
+    assert!(
+        bytes.len() < 20 + 8 * original.n_parameters() + 64,
+        "{} bytes",
+        bytes.len()
+    );
+    let from_bytes: GaussianMlp = checkpoint::from_bytes(&bytes).unwrap();
+    assert_eq!(from_bytes, original);
+    assert_eq!(mlp_log_probs(&from_bytes), expected);
+    let from_json: GaussianMlp =
+        serde_json::from_str(&serde_json::to_string(&original).unwrap()).unwrap();
+    assert_eq!(mlp_log_probs(&from_json), expected);
+    let path = temp_path("mlp.bin");
+    checkpoint::save(&original, &path).unwrap();
+    assert_eq!(
+        mlp_log_probs(&checkpoint::load::<GaussianMlp>(&path).unwrap()),
+        expected
+    );
+    assert_eq!(
+        checkpoint::peek_kind(&bytes).unwrap(),
+        PolicyKind::GaussianMlp
+    );
+}
+
+#[test]
+fn wrong_kind_is_an_error() {
+    let bytes = checkpoint::to_bytes(&table()).unwrap();
+    let error = checkpoint::from_bytes::<GaussianMlp>(&bytes).unwrap_err();
+    assert!(
+        matches!(&error, Error::WrongKind { expected: "gaussian-mlp", found } if found == "softmax-table"),
+        "{error}"
+    );
+    let json = serde_json::to_string(&mlp()).unwrap();
+    assert!(matches!(
+        SoftmaxTable::from_json(&json),
+        Err(Error::Json(_))
+    ));
+    let relabelled = table().to_json().replace("softmax-table", "gaussian-mlp");
+    assert!(matches!(
+        SoftmaxTable::from_json(&relabelled),
+        Err(Error::WrongKind { .. })
+    ));
+}
+
+#[test]
+fn wrong_magic_and_version_are_errors() {
+    let mut bytes = checkpoint::to_bytes(&table()).unwrap();
+    let mut bad_magic = bytes.clone();
+    bad_magic[0] = b'X';
+    assert!(matches!(
+        checkpoint::from_bytes::<SoftmaxTable>(&bad_magic),
+        Err(Error::NotACheckpoint { .. })
+    ));
+    assert!(matches!(
+        checkpoint::from_bytes::<SoftmaxTable>(b"{\"kind\": \"softmax-table\"}"),
+        Err(Error::NotACheckpoint { .. })
+    ));
+    bytes[8] = 2; // format version 2
+    let error = checkpoint::from_bytes::<SoftmaxTable>(&bytes).unwrap_err();
+    assert!(
+        matches!(
+            error,
+            Error::UnsupportedVersion {
+                found: 2,
+                supported: 1
+            }
+        ),
+        "{error}"
+    );
+    assert!(error.to_string().contains("version 2"));
+}
+
+/// Every proper prefix of a checkpoint is an error, never a panic or a policy.
+#[test]
+fn truncated_files_are_errors() {
+    for bytes in [
+        checkpoint::to_bytes(&SoftmaxTable::new(2, 3, 1.0, vec![0.1; 6]).unwrap()).unwrap(),
+        checkpoint::to_bytes(&mlp()).unwrap(),
+    ] {
+        for len in 0..bytes.len() {
+            let error = checkpoint::from_bytes::<SoftmaxTable>(&bytes[..len])
+                .err()
+                .and(checkpoint::from_bytes::<GaussianMlp>(&bytes[..len]).err())
+                .unwrap_or_else(|| panic!("a {len}-byte prefix decoded"));
+            assert!(
+                matches!(
+                    error,
+                    Error::Truncated { .. } | Error::NotACheckpoint { .. }
+                ),
+                "prefix of {len} bytes: {error}"
+            );
+        }
+        let mut longer = bytes.clone();
+        longer.push(0);
+        assert!(checkpoint::from_bytes::<GaussianMlp>(&longer).is_err());
+        assert!(checkpoint::from_bytes::<SoftmaxTable>(&longer).is_err());
+    }
+    let error =
+        checkpoint::from_bytes::<GaussianMlp>(&checkpoint::to_bytes(&mlp()).unwrap()[..100])
+            .unwrap_err();
+    assert!(error.to_string().contains("truncated"), "{error}");
+}
+
+#[test]
+fn wrong_shapes_are_errors() {
+    // Binary: a table file whose rows do not match n_states, and one with a short row.
+    let mut file = table().to_file();
+    file.n_states = 17;
+    let bytes = checkpoint::to_bytes(&file).unwrap();
+    let error = checkpoint::from_bytes::<SoftmaxTable>(&bytes).unwrap_err();
+    assert!(matches!(error, Error::Payload { .. }), "{error}");
+    assert!(
+        error
+            .to_string()
+            .contains("n_states is 17 but theta has 16 rows"),
+        "{error}"
+    );
+    let mut file = table().to_file();
+    file.theta[3].pop();
+    let error =
+        checkpoint::from_bytes::<SoftmaxTable>(&checkpoint::to_bytes(&file).unwrap()).unwrap_err();
+    assert!(
+        error.to_string().contains("row 3 of theta has 3 entries"),
+        "{error}"
+    );
+    // An MLP file with one parameter too few for its configuration.
+    let mut file = GaussianMlpFile::from(mlp());
+    file.parameters.pop();
+    let error =
+        checkpoint::from_bytes::<GaussianMlp>(&checkpoint::to_bytes(&file).unwrap()).unwrap_err();
+    assert!(
+        error
+            .to_string()
+            .contains("expected length 1314, found 1313"),
+        "{error}"
+    );
+    // JSON with the same faults.
+    let mut file = table().to_file();
+    file.theta.pop();
+    let json = serde_json::to_string(&file).unwrap();
+    let error = SoftmaxTable::from_json(&json).unwrap_err();
+    assert!(matches!(error, Error::InvalidPolicy { .. }), "{error}");
+    // A valid file of another environment's shape is caught by the shape check.
+    let error = table().check_shape(100, 4).unwrap_err();
+    assert!(
+        error
+            .to_string()
+            .contains("expected 100 states × 4 actions, the table has 16 × 4")
+    );
+}
+
+#[test]
+fn bad_values_in_files_are_errors() {
+    let mut file: SoftmaxTableFile = table().to_file();
+    file.temperature = -1.0;
+    let error = SoftmaxTable::from_json(&serde_json::to_string(&file).unwrap()).unwrap_err();
+    assert!(
+        error
+            .to_string()
+            .contains("temperature must be finite and positive"),
+        "{error}"
+    );
+    let mut file = table().to_file();
+    file.theta[2][1] = f64::INFINITY;
+    let error =
+        checkpoint::from_bytes::<SoftmaxTable>(&checkpoint::to_bytes(&file).unwrap()).unwrap_err();
+    assert!(
+        error
+            .to_string()
+            .contains("theta[state 2][action 1] is not finite"),
+        "{error}"
+    );
+    let unknown_field = r#"{"kind": "softmax-table", "n_states": 1, "n_actions": 1,
+                            "temperature": 1.0, "theta": [[0]], "extra": 1}"#;
+    assert!(matches!(
+        SoftmaxTable::from_json(unknown_field),
+        Err(Error::Json(_))
+    ));
+    let missing = std::path::Path::new("/nonexistent/policy.json");
+    let error = SoftmaxTable::load_json(missing).unwrap_err();
+    assert!(
+        error.to_string().contains("/nonexistent/policy.json"),
+        "{error}"
+    );
+}
