@@ -78,11 +78,24 @@ pub fn tanh(x: f64) -> f64 {
     (u / (u + 2.0)).copysign(x)
 }
 
+/// Runs `op` compiled for the widest SIMD instruction set the CPU has (AVX2 on most x86-64
+/// machines, SSE2 otherwise). The loops run here use no fused multiply-add and no reordering,
+/// so their results are the same bits whatever the instruction set.
+#[inline(always)]
+fn with_simd<R>(op: impl FnOnce() -> R) -> R {
+    pulp::Arch::new().dispatch(op)
+}
+
 /// Applies tanh to every value in place.
 pub(crate) fn tanh_in_place(values: &mut [f64]) {
-    for v in values {
-        *v = tanh(*v);
-    }
+    with_simd(
+        #[inline(always)]
+        || {
+            for v in values {
+                *v = tanh(*v);
+            }
+        },
+    )
 }
 
 /// output (n × out) = input (n × in) · weights (in × out) + bias, row by row.
@@ -123,13 +136,18 @@ pub(crate) fn dense_accumulate(
             Par::Seq,
         );
     } else {
-        for (x, y) in input.chunks_exact(d_in).zip(output.chunks_exact_mut(d_out)) {
-            for (&xi, w_row) in x.iter().zip(weights.chunks_exact(d_out)) {
-                for (yj, &wij) in y.iter_mut().zip(w_row) {
-                    *yj += xi * wij;
+        with_simd(
+            #[inline(always)]
+            || {
+                for (x, y) in input.chunks_exact(d_in).zip(output.chunks_exact_mut(d_out)) {
+                    for (&xi, w_row) in x.iter().zip(weights.chunks_exact(d_out)) {
+                        for (yj, &wij) in y.iter_mut().zip(w_row) {
+                            *yj += xi * wij;
+                        }
+                    }
                 }
-            }
-        }
+            },
+        )
     }
 }
 
@@ -179,28 +197,33 @@ pub(crate) fn dense_backward(
             );
         }
     } else {
-        for (x, d) in input.chunks_exact(d_in).zip(delta.chunks_exact(d_out)) {
-            for (&xi, g_row) in x.iter().zip(grad_weights.chunks_exact_mut(d_out)) {
-                for (g, &dj) in g_row.iter_mut().zip(d) {
-                    *g += xi * dj;
+        with_simd(
+            #[inline(always)]
+            || {
+                for (x, d) in input.chunks_exact(d_in).zip(delta.chunks_exact(d_out)) {
+                    for (&xi, g_row) in x.iter().zip(grad_weights.chunks_exact_mut(d_out)) {
+                        for (g, &dj) in g_row.iter_mut().zip(d) {
+                            *g += xi * dj;
+                        }
+                    }
                 }
-            }
-        }
-        if let Some(delta_input) = delta_input {
-            for (d, out) in delta
-                .chunks_exact(d_out)
-                .zip(delta_input.chunks_exact_mut(d_in))
-            {
-                for (o, w_row) in out.iter_mut().zip(weights.chunks_exact(d_out)) {
-                    *o = dot(d, w_row);
+                if let Some(delta_input) = delta_input {
+                    for (d, out) in delta
+                        .chunks_exact(d_out)
+                        .zip(delta_input.chunks_exact_mut(d_in))
+                    {
+                        for (o, w_row) in out.iter_mut().zip(weights.chunks_exact(d_out)) {
+                            *o = dot(d, w_row);
+                        }
+                    }
                 }
-            }
-        }
+            },
+        )
     }
 }
 
 /// Σ a_i b_i with four interleaved partial sums (a fixed order, so results are reproducible).
-#[inline]
+#[inline(always)]
 fn dot(a: &[f64], b: &[f64]) -> f64 {
     let mut acc = [0.0; 4];
     let (a4, a_tail) = a.split_at(a.len() / 4 * 4);
