@@ -28,7 +28,7 @@ fn batch<const D: usize>(n: usize, seed: u64) -> Batch<D> {
 
 fn bench_domain<const D: usize>(c: &mut Criterion, name: &str) {
     let policy = GaussianMlp::new(MlpConfig::new(D, 1), &mut rng_for(1, &[D as u64])).unwrap();
-    for n in [1usize, 500] {
+    for n in [1usize, 16, 500] {
         let (observations, actions, weights) = batch::<D>(n, 2);
         for kernel in [MatmulKernel::Portable, MatmulKernel::Faer] {
             let id = |pass: &str| format!("{name}-obs{D}-hidden32x32/{pass}/{kernel:?}/batch{n}");

@@ -211,6 +211,9 @@ pub struct GaussianMlp {
     inv_std: Vec<f64>,
     /// −Σ_j (log σ_j + ½ ln 2π): the log-density at the mean.
     log_density_at_mean: f64,
+    /// Each layer's weights transposed (out × in), at the layer's weight offset: the portable
+    /// backward pass reads them row by row.
+    transposed: Vec<f64>,
 }
 
 /// The serde form of a [`GaussianMlp`]: its configuration and flat parameter vector.
@@ -272,7 +275,7 @@ pub struct MlpWorkspace {
 }
 
 impl MlpWorkspace {
-    /// Chooses how dense-layer products are computed (default [`MatmulKernel::Faer`]).
+    /// Chooses how dense-layer products are computed (default [`MatmulKernel::Portable`]).
     pub fn with_kernel(mut self, kernel: MatmulKernel) -> Self {
         self.kernel = kernel;
         self
@@ -331,6 +334,7 @@ impl GaussianMlp {
             std: vec![1.0; action_dim],
             inv_std: vec![1.0; action_dim],
             log_density_at_mean: 0.0,
+            transposed: vec![0.0; log_std_offset],
         };
         policy.set_parameters_checked(&parameters)?;
         Ok(policy)
@@ -386,6 +390,15 @@ impl GaussianMlp {
             *inv = (-l).exp();
         }
         self.log_density_at_mean = -log_std.iter().map(|l| l + HALF_LN_2PI).sum::<f64>();
+        for layer in &self.layers {
+            let weights = layer.weights(&self.parameters);
+            let transposed = &mut self.transposed[layer.weights..layer.bias];
+            for (i, row) in weights.chunks_exact(layer.d_out).enumerate() {
+                for (j, &w) in row.iter().enumerate() {
+                    transposed[j * layer.d_in + i] = w;
+                }
+            }
+        }
         Ok(())
     }
 
@@ -554,6 +567,7 @@ impl GaussianMlp {
                 input,
                 n,
                 layer.weights(theta),
+                layer.weights(&self.transposed),
                 &workspace.delta[..n * layer.d_out],
                 grad_weights,
                 grad_bias,

@@ -12,19 +12,23 @@ use faer::{Accum, MatMut, MatRef, Par};
 /// rounding (a few ulp); they differ in speed and in reproducibility guarantees.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum MatmulKernel {
-    /// Plain Rust loops with a fixed order of operations: every row of a batch gets
+    /// Plain Rust loops with a fixed order of operations, register-blocked and run under
+    /// run-time SIMD dispatch without fused multiply-add: every row of a batch gets
     /// bit-identical results whatever the batch size and grouping, and on every x86-64 CPU.
+    /// The default, because results must not depend on how work is split over threads.
+    #[default]
     Portable,
     /// faer's matrix products for batches of at least [`FAER_MIN_ROWS`] rows, portable loops
     /// for smaller ones. Faster on large batches; faer picks CPU-specific kernels (FMA, AVX2,
-    /// AVX-512) at run time, so the last bits of results can depend on the machine.
-    #[default]
+    /// AVX-512) at run time, and small batches take other code paths than large ones, so the
+    /// last bits of a row's results can depend on the machine and on how rows are grouped.
     Faer,
 }
 
 /// Batches with fewer rows than this use the portable loops even with
-/// [`MatmulKernel::Faer`]: below it faer's dispatch costs more than it saves (see the crate's
-/// benchmark `gaussian_mlp`).
+/// [`MatmulKernel::Faer`]. Measured with faer forced at every size (default architecture,
+/// 4 observations): faer's forward took 467 ns against 420 ns for one row, tied at 4 rows
+/// (1.26 µs against 1.12 µs) and won from 16 rows (4.0 µs against 6.0 µs).
 pub const FAER_MIN_ROWS: usize = 8;
 
 const LOG2_E: f64 = std::f64::consts::LOG2_E;
@@ -138,29 +142,85 @@ pub(crate) fn dense_accumulate(
     } else {
         with_simd(
             #[inline(always)]
-            || {
-                for (x, y) in input.chunks_exact(d_in).zip(output.chunks_exact_mut(d_out)) {
-                    for (&xi, w_row) in x.iter().zip(weights.chunks_exact(d_out)) {
-                        for (yj, &wij) in y.iter_mut().zip(w_row) {
-                            *yj += xi * wij;
-                        }
-                    }
-                }
-            },
+            || accumulate_rows(input, d_in, weights, d_out, output),
         )
+    }
+}
+
+/// Columns per register block of the portable kernels: 16 f64 accumulators, four AVX2 or
+/// eight SSE2 registers.
+const BLOCK: usize = 16;
+
+/// output (n × d_out) += input (n × d_in) · weights (d_in × d_out), each output element
+/// accumulated over i = 0, 1, …, d_in − 1 in order (so the bits do not depend on blocking or
+/// on the number of rows). Full blocks of [`BLOCK`] columns stay in registers over the whole
+/// sum; the remaining columns are done four rows at a time for instruction-level parallelism.
+#[inline(always)]
+fn accumulate_rows(input: &[f64], d_in: usize, weights: &[f64], d_out: usize, output: &mut [f64]) {
+    let full = d_out / BLOCK * BLOCK;
+    for (x, y) in input.chunks_exact(d_in).zip(output.chunks_exact_mut(d_out)) {
+        for j0 in (0..full).step_by(BLOCK) {
+            let mut acc = [0.0; BLOCK];
+            acc.copy_from_slice(&y[j0..j0 + BLOCK]);
+            for (&xi, w_row) in x.iter().zip(weights.chunks_exact(d_out)) {
+                for (a, &w) in acc.iter_mut().zip(&w_row[j0..j0 + BLOCK]) {
+                    *a += xi * w;
+                }
+            }
+            y[j0..j0 + BLOCK].copy_from_slice(&acc);
+        }
+    }
+    if full == d_out {
+        return;
+    }
+    let mut rows = input.chunks_exact(d_in).zip(output.chunks_exact_mut(d_out));
+    loop {
+        let (Some((x0, y0)), Some((x1, y1)), Some((x2, y2)), Some((x3, y3))) =
+            (rows.next(), rows.next(), rows.next(), rows.next())
+        else {
+            break;
+        };
+        for j in full..d_out {
+            let mut acc = [y0[j], y1[j], y2[j], y3[j]];
+            for i in 0..d_in {
+                let w = weights[i * d_out + j];
+                acc[0] += x0[i] * w;
+                acc[1] += x1[i] * w;
+                acc[2] += x2[i] * w;
+                acc[3] += x3[i] * w;
+            }
+            [y0[j], y1[j], y2[j], y3[j]] = acc;
+        }
+    }
+    // The last n mod 4 rows (the iterator stopped at the first missing one, so recompute).
+    let n = output.len() / d_out;
+    for r in n / 4 * 4..n {
+        let (x, y) = (
+            &input[r * d_in..(r + 1) * d_in],
+            &mut output[r * d_out..(r + 1) * d_out],
+        );
+        for j in full..d_out {
+            let mut acc = y[j];
+            for (i, &xi) in x.iter().enumerate() {
+                acc += xi * weights[i * d_out + j];
+            }
+            y[j] = acc;
+        }
     }
 }
 
 /// The backward pass of a dense layer for a batch whose upstream gradient with respect to the
 /// outputs is `delta` (n × out): adds inputᵀ · delta to `grad_weights` (in × out) and the column
 /// sums of `delta` to `grad_bias`; if `delta_input` is given, writes delta · weightsᵀ (n × in)
-/// into it.
+/// into it. `weights_transposed` (out × in) is the same matrix transposed, which lets the
+/// portable kernel compute delta · weightsᵀ as contiguous row updates.
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn dense_backward(
     kernel: MatmulKernel,
     input: &[f64],
     n: usize,
     weights: &[f64],
+    weights_transposed: &[f64],
     delta: &[f64],
     grad_weights: &mut [f64],
     grad_bias: &mut [f64],
@@ -200,44 +260,52 @@ pub(crate) fn dense_backward(
         with_simd(
             #[inline(always)]
             || {
-                for (x, d) in input.chunks_exact(d_in).zip(delta.chunks_exact(d_out)) {
-                    for (&xi, g_row) in x.iter().zip(grad_weights.chunks_exact_mut(d_out)) {
-                        for (g, &dj) in g_row.iter_mut().zip(d) {
-                            *g += xi * dj;
-                        }
-                    }
-                }
+                accumulate_outer_products(input, d_in, delta, d_out, grad_weights);
                 if let Some(delta_input) = delta_input {
-                    for (d, out) in delta
-                        .chunks_exact(d_out)
-                        .zip(delta_input.chunks_exact_mut(d_in))
-                    {
-                        for (o, w_row) in out.iter_mut().zip(weights.chunks_exact(d_out)) {
-                            *o = dot(d, w_row);
-                        }
-                    }
+                    delta_input.fill(0.0);
+                    accumulate_rows(delta, d_out, weights_transposed, d_in, delta_input);
                 }
             },
         )
     }
 }
 
-/// Σ a_i b_i with four interleaved partial sums (a fixed order, so results are reproducible).
+/// grad (d_in × d_out) += Σ_r input_rᵀ delta_r, each element accumulated over the rows
+/// r = 0, 1, …, n − 1 in order: the same bits as adding the rows' outer products one call at
+/// a time.
 #[inline(always)]
-fn dot(a: &[f64], b: &[f64]) -> f64 {
-    let mut acc = [0.0; 4];
-    let (a4, a_tail) = a.split_at(a.len() / 4 * 4);
-    let (b4, b_tail) = b.split_at(a4.len());
-    for (x, y) in a4.chunks_exact(4).zip(b4.chunks_exact(4)) {
-        for k in 0..4 {
-            acc[k] += x[k] * y[k];
+fn accumulate_outer_products(
+    input: &[f64],
+    d_in: usize,
+    delta: &[f64],
+    d_out: usize,
+    grad: &mut [f64],
+) {
+    let full = d_out / BLOCK * BLOCK;
+    for (i, g_row) in grad.chunks_exact_mut(d_out).enumerate() {
+        for j0 in (0..full).step_by(BLOCK) {
+            let mut acc = [0.0; BLOCK];
+            acc.copy_from_slice(&g_row[j0..j0 + BLOCK]);
+            for (x, d) in input.chunks_exact(d_in).zip(delta.chunks_exact(d_out)) {
+                let xi = x[i];
+                for (a, &dj) in acc.iter_mut().zip(&d[j0..j0 + BLOCK]) {
+                    *a += xi * dj;
+                }
+            }
+            g_row[j0..j0 + BLOCK].copy_from_slice(&acc);
         }
     }
-    let mut sum = (acc[0] + acc[1]) + (acc[2] + acc[3]);
-    for (x, y) in a_tail.iter().zip(b_tail) {
-        sum += x * y;
+    if full == d_out {
+        return;
     }
-    sum
+    // Remaining columns: row by row, contiguous over i when d_out is small.
+    for (x, d) in input.chunks_exact(d_in).zip(delta.chunks_exact(d_out)) {
+        for (&xi, g_row) in x.iter().zip(grad.chunks_exact_mut(d_out)) {
+            for (g, &dj) in g_row[full..].iter_mut().zip(&d[full..]) {
+                *g += xi * dj;
+            }
+        }
+    }
 }
 
 #[cfg(test)]
@@ -282,21 +350,19 @@ mod tests {
         assert!(worst <= 4.0);
     }
 
-    #[test]
-    fn dot_matches_naive_sum_on_integers() {
-        // Small integers: every partial sum is exact, so the order does not matter.
-        let a: Vec<f64> = (0..11).map(f64::from).collect();
-        let b: Vec<f64> = (0..11).map(|i| f64::from(2 * i - 3)).collect();
-        let naive: f64 = (0..11).map(|i| f64::from(i * (2 * i - 3))).sum();
-        assert_eq!(dot(&a, &b), naive);
-    }
-
     /// Both kernels compute the same products (up to rounding) on a batch large enough for
     /// faer; inputs are small integers divided by 8, so every product and sum is exact and
     /// the results must be identical.
     #[test]
     fn portable_and_faer_kernels_agree_exactly_on_exact_arithmetic() {
-        let (n, d_in, d_out) = (13, 5, 7);
+        // Shapes that exercise the register blocks, the column tail, the 4-row groups and the
+        // leftover rows of the portable kernel.
+        for (n, d_in, d_out) in [(13, 5, 7), (13, 6, 35), (3, 4, 16), (9, 32, 1)] {
+            check_kernels_agree(n, d_in, d_out);
+        }
+    }
+
+    fn check_kernels_agree(n: usize, d_in: usize, d_out: usize) {
         let value = |i: usize| ((i * 7919) % 17) as f64 / 8.0 - 1.0;
         let input: Vec<f64> = (0..n * d_in).map(value).collect();
         let weights: Vec<f64> = (0..d_in * d_out).map(|i| value(i + 3)).collect();
@@ -309,11 +375,18 @@ mod tests {
             let mut grad_w = vec![0.5; d_in * d_out];
             let mut grad_b = vec![0.25; d_out];
             let mut delta_in = vec![0.0; n * d_in];
+            let mut transposed = vec![0.0; d_in * d_out];
+            for i in 0..d_in {
+                for j in 0..d_out {
+                    transposed[j * d_in + i] = weights[i * d_out + j];
+                }
+            }
             dense_backward(
                 kernel,
                 &input,
                 n,
                 &weights,
+                &transposed,
                 &delta,
                 &mut grad_w,
                 &mut grad_b,
@@ -323,20 +396,21 @@ mod tests {
         }
         // Check one entry of each against a hand-written sum as well.
         let (output, grad_w, _, delta_in) = &results[0];
-        let y_2_3 = bias[3]
+        let (r, i, j) = (n - 1, d_in - 1, d_out - 1);
+        let y: f64 = bias[j]
             + (0..d_in)
-                .map(|i| input[2 * d_in + i] * weights[i * d_out + 3])
+                .map(|k| input[r * d_in + k] * weights[k * d_out + j])
                 .sum::<f64>();
-        assert_eq!(output[2 * d_out + 3], y_2_3);
-        let gw_1_4 = 0.5
+        assert_eq!(output[r * d_out + j], y);
+        let gw = 0.5
             + (0..n)
-                .map(|r| input[r * d_in + 1] * delta[r * d_out + 4])
+                .map(|q| input[q * d_in + i] * delta[q * d_out + j])
                 .sum::<f64>();
-        assert_eq!(grad_w[d_out + 4], gw_1_4);
-        let di_5_2 = (0..d_out)
-            .map(|j| delta[5 * d_out + j] * weights[2 * d_out + j])
-            .sum::<f64>();
-        assert_eq!(delta_in[5 * d_in + 2], di_5_2);
+        assert_eq!(grad_w[i * d_out + j], gw);
+        let di: f64 = (0..d_out)
+            .map(|k| delta[r * d_out + k] * weights[i * d_out + k])
+            .sum();
+        assert_eq!(delta_in[r * d_in + i], di);
         assert_eq!(results[0], results[1]);
     }
 }
