@@ -174,12 +174,9 @@ fn accumulate_rows(input: &[f64], d_in: usize, weights: &[f64], d_out: usize, ou
         return;
     }
     let mut rows = input.chunks_exact(d_in).zip(output.chunks_exact_mut(d_out));
-    loop {
-        let (Some((x0, y0)), Some((x1, y1)), Some((x2, y2)), Some((x3, y3))) =
-            (rows.next(), rows.next(), rows.next(), rows.next())
-        else {
-            break;
-        };
+    while let (Some((x0, y0)), Some((x1, y1)), Some((x2, y2)), Some((x3, y3))) =
+        (rows.next(), rows.next(), rows.next(), rows.next())
+    {
         for j in full..d_out {
             let mut acc = [y0[j], y1[j], y2[j], y3[j]];
             for i in 0..d_in {
