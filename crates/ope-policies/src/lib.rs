@@ -46,3 +46,8 @@ pub use gaussian_mlp::{
 };
 pub use kernels::{FAER_MIN_ROWS, MatmulKernel, tanh as fast_tanh};
 pub use softmax_table::{SOFTMAX_TABLE_KIND, SoftmaxTable, SoftmaxTableFile};
+
+/// The README's example, compiled and run as a doctest so it cannot drift.
+#[cfg(doctest)]
+#[doc = include_str!("../README.md")]
+pub struct ReadmeDoctests;
