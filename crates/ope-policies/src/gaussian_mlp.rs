@@ -489,7 +489,13 @@ impl GaussianMlp {
         for (buffer, &width) in workspace.hidden.iter_mut().zip(hidden) {
             reserve(buffer, n * width);
         }
-        let widest = self.config.widths().into_iter().max().unwrap_or(1);
+        // The widest layer, without allocating (this runs on every call).
+        let widest = self
+            .layers
+            .iter()
+            .map(|layer| layer.d_in.max(layer.d_out))
+            .max()
+            .unwrap_or(1);
         reserve(&mut workspace.input, n * self.config.observation_dim);
         reserve(&mut workspace.mean, n * self.config.action_dim);
         reserve(&mut workspace.delta, n * widest);
