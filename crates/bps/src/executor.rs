@@ -286,12 +286,26 @@ where
                 Err(error) => return Err(error),
             };
             let k = outcome.values.len();
-            let mut batch_sum = 0.0;
-            let mut batch_sum_sq = 0.0;
+            let batch_sum: f64 = outcome.values.iter().sum();
+            let batch_sum_sq: f64 = outcome.values.iter().map(|v| v * v).sum();
+            if !(batch_sum.is_finite() && batch_sum_sq.is_finite()) {
+                let error = ope_core::Error::NonFinite {
+                    what: "sum of squared estimates of the batch",
+                    value: batch_sum_sq,
+                    trajectory: 0,
+                    step: 0,
+                };
+                if records.is_empty() {
+                    return Err(error.into());
+                }
+                termination = Termination::NumericalOverflow {
+                    iteration,
+                    message: error.to_string(),
+                };
+                break;
+            }
             for &v in &outcome.values {
                 running.push(v);
-                batch_sum += v;
-                batch_sum_sq += v * v;
             }
             n_steps += outcome.n_steps;
             n_extra_trajectories += outcome.n_extra_trajectories;

@@ -1,0 +1,419 @@
+//! Behavior policy search on the 4x4 gridworld with a softmax πe, against exact values from
+//! dynamic programming and the exact MSE oracle: unbiasedness over many trials, the variance
+//! going down, MC equal to the plain mean of returns, BPG's sampled gradient equal to the exact
+//! gradient in expectation, thread-count independence, and the robustness terminations.
+
+use bps::exact::ExactOracle;
+use bps::stopping::{StallAction, VarianceStalled};
+use bps::{
+    BaselineRule, Bpg, BpgConfig, BpgEstimator, Executor, OnPolicy, OracleCem, OracleCemConfig,
+    Problem, RunReport, Termination, check_unbiasedness,
+};
+use ope_core::seeding::rng_for;
+use ope_core::{DifferentiablePolicy, Estimator, Trajectory, rollout_into};
+use ope_envs::Gridworld;
+use ope_models::{MaximumLikelihoodConfig, MaximumLikelihoodModel};
+use ope_policies::SoftmaxTable;
+use rayon::prelude::*;
+
+/// ρ(uniform) on the 4x4 gridworld (pinned in ope-envs' tests).
+const UNIFORM_VALUE: f64 = -72.41272259825301;
+
+fn uniform() -> SoftmaxTable {
+    SoftmaxTable::uniform(16, 4).unwrap()
+}
+
+fn run(method: &str, step_size: f64, iterations: usize, batch_size: usize, seed: u64) -> RunReport {
+    let gridworld = Gridworld::deterministic();
+    let evaluation = uniform();
+    let problem = Problem {
+        environment: &gridworld,
+        evaluation_policy: &evaluation,
+        batch_size,
+        seed,
+    };
+    let config = |estimator| BpgConfig {
+        estimator,
+        step_size,
+        ..BpgConfig::default()
+    };
+    match method {
+        "mc" => Executor::new(problem, OnPolicy::monte_carlo(&evaluation), iterations).run(),
+        "bpg" => Executor::new(
+            problem,
+            Bpg::new(&evaluation, config(BpgEstimator::Is)).unwrap(),
+            iterations,
+        )
+        .run(),
+        "pdis-bpg" => Executor::new(
+            problem,
+            Bpg::new(&evaluation, config(BpgEstimator::Pdis)).unwrap(),
+            iterations,
+        )
+        .run(),
+        "dr-bpg" => {
+            let model = MaximumLikelihoodModel::with_policy(
+                MaximumLikelihoodConfig::for_mdp(gridworld.mdp()),
+                &evaluation,
+            )
+            .unwrap();
+            let bpg =
+                Bpg::with_model(&evaluation, config(BpgEstimator::Dr), Box::new(model)).unwrap();
+            Executor::new(problem, bpg, iterations).run()
+        }
+        other => panic!("unknown method {other}"),
+    }
+    .unwrap()
+}
+
+#[test]
+fn bpg_pdis_bpg_and_dr_bpg_estimates_are_unbiased_over_200_trials() {
+    // 200 independent trials of 5 iterations of 20 trajectories. The mean final estimate must
+    // lie within its 99% interval (2.576 standard errors over trials) of the exact value: a
+    // correct implementation fails this for a given seed set with probability 1%, and the seeds
+    // are fixed. The step size moves the behavior policy visibly (checked below), so the test
+    // is about off-policy estimates, not on-policy ones.
+    for method in ["bpg", "pdis-bpg", "dr-bpg"] {
+        let reports: Vec<RunReport> = (0..200)
+            .into_par_iter()
+            .map(|t| run(method, 2e-5, 5, 20, t))
+            .collect();
+        let check = check_unbiasedness(&reports, UNIFORM_VALUE, 0.0, 0.99).unwrap();
+        let last = check.iterations.last().unwrap();
+        assert!(
+            (last.mean_estimate - UNIFORM_VALUE).abs() <= 2.576 * last.std_error,
+            "{method}: mean {} ± {} vs truth {UNIFORM_VALUE}",
+            last.mean_estimate,
+            last.std_error
+        );
+        let moved = reports
+            .iter()
+            .map(|r| r.last().kl_divergence.unwrap())
+            .sum::<f64>()
+            / 200.0;
+        assert!(
+            moved > 1e-3,
+            "{method}: the behavior policy moved (mean KL {moved})"
+        );
+    }
+}
+
+#[test]
+fn bpg_lowers_the_uncentered_variance_over_100_iterations() {
+    // The exact oracle gives on-policy E[IS²] = 8632.7 for the uniform πe and 6125.6 for the
+    // best softmax behavior policy. After 100 iterations at α = 2e-5, every one of 8 trials
+    // must have a behavior policy whose *exact* E[IS²] is below 90% of the on-policy value
+    // (deterministic given the seeds), and the sampled uncentered variance averaged over
+    // iterations 90–99 and the trials must be below it too (observed: about 6350).
+    let gridworld = Gridworld::deterministic();
+    let evaluation = uniform();
+    let table = evaluation.probability_matrix().to_vec();
+    let oracle = ExactOracle::new(gridworld.mdp(), &table, Estimator::Is, None).unwrap();
+    let on_policy = oracle.mse(&table).unwrap().second_moment;
+    let reports: Vec<RunReport> = (0..8)
+        .into_par_iter()
+        .map(|t| run("bpg", 2e-5, 100, 50, 100 + t))
+        .collect();
+    for report in &reports {
+        let (exact, _) = oracle
+            .mse_and_gradient(&report.behavior_parameters, 1.0)
+            .unwrap();
+        assert!(
+            exact.second_moment < 0.9 * on_policy,
+            "{} vs on-policy {on_policy}",
+            exact.second_moment
+        );
+    }
+    let late: f64 = reports
+        .iter()
+        .flat_map(|r| r.records[90..100].iter().map(|rec| rec.uncentered_variance))
+        .sum::<f64>()
+        / 80.0;
+    assert!(
+        late < 0.9 * on_policy,
+        "sampled uncentered variance {late} vs on-policy {on_policy}"
+    );
+}
+
+#[test]
+fn mc_running_estimate_is_the_plain_mean_of_returns() {
+    // Replays every trajectory with ope-core's plain roll-out and the generator the collector
+    // documents for it (stream 0, iteration i, trajectory j), and averages the returns.
+    let report = run("mc", 1e-4, 3, 10, 7);
+    let gridworld = Gridworld::deterministic();
+    let policy = uniform();
+    let mut total = 0.0;
+    let mut trajectory = Trajectory::new();
+    for (i, record) in report.records.iter().enumerate() {
+        let mut batch_total = 0.0;
+        for j in 0..10 {
+            let mut rng = rng_for(7, &[0, i as u64, j]);
+            rollout_into(&gridworld, &policy, &mut rng, &mut (), &mut trajectory).unwrap();
+            batch_total += trajectory.discounted_return(1.0);
+        }
+        total += batch_total;
+        assert!((record.batch_estimate - batch_total / 10.0).abs() < 1e-12);
+        assert!((record.estimate - total / (10.0 * (i + 1) as f64)).abs() < 1e-12);
+    }
+}
+
+#[test]
+fn the_mean_sampled_bpg_gradient_equals_the_exact_gradient() {
+    // One BPG iteration from θ = θe moves θ by −α ĝ, so ĝ = (θ0 − θ1)/α. Over 400 independent
+    // batches of 100 trajectories the mean of ĝ must match the exact gradient of E[IS²] (the
+    // exact oracle) in every coordinate within 4.5 standard errors of the mean: with 64
+    // coordinates, a correct implementation fails with probability below 64 · 6.8e-6 < 5e-4.
+    let gridworld = Gridworld::deterministic();
+    let evaluation = uniform();
+    let alpha = 1e-6;
+    let samples: Vec<Vec<f64>> = (0..400u64)
+        .into_par_iter()
+        .map(|t| {
+            let report = run("bpg", alpha, 1, 100, 1000 + t);
+            evaluation
+                .parameters()
+                .iter()
+                .zip(&report.behavior_parameters)
+                .map(|(a, b)| (a - b) / alpha)
+                .collect()
+        })
+        .collect();
+    let table = evaluation.probability_matrix().to_vec();
+    let oracle = ExactOracle::new(gridworld.mdp(), &table, Estimator::Is, None).unwrap();
+    let (_, exact) = oracle
+        .mse_and_gradient(evaluation.parameters(), 1.0)
+        .unwrap();
+    let n = samples.len() as f64;
+    for k in 0..exact.len() {
+        let mean = samples.iter().map(|g| g[k]).sum::<f64>() / n;
+        let variance = samples.iter().map(|g| (g[k] - mean).powi(2)).sum::<f64>() / (n - 1.0);
+        let se = (variance / n).sqrt();
+        assert!(
+            (mean - exact[k]).abs() <= 4.5 * se + 1e-9 * exact[k].abs(),
+            "coordinate {k}: sampled mean {mean} ± {se}, exact {}",
+            exact[k]
+        );
+    }
+}
+
+#[test]
+fn results_do_not_depend_on_the_number_of_threads() {
+    let in_pool = |threads| {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .unwrap();
+        pool.install(|| ["mc", "bpg", "dr-bpg"].map(|m| run(m, 2e-5, 4, 30, 3)))
+    };
+    assert_eq!(in_pool(1), in_pool(3));
+}
+
+#[test]
+fn a_step_that_makes_a_parameter_non_finite_is_refused() {
+    let report = run("bpg", f64::MAX, 3, 10, 1);
+    assert_eq!(
+        report.termination,
+        Termination::NonFiniteStep { iteration: 0 }
+    );
+    assert_eq!(report.records.len(), 1, "the first batch still counts");
+    assert_eq!(
+        report.behavior_parameters,
+        uniform().parameters(),
+        "θ is unchanged"
+    );
+    assert!(report.last().estimate.is_finite());
+}
+
+#[test]
+fn a_step_that_drops_an_action_of_pi_e_is_refused() {
+    // A huge but finite step pushes some logits so far that an action the batch took has
+    // log-probability ~ −10^4 under the new behavior policy: its ratio would overflow.
+    let report = run("bpg", 1e3, 3, 10, 1);
+    assert_eq!(
+        report.termination,
+        Termination::SupportLost { iteration: 0 }
+    );
+    assert_eq!(report.behavior_parameters, uniform().parameters());
+}
+
+#[test]
+fn freezing_keeps_collecting_with_the_best_policy() {
+    let gridworld = Gridworld::deterministic();
+    let evaluation = uniform();
+    let problem = Problem {
+        environment: &gridworld,
+        evaluation_policy: &evaluation,
+        batch_size: 20,
+        seed: 5,
+    };
+    let bpg = Bpg::new(
+        &evaluation,
+        BpgConfig {
+            step_size: 2e-5,
+            ..BpgConfig::default()
+        },
+    )
+    .unwrap();
+    let report = Executor::new(problem, bpg, 40)
+        .with_rule(VarianceStalled::new(3, 2, StallAction::Freeze))
+        .run()
+        .unwrap();
+    let frozen_at = report
+        .frozen_at
+        .expect("a noisy variance stalls within 40 iterations");
+    assert_eq!(report.records.len(), 40, "freezing does not end the run");
+    assert!(
+        report.records[frozen_at + 1..]
+            .iter()
+            .all(|r| r.update == bps::Update::Frozen)
+    );
+    assert_eq!(report.termination, Termination::MaxIterations);
+}
+
+#[test]
+fn oracle_cem_counts_its_scoring_trajectories_separately() {
+    let gridworld = Gridworld::deterministic();
+    let evaluation = uniform();
+    let problem = Problem {
+        environment: &gridworld,
+        evaluation_policy: &evaluation,
+        batch_size: 10,
+        seed: 2,
+    };
+    let config = OracleCemConfig {
+        population: 6,
+        scoring_trajectories: 4,
+        ..OracleCemConfig::default()
+    };
+    let report = Executor::new(problem, OracleCem::new(&evaluation, config).unwrap(), 3)
+        .run()
+        .unwrap();
+    let last = report.last();
+    assert_eq!(last.n_trajectories, 30);
+    assert_eq!(last.n_extra_trajectories, 3 * 6 * 4);
+    assert!(last.n_extra_steps >= last.n_extra_trajectories);
+}
+
+#[test]
+fn bad_configurations_are_errors() {
+    let evaluation = uniform();
+    for alpha in [0.0, -1.0, f64::NAN, f64::INFINITY] {
+        let config = BpgConfig {
+            step_size: alpha,
+            ..BpgConfig::default()
+        };
+        assert!(
+            Bpg::<usize, usize, _>::new(&evaluation, config).is_err(),
+            "α = {alpha}"
+        );
+    }
+    let config = BpgConfig {
+        estimator: BpgEstimator::Dr,
+        ..BpgConfig::default()
+    };
+    assert!(
+        Bpg::<usize, usize, _>::new(&evaluation, config).is_err(),
+        "DR needs a model"
+    );
+    let gridworld = Gridworld::deterministic();
+    let problem = Problem {
+        environment: &gridworld,
+        evaluation_policy: &evaluation,
+        batch_size: 1,
+        seed: 0,
+    };
+    assert!(
+        Executor::new(problem, OnPolicy::monte_carlo(&evaluation), 3)
+            .run()
+            .is_err(),
+        "k < 2"
+    );
+    let _ = BaselineRule::None;
+}
+
+/// A one-step bandit whose reward is 1e200 with probability 1%: its squared estimates
+/// overflow f64, which a run must report, not average.
+struct Jackpot;
+
+impl ope_core::Environment for Jackpot {
+    type Observation = usize;
+    type Action = usize;
+    type State = ();
+
+    fn horizon(&self) -> usize {
+        1
+    }
+
+    fn discount(&self) -> f64 {
+        1.0
+    }
+
+    fn reset<R: rand::Rng + ?Sized>(&self, _rng: &mut R) {}
+
+    fn observe(&self, _state: &()) -> usize {
+        0
+    }
+
+    fn step<R: rand::Rng + ?Sized>(
+        &self,
+        _state: &mut (),
+        _action: &usize,
+        rng: &mut R,
+    ) -> ope_core::Result<ope_core::Transition> {
+        use rand::RngExt;
+        let reward = if rng.random::<f64>() < 0.01 {
+            1e200
+        } else {
+            1.0
+        };
+        Ok(ope_core::Transition {
+            reward,
+            terminated: true,
+        })
+    }
+}
+
+#[test]
+fn an_overflowing_batch_ends_the_run_and_is_not_averaged() {
+    let evaluation = SoftmaxTable::uniform(1, 2).unwrap();
+    let mut seen = false;
+    for seed in 0..40 {
+        let problem = Problem {
+            environment: &Jackpot,
+            evaluation_policy: &evaluation,
+            batch_size: 10,
+            seed,
+        };
+        let bpg = Bpg::new(
+            &evaluation,
+            BpgConfig {
+                step_size: 1e-3,
+                ..BpgConfig::default()
+            },
+        )
+        .unwrap();
+        match Executor::new(problem, bpg, 30).run() {
+            Ok(report) => {
+                if let Termination::NumericalOverflow { iteration, .. } = report.termination {
+                    // The batch of `iteration` is dropped; everything reported stays finite.
+                    assert_eq!(report.records.len(), iteration);
+                    assert!(
+                        report
+                            .records
+                            .iter()
+                            .all(|r| r.estimate.is_finite() && r.uncentered_variance.is_finite())
+                    );
+                    seen = true;
+                } else {
+                    assert_eq!(report.termination, Termination::MaxIterations);
+                }
+            }
+            // An overflow in the very first batch leaves nothing to report: an error.
+            Err(error) => assert!(error.to_string().contains("not finite"), "{error}"),
+        }
+    }
+    assert!(
+        seen,
+        "with 30 batches of 10, most seeds meet a jackpot after the first batch"
+    );
+}
