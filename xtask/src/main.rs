@@ -1,6 +1,7 @@
 //! `cargo xtask`: the project's command line. One module per subcommand; run
 //! `cargo xtask --help` for the list.
 
+mod bench;
 mod estimate;
 
 use std::process::ExitCode;
@@ -21,6 +22,8 @@ struct Cli {
 enum Command {
     /// Estimate a policy's value from logged trajectories (JSON Lines).
     Estimate(estimate::Args),
+    /// Measure environment steps per second during BPG against a bare loop.
+    Bench(bench::Args),
     /// Reproduce the paper's experiments and write a report.
     Reproduce,
 }
@@ -29,6 +32,7 @@ fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Estimate(args) => estimate::run(&args),
+        Command::Bench(args) => bench::run(&args),
         Command::Reproduce => Err(anyhow::anyhow!(
             "the experiments are not built yet: `cargo xtask reproduce` will run MC, BPG and \
              Oracle-CEM on the 4x4 gridworld (π1, π2), MC, BPG, DR and DR-BPG on the stochastic \
