@@ -12,7 +12,8 @@
 //!
 //! The evaluation policies are built in code (the uniform softmax table; a Gaussian MLP with
 //! two hidden layers of 32 units drawn from a fixed seed), so the command needs no files.
-//! Each measurement is calibrated to about [`MEASUREMENT_SECONDS`].
+//! Each measurement is calibrated to about [`MEASUREMENT_SECONDS`], split over [`REPEATS`]
+//! runs of which the fastest counts.
 
 use std::hint::black_box;
 use std::time::{Duration, Instant};
@@ -25,8 +26,11 @@ use ope_envs::{Acrobot, CartPoleSwingUp, Gridworld};
 use ope_policies::{GaussianMlp, MlpConfig, SoftmaxTable};
 use serde::Serialize;
 
-/// The target duration of one measurement (seconds).
-const MEASUREMENT_SECONDS: f64 = 1.0;
+/// The target duration of one measurement (seconds), split over [`REPEATS`] runs.
+const MEASUREMENT_SECONDS: f64 = 1.5;
+
+/// The number of timed runs of a measurement, of which the fastest counts.
+const REPEATS: usize = 5;
 
 /// The seed of every run and of the fresh MLPs.
 const SEED: u64 = 2017;
@@ -144,8 +148,10 @@ fn print_table(results: &[(&str, usize, DomainRates)]) {
     );
 }
 
-/// Steps per second of `work(n)` (which returns its step count) for an n calibrated to take
-/// about [`MEASUREMENT_SECONDS`], after a short warm-up that also calibrates.
+/// Steps per second of `work(n)` (which returns its step count): the best of [`REPEATS`]
+/// runs, each with an n calibrated to take about [`MEASUREMENT_SECONDS`] / [`REPEATS`], after
+/// a short warm-up that also calibrates. The best rather than the mean, because other
+/// processes on the machine only ever slow a run down.
 fn rate(work: impl Fn(usize) -> Result<usize>) -> Result<f64> {
     let mut n = 1;
     let per_unit = loop {
@@ -157,14 +163,18 @@ fn rate(work: impl Fn(usize) -> Result<usize>) -> Result<f64> {
         }
         n *= 4;
     };
-    let n = ((MEASUREMENT_SECONDS / per_unit).ceil() as usize).max(1);
-    let start = Instant::now();
-    let steps = work(n)?;
-    let elapsed = start.elapsed().as_secs_f64();
-    if steps == 0 {
-        bail!("the measured run took no environment steps");
+    let n = ((MEASUREMENT_SECONDS / REPEATS as f64 / per_unit).ceil() as usize).max(1);
+    let mut best = 0.0f64;
+    for _ in 0..REPEATS {
+        let start = Instant::now();
+        let steps = work(n)?;
+        let elapsed = start.elapsed().as_secs_f64();
+        if steps == 0 {
+            bail!("the measured run took no environment steps");
+        }
+        best = best.max(steps as f64 / elapsed);
     }
-    Ok(steps as f64 / elapsed)
+    Ok(best)
 }
 
 fn domains() -> Result<Vec<Domain>> {

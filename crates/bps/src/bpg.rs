@@ -92,7 +92,6 @@ pub struct Bpg<O, A, P> {
     previous_mean_coefficient: Option<f64>,
     frozen: bool,
     coefficients: BatchCoefficients,
-    weights: Vec<f64>,
     gradient: Vec<f64>,
 }
 
@@ -132,7 +131,6 @@ impl<O, A, P: Clone> Bpg<O, A, P> {
             previous_mean_coefficient: None,
             frozen: false,
             coefficients: BatchCoefficients::default(),
-            weights: Vec::new(),
             gradient: Vec::new(),
         }
     }
@@ -199,14 +197,12 @@ where
 
         // ĝ = (1/k) Σ (c − β) ∇ log πθ, applied by the policy's weighted backward pass.
         let k = context.batch_size as f64;
-        self.weights.clear();
-        self.weights
-            .extend(self.coefficients.coefficients.iter().map(|c| c / k));
         self.gradient.resize(self.behavior.n_parameters(), 0.0);
         context.collector.accumulate_gradient(
             &self.behavior,
             context.batch_size,
-            &self.weights,
+            &self.coefficients.coefficients,
+            k,
             &mut self.gradient,
         );
         let norm = self.gradient.iter().map(|g| g * g).sum::<f64>().sqrt();

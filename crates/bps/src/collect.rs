@@ -1,11 +1,14 @@
 //! Reproducible, parallel collection of batches of trajectories.
 //!
 //! A batch of k trajectories is split into a fixed number of chunks (independent of the number
-//! of threads). Within a chunk the trajectories advance in lock-step, one time step at a time, so
-//! a policy that is cheaper in bulk (a neural network) evaluates all of them with one batched
-//! call. Trajectory j of a batch draws every random number — initial state, actions,
-//! transitions — from its own generator, `rng_for(seed, &[stream..., j])`, and every reduction
-//! runs in chunk order, so a batch is bit-identical whatever the number of threads.
+//! of threads), and each chunk is rolled out and reduced to estimator inputs in parallel. Within
+//! a chunk, for a policy that is cheaper in bulk (a neural network,
+//! [`Policy::prefers_batches`]), the trajectories advance in lock-step, one time step at a
+//! time, so that all of them are evaluated with one batched call, and the policy records those
+//! forward passes for the gradient; other policies roll the trajectories out one by one.
+//! Trajectory j of a batch draws every random number — initial state, actions, transitions —
+//! from its own generator, `rng_for(seed, &[stream..., j])`, and every reduction runs in chunk
+//! order, so a batch is bit-identical whatever the number of threads.
 
 use ope_core::estimators::MAX_LOG_WEIGHT;
 use ope_core::seeding::{SeedRng, rng_for};
@@ -26,13 +29,58 @@ struct Chunk<E: Environment, W> {
     observations: Vec<E::Observation>,
     actions: Vec<E::Action>,
     log_probs: Vec<f64>,
-    /// All steps of the chunk's trajectories, flat, in trajectory order.
-    flat_observations: Vec<E::Observation>,
-    flat_actions: Vec<E::Action>,
-    flat_target_log_probs: Vec<f64>,
+    /// Every step of the chunk in the order the behavior policy sampled it (time step by time
+    /// step in lock-step, trajectory by trajectory otherwise): the rows of its recorded forward
+    /// passes, of πe's batched log-probabilities and of the gradient pass.
+    row_observations: Vec<E::Observation>,
+    row_actions: Vec<E::Action>,
+    /// The chunk-local index of each row's trajectory.
+    row_trajectories: Vec<usize>,
+    /// log πe of each row.
+    row_target_log_probs: Vec<f64>,
+    /// The gradient pass's weight of each row.
+    row_weights: Vec<f64>,
+    /// Whether the rows are in trajectory order (`rows` is then not used).
+    rows_in_order: bool,
+    /// `rows[i]` is the row of the chunk's i-th step in trajectory order.
+    rows: Vec<usize>,
+    /// Where the next step of each trajectory goes in trajectory order.
+    cursors: Vec<usize>,
+    /// The estimator inputs of the chunk's trajectories, in order.
+    data: OffPolicyData,
+    /// The error of the chunk's last collection, if any.
+    error: Option<Error>,
     behavior_workspace: W,
     evaluation_workspace: W,
     gradient: Vec<f64>,
+}
+
+impl<E: Environment, W> Chunk<E, W> {
+    /// The number of steps in the chunk's last batch.
+    fn n_rows(&self) -> usize {
+        self.row_observations.len()
+    }
+
+    /// The row of the chunk's i-th step in trajectory order.
+    fn row(&self, i: usize) -> usize {
+        if self.rows_in_order { i } else { self.rows[i] }
+    }
+}
+
+/// The indices, in trajectory order over a whole batch of `total` steps, of up to `max_states`
+/// steps evenly spaced through it (every stride-th one, from the first).
+fn monitored_stride(total: usize, max_states: usize) -> Option<usize> {
+    (total > 0 && max_states > 0).then(|| total.div_ceil(max_states))
+}
+
+/// A chunk-local error made global: the trajectory it names is counted from `offset`.
+fn offset_trajectory(mut error: ope_core::Error, offset: usize) -> ope_core::Error {
+    match &mut error {
+        ope_core::Error::NonFinite { trajectory, .. }
+        | ope_core::Error::WeightOverflow { trajectory, .. } => *trajectory += offset,
+        _ => {}
+    }
+    error
 }
 
 /// A batch of trajectories and the estimator inputs built from them.
@@ -69,6 +117,11 @@ impl<O, A> Batch<O, A> {
 pub struct Collector<E: Environment, P: Policy<E::Observation, E::Action>> {
     chunks: Vec<Chunk<E, P::Workspace>>,
     n_chunks: usize,
+    /// The steps monitored by [`Collector::mean_kl_divergence`] and [`Collector::support_lost`].
+    monitored_observations: Vec<E::Observation>,
+    monitored_actions: Vec<E::Action>,
+    monitored_targets: Vec<f64>,
+    monitored_log_probs: Vec<f64>,
 }
 
 /// The number of chunks a batch is split into unless configured otherwise: enough to keep a few
@@ -85,6 +138,10 @@ where
         Self {
             chunks: Vec::new(),
             n_chunks: n_chunks.max(1),
+            monitored_observations: Vec::new(),
+            monitored_actions: Vec::new(),
+            monitored_targets: Vec::new(),
+            monitored_log_probs: Vec::new(),
         }
     }
 
@@ -96,9 +153,15 @@ where
     /// seeded by `rng_for(seed, &[stream.., j])`, and fills `batch.data` with the log-ratios
     /// against `evaluation` and, when `model` is given, its v̂ and q̂.
     ///
+    /// Chunks run in parallel, each from roll-out to estimator inputs; a policy that
+    /// [prefers batches](Policy::prefers_batches) advances a chunk's trajectories in lock-step,
+    /// and records its forward passes for [`Collector::accumulate_gradient`]. When `evaluation`
+    /// has [the same distribution](Policy::same_distribution) as `behavior`, its
+    /// log-probabilities are the behavior policy's and are not computed again.
+    ///
     /// # Errors
     /// An environment error, or a trajectory whose data the estimators reject (a non-finite
-    /// reward, an importance weight that overflows).
+    /// reward, an importance weight that overflows); the first in trajectory order is reported.
     #[allow(clippy::too_many_arguments)]
     pub fn collect(
         &mut self,
@@ -121,9 +184,16 @@ where
                 observations: Vec::new(),
                 actions: Vec::new(),
                 log_probs: Vec::new(),
-                flat_observations: Vec::new(),
-                flat_actions: Vec::new(),
-                flat_target_log_probs: Vec::new(),
+                row_observations: Vec::new(),
+                row_actions: Vec::new(),
+                row_trajectories: Vec::new(),
+                row_target_log_probs: Vec::new(),
+                row_weights: Vec::new(),
+                rows_in_order: true,
+                rows: Vec::new(),
+                cursors: Vec::new(),
+                data: OffPolicyData::new(1.0).expect("1 is a valid discount"),
+                error: None,
                 behavior_workspace: behavior.workspace(),
                 evaluation_workspace: evaluation.workspace(),
                 gradient: Vec::new(),
@@ -135,72 +205,58 @@ where
         let mut path = Vec::with_capacity(stream.len() + 1);
         path.extend_from_slice(stream);
         path.push(0);
+        let same_distribution = evaluation.same_distribution(behavior);
         self.chunks[..n_chunks]
             .par_iter_mut()
             .zip(batch.trajectories.par_chunks_mut(chunk_size))
             .enumerate()
-            .try_for_each(|(c, (chunk, trajectories))| {
+            .for_each(|(c, (chunk, trajectories))| {
                 let mut path = path.clone();
-                roll_out_chunk(
+                let first_index = c * chunk_size;
+                chunk.error = collect_chunk(
                     environment,
                     behavior,
+                    evaluation,
+                    same_distribution,
+                    model,
                     seed,
                     &mut path,
-                    c * chunk_size,
+                    first_index,
                     chunk,
                     trajectories,
-                )?;
-                flatten_chunk(evaluation, chunk, trajectories);
-                Ok::<(), Error>(())
-            })?;
-
-        // Estimator inputs, sequentially in trajectory order.
+                )
+                .err();
+            });
+        for chunk in &mut self.chunks[..n_chunks] {
+            if let Some(error) = chunk.error.take() {
+                return Err(error);
+            }
+        }
         if batch.data.discount() != environment.discount() {
             batch.data = OffPolicyData::new(environment.discount())?;
         }
         batch.data.clear();
-        let horizon = environment.horizon();
-        for (c, trajectories) in batch.trajectories.chunks(chunk_size).enumerate() {
-            let chunk = &self.chunks[c];
-            let mut offset = 0;
-            for trajectory in trajectories {
-                let targets = &chunk.flat_target_log_probs[offset..offset + trajectory.len()];
-                offset += trajectory.len();
-                let steps = trajectory.steps.iter().zip(targets).enumerate().map(
-                    |(t, (step, &target_log_prob))| {
-                        let (v_hat, q_hat) = match model {
-                            Some(model) => (
-                                model.state_value(&step.observation, horizon - t),
-                                model.action_value(&step.observation, &step.action, horizon - t),
-                            ),
-                            None => (0.0, 0.0),
-                        };
-                        OffPolicyStep {
-                            reward: step.reward,
-                            log_ratio: target_log_prob - step.behavior_log_prob,
-                            v_hat,
-                            q_hat,
-                        }
-                    },
-                );
-                batch.data.push(steps)?;
-            }
+        for chunk in &self.chunks[..n_chunks] {
+            batch.data.append(&chunk.data)?;
         }
         Ok(())
     }
 
-    /// grad = Σ_{j,i} weights\[·\] ∇θ log πθ(A_{j,i}|S_{j,i}) over the steps of the last batch
-    /// collected, with `weights` aligned with `batch.data.all_steps()`. Chunks run in parallel
-    /// and their sums are added in chunk order.
+    /// grad = Σ_{j,i} (coefficients\[·\] / divisor) ∇θ log πθ(A_{j,i}|S_{j,i}) over the steps of
+    /// the last batch collected (with `policy` its behavior policy, unchanged since), with
+    /// `coefficients` aligned with `batch.data.all_steps()`. Chunks run in parallel, each in
+    /// the order its steps were sampled (so that a policy can reuse its recorded forward
+    /// passes), and their sums are added in chunk order.
     ///
     /// # Panics
-    /// If `weights` does not have one entry per step of the last batch or `grad` is not of the
-    /// policy's parameter length.
+    /// If `coefficients` does not have one entry per step of the last batch or `grad` is not
+    /// of the policy's parameter length.
     pub fn accumulate_gradient(
         &mut self,
         policy: &P,
         n_trajectories: usize,
-        weights: &[f64],
+        coefficients: &[f64],
+        divisor: f64,
         grad: &mut [f64],
     ) {
         let chunk_size = self.chunk_size(n_trajectories);
@@ -208,25 +264,36 @@ where
         let mut start = 0;
         let mut ranges = Vec::with_capacity(n_chunks);
         for chunk in &self.chunks[..n_chunks] {
-            let end = start + chunk.flat_observations.len();
+            let end = start + chunk.n_rows();
             ranges.push(start..end);
             start = end;
         }
         assert_eq!(
             start,
-            weights.len(),
-            "one weight per step of the last batch"
+            coefficients.len(),
+            "one coefficient per step of the last batch"
         );
         self.chunks[..n_chunks]
             .par_iter_mut()
             .zip(ranges)
             .for_each(|(chunk, range)| {
+                let coefficients = &coefficients[range];
+                chunk.row_weights.resize(coefficients.len(), 0.0);
+                if chunk.rows_in_order {
+                    for (w, c) in chunk.row_weights.iter_mut().zip(coefficients) {
+                        *w = c / divisor;
+                    }
+                } else {
+                    for (&row, c) in chunk.rows.iter().zip(coefficients) {
+                        chunk.row_weights[row] = c / divisor;
+                    }
+                }
                 chunk.gradient.clear();
                 chunk.gradient.resize(grad.len(), 0.0);
                 policy.add_weighted_grad_log_probs(
-                    &chunk.flat_observations,
-                    &chunk.flat_actions,
-                    &weights[range],
+                    &chunk.row_observations,
+                    &chunk.row_actions,
+                    &chunk.row_weights,
                     &mut chunk.gradient,
                     &mut chunk.behavior_workspace,
                 );
@@ -239,8 +306,36 @@ where
         }
     }
 
+    /// Gathers the observations, actions and πe log-probabilities of the monitored steps of the
+    /// last batch (see [`monitored_stride`]); returns how many there are.
+    fn gather_monitored(&mut self, n_trajectories: usize, max_states: usize) -> usize {
+        self.monitored_observations.clear();
+        self.monitored_actions.clear();
+        self.monitored_targets.clear();
+        let chunk_size = self.chunk_size(n_trajectories);
+        let n_chunks = n_trajectories.div_ceil(chunk_size);
+        let total: usize = self.chunks[..n_chunks].iter().map(Chunk::n_rows).sum();
+        let Some(stride) = monitored_stride(total, max_states) else {
+            return 0;
+        };
+        let mut offset = 0usize;
+        for chunk in &self.chunks[..n_chunks] {
+            let first = offset.div_ceil(stride) * stride;
+            for index in (first..offset + chunk.n_rows()).step_by(stride) {
+                let row = chunk.row(index - offset);
+                self.monitored_observations
+                    .push(chunk.row_observations[row].clone());
+                self.monitored_actions.push(chunk.row_actions[row].clone());
+                self.monitored_targets.push(chunk.row_target_log_probs[row]);
+            }
+            offset += chunk.n_rows();
+        }
+        self.monitored_observations.len()
+    }
+
     /// The mean of KL(πe(·|s) ‖ πb(·|s)) over up to `max_states` states of the last batch,
-    /// evenly spaced through it; `None` if the policy class has no closed-form KL.
+    /// evenly spaced through it (in trajectory order); `None` if the policy class has no
+    /// closed-form KL.
     pub fn mean_kl_divergence(
         &mut self,
         evaluation: &P,
@@ -248,31 +343,15 @@ where
         n_trajectories: usize,
         max_states: usize,
     ) -> Option<f64> {
-        let chunk_size = self.chunk_size(n_trajectories);
-        let n_chunks = n_trajectories.div_ceil(chunk_size);
-        let total: usize = self.chunks[..n_chunks]
-            .iter()
-            .map(|c| c.flat_observations.len())
-            .sum();
-        if total == 0 || max_states == 0 {
+        let count = self.gather_monitored(n_trajectories, max_states);
+        if count == 0 {
             return None;
         }
-        let stride = total.div_ceil(max_states);
-        let (mut sum, mut count) = (0.0, 0usize);
-        let mut index = 0usize;
-        for chunk in &mut self.chunks[..n_chunks] {
-            for observation in &chunk.flat_observations {
-                if index % stride == 0 {
-                    sum += evaluation.kl_divergence(
-                        behavior,
-                        observation,
-                        &mut chunk.evaluation_workspace,
-                    )?;
-                    count += 1;
-                }
-                index += 1;
-            }
-        }
+        let sum = evaluation.kl_divergence_sum(
+            behavior,
+            &self.monitored_observations,
+            &mut self.chunks[0].evaluation_workspace,
+        )?;
         Some(sum / count as f64)
     }
 }
@@ -285,39 +364,210 @@ where
     /// Whether `behavior` gives an action of the last batch that the evaluation policy takes so
     /// little probability that the importance ratio of that single step would exceed
     /// e^[`MAX_LOG_WEIGHT`]: a sign that the behavior policy has (numerically) stopped
-    /// covering πe. Checks up to `max_states` steps, evenly spaced through the batch.
+    /// covering πe. Checks up to `max_states` steps, evenly spaced through the batch, in one
+    /// batched call.
     pub fn support_lost(&mut self, behavior: &P, n_trajectories: usize, max_states: usize) -> bool {
-        let chunk_size = self.chunk_size(n_trajectories);
-        let n_chunks = n_trajectories.div_ceil(chunk_size);
-        let total: usize = self.chunks[..n_chunks]
-            .iter()
-            .map(|c| c.flat_observations.len())
-            .sum();
-        if total == 0 || max_states == 0 {
-            return false;
-        }
-        let stride = total.div_ceil(max_states);
-        let mut index = 0usize;
-        for chunk in &mut self.chunks[..n_chunks] {
-            for ((observation, action), &target) in chunk
-                .flat_observations
-                .iter()
-                .zip(&chunk.flat_actions)
-                .zip(&chunk.flat_target_log_probs)
-            {
-                if index % stride == 0 && target.is_finite() {
-                    let log_prob =
-                        behavior.log_prob(observation, action, &mut chunk.behavior_workspace);
-                    let log_ratio = target - log_prob;
-                    if log_ratio.is_nan() || log_ratio > MAX_LOG_WEIGHT {
-                        return true;
-                    }
-                }
-                index += 1;
+        self.gather_monitored(n_trajectories, max_states);
+        // Only steps πe can take matter.
+        let mut kept = 0;
+        for i in 0..self.monitored_targets.len() {
+            if self.monitored_targets[i].is_finite() {
+                self.monitored_observations.swap(kept, i);
+                self.monitored_actions.swap(kept, i);
+                self.monitored_targets.swap(kept, i);
+                kept += 1;
             }
         }
-        false
+        if kept == 0 {
+            return false;
+        }
+        self.monitored_log_probs.resize(kept, 0.0);
+        behavior.log_prob_batch(
+            &self.monitored_observations[..kept],
+            &self.monitored_actions[..kept],
+            &mut self.monitored_log_probs,
+            &mut self.chunks[0].behavior_workspace,
+        );
+        self.monitored_targets[..kept]
+            .iter()
+            .zip(&self.monitored_log_probs)
+            .any(|(target, log_prob)| {
+                let log_ratio = target - log_prob;
+                log_ratio.is_nan() || log_ratio > MAX_LOG_WEIGHT
+            })
     }
+}
+
+/// Rolls out one chunk and builds its estimator inputs: the roll-out (in lock-step or one
+/// trajectory at a time), πe's log-probabilities of every row, and the validated data.
+#[allow(clippy::too_many_arguments)]
+fn collect_chunk<E, P>(
+    environment: &E,
+    behavior: &P,
+    evaluation: &P,
+    same_distribution: bool,
+    model: Option<&dyn ValueModel<E::Observation, E::Action>>,
+    seed: u64,
+    path: &mut [u64],
+    first_index: usize,
+    chunk: &mut Chunk<E, P::Workspace>,
+    trajectories: &mut [Trajectory<E::Observation, E::Action>],
+) -> Result<()>
+where
+    E: Environment,
+    P: DifferentiablePolicy<E::Observation, E::Action>,
+{
+    chunk.row_observations.clear();
+    chunk.row_actions.clear();
+    chunk.row_trajectories.clear();
+    chunk.row_target_log_probs.clear();
+    behavior.start_recording(&mut chunk.behavior_workspace);
+    let rolled_out = if behavior.prefers_batches() {
+        roll_out_chunk(
+            environment,
+            behavior,
+            seed,
+            path,
+            first_index,
+            chunk,
+            trajectories,
+        )
+    } else {
+        roll_out_one_by_one(
+            environment,
+            behavior,
+            seed,
+            path,
+            first_index,
+            chunk,
+            trajectories,
+        )
+    };
+    behavior.stop_recording(&mut chunk.behavior_workspace);
+    rolled_out?;
+    chunk.rows_in_order = !behavior.prefers_batches();
+    if !chunk.rows_in_order {
+        index_rows(chunk, trajectories);
+    }
+    // The roll-out stored the behavior policy's log-probabilities; πe's replace them unless
+    // they are the same.
+    if !same_distribution {
+        evaluation.log_prob_batch(
+            &chunk.row_observations,
+            &chunk.row_actions,
+            &mut chunk.row_target_log_probs,
+            &mut chunk.evaluation_workspace,
+        );
+    }
+    let discount = environment.discount();
+    if chunk.data.discount() != discount {
+        chunk.data = OffPolicyData::new(discount)?;
+    }
+    chunk.data.clear();
+    let horizon = environment.horizon();
+    let mut offset = 0;
+    for trajectory in trajectories.iter() {
+        let len = trajectory.len();
+        let (targets, rows, in_order) = (
+            &chunk.row_target_log_probs,
+            &chunk.rows,
+            chunk.rows_in_order,
+        );
+        let steps = trajectory.steps.iter().enumerate().map(|(t, step)| {
+            let row = if in_order {
+                offset + t
+            } else {
+                rows[offset + t]
+            };
+            let (v_hat, q_hat) = match model {
+                Some(model) => (
+                    model.state_value(&step.observation, horizon - t),
+                    model.action_value(&step.observation, &step.action, horizon - t),
+                ),
+                None => (0.0, 0.0),
+            };
+            OffPolicyStep {
+                reward: step.reward,
+                log_ratio: targets[row] - step.behavior_log_prob,
+                v_hat,
+                q_hat,
+            }
+        });
+        chunk
+            .data
+            .push(steps)
+            .map_err(|error| offset_trajectory(error, first_index))?;
+        offset += len;
+    }
+    Ok(())
+}
+
+/// Fills `chunk.rows` from `chunk.row_trajectories`: the rows of each trajectory, in the order
+/// they were sampled, are its steps in time order.
+fn index_rows<E: Environment, W>(
+    chunk: &mut Chunk<E, W>,
+    trajectories: &[Trajectory<E::Observation, E::Action>],
+) {
+    chunk.cursors.clear();
+    let mut start = 0;
+    for trajectory in trajectories {
+        chunk.cursors.push(start);
+        start += trajectory.len();
+    }
+    chunk.rows.clear();
+    chunk.rows.resize(start, 0);
+    for (row, &trajectory) in chunk.row_trajectories.iter().enumerate() {
+        let cursor = &mut chunk.cursors[trajectory];
+        chunk.rows[*cursor] = row;
+        *cursor += 1;
+    }
+}
+
+/// Rolls out the trajectories of one chunk one after the other, for policies that gain nothing
+/// from batches: each trajectory draws from its own generator in the same order as in
+/// lock-step, so the trajectories are the same.
+fn roll_out_one_by_one<E, P>(
+    environment: &E,
+    behavior: &P,
+    seed: u64,
+    path: &mut [u64],
+    first_index: usize,
+    chunk: &mut Chunk<E, P::Workspace>,
+    trajectories: &mut [Trajectory<E::Observation, E::Action>],
+) -> Result<()>
+where
+    E: Environment,
+    P: Policy<E::Observation, E::Action>,
+{
+    let last = path.len() - 1;
+    for (c, trajectory) in trajectories.iter_mut().enumerate() {
+        trajectory.clear();
+        path[last] = (first_index + c) as u64;
+        let mut rng = rng_for(seed, path);
+        let mut state = environment.reset(&mut rng);
+        for _ in 0..environment.horizon() {
+            let observation = environment.observe(&state);
+            let (action, behavior_log_prob) =
+                behavior.sample(&observation, &mut rng, &mut chunk.behavior_workspace);
+            let transition = environment.step(&mut state, &action, &mut rng)?;
+            chunk.row_observations.push(observation.clone());
+            chunk.row_actions.push(action.clone());
+            chunk.row_trajectories.push(c);
+            chunk.row_target_log_probs.push(behavior_log_prob);
+            trajectory.steps.push(Step {
+                observation,
+                action,
+                reward: transition.reward,
+                behavior_log_prob,
+            });
+            if transition.terminated {
+                trajectory.terminated = true;
+                break;
+            }
+        }
+        trajectory.final_observation = Some(environment.observe(&state));
+    }
+    Ok(())
 }
 
 /// Runs the trajectories of one chunk in lock-step until each terminates or reaches the
@@ -368,6 +618,18 @@ where
             &mut chunk.log_probs[..n_active],
             &mut chunk.behavior_workspace,
         );
+        chunk
+            .row_observations
+            .extend_from_slice(&chunk.observations);
+        chunk
+            .row_actions
+            .extend_from_slice(&chunk.actions[..n_active]);
+        chunk
+            .row_trajectories
+            .extend_from_slice(&chunk.slots[..n_active]);
+        chunk
+            .row_target_log_probs
+            .extend_from_slice(&chunk.log_probs[..n_active]);
         let mut p = 0;
         while p < n_active {
             let transition =
@@ -400,33 +662,4 @@ where
             Some(environment.observe(&chunk.states[p]));
     }
     Ok(())
-}
-
-/// Copies the chunk's steps into flat buffers and evaluates the evaluation policy on all of
-/// them in one batched call.
-fn flatten_chunk<E, P>(
-    evaluation: &P,
-    chunk: &mut Chunk<E, P::Workspace>,
-    trajectories: &[Trajectory<E::Observation, E::Action>],
-) where
-    E: Environment,
-    P: Policy<E::Observation, E::Action>,
-{
-    chunk.flat_observations.clear();
-    chunk.flat_actions.clear();
-    for trajectory in trajectories {
-        for step in &trajectory.steps {
-            chunk.flat_observations.push(step.observation.clone());
-            chunk.flat_actions.push(step.action.clone());
-        }
-    }
-    chunk
-        .flat_target_log_probs
-        .resize(chunk.flat_observations.len(), 0.0);
-    evaluation.log_prob_batch(
-        &chunk.flat_observations,
-        &chunk.flat_actions,
-        &mut chunk.flat_target_log_probs,
-        &mut chunk.evaluation_workspace,
-    );
 }

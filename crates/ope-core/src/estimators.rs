@@ -130,17 +130,47 @@ impl OffPolicyData {
         &self.steps
     }
 
+    /// The step boundaries: trajectory j is `all_steps()[bounds[j]..bounds[j + 1]]`.
+    pub(crate) fn bounds(&self) -> &[usize] {
+        &self.bounds
+    }
+
     /// Appends one trajectory, after checking that rewards and model values are finite, that no
     /// log-ratio is NaN or +inf, and that its cumulative log-weight stays below
     /// [`MAX_LOG_WEIGHT`]. On error nothing is appended.
     pub fn push(&mut self, steps: impl IntoIterator<Item = OffPolicyStep>) -> Result<()> {
         let start = self.steps.len();
         self.steps.extend(steps);
-        if let Err(error) = validate(&self.steps[start..], self.len()) {
-            self.steps.truncate(start);
-            return Err(error);
+        // The common case in one branch-free pass; the slow pass only finds what failed.
+        if !all_valid(&self.steps[start..]) {
+            if let Err(error) = validate(&self.steps[start..], self.len()) {
+                self.steps.truncate(start);
+                return Err(error);
+            }
         }
         self.bounds.push(self.steps.len());
+        Ok(())
+    }
+
+    /// Appends every trajectory of `other`, in order, without checking them again (they were
+    /// checked when `other` was built): for data collected in parts, for example in parallel.
+    ///
+    /// # Errors
+    /// [`Error::InvalidParameter`] if the two discounts differ; nothing is appended.
+    pub fn append(&mut self, other: &OffPolicyData) -> Result<()> {
+        if other.discount != self.discount {
+            return Err(Error::InvalidParameter {
+                name: "discount",
+                reason: format!(
+                    "cannot append data discounted by {} to data discounted by {}",
+                    other.discount, self.discount
+                ),
+            });
+        }
+        let offset = self.steps.len();
+        self.steps.extend_from_slice(&other.steps);
+        self.bounds
+            .extend(other.bounds[1..].iter().map(|&bound| bound + offset));
         Ok(())
     }
 
@@ -244,6 +274,24 @@ impl OffPolicyData {
         }
         Ok(data)
     }
+}
+
+/// Whether [`validate`] would accept `steps`, without saying why not: one pass with no branch
+/// per step.
+fn all_valid(steps: &[OffPolicyStep]) -> bool {
+    let mut valid = true;
+    let mut log_weight = 0.0;
+    for s in steps {
+        log_weight += s.log_ratio;
+        // A NaN or +inf log-ratio is rejected on its own; the sum of the others cannot be NaN.
+        valid &= s.reward.is_finite()
+            & s.v_hat.is_finite()
+            & s.q_hat.is_finite()
+            & !s.log_ratio.is_nan()
+            & (s.log_ratio != f64::INFINITY)
+            & (log_weight <= MAX_LOG_WEIGHT);
+    }
+    valid
 }
 
 fn validate(steps: &[OffPolicyStep], trajectory: usize) -> Result<()> {

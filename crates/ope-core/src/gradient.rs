@@ -18,6 +18,8 @@
 //! Subtracting any constant β from every c_i leaves the expectation unchanged (the score has
 //! mean zero), and a good β lowers the variance of the sampled gradient: see [`Baseline`].
 
+use rayon::prelude::*;
+
 use crate::estimators::{OffPolicyData, OffPolicyStep, UnbiasedEstimator};
 use crate::{Error, Result};
 
@@ -85,13 +87,21 @@ impl BatchCoefficients {
     }
 }
 
+/// Trajectories per parallel task of [`batch_gradient_coefficients`]: a fixed number, so that
+/// the work is split the same way whatever the number of threads.
+const TRAJECTORIES_PER_TASK: usize = 32;
+
 /// Computes the coefficients of every trajectory in `data` into `out` (its buffers are reused),
 /// with `baseline` subtracted. The MSE gradient estimate is then
 /// ĝ = (1/k) Σ_{j,i} out.coefficients\[·\] ∇θ log πθ(A_{j,i}|S_{j,i}).
 ///
+/// Trajectories are processed in parallel (rayon), in blocks of a fixed size; every sum runs in
+/// trajectory order, so the result is bit-identical whatever the number of threads.
+///
 /// # Errors
 /// [`Error::EmptyDataset`] for no trajectories; [`Error::InvalidParameter`] for a leave-one-out
-/// baseline over fewer than two trajectories; [`Error::NonFinite`] if a coefficient overflows.
+/// baseline over fewer than two trajectories; [`Error::NonFinite`] if a coefficient overflows
+/// (the first such trajectory in order is named).
 pub fn batch_gradient_coefficients<E: UnbiasedEstimator + ?Sized>(
     estimator: &E,
     data: &OffPolicyData,
@@ -101,61 +111,120 @@ pub fn batch_gradient_coefficients<E: UnbiasedEstimator + ?Sized>(
     if data.is_empty() {
         return Err(Error::EmptyDataset);
     }
+    if matches!(baseline, Baseline::LeaveOneOut) && data.len() < 2 {
+        return Err(Error::InvalidParameter {
+            name: "baseline",
+            reason: "a leave-one-out baseline needs at least two trajectories".into(),
+        });
+    }
     let discount = data.discount();
+    let n_trajectories = data.len();
+    let n_steps = data.n_steps();
     out.values.clear();
+    out.values.resize(n_trajectories, 0.0);
     out.coefficients.clear();
-    out.coefficients.resize(data.n_steps(), 0.0);
-    // Raw coefficients, trajectory by trajectory, with each trajectory's sum for leave-one-out.
-    let mut sums = Vec::with_capacity(data.len());
-    let mut start = 0;
-    for (j, steps) in data.trajectories().enumerate() {
-        let end = start + steps.len();
-        let block = &mut out.coefficients[start..end];
-        let value = mse_gradient_coefficients(estimator, steps, discount, block);
-        if let Some(step) = block.iter().position(|c| !c.is_finite()) {
-            return Err(Error::NonFinite {
-                what: "MSE-gradient coefficient",
-                value: block[step],
-                trajectory: j,
-                step,
-            });
-        }
-        sums.push(block.iter().sum::<f64>());
-        out.values.push(value);
-        start = end;
+    out.coefficients.resize(n_steps, 0.0);
+    // β is known up front for a constant baseline, and subtracted in the same pass.
+    let beta = match baseline {
+        Baseline::Constant(beta) => beta,
+        Baseline::None | Baseline::LeaveOneOut => 0.0,
+    };
+    let bounds = data.bounds();
+    let mut sums = vec![0.0; n_trajectories];
+    let blocks = split_by_trajectories(&mut out.coefficients, bounds);
+    let first_error = blocks
+        .into_par_iter()
+        .zip(out.values.par_chunks_mut(TRAJECTORIES_PER_TASK))
+        .zip(sums.par_chunks_mut(TRAJECTORIES_PER_TASK))
+        .enumerate()
+        .map(|(task, ((coefficients, values), sums))| {
+            let first = task * TRAJECTORIES_PER_TASK;
+            let mut offset = 0;
+            for (j, (value_out, sum_out)) in values.iter_mut().zip(sums.iter_mut()).enumerate() {
+                let steps = data.trajectory(first + j);
+                let block = &mut coefficients[offset..offset + steps.len()];
+                offset += steps.len();
+                let value = estimator.value_and_derivative(steps, discount, block);
+                // c_i = OPE² + 2 OPE ∂OPE/∂ℓ_i (as in mse_gradient_coefficients), summed before
+                // the baseline; a non-finite coefficient makes the sum non-finite.
+                let square = value * value;
+                let mut sum = -0.0;
+                for c in block.iter_mut() {
+                    let raw = square + 2.0 * value * *c;
+                    sum += raw;
+                    *c = raw - beta;
+                }
+                if !sum.is_finite() {
+                    // Rare: recompute the raw coefficients to find the one that overflowed, if
+                    // any (the sum alone may have).
+                    estimator.value_and_derivative(steps, discount, block);
+                    for c in block.iter_mut() {
+                        *c = square + 2.0 * value * *c;
+                    }
+                    if let Some(step) = block.iter().position(|c| !c.is_finite()) {
+                        return Some(Error::NonFinite {
+                            what: "MSE-gradient coefficient",
+                            value: block[step],
+                            trajectory: first + j,
+                            step,
+                        });
+                    }
+                    block.iter_mut().for_each(|c| *c -= beta);
+                }
+                *value_out = value;
+                *sum_out = sum;
+            }
+            None
+        })
+        .find_first(Option::is_some)
+        .flatten();
+    if let Some(error) = first_error {
+        return Err(error);
     }
     let total: f64 = sums.iter().sum();
-    let n_steps = data.n_steps();
     out.mean_coefficient = if n_steps > 0 {
         total / n_steps as f64
     } else {
         0.0
     };
-    match baseline {
-        Baseline::None => {}
-        Baseline::Constant(beta) => out.coefficients.iter_mut().for_each(|c| *c -= beta),
-        Baseline::LeaveOneOut => {
-            if data.len() < 2 {
-                return Err(Error::InvalidParameter {
-                    name: "baseline",
-                    reason: "a leave-one-out baseline needs at least two trajectories".into(),
-                });
-            }
-            let mut start = 0;
-            for (j, steps) in data.trajectories().enumerate() {
-                let end = start + steps.len();
-                let other_steps = n_steps - steps.len();
-                let beta = if other_steps > 0 {
-                    (total - sums[j]) / other_steps as f64
-                } else {
-                    0.0
-                };
-                out.coefficients[start..end]
-                    .iter_mut()
-                    .for_each(|c| *c -= beta);
-                start = end;
-            }
-        }
+    if let Baseline::LeaveOneOut = baseline {
+        let blocks = split_by_trajectories(&mut out.coefficients, bounds);
+        blocks
+            .into_par_iter()
+            .zip(sums.par_chunks(TRAJECTORIES_PER_TASK))
+            .enumerate()
+            .for_each(|(task, (coefficients, sums))| {
+                let first = task * TRAJECTORIES_PER_TASK;
+                let mut offset = 0;
+                for (j, &sum) in sums.iter().enumerate() {
+                    let len = data.trajectory(first + j).len();
+                    let other_steps = n_steps - len;
+                    let beta = if other_steps > 0 {
+                        (total - sum) / other_steps as f64
+                    } else {
+                        0.0
+                    };
+                    coefficients[offset..offset + len]
+                        .iter_mut()
+                        .for_each(|c| *c -= beta);
+                    offset += len;
+                }
+            });
     }
     Ok(())
+}
+
+/// `coefficients` (one per step) split into one slice per block of [`TRAJECTORIES_PER_TASK`]
+/// trajectories, `bounds` being the trajectories' step boundaries (0 first).
+fn split_by_trajectories<'a>(coefficients: &'a mut [f64], bounds: &[usize]) -> Vec<&'a mut [f64]> {
+    let n_trajectories = bounds.len() - 1;
+    let mut blocks = Vec::with_capacity(n_trajectories.div_ceil(TRAJECTORIES_PER_TASK));
+    let mut rest = coefficients;
+    for first in (0..n_trajectories).step_by(TRAJECTORIES_PER_TASK) {
+        let last = (first + TRAJECTORIES_PER_TASK).min(n_trajectories);
+        let (block, tail) = rest.split_at_mut(bounds[last] - bounds[first]);
+        blocks.push(block);
+        rest = tail;
+    }
+    blocks
 }

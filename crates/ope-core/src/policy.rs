@@ -35,6 +35,15 @@ pub trait Policy<O, A>: Send + Sync {
         workspace: &mut Self::Workspace,
     ) -> (A, f64);
 
+    /// Whether [`Policy::sample_batch`] and [`Policy::log_prob_batch`] are cheaper per
+    /// observation than the single-sample methods (a neural network, with one matrix product for
+    /// many observations). A collector then advances many trajectories in lock-step to call
+    /// them on large batches; otherwise it rolls trajectories out one at a time. The default is
+    /// `false`; either way the numbers are the same.
+    fn prefers_batches(&self) -> bool {
+        false
+    }
+
     /// Writes log π(actions\[i\] | observations\[i\]) into `log_probs[i]` for every i.
     ///
     /// # Panics
@@ -110,6 +119,37 @@ pub trait Policy<O, A>: Send + Sync {
     {
         None
     }
+
+    /// Σ_i KL(self(· | o_i) ‖ other(· | o_i)), summed in order, when the policy class has the KL
+    /// in closed form; `None` otherwise (and 0 for no observations). The default sums
+    /// [`Policy::kl_divergence`]; a policy that is cheaper in bulk overrides it, with the same
+    /// numbers.
+    fn kl_divergence_sum(
+        &self,
+        other: &Self,
+        observations: &[O],
+        workspace: &mut Self::Workspace,
+    ) -> Option<f64>
+    where
+        Self: Sized,
+    {
+        let mut sum = 0.0;
+        for observation in observations {
+            sum += self.kl_divergence(other, observation, workspace)?;
+        }
+        Some(sum)
+    }
+
+    /// Whether `other` is known to give the same action distribution as `self` at every
+    /// observation, so that every log-ratio between them is exactly 0 (for example a clone that
+    /// has not been changed). The default, `false`, is always correct; a collector that gets
+    /// `true` may skip computing πe's log-probabilities and use the behavior policy's.
+    fn same_distribution(&self, _other: &Self) -> bool
+    where
+        Self: Sized,
+    {
+        false
+    }
 }
 
 /// A policy πθ with a flat real parameter vector θ and the gradient of its log-probability.
@@ -143,6 +183,19 @@ pub trait DifferentiablePolicy<O, A>: Policy<O, A> {
         grad: &mut [f64],
         workspace: &mut Self::Workspace,
     );
+
+    /// Asks the policy to keep, in `workspace`, what the following [`Policy::sample_batch`]
+    /// calls compute in their forward pass (rows appended in call order), until
+    /// [`DifferentiablePolicy::stop_recording`] or the next `start_recording`. A later
+    /// [`DifferentiablePolicy::add_weighted_grad_log_probs`] on this workspace over exactly the
+    /// recorded rows, in the recorded order, with unchanged parameters, may then reuse those
+    /// values instead of recomputing them, with the same result. A policy whose gradient needs no
+    /// forward pass ignores this (the default does nothing).
+    fn start_recording(&self, _workspace: &mut Self::Workspace) {}
+
+    /// Stops adding rows to the recording begun by [`DifferentiablePolicy::start_recording`],
+    /// keeping what was recorded.
+    fn stop_recording(&self, _workspace: &mut Self::Workspace) {}
 
     /// grad += Σ_i weights\[i\] · ∇θ log πθ(actions\[i\] | observations\[i\]), in one pass.
     ///

@@ -272,6 +272,30 @@ pub struct MlpWorkspace {
     scratch: Vec<f64>,
     /// Tangents of the forward-mode pass of the Fisher-vector product.
     tangent: Vec<Vec<f64>>,
+    /// The forward passes recorded for the gradient pass (see
+    /// [`DifferentiablePolicy::start_recording`]).
+    tape: Tape,
+}
+
+/// The forward passes of the `sample_batch` calls made while recording: what the weighted
+/// backward pass over the same rows needs (inputs, hidden activations, means), and the policy
+/// they were computed with, so that a gradient for other rows or other parameters recomputes
+/// them instead.
+#[derive(Debug, Clone, Default)]
+struct Tape {
+    recording: bool,
+    /// False once a recorded call came from a policy other than the first one's.
+    consistent: bool,
+    rows: usize,
+    parameters: Vec<f64>,
+    hidden_sizes: Vec<usize>,
+    activation: Activation,
+    /// n × observation_dim.
+    input: Vec<f64>,
+    /// Per hidden layer, n × width.
+    hidden: Vec<Vec<f64>>,
+    /// n × action_dim.
+    mean: Vec<f64>,
 }
 
 impl MlpWorkspace {
@@ -285,6 +309,11 @@ impl MlpWorkspace {
     pub fn kernel(&self) -> MatmulKernel {
         self.kernel
     }
+}
+
+/// Whether two slices hold the same numbers bit for bit.
+fn same_bits(a: &[f64], b: &[f64]) -> bool {
+    a.len() == b.len() && a.iter().zip(b).all(|(x, y)| x.to_bits() == y.to_bits())
 }
 
 /// Makes `buffer` at least `len` long, allocating only when it must grow.
@@ -558,47 +587,128 @@ impl GaussianMlp {
     /// `workspace.delta[..n·action_dim]` (after [`Self::forward`] on the same n observations),
     /// adding the gradient with respect to every weight and bias into `grad` (log σ untouched).
     fn backward(&self, n: usize, workspace: &mut MlpWorkspace, grad: &mut [f64]) {
+        let MlpWorkspace {
+            kernel,
+            input,
+            hidden,
+            delta,
+            delta_below,
+            ..
+        } = workspace;
+        self.backward_from(n, *kernel, input, hidden, delta, delta_below, grad);
+    }
+
+    /// [`Self::backward`] with the layer inputs given explicitly: the observations `input`
+    /// (n × observation_dim) and each hidden layer's outputs `hidden[l]` (n × width).
+    #[allow(clippy::too_many_arguments)]
+    fn backward_from(
+        &self,
+        n: usize,
+        kernel: MatmulKernel,
+        input: &[f64],
+        hidden: &[Vec<f64>],
+        delta: &mut Vec<f64>,
+        delta_below: &mut Vec<f64>,
+        grad: &mut [f64],
+    ) {
         let theta = &self.parameters;
-        let kernel = workspace.kernel;
         for (l, layer) in self.layers.iter().enumerate().rev() {
-            let input = if l == 0 {
-                &workspace.input[..n * layer.d_in]
+            let layer_input = if l == 0 {
+                &input[..n * layer.d_in]
             } else {
-                &workspace.hidden[l - 1][..n * layer.d_in]
+                &hidden[l - 1][..n * layer.d_in]
             };
             let (grad_weights, grad_bias) = layer.grads(grad);
-            let delta_below = (l > 0).then(|| &mut workspace.delta_below[..n * layer.d_in]);
+            let below = (l > 0).then(|| &mut delta_below[..n * layer.d_in]);
             kernels::dense_backward(
                 kernel,
-                input,
+                layer_input,
                 n,
                 layer.weights(theta),
                 layer.weights(&self.transposed),
-                &workspace.delta[..n * layer.d_out],
+                &delta[..n * layer.d_out],
                 grad_weights,
                 grad_bias,
-                delta_below,
+                below,
             );
             if l > 0 {
-                // Through the non-linearity of the layer below, whose outputs are `input`.
-                let below = &mut workspace.delta_below[..n * layer.d_in];
+                // Through the non-linearity of the layer below, whose outputs are `layer_input`.
+                let below = &mut delta_below[..n * layer.d_in];
                 match self.config.activation {
-                    Activation::Tanh => {
-                        for (d, &a) in below.iter_mut().zip(input) {
-                            *d *= 1.0 - a * a;
-                        }
-                    }
+                    Activation::Tanh => kernels::times_tanh_derivative(below, layer_input),
                     Activation::Relu => {
-                        for (d, &a) in below.iter_mut().zip(input) {
+                        for (d, &a) in below.iter_mut().zip(layer_input) {
                             if a <= 0.0 {
                                 *d = 0.0;
                             }
                         }
                     }
                 }
-                std::mem::swap(&mut workspace.delta, &mut workspace.delta_below);
+                std::mem::swap(delta, delta_below);
             }
         }
+    }
+
+    /// Appends the forward pass just run on n rows to the workspace's tape, if it is recording.
+    fn record(&self, n: usize, workspace: &mut MlpWorkspace) {
+        let tape = &mut workspace.tape;
+        if !tape.recording {
+            return;
+        }
+        if tape.rows == 0 {
+            tape.parameters.clear();
+            tape.parameters.extend_from_slice(&self.parameters);
+            tape.hidden_sizes.clear();
+            tape.hidden_sizes
+                .extend_from_slice(&self.config.hidden_sizes);
+            tape.activation = self.config.activation;
+            tape.consistent = true;
+            tape.input.clear();
+            tape.mean.clear();
+            let n_hidden = self.config.hidden_sizes.len();
+            if tape.hidden.len() < n_hidden {
+                tape.hidden.resize_with(n_hidden, Vec::new);
+            }
+            tape.hidden.iter_mut().for_each(Vec::clear);
+        } else if !self.recorded(tape) {
+            tape.consistent = false;
+        }
+        if !tape.consistent {
+            return;
+        }
+        tape.input
+            .extend_from_slice(&workspace.input[..n * self.config.observation_dim]);
+        for (recorded, (hidden, &width)) in tape
+            .hidden
+            .iter_mut()
+            .zip(workspace.hidden.iter().zip(&self.config.hidden_sizes))
+        {
+            recorded.extend_from_slice(&hidden[..n * width]);
+        }
+        tape.mean
+            .extend_from_slice(&workspace.mean[..n * self.config.action_dim]);
+        tape.rows += n;
+    }
+
+    /// Whether the tape was recorded by a policy identical to this one (θ compared bit for
+    /// bit).
+    fn recorded(&self, tape: &Tape) -> bool {
+        same_bits(&tape.parameters, &self.parameters)
+            && tape.hidden_sizes == self.config.hidden_sizes
+            && tape.activation == self.config.activation
+    }
+
+    /// Whether the tape holds this policy's forward pass over exactly `observations`.
+    fn tape_covers<O: AsRef<[f64]>>(&self, observations: &[O], tape: &Tape) -> bool {
+        let d_obs = self.config.observation_dim;
+        tape.consistent
+            && tape.rows == observations.len()
+            && self.recorded(tape)
+            && tape
+                .input
+                .chunks_exact(d_obs)
+                .zip(observations)
+                .all(|(row, observation)| same_bits(row, observation.as_ref()))
     }
 
     /// log π(a | μ) for one row, from the mean row and the action.
@@ -843,6 +953,11 @@ where
         self.new_workspace()
     }
 
+    /// A batch of observations shares each layer's matrix product.
+    fn prefers_batches(&self) -> bool {
+        true
+    }
+
     fn log_prob(&self, observation: &O, action: &A, workspace: &mut MlpWorkspace) -> f64 {
         let mut out = [0.0];
         self.log_prob_batch(
@@ -925,6 +1040,7 @@ where
             "one output per observation"
         );
         self.forward(observations, workspace);
+        self.record(observations.len(), workspace);
         let d = self.config.action_dim;
         let noise = &mut workspace.scratch[..d];
         for (((mean, rng), action), out) in workspace
@@ -955,6 +1071,40 @@ where
     ) -> Option<f64> {
         Some(self.mean_kl_divergence(other, std::slice::from_ref(observation), workspace))
     }
+
+    /// Two batched forward passes, then the closed form row by row, summed in order.
+    ///
+    /// # Panics
+    /// If the policies have different observation or action dimensions.
+    fn kl_divergence_sum(
+        &self,
+        other: &Self,
+        observations: &[O],
+        workspace: &mut MlpWorkspace,
+    ) -> Option<f64> {
+        let n = observations.len();
+        if n == 0 {
+            return Some(0.0);
+        }
+        let d = self.check_same_io(other);
+        self.forward(observations, workspace);
+        workspace.scratch[..n * d].copy_from_slice(&workspace.mean[..n * d]);
+        other.forward(observations, workspace);
+        let mut total = 0.0;
+        for (mean, other_mean) in workspace.scratch[..n * d]
+            .chunks_exact(d)
+            .zip(workspace.mean[..n * d].chunks_exact(d))
+        {
+            // The same number as kl_divergence gives for this row alone.
+            total += self.kl_row(other, mean, other_mean);
+        }
+        Some(total)
+    }
+
+    /// The same architecture and the same θ.
+    fn same_distribution(&self, other: &Self) -> bool {
+        self.config == other.config && self.parameters == other.parameters
+    }
 }
 
 impl<O, A> DifferentiablePolicy<O, A> for GaussianMlp
@@ -974,6 +1124,18 @@ where
 
     fn n_parameters(&self) -> usize {
         self.parameters.len()
+    }
+
+    /// Keeps the inputs, hidden activations and means of the following `sample_batch` calls on
+    /// this workspace, so that the weighted gradient over the same rows skips its forward pass.
+    fn start_recording(&self, workspace: &mut MlpWorkspace) {
+        workspace.tape.recording = true;
+        workspace.tape.rows = 0;
+        workspace.tape.consistent = false;
+    }
+
+    fn stop_recording(&self, workspace: &mut MlpWorkspace) {
+        workspace.tape.recording = false;
     }
 
     fn add_grad_log_prob(
@@ -1011,12 +1173,23 @@ where
         if n == 0 {
             return;
         }
-        self.forward(observations, workspace);
+        // The recorded forward pass of exactly these rows gives the same numbers as a new one.
+        let taped = self.tape_covers(observations, &workspace.tape);
+        if taped {
+            self.prepare(workspace, n);
+        } else {
+            self.forward(observations, workspace);
+        }
         let d = self.config.action_dim;
+        let means = if taped {
+            &workspace.tape.mean
+        } else {
+            &workspace.mean
+        };
         let grad_log_std = &mut grad[self.log_std_offset..];
         for (((delta, mean), action), &weight) in workspace.delta[..n * d]
             .chunks_exact_mut(d)
-            .zip(workspace.mean.chunks_exact(d))
+            .zip(means.chunks_exact(d))
             .zip(actions)
             .zip(weights)
         {
@@ -1028,6 +1201,25 @@ where
                 grad_log_std[j] += weight * (z * z - 1.0);
             }
         }
-        self.backward(n, workspace, grad);
+        if taped {
+            let MlpWorkspace {
+                kernel,
+                tape,
+                delta,
+                delta_below,
+                ..
+            } = workspace;
+            self.backward_from(
+                n,
+                *kernel,
+                &tape.input,
+                &tape.hidden,
+                delta,
+                delta_below,
+                grad,
+            );
+        } else {
+            self.backward(n, workspace, grad);
+        }
     }
 }

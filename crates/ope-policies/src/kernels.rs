@@ -82,21 +82,48 @@ pub fn tanh(x: f64) -> f64 {
     (u / (u + 2.0)).copysign(x)
 }
 
-/// Runs `op` compiled for the widest SIMD instruction set the CPU has (AVX2 on most x86-64
-/// machines, SSE2 otherwise). The loops run here use no fused multiply-add and no reordering,
-/// so their results are the same bits whatever the instruction set.
+/// Runs `op` compiled for the widest SIMD instruction set the CPU has (AVX-512 or AVX2 on most
+/// x86-64 machines, SSE2 otherwise), passing it the width of a vector register in bytes (64,
+/// 32 or 16) so that it can choose how many independent accumulators to keep. The loops run
+/// here use no fused multiply-add and no reordering, so their results are the same bits
+/// whatever the instruction set.
 #[inline(always)]
-fn with_simd<R>(op: impl FnOnce() -> R) -> R {
-    pulp::Arch::new().dispatch(op)
+fn with_simd<R>(op: impl FnOnce(usize) -> R) -> R {
+    pulp::Arch::new().dispatch(WithWidth(op))
 }
 
-/// Applies tanh to every value in place.
-pub(crate) fn tanh_in_place(values: &mut [f64]) {
+/// Adapts a closure taking the register width to pulp's [`pulp::WithSimd`].
+struct WithWidth<F>(F);
+
+impl<R, F: FnOnce(usize) -> R> pulp::WithSimd for WithWidth<F> {
+    type Output = R;
+
+    #[inline(always)]
+    fn with_simd<S: pulp::Simd>(self, _simd: S) -> R {
+        (self.0)(std::mem::size_of::<S::f64s>())
+    }
+}
+
+/// Applies [`tanh`] to every value in place, compiled for the widest SIMD instruction set the
+/// CPU has: what the Gaussian MLP's hidden layers run.
+pub fn tanh_in_place(values: &mut [f64]) {
     with_simd(
         #[inline(always)]
-        || {
+        |_| {
             for v in values {
                 *v = tanh(*v);
+            }
+        },
+    )
+}
+
+/// delta\[i\] *= 1 − a\[i\]², the derivative of tanh at the pre-activation whose tanh is a\[i\].
+pub(crate) fn times_tanh_derivative(delta: &mut [f64], activations: &[f64]) {
+    with_simd(
+        #[inline(always)]
+        |_| {
+            for (d, &a) in delta.iter_mut().zip(activations) {
+                *d *= 1.0 - a * a;
             }
         },
     )
@@ -112,10 +139,32 @@ pub(crate) fn dense_forward(
     output: &mut [f64],
 ) {
     let d_out = bias.len();
-    for row in output.chunks_exact_mut(d_out) {
-        row.copy_from_slice(bias);
+    if kernel == MatmulKernel::Faer && n >= FAER_MIN_ROWS {
+        for row in output.chunks_exact_mut(d_out) {
+            row.copy_from_slice(bias);
+        }
+        dense_accumulate(kernel, input, n, weights, d_out, output);
+    } else {
+        let d_in = weights.len() / d_out;
+        debug_assert_eq!(input.len(), n * d_in);
+        debug_assert_eq!(output.len(), n * d_out);
+        // The accumulators start from the bias in registers: the same sums as copying the
+        // bias into each row first, without a call to memmove per row.
+        with_simd(
+            #[inline(always)]
+            |width| {
+                accumulate_rows(
+                    width,
+                    input,
+                    d_in,
+                    weights,
+                    d_out,
+                    output,
+                    Start::Bias(bias),
+                )
+            },
+        )
     }
-    dense_accumulate(kernel, input, n, weights, d_out, output);
 }
 
 /// output (n × d_out) += input (n × in) · weights (in × d_out).
@@ -142,8 +191,30 @@ pub(crate) fn dense_accumulate(
     } else {
         with_simd(
             #[inline(always)]
-            || accumulate_rows(input, d_in, weights, d_out, output),
+            |width| accumulate_rows(width, input, d_in, weights, d_out, output, Start::Output),
         )
+    }
+}
+
+/// What the portable kernels' accumulators start from, for each output row.
+#[derive(Clone, Copy)]
+enum Start<'a> {
+    /// The output's current values (y += x · W).
+    Output,
+    /// Zero (y = x · W).
+    Zero,
+    /// The bias (y = b + x · W).
+    Bias(&'a [f64]),
+}
+
+impl Start<'_> {
+    #[inline(always)]
+    fn value(self, output: &[f64], j: usize) -> f64 {
+        match self {
+            Start::Output => output[j],
+            Start::Zero => 0.0,
+            Start::Bias(bias) => bias[j],
+        }
     }
 }
 
@@ -151,25 +222,41 @@ pub(crate) fn dense_accumulate(
 /// eight SSE2 registers.
 const BLOCK: usize = 16;
 
-/// output (n × d_out) += input (n × d_in) · weights (d_in × d_out), each output element
-/// accumulated over i = 0, 1, …, d_in − 1 in order (so the bits do not depend on blocking or
-/// on the number of rows). Full blocks of [`BLOCK`] columns stay in registers over the whole
-/// sum; the remaining columns are done four rows at a time for instruction-level parallelism.
+/// Rows per tile of the portable outer-product kernel: the tile's inputs and upstream
+/// gradients stay in L1 while every weight's gradient is updated over its rows.
+const ROW_TILE: usize = 16;
+
+/// output (n × d_out) = start + input (n × d_in) · weights (d_in × d_out), each output element
+/// accumulated from its start over i = 0, 1, …, d_in − 1 in order, so the bits depend neither
+/// on the blocking nor on the number of rows. `width` is the vector register width in bytes:
+/// a block of [`BLOCK`] columns of 4 rows (AVX-512), 2 rows (AVX2) or 1 row (SSE2) stays in
+/// registers over the whole sum, enough independent accumulators to hide the latency of the
+/// additions; the remaining columns are done four rows at a time.
 #[inline(always)]
-fn accumulate_rows(input: &[f64], d_in: usize, weights: &[f64], d_out: usize, output: &mut [f64]) {
+fn accumulate_rows(
+    width: usize,
+    input: &[f64],
+    d_in: usize,
+    weights: &[f64],
+    d_out: usize,
+    output: &mut [f64],
+    start: Start<'_>,
+) {
+    let n = output.len() / d_out;
+    let done = match width {
+        64.. => accumulate_row_blocks::<4>(input, d_in, weights, d_out, output, start),
+        32.. => accumulate_row_blocks::<2>(input, d_in, weights, d_out, output, start),
+        _ => 0,
+    };
+    accumulate_row_blocks::<1>(
+        &input[done * d_in..],
+        d_in,
+        weights,
+        d_out,
+        &mut output[done * d_out..],
+        start,
+    );
     let full = d_out / BLOCK * BLOCK;
-    for (x, y) in input.chunks_exact(d_in).zip(output.chunks_exact_mut(d_out)) {
-        for j0 in (0..full).step_by(BLOCK) {
-            let mut acc = [0.0; BLOCK];
-            acc.copy_from_slice(&y[j0..j0 + BLOCK]);
-            for (&xi, w_row) in x.iter().zip(weights.chunks_exact(d_out)) {
-                for (a, &w) in acc.iter_mut().zip(&w_row[j0..j0 + BLOCK]) {
-                    *a += xi * w;
-                }
-            }
-            y[j0..j0 + BLOCK].copy_from_slice(&acc);
-        }
-    }
     if full == d_out {
         return;
     }
@@ -178,7 +265,12 @@ fn accumulate_rows(input: &[f64], d_in: usize, weights: &[f64], d_out: usize, ou
         (rows.next(), rows.next(), rows.next(), rows.next())
     {
         for j in full..d_out {
-            let mut acc = [y0[j], y1[j], y2[j], y3[j]];
+            let mut acc = [
+                start.value(y0, j),
+                start.value(y1, j),
+                start.value(y2, j),
+                start.value(y3, j),
+            ];
             for i in 0..d_in {
                 let w = weights[i * d_out + j];
                 acc[0] += x0[i] * w;
@@ -190,20 +282,63 @@ fn accumulate_rows(input: &[f64], d_in: usize, weights: &[f64], d_out: usize, ou
         }
     }
     // The last n mod 4 rows (the iterator stopped at the first missing one, so recompute).
-    let n = output.len() / d_out;
     for r in n / 4 * 4..n {
         let (x, y) = (
             &input[r * d_in..(r + 1) * d_in],
             &mut output[r * d_out..(r + 1) * d_out],
         );
         for j in full..d_out {
-            let mut acc = y[j];
+            let mut acc = start.value(y, j);
             for (i, &xi) in x.iter().enumerate() {
                 acc += xi * weights[i * d_out + j];
             }
             y[j] = acc;
         }
     }
+}
+
+/// The full column blocks of [`accumulate_rows`] for as many whole groups of `R` rows as there
+/// are; returns the number of rows done.
+#[inline(always)]
+fn accumulate_row_blocks<const R: usize>(
+    input: &[f64],
+    d_in: usize,
+    weights: &[f64],
+    d_out: usize,
+    output: &mut [f64],
+    start: Start<'_>,
+) -> usize {
+    let full = d_out / BLOCK * BLOCK;
+    let groups = input
+        .chunks_exact(R * d_in)
+        .zip(output.chunks_exact_mut(R * d_out));
+    let n_groups = groups.len();
+    if full == 0 {
+        return n_groups * R;
+    }
+    for (x, y) in groups {
+        for j0 in (0..full).step_by(BLOCK) {
+            let mut acc = [[0.0; BLOCK]; R];
+            for (q, acc_row) in acc.iter_mut().enumerate() {
+                for (k, a) in acc_row.iter_mut().enumerate() {
+                    *a = start.value(&y[q * d_out..], j0 + k);
+                }
+            }
+            for (i, w_row) in weights.chunks_exact(d_out).enumerate() {
+                let w = &w_row[j0..j0 + BLOCK];
+                for (q, acc_row) in acc.iter_mut().enumerate() {
+                    let xi = x[q * d_in + i];
+                    for (a, &wk) in acc_row.iter_mut().zip(w) {
+                        *a += xi * wk;
+                    }
+                }
+            }
+            for (q, acc_row) in acc.iter().enumerate() {
+                y[q * d_out + j0..q * d_out + j0 + BLOCK].copy_from_slice(acc_row);
+            }
+        }
+    }
+    n_groups * R
 }
 
 /// The backward pass of a dense layer for a batch whose upstream gradient with respect to the
@@ -227,12 +362,8 @@ pub(crate) fn dense_backward(
     let d_in = weights.len() / d_out;
     debug_assert_eq!(input.len(), n * d_in);
     debug_assert_eq!(delta.len(), n * d_out);
-    for row in delta.chunks_exact(d_out) {
-        for (g, &d) in grad_bias.iter_mut().zip(row) {
-            *g += d;
-        }
-    }
     if kernel == MatmulKernel::Faer && n >= FAER_MIN_ROWS {
+        add_column_sums(delta, grad_bias);
         let input = MatRef::from_row_major_slice(input, n, d_in);
         let delta = MatRef::from_row_major_slice(delta, n, d_out);
         matmul(
@@ -256,22 +387,42 @@ pub(crate) fn dense_backward(
     } else {
         with_simd(
             #[inline(always)]
-            || {
-                accumulate_outer_products(input, d_in, delta, d_out, grad_weights);
+            |width| {
+                add_column_sums(delta, grad_bias);
+                accumulate_outer_products(width, input, d_in, delta, d_out, grad_weights);
                 if let Some(delta_input) = delta_input {
-                    delta_input.fill(0.0);
-                    accumulate_rows(delta, d_out, weights_transposed, d_in, delta_input);
+                    accumulate_rows(
+                        width,
+                        delta,
+                        d_out,
+                        weights_transposed,
+                        d_in,
+                        delta_input,
+                        Start::Zero,
+                    );
                 }
             },
         )
     }
 }
 
+/// sums (d) += the column sums of `rows` (n × d), each column summed over the rows in order.
+#[inline(always)]
+fn add_column_sums(rows: &[f64], sums: &mut [f64]) {
+    for row in rows.chunks_exact(sums.len()) {
+        for (g, &d) in sums.iter_mut().zip(row) {
+            *g += d;
+        }
+    }
+}
+
 /// grad (d_in × d_out) += Σ_r input_rᵀ delta_r, each element accumulated over the rows
 /// r = 0, 1, …, n − 1 in order: the same bits as adding the rows' outer products one call at
-/// a time.
+/// a time. Rows are taken [`ROW_TILE`] at a time; within a tile, a block of [`BLOCK`] columns of
+/// 4 (AVX-512), 2 (AVX2) or 1 (SSE2) gradient rows stays in registers.
 #[inline(always)]
 fn accumulate_outer_products(
+    width: usize,
     input: &[f64],
     d_in: usize,
     delta: &[f64],
@@ -279,30 +430,76 @@ fn accumulate_outer_products(
     grad: &mut [f64],
 ) {
     let full = d_out / BLOCK * BLOCK;
-    for (i, g_row) in grad.chunks_exact_mut(d_out).enumerate() {
-        for j0 in (0..full).step_by(BLOCK) {
-            let mut acc = [0.0; BLOCK];
-            acc.copy_from_slice(&g_row[j0..j0 + BLOCK]);
-            for (x, d) in input.chunks_exact(d_in).zip(delta.chunks_exact(d_out)) {
-                let xi = x[i];
-                for (a, &dj) in acc.iter_mut().zip(&d[j0..j0 + BLOCK]) {
-                    *a += xi * dj;
+    for (x_tile, d_tile) in input
+        .chunks(ROW_TILE * d_in)
+        .zip(delta.chunks(ROW_TILE * d_out))
+    {
+        if full > 0 {
+            let done = match width {
+                64.. => outer_product_blocks::<4>(x_tile, d_in, d_tile, d_out, grad, 0),
+                32.. => outer_product_blocks::<2>(x_tile, d_in, d_tile, d_out, grad, 0),
+                _ => 0,
+            };
+            outer_product_blocks::<1>(x_tile, d_in, d_tile, d_out, grad, done);
+        }
+        if full == d_out {
+            continue;
+        }
+        // Remaining columns (the output layer's single column, for one): row by row, so that
+        // for one column the update runs over contiguous inputs and gradient entries.
+        for (x, d) in x_tile.chunks_exact(d_in).zip(d_tile.chunks_exact(d_out)) {
+            if d_out == 1 {
+                let dj = d[0];
+                for (g, &xi) in grad.iter_mut().zip(x) {
+                    *g += xi * dj;
+                }
+            } else {
+                for (&xi, g_row) in x.iter().zip(grad.chunks_exact_mut(d_out)) {
+                    for (g, &dj) in g_row[full..].iter_mut().zip(&d[full..]) {
+                        *g += xi * dj;
+                    }
                 }
             }
-            g_row[j0..j0 + BLOCK].copy_from_slice(&acc);
         }
     }
-    if full == d_out {
-        return;
-    }
-    // Remaining columns: row by row, contiguous over i when d_out is small.
-    for (x, d) in input.chunks_exact(d_in).zip(delta.chunks_exact(d_out)) {
-        for (&xi, g_row) in x.iter().zip(grad.chunks_exact_mut(d_out)) {
-            for (g, &dj) in g_row[full..].iter_mut().zip(&d[full..]) {
-                *g += xi * dj;
+}
+
+/// The full column blocks of [`accumulate_outer_products`] over one tile of rows, for the
+/// gradient rows `first..` in whole groups of `R`; returns the first gradient row not done.
+#[inline(always)]
+fn outer_product_blocks<const R: usize>(
+    x_tile: &[f64],
+    d_in: usize,
+    d_tile: &[f64],
+    d_out: usize,
+    grad: &mut [f64],
+    first: usize,
+) -> usize {
+    let full = d_out / BLOCK * BLOCK;
+    let n_groups = (d_in - first) / R;
+    for group in 0..n_groups {
+        let i0 = first + group * R;
+        let g = &mut grad[i0 * d_out..(i0 + R) * d_out];
+        for j0 in (0..full).step_by(BLOCK) {
+            let mut acc = [[0.0; BLOCK]; R];
+            for (q, acc_row) in acc.iter_mut().enumerate() {
+                acc_row.copy_from_slice(&g[q * d_out + j0..q * d_out + j0 + BLOCK]);
+            }
+            for (x, d) in x_tile.chunks_exact(d_in).zip(d_tile.chunks_exact(d_out)) {
+                let d = &d[j0..j0 + BLOCK];
+                for (q, acc_row) in acc.iter_mut().enumerate() {
+                    let xi = x[i0 + q];
+                    for (a, &dj) in acc_row.iter_mut().zip(d) {
+                        *a += xi * dj;
+                    }
+                }
+            }
+            for (q, acc_row) in acc.iter().enumerate() {
+                g[q * d_out + j0..q * d_out + j0 + BLOCK].copy_from_slice(acc_row);
             }
         }
     }
+    first + n_groups * R
 }
 
 #[cfg(test)]

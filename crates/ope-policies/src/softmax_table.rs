@@ -267,12 +267,29 @@ impl SoftmaxTable {
         &self.theta
     }
 
+    #[inline]
     fn check_state(&self, state: usize) {
-        assert!(
-            state < self.n_states,
+        if state >= self.n_states {
+            self.state_out_of_range(state);
+        }
+    }
+
+    #[cold]
+    #[inline(never)]
+    fn state_out_of_range(&self, state: usize) -> ! {
+        panic!(
             "state {state} is out of range for a softmax table of {} states",
             self.n_states
-        );
+        )
+    }
+
+    #[cold]
+    #[inline(never)]
+    fn action_out_of_range(&self, action: usize) -> ! {
+        panic!(
+            "action {action} is out of range for a softmax table of {} actions",
+            self.n_actions
+        )
     }
 
     /// π(·|s), the A action probabilities of state `s`.
@@ -442,6 +459,14 @@ impl Policy<usize, usize> for SoftmaxTable {
         // Rounding can make a KL of (near-)identical rows a tiny negative number.
         Some(kl.max(0.0))
     }
+
+    /// The same shape, temperature and θ.
+    fn same_distribution(&self, other: &Self) -> bool {
+        self.n_states == other.n_states
+            && self.n_actions == other.n_actions
+            && self.temperature == other.temperature
+            && self.theta == other.theta
+    }
 }
 
 impl DifferentiablePolicy<usize, usize> for SoftmaxTable {
@@ -491,13 +516,48 @@ impl DifferentiablePolicy<usize, usize> for SoftmaxTable {
         _workspace: &mut (),
     ) {
         assert_eq!(grad.len(), self.theta.len(), "gradient buffer length");
-        let (s, a) = (*observation, *action);
-        self.check_state(s);
-        assert!(
-            a < self.n_actions,
-            "action {a} is out of range for a softmax table of {} actions",
-            self.n_actions
+        self.add_score(*observation, *action, weight, grad);
+    }
+
+    /// The same sum as one [`DifferentiablePolicy::add_grad_log_prob`] per row, in order, with
+    /// the lengths checked once.
+    ///
+    /// # Panics
+    /// If the slices differ in length, a state or action is out of range, or
+    /// `grad.len() != S·A`.
+    fn add_weighted_grad_log_probs(
+        &self,
+        observations: &[usize],
+        actions: &[usize],
+        weights: &[f64],
+        grad: &mut [f64],
+        _workspace: &mut (),
+    ) {
+        assert_eq!(
+            observations.len(),
+            actions.len(),
+            "one action per observation"
         );
+        assert_eq!(
+            observations.len(),
+            weights.len(),
+            "one weight per observation"
+        );
+        assert_eq!(grad.len(), self.theta.len(), "gradient buffer length");
+        for ((&s, &a), &weight) in observations.iter().zip(actions).zip(weights) {
+            self.add_score(s, a, weight, grad);
+        }
+    }
+}
+
+impl SoftmaxTable {
+    /// grad\[s·A + b\] += weight · (1{b = a} − π(b|s)) / τ; `grad` has length S·A.
+    #[inline]
+    fn add_score(&self, s: usize, a: usize, weight: f64, grad: &mut [f64]) {
+        self.check_state(s);
+        if a >= self.n_actions {
+            self.action_out_of_range(a);
+        }
         let start = s * self.n_actions;
         let scale = weight / self.temperature;
         let probs = &self.probabilities[start..start + self.n_actions];
