@@ -19,6 +19,10 @@ use crate::action::ContinuousAction;
 use crate::kernels::{self, MatmulKernel};
 use crate::{Error, Result};
 
+/// Rows per tile of the batched passes: a tile's activations (32 rows of 32 units, 8 KiB per
+/// layer) stay in the L1 cache from one layer to the next.
+const ROW_TILE: usize = 64;
+
 /// The `kind` tag of a Gaussian MLP in files.
 pub const GAUSSIAN_MLP_KIND: &str = "gaussian-mlp";
 
@@ -255,18 +259,28 @@ impl From<GaussianMlp> for GaussianMlpFile {
 /// Scratch memory of a [`GaussianMlp`] for one thread: the activations of the last batch and
 /// the buffers of the backward pass. It grows to the largest batch it has seen and is then
 /// reused without allocating.
+///
+/// Batches are processed 32 rows at a time through all layers, so that a tile's
+/// activations are still in the L1 cache when the next layer reads them.
 #[derive(Debug, Clone, Default)]
 pub struct MlpWorkspace {
     kernel: MatmulKernel,
-    /// The observations of the batch, n × observation_dim.
+    /// The observations of the batch, n × observation_dim (kept only by the full forward pass).
     input: Vec<f64>,
-    /// The post-activation outputs of each hidden layer, n × width.
+    /// The post-activation outputs of each hidden layer, n × width (kept only by the full
+    /// forward pass).
     hidden: Vec<Vec<f64>>,
     /// The means, n × action_dim.
     mean: Vec<f64>,
-    /// Upstream gradient of the layer being back-propagated, n × width.
+    /// The gradient with respect to the means of the rows being back-propagated, n × action_dim.
+    upstream: Vec<f64>,
+    /// One tile's observations, ROW_TILE × observation_dim.
+    tile_input: Vec<f64>,
+    /// One tile's hidden outputs, ROW_TILE × width per layer.
+    tile_hidden: Vec<Vec<f64>>,
+    /// Upstream gradient of the layer being back-propagated, ROW_TILE × width.
     delta: Vec<f64>,
-    /// Gradient with respect to the layer below, n × width.
+    /// Gradient with respect to the layer below, ROW_TILE × width.
     delta_below: Vec<f64>,
     /// One row of action-sized scratch per observation (noise, a copied mean).
     scratch: Vec<f64>,
@@ -510,13 +524,14 @@ impl GaussianMlp {
         workspace
     }
 
+    /// Sizes the buffers every pass uses for a batch of n rows.
     fn prepare(&self, workspace: &mut MlpWorkspace, n: usize) {
         let hidden = &self.config.hidden_sizes;
-        if workspace.hidden.len() < hidden.len() {
-            workspace.hidden.resize_with(hidden.len(), Vec::new);
+        if workspace.tile_hidden.len() < hidden.len() {
+            workspace.tile_hidden.resize_with(hidden.len(), Vec::new);
         }
-        for (buffer, &width) in workspace.hidden.iter_mut().zip(hidden) {
-            reserve(buffer, n * width);
+        for (buffer, &width) in workspace.tile_hidden.iter_mut().zip(hidden) {
+            reserve(buffer, ROW_TILE * width);
         }
         // The widest layer, without allocating (this runs on every call).
         let widest = self
@@ -525,23 +540,21 @@ impl GaussianMlp {
             .map(|layer| layer.d_in.max(layer.d_out))
             .max()
             .unwrap_or(1);
-        reserve(&mut workspace.input, n * self.config.observation_dim);
+        reserve(
+            &mut workspace.tile_input,
+            ROW_TILE * self.config.observation_dim,
+        );
         reserve(&mut workspace.mean, n * self.config.action_dim);
-        reserve(&mut workspace.delta, n * widest);
-        reserve(&mut workspace.delta_below, n * widest);
+        reserve(&mut workspace.upstream, n * self.config.action_dim);
+        reserve(&mut workspace.delta, ROW_TILE * widest);
+        reserve(&mut workspace.delta_below, ROW_TILE * widest);
         reserve(&mut workspace.scratch, n * self.config.action_dim);
     }
 
-    /// Copies the observations into the workspace and runs the forward pass, leaving the
-    /// hidden activations and the means of the n observations in the workspace.
-    fn forward<O: AsRef<[f64]>>(&self, observations: &[O], workspace: &mut MlpWorkspace) {
-        let n = observations.len();
+    /// Copies the observations into `rows` (n × observation_dim), checking their lengths.
+    fn copy_observations<O: AsRef<[f64]>>(&self, observations: &[O], rows: &mut [f64]) {
         let d_obs = self.config.observation_dim;
-        self.prepare(workspace, n);
-        for (row, observation) in workspace.input[..n * d_obs]
-            .chunks_exact_mut(d_obs)
-            .zip(observations)
-        {
+        for (row, observation) in rows.chunks_exact_mut(d_obs).zip(observations) {
             let observation = observation.as_ref();
             assert_eq!(
                 observation.len(),
@@ -551,25 +564,37 @@ impl GaussianMlp {
             );
             row.copy_from_slice(observation);
         }
+    }
+
+    /// The layers on t rows: `input` (t × observation_dim) to `mean` (t × action_dim), writing
+    /// each hidden layer's outputs into rows `first..first + t` of `hidden[l]`.
+    fn forward_rows(
+        &self,
+        kernel: MatmulKernel,
+        input: &[f64],
+        t: usize,
+        hidden: &mut [Vec<f64>],
+        first: usize,
+        mean: &mut [f64],
+    ) {
         let theta = &self.parameters;
-        let kernel = workspace.kernel;
         let n_hidden = self.config.hidden_sizes.len();
         for (l, layer) in self.layers.iter().enumerate() {
-            let (below, here) = workspace.hidden.split_at_mut(l.min(n_hidden));
-            let input = if l == 0 {
-                &workspace.input[..n * layer.d_in]
+            let (below, here) = hidden.split_at_mut(l.min(n_hidden));
+            let layer_input = if l == 0 {
+                input
             } else {
-                &below[l - 1][..n * layer.d_in]
+                &below[l - 1][first * layer.d_in..(first + t) * layer.d_in]
             };
             let output = if l < n_hidden {
-                &mut here[0][..n * layer.d_out]
+                &mut here[0][first * layer.d_out..(first + t) * layer.d_out]
             } else {
-                &mut workspace.mean[..n * layer.d_out]
+                &mut mean[..t * layer.d_out]
             };
             kernels::dense_forward(
                 kernel,
-                input,
-                n,
+                layer_input,
+                t,
                 layer.weights(theta),
                 layer.bias(theta),
                 output,
@@ -583,23 +608,117 @@ impl GaussianMlp {
         }
     }
 
+    /// The forward pass keeping everything: the observations, the hidden activations and the
+    /// means of the n rows are left in the workspace (for a backward pass over them).
+    fn forward<O: AsRef<[f64]>>(&self, observations: &[O], workspace: &mut MlpWorkspace) {
+        let n = observations.len();
+        let d_obs = self.config.observation_dim;
+        let d_act = self.config.action_dim;
+        self.prepare(workspace, n);
+        let n_hidden = self.config.hidden_sizes.len();
+        if workspace.hidden.len() < n_hidden {
+            workspace.hidden.resize_with(n_hidden, Vec::new);
+        }
+        for (buffer, &width) in workspace.hidden.iter_mut().zip(&self.config.hidden_sizes) {
+            reserve(buffer, n * width);
+        }
+        reserve(&mut workspace.input, n * d_obs);
+        self.copy_observations(observations, &mut workspace.input[..n * d_obs]);
+        let MlpWorkspace {
+            kernel,
+            input,
+            hidden,
+            mean,
+            ..
+        } = workspace;
+        for first in (0..n).step_by(ROW_TILE) {
+            let t = ROW_TILE.min(n - first);
+            self.forward_rows(
+                *kernel,
+                &input[first * d_obs..(first + t) * d_obs],
+                t,
+                hidden,
+                first,
+                &mut mean[first * d_act..(first + t) * d_act],
+            );
+        }
+    }
+
+    /// The forward pass for the means only (in `workspace.mean`), one tile at a time in small
+    /// buffers; with `record`, each tile's observations, activations and means are appended to
+    /// the workspace's tape.
+    fn forward_means<O: AsRef<[f64]>>(
+        &self,
+        observations: &[O],
+        workspace: &mut MlpWorkspace,
+        record: bool,
+    ) {
+        let n = observations.len();
+        let d_obs = self.config.observation_dim;
+        let d_act = self.config.action_dim;
+        self.prepare(workspace, n);
+        let MlpWorkspace {
+            kernel,
+            mean,
+            tile_input,
+            tile_hidden,
+            tape,
+            ..
+        } = workspace;
+        for first in (0..n).step_by(ROW_TILE) {
+            let t = ROW_TILE.min(n - first);
+            let tile_input = &mut tile_input[..t * d_obs];
+            self.copy_observations(&observations[first..first + t], tile_input);
+            let tile_mean = &mut mean[first * d_act..(first + t) * d_act];
+            self.forward_rows(*kernel, tile_input, t, tile_hidden, 0, tile_mean);
+            if record {
+                tape.input.extend_from_slice(tile_input);
+                for (recorded, (hidden, &width)) in tape
+                    .hidden
+                    .iter_mut()
+                    .zip(tile_hidden.iter().zip(&self.config.hidden_sizes))
+                {
+                    recorded.extend_from_slice(&hidden[..t * width]);
+                }
+                tape.mean.extend_from_slice(tile_mean);
+            }
+        }
+        if record {
+            tape.rows += n;
+        }
+    }
+
     /// Back-propagates the upstream gradient with respect to the means held in
-    /// `workspace.delta[..n·action_dim]` (after [`Self::forward`] on the same n observations),
-    /// adding the gradient with respect to every weight and bias into `grad` (log σ untouched).
+    /// `workspace.upstream[..n·action_dim]` (after [`Self::forward`] on the same n
+    /// observations), adding the gradient with respect to every weight and bias into `grad`
+    /// (log σ untouched).
     fn backward(&self, n: usize, workspace: &mut MlpWorkspace, grad: &mut [f64]) {
         let MlpWorkspace {
             kernel,
             input,
             hidden,
+            upstream,
             delta,
             delta_below,
             ..
         } = workspace;
-        self.backward_from(n, *kernel, input, hidden, delta, delta_below, grad);
+        self.backward_from(
+            n,
+            *kernel,
+            input,
+            hidden,
+            upstream,
+            delta,
+            delta_below,
+            grad,
+        );
     }
 
     /// [`Self::backward`] with the layer inputs given explicitly: the observations `input`
-    /// (n × observation_dim) and each hidden layer's outputs `hidden[l]` (n × width).
+    /// (n × observation_dim) and each hidden layer's outputs `hidden[l]` (n × width), and the
+    /// upstream gradient `upstream` (n × action_dim). Rows go [`ROW_TILE`] at a time through
+    /// all layers; every gradient entry still accumulates the rows in order, so the result does
+    /// not depend on the tiling.
     #[allow(clippy::too_many_arguments)]
     fn backward_from(
         &self,
@@ -607,53 +726,63 @@ impl GaussianMlp {
         kernel: MatmulKernel,
         input: &[f64],
         hidden: &[Vec<f64>],
+        upstream: &[f64],
         delta: &mut Vec<f64>,
         delta_below: &mut Vec<f64>,
         grad: &mut [f64],
     ) {
         let theta = &self.parameters;
-        for (l, layer) in self.layers.iter().enumerate().rev() {
-            let layer_input = if l == 0 {
-                &input[..n * layer.d_in]
-            } else {
-                &hidden[l - 1][..n * layer.d_in]
-            };
-            let (grad_weights, grad_bias) = layer.grads(grad);
-            let below = (l > 0).then(|| &mut delta_below[..n * layer.d_in]);
-            kernels::dense_backward(
-                kernel,
-                layer_input,
-                n,
-                layer.weights(theta),
-                layer.weights(&self.transposed),
-                &delta[..n * layer.d_out],
-                grad_weights,
-                grad_bias,
-                below,
-            );
-            if l > 0 {
-                // Through the non-linearity of the layer below, whose outputs are `layer_input`.
-                let below = &mut delta_below[..n * layer.d_in];
-                match self.config.activation {
-                    Activation::Tanh => kernels::times_tanh_derivative(below, layer_input),
-                    Activation::Relu => {
-                        for (d, &a) in below.iter_mut().zip(layer_input) {
-                            if a <= 0.0 {
-                                *d = 0.0;
+        let d_act = self.config.action_dim;
+        for first in (0..n).step_by(ROW_TILE) {
+            let t = ROW_TILE.min(n - first);
+            delta[..t * d_act].copy_from_slice(&upstream[first * d_act..(first + t) * d_act]);
+            for (l, layer) in self.layers.iter().enumerate().rev() {
+                let rows = first * layer.d_in..(first + t) * layer.d_in;
+                let layer_input = if l == 0 {
+                    &input[rows]
+                } else {
+                    &hidden[l - 1][rows]
+                };
+                let (grad_weights, grad_bias) = layer.grads(grad);
+                let below = (l > 0).then(|| &mut delta_below[..t * layer.d_in]);
+                kernels::dense_backward(
+                    kernel,
+                    layer_input,
+                    t,
+                    layer.weights(theta),
+                    layer.weights(&self.transposed),
+                    &delta[..t * layer.d_out],
+                    grad_weights,
+                    grad_bias,
+                    below,
+                );
+                if l > 0 {
+                    // Through the non-linearity of the layer below, whose outputs are
+                    // `layer_input`.
+                    let below = &mut delta_below[..t * layer.d_in];
+                    match self.config.activation {
+                        Activation::Tanh => kernels::times_tanh_derivative(below, layer_input),
+                        Activation::Relu => {
+                            for (d, &a) in below.iter_mut().zip(layer_input) {
+                                if a <= 0.0 {
+                                    *d = 0.0;
+                                }
                             }
                         }
                     }
+                    std::mem::swap(delta, delta_below);
                 }
-                std::mem::swap(delta, delta_below);
             }
         }
     }
 
-    /// Appends the forward pass just run on n rows to the workspace's tape, if it is recording.
-    fn record(&self, n: usize, workspace: &mut MlpWorkspace) {
+    /// Prepares the workspace's tape for the next `sample_batch` call and says whether that
+    /// call's forward pass is to be appended to it: only while recording, and only while every
+    /// recorded call comes from this same policy.
+    fn start_record(&self, workspace: &mut MlpWorkspace) -> bool {
         let tape = &mut workspace.tape;
         if !tape.recording {
-            return;
+            return false;
         }
         if tape.rows == 0 {
             tape.parameters.clear();
@@ -670,24 +799,10 @@ impl GaussianMlp {
                 tape.hidden.resize_with(n_hidden, Vec::new);
             }
             tape.hidden.iter_mut().for_each(Vec::clear);
-        } else if !self.recorded(tape) {
+        } else if tape.consistent && !self.recorded(tape) {
             tape.consistent = false;
         }
-        if !tape.consistent {
-            return;
-        }
-        tape.input
-            .extend_from_slice(&workspace.input[..n * self.config.observation_dim]);
-        for (recorded, (hidden, &width)) in tape
-            .hidden
-            .iter_mut()
-            .zip(workspace.hidden.iter().zip(&self.config.hidden_sizes))
-        {
-            recorded.extend_from_slice(&hidden[..n * width]);
-        }
-        tape.mean
-            .extend_from_slice(&workspace.mean[..n * self.config.action_dim]);
-        tape.rows += n;
+        tape.consistent
     }
 
     /// Whether the tape was recorded by a policy identical to this one (θ compared bit for
@@ -744,7 +859,7 @@ impl GaussianMlp {
     ) {
         let len = observations.len() * self.config.action_dim;
         assert_eq!(means.len(), len, "one mean row per observation");
-        self.forward(observations, workspace);
+        self.forward_means(observations, workspace, false);
         means.copy_from_slice(&workspace.mean[..len]);
     }
 
@@ -768,9 +883,9 @@ impl GaussianMlp {
             return 0.0;
         }
         let d = self.check_same_io(other);
-        self.forward(observations, workspace);
+        self.forward_means(observations, workspace, false);
         workspace.scratch[..n * d].copy_from_slice(&workspace.mean[..n * d]);
-        other.forward(observations, workspace);
+        other.forward_means(observations, workspace, false);
         let mut total = 0.0;
         for (mean, other_mean) in workspace.scratch[..n * d]
             .chunks_exact(d)
@@ -826,7 +941,7 @@ impl GaussianMlp {
             return;
         }
         let d = self.check_same_io(old);
-        old.forward(observations, workspace);
+        old.forward_means(observations, workspace, false);
         workspace.scratch[..n * d].copy_from_slice(&workspace.mean[..n * d]);
         self.forward(observations, workspace);
         let scale = 1.0 / n as f64;
@@ -834,7 +949,7 @@ impl GaussianMlp {
             for j in 0..d {
                 let (m_old, m_new) = (workspace.scratch[r * d + j], workspace.mean[r * d + j]);
                 let inv_var = self.inv_std[j] * self.inv_std[j];
-                workspace.delta[r * d + j] = scale * (m_new - m_old) * inv_var;
+                workspace.upstream[r * d + j] = scale * (m_new - m_old) * inv_var;
                 let ratio = old.std[j] * self.inv_std[j];
                 let diff = (m_old - m_new) * self.inv_std[j];
                 grad[self.log_std_offset + j] += scale * (1.0 - ratio * ratio - diff * diff);
@@ -932,7 +1047,7 @@ impl GaussianMlp {
         for r in 0..n {
             for j in 0..d {
                 let inv_var = self.inv_std[j] * self.inv_std[j];
-                workspace.delta[r * d + j] = scale * mean_tangent[r * d + j] * inv_var;
+                workspace.upstream[r * d + j] = scale * mean_tangent[r * d + j] * inv_var;
             }
         }
         for j in 0..d {
@@ -976,7 +1091,7 @@ where
         rng: &mut R,
         workspace: &mut MlpWorkspace,
     ) -> (A, f64) {
-        self.forward(std::slice::from_ref(observation), workspace);
+        self.forward_means(std::slice::from_ref(observation), workspace, false);
         let d = self.config.action_dim;
         for j in 0..d {
             let noise: f64 = rng.sample(StandardNormal);
@@ -1005,7 +1120,7 @@ where
             log_probs.len(),
             "one output per observation"
         );
-        self.forward(observations, workspace);
+        self.forward_means(observations, workspace, false);
         let d = self.config.action_dim;
         for ((mean, action), out) in workspace.mean.chunks_exact(d).zip(actions).zip(log_probs) {
             let action = action.as_slice();
@@ -1039,8 +1154,8 @@ where
             log_probs.len(),
             "one output per observation"
         );
-        self.forward(observations, workspace);
-        self.record(observations.len(), workspace);
+        let record = self.start_record(workspace);
+        self.forward_means(observations, workspace, record);
         let d = self.config.action_dim;
         let noise = &mut workspace.scratch[..d];
         for (((mean, rng), action), out) in workspace
@@ -1087,9 +1202,9 @@ where
             return Some(0.0);
         }
         let d = self.check_same_io(other);
-        self.forward(observations, workspace);
+        self.forward_means(observations, workspace, false);
         workspace.scratch[..n * d].copy_from_slice(&workspace.mean[..n * d]);
-        other.forward(observations, workspace);
+        other.forward_means(observations, workspace, false);
         let mut total = 0.0;
         for (mean, other_mean) in workspace.scratch[..n * d]
             .chunks_exact(d)
@@ -1187,7 +1302,7 @@ where
             &workspace.mean
         };
         let grad_log_std = &mut grad[self.log_std_offset..];
-        for (((delta, mean), action), &weight) in workspace.delta[..n * d]
+        for (((delta, mean), action), &weight) in workspace.upstream[..n * d]
             .chunks_exact_mut(d)
             .zip(means.chunks_exact(d))
             .zip(actions)
@@ -1205,6 +1320,7 @@ where
             let MlpWorkspace {
                 kernel,
                 tape,
+                upstream,
                 delta,
                 delta_below,
                 ..
@@ -1214,6 +1330,7 @@ where
                 *kernel,
                 &tape.input,
                 &tape.hidden,
+                upstream,
                 delta,
                 delta_below,
                 grad,
