@@ -6,7 +6,8 @@ use serde::{Deserialize, Serialize};
 
 use ope_models::LearnedModel;
 
-use crate::method::{BehaviorSearch, Context, IterationOutcome, Update};
+use crate::collect::GradientRequest;
+use crate::method::{BehaviorSearch, Context, IterationOutcome, Update, stream};
 use crate::{Error, Result};
 
 /// The unbiased estimator whose MSE BPG descends.
@@ -154,8 +155,6 @@ where
         context: &mut Context<'_, E, P>,
         iteration: usize,
     ) -> Result<IterationOutcome> {
-        let model = self.model.as_ref().map(|m| m.value_model());
-        context.collect_batch(&self.behavior, model, iteration)?;
         let baseline = match (self.config.baseline, self.previous_mean_coefficient) {
             (BaselineRule::None, _) => Baseline::None,
             (BaselineRule::PreviousBatchMean, Some(beta)) => Baseline::Constant(beta),
@@ -164,12 +163,48 @@ where
             }
             (BaselineRule::PreviousBatchMean, None) => Baseline::None,
         };
-        batch_gradient_coefficients(
-            self.config.estimator.estimator(),
-            &context.batch.data,
-            baseline,
-            &mut self.coefficients,
-        )?;
+        let model = self.model.as_ref().map(|m| m.value_model());
+        let k = context.batch_size as f64;
+        self.gradient.resize(self.behavior.n_parameters(), 0.0);
+        // With a baseline known before the batch, each chunk computes its coefficients and
+        // its share of the gradient right after its roll-out (the same numbers as below).
+        let constant_baseline = match baseline {
+            Baseline::None => Some(0.0),
+            Baseline::Constant(beta) => Some(beta),
+            Baseline::LeaveOneOut => None,
+        };
+        let gradient_done = match constant_baseline {
+            Some(beta) if !self.frozen => {
+                context.collector.collect_with_gradient(
+                    context.environment,
+                    &self.behavior,
+                    context.evaluation_policy,
+                    model,
+                    context.batch_size,
+                    context.seed,
+                    &[stream::BATCH, iteration as u64],
+                    &mut context.batch,
+                    GradientRequest {
+                        estimator: self.config.estimator.estimator(),
+                        baseline: beta,
+                        divisor: k,
+                    },
+                    &mut self.coefficients,
+                    &mut self.gradient,
+                )?;
+                true
+            }
+            _ => {
+                context.collect_batch(&self.behavior, model, iteration)?;
+                batch_gradient_coefficients(
+                    self.config.estimator.estimator(),
+                    &context.batch.data,
+                    baseline,
+                    &mut self.coefficients,
+                )?;
+                false
+            }
+        };
         self.previous_mean_coefficient = Some(self.coefficients.mean_coefficient);
         let kl_divergence = context.collector.mean_kl_divergence(
             context.evaluation_policy,
@@ -196,15 +231,15 @@ where
         }
 
         // ĝ = (1/k) Σ (c − β) ∇ log πθ, applied by the policy's weighted backward pass.
-        let k = context.batch_size as f64;
-        self.gradient.resize(self.behavior.n_parameters(), 0.0);
-        context.collector.accumulate_gradient(
-            &self.behavior,
-            context.batch_size,
-            &self.coefficients.coefficients,
-            k,
-            &mut self.gradient,
-        );
+        if !gradient_done {
+            context.collector.accumulate_gradient(
+                &self.behavior,
+                context.batch_size,
+                &self.coefficients.coefficients,
+                k,
+                &mut self.gradient,
+            );
+        }
         let norm = self.gradient.iter().map(|g| g * g).sum::<f64>().sqrt();
         outcome.gradient_norm = Some(norm);
         let alpha = self.config.step_size;

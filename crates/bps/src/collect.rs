@@ -11,10 +11,11 @@
 //! order, so a batch is bit-identical whatever the number of threads.
 
 use ope_core::estimators::MAX_LOG_WEIGHT;
+use ope_core::gradient::{Baseline, BatchCoefficients, batch_gradient_coefficients};
 use ope_core::seeding::{SeedRng, rng_for};
 use ope_core::{
     DifferentiablePolicy, Environment, OffPolicyData, OffPolicyStep, Policy, Step, Trajectory,
-    ValueModel,
+    UnbiasedEstimator, ValueModel,
 };
 use rayon::prelude::*;
 
@@ -50,6 +51,10 @@ struct Chunk<E: Environment, W> {
     data: OffPolicyData,
     /// The error of the chunk's last collection, if any.
     error: Option<Error>,
+    /// The chunk's MSE-gradient coefficients, when asked for with the batch.
+    coefficients: BatchCoefficients,
+    /// The error of computing them, if any.
+    coefficient_error: Option<Error>,
     behavior_workspace: W,
     evaluation_workspace: W,
     gradient: Vec<f64>,
@@ -110,6 +115,19 @@ impl<O, A> Batch<O, A> {
     pub fn n_steps(&self) -> usize {
         self.data.n_steps()
     }
+}
+
+/// What [`Collector::collect_with_gradient`] computes with a batch: the Lemma 1 coefficients of
+/// `estimator` with the constant baseline `baseline` subtracted, and the gradient
+/// Σ_{j,i} (c_{j,i} − β) / `divisor` · ∇θ log πb(A_{j,i}|S_{j,i}) of the behavior policy.
+#[derive(Clone, Copy)]
+pub struct GradientRequest<'a> {
+    /// The unbiased estimator whose MSE gradient is estimated.
+    pub estimator: &'a dyn UnbiasedEstimator,
+    /// β, subtracted from every coefficient.
+    pub baseline: f64,
+    /// Every coefficient is divided by this before weighting the scores (k, for a mean).
+    pub divisor: f64,
 }
 
 /// Collects batches of trajectories of one environment with policies of class `P`, reusing its
@@ -174,6 +192,119 @@ where
         stream: &[u64],
         batch: &mut Batch<E::Observation, E::Action>,
     ) -> Result<()> {
+        self.collect_chunks(
+            environment,
+            behavior,
+            evaluation,
+            model,
+            n_trajectories,
+            seed,
+            stream,
+            batch,
+            None,
+        )
+    }
+
+    /// [`Collector::collect`], and with it what `request` asks for: the coefficients of the
+    /// batch into `coefficients` (the same numbers as
+    /// [`ope_core::gradient::batch_gradient_coefficients`] with `Baseline::Constant`) and the
+    /// behavior policy's weighted gradient into `grad` (the same numbers as
+    /// [`Collector::accumulate_gradient`] afterwards). Each chunk computes its share right
+    /// after its roll-out, while its data (and a recorded forward pass) are still in the cache,
+    /// in the same parallel pass.
+    ///
+    /// # Errors
+    /// As [`Collector::collect`], then a coefficient that overflows (the first in trajectory
+    /// order).
+    ///
+    /// # Panics
+    /// If `grad` is not of the behavior policy's parameter length.
+    #[allow(clippy::too_many_arguments)]
+    pub fn collect_with_gradient(
+        &mut self,
+        environment: &E,
+        behavior: &P,
+        evaluation: &P,
+        model: Option<&dyn ValueModel<E::Observation, E::Action>>,
+        n_trajectories: usize,
+        seed: u64,
+        stream: &[u64],
+        batch: &mut Batch<E::Observation, E::Action>,
+        request: GradientRequest<'_>,
+        coefficients: &mut BatchCoefficients,
+        grad: &mut [f64],
+    ) -> Result<()> {
+        assert_eq!(
+            grad.len(),
+            behavior.n_parameters(),
+            "gradient buffer length"
+        );
+        self.collect_chunks(
+            environment,
+            behavior,
+            evaluation,
+            model,
+            n_trajectories,
+            seed,
+            stream,
+            batch,
+            Some(request),
+        )?;
+        if batch.data.is_empty() {
+            return Err(ope_core::Error::EmptyDataset.into());
+        }
+        let n_chunks = self.n_chunks_of(n_trajectories);
+        for chunk in &mut self.chunks[..n_chunks] {
+            if let Some(error) = chunk.coefficient_error.take() {
+                return Err(error);
+            }
+        }
+        coefficients.values.clear();
+        coefficients.coefficients.clear();
+        coefficients.coefficient_sums.clear();
+        grad.fill(0.0);
+        for chunk in &self.chunks[..n_chunks] {
+            coefficients
+                .values
+                .extend_from_slice(&chunk.coefficients.values);
+            coefficients
+                .coefficients
+                .extend_from_slice(&chunk.coefficients.coefficients);
+            coefficients
+                .coefficient_sums
+                .extend_from_slice(&chunk.coefficients.coefficient_sums);
+            for (g, c) in grad.iter_mut().zip(&chunk.gradient) {
+                *g += c;
+            }
+        }
+        // As batch_gradient_coefficients: the trajectories' sums, in order, over the steps.
+        let total: f64 = coefficients.coefficient_sums.iter().sum();
+        let n_steps = batch.data.n_steps();
+        coefficients.mean_coefficient = if n_steps > 0 {
+            total / n_steps as f64
+        } else {
+            0.0
+        };
+        Ok(())
+    }
+
+    fn n_chunks_of(&self, n_trajectories: usize) -> usize {
+        n_trajectories.div_ceil(self.chunk_size(n_trajectories))
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn collect_chunks(
+        &mut self,
+        environment: &E,
+        behavior: &P,
+        evaluation: &P,
+        model: Option<&dyn ValueModel<E::Observation, E::Action>>,
+        n_trajectories: usize,
+        seed: u64,
+        stream: &[u64],
+        batch: &mut Batch<E::Observation, E::Action>,
+        request: Option<GradientRequest<'_>>,
+    ) -> Result<()> {
         let chunk_size = self.chunk_size(n_trajectories);
         let n_chunks = n_trajectories.div_ceil(chunk_size);
         while self.chunks.len() < n_chunks {
@@ -194,6 +325,8 @@ where
                 cursors: Vec::new(),
                 data: OffPolicyData::new(1.0).expect("1 is a valid discount"),
                 error: None,
+                coefficients: BatchCoefficients::default(),
+                coefficient_error: None,
                 behavior_workspace: behavior.workspace(),
                 evaluation_workspace: evaluation.workspace(),
                 gradient: Vec::new(),
@@ -226,6 +359,12 @@ where
                     trajectories,
                 )
                 .err();
+                chunk.coefficient_error = None;
+                if let (None, Some(request)) = (&chunk.error, request) {
+                    chunk.coefficient_error =
+                        chunk_coefficients_and_gradient(behavior, request, first_index, chunk)
+                            .err();
+                }
             });
         for chunk in &mut self.chunks[..n_chunks] {
             if let Some(error) = chunk.error.take() {
@@ -273,30 +412,12 @@ where
             coefficients.len(),
             "one coefficient per step of the last batch"
         );
+        let n_parameters = grad.len();
         self.chunks[..n_chunks]
             .par_iter_mut()
             .zip(ranges)
             .for_each(|(chunk, range)| {
-                let coefficients = &coefficients[range];
-                chunk.row_weights.resize(coefficients.len(), 0.0);
-                if chunk.rows_in_order {
-                    for (w, c) in chunk.row_weights.iter_mut().zip(coefficients) {
-                        *w = c / divisor;
-                    }
-                } else {
-                    for (&row, c) in chunk.rows.iter().zip(coefficients) {
-                        chunk.row_weights[row] = c / divisor;
-                    }
-                }
-                chunk.gradient.clear();
-                chunk.gradient.resize(grad.len(), 0.0);
-                policy.add_weighted_grad_log_probs(
-                    &chunk.row_observations,
-                    &chunk.row_actions,
-                    &chunk.row_weights,
-                    &mut chunk.gradient,
-                    &mut chunk.behavior_workspace,
-                );
+                chunk_gradient(policy, chunk, &coefficients[range], divisor, n_parameters);
             });
         grad.fill(0.0);
         for chunk in &self.chunks[..n_chunks] {
@@ -396,6 +517,71 @@ where
                 log_ratio.is_nan() || log_ratio > MAX_LOG_WEIGHT
             })
     }
+}
+
+/// chunk.gradient = Σ (coefficients\[i\] / divisor) ∇θ log π(A_i|S_i) over the chunk's steps,
+/// `coefficients` in trajectory order, the rows visited in the order they were sampled.
+fn chunk_gradient<E, P>(
+    policy: &P,
+    chunk: &mut Chunk<E, P::Workspace>,
+    coefficients: &[f64],
+    divisor: f64,
+    n_parameters: usize,
+) where
+    E: Environment,
+    P: DifferentiablePolicy<E::Observation, E::Action>,
+{
+    chunk.row_weights.resize(coefficients.len(), 0.0);
+    if chunk.rows_in_order {
+        for (w, c) in chunk.row_weights.iter_mut().zip(coefficients) {
+            *w = c / divisor;
+        }
+    } else {
+        for (&row, c) in chunk.rows.iter().zip(coefficients) {
+            chunk.row_weights[row] = c / divisor;
+        }
+    }
+    chunk.gradient.clear();
+    chunk.gradient.resize(n_parameters, 0.0);
+    policy.add_weighted_grad_log_probs(
+        &chunk.row_observations,
+        &chunk.row_actions,
+        &chunk.row_weights,
+        &mut chunk.gradient,
+        &mut chunk.behavior_workspace,
+    );
+}
+
+/// The coefficients of a chunk's trajectories (trajectory indices in errors counted from
+/// `first_index`) and the gradient they weight.
+fn chunk_coefficients_and_gradient<E, P>(
+    behavior: &P,
+    request: GradientRequest<'_>,
+    first_index: usize,
+    chunk: &mut Chunk<E, P::Workspace>,
+) -> Result<()>
+where
+    E: Environment,
+    P: DifferentiablePolicy<E::Observation, E::Action>,
+{
+    let mut coefficients = std::mem::take(&mut chunk.coefficients);
+    let computed = batch_gradient_coefficients(
+        request.estimator,
+        &chunk.data,
+        Baseline::Constant(request.baseline),
+        &mut coefficients,
+    );
+    if computed.is_ok() {
+        chunk_gradient(
+            behavior,
+            chunk,
+            &coefficients.coefficients,
+            request.divisor,
+            behavior.n_parameters(),
+        );
+    }
+    chunk.coefficients = coefficients;
+    computed.map_err(|error| offset_trajectory(error, first_index).into())
 }
 
 /// Rolls out one chunk and builds its estimator inputs: the roll-out (in lock-step or one

@@ -77,6 +77,10 @@ pub struct BatchCoefficients {
     /// baseline: the natural β for the next batch. For IS it is the step-weighted mean of −IS²,
     /// which is −mean IS² when all trajectories have the same length.
     pub mean_coefficient: f64,
+    /// Σ_i c_{j,i} for each trajectory j, before the baseline. `mean_coefficient` is their sum,
+    /// in trajectory order, over the number of steps; a batch computed in parts can be combined
+    /// exactly from them.
+    pub coefficient_sums: Vec<f64>,
 }
 
 impl BatchCoefficients {
@@ -130,7 +134,9 @@ pub fn batch_gradient_coefficients<E: UnbiasedEstimator + ?Sized>(
         Baseline::None | Baseline::LeaveOneOut => 0.0,
     };
     let bounds = data.bounds();
-    let mut sums = vec![0.0; n_trajectories];
+    let mut sums = std::mem::take(&mut out.coefficient_sums);
+    sums.clear();
+    sums.resize(n_trajectories, 0.0);
     let blocks = split_by_trajectories(&mut out.coefficients, bounds);
     let first_error = blocks
         .into_par_iter()
@@ -178,6 +184,8 @@ pub fn batch_gradient_coefficients<E: UnbiasedEstimator + ?Sized>(
         })
         .find_first(Option::is_some)
         .flatten();
+    out.coefficient_sums = sums;
+    let sums = &out.coefficient_sums;
     if let Some(error) = first_error {
         return Err(error);
     }
