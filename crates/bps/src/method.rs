@@ -119,3 +119,31 @@ where
     /// Stops changing the behavior policy; every later iteration collects with `parameters`.
     fn freeze(&mut self, parameters: &[f64]) -> Result<()>;
 }
+
+/// A boxed method is a method, so a caller can choose one at run time.
+impl<E, P, M> BehaviorSearch<E, P> for Box<M>
+where
+    E: Environment,
+    P: DifferentiablePolicy<E::Observation, E::Action>,
+    M: BehaviorSearch<E, P> + ?Sized,
+{
+    fn name(&self) -> &'static str {
+        (**self).name()
+    }
+
+    fn iterate(
+        &mut self,
+        context: &mut Context<'_, E, P>,
+        iteration: usize,
+    ) -> Result<IterationOutcome> {
+        (**self).iterate(context, iteration)
+    }
+
+    fn behavior_policy(&self) -> &P {
+        (**self).behavior_policy()
+    }
+
+    fn freeze(&mut self, parameters: &[f64]) -> Result<()> {
+        (**self).freeze(parameters)
+    }
+}
