@@ -27,4 +27,4 @@ pub use cem::{OracleCem, OracleCemConfig};
 pub use error::{Error, Result};
 pub use executor::{Executor, IterationRecord, Observer, Problem, RunReport, Termination};
 pub use method::{BehaviorSearch, Context, IterationOutcome, Update};
-pub use unbiasedness::{UnbiasednessCheck, check_unbiasedness};
+pub use unbiasedness::{UnbiasednessCheck, check_estimates, check_unbiasedness};

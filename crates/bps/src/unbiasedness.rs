@@ -55,10 +55,40 @@ pub fn check_unbiasedness(
     truth_std_error: f64,
     confidence_level: f64,
 ) -> Result<UnbiasednessCheck> {
-    if reports.len() < 2 {
+    let estimates: Vec<Vec<f64>> = reports
+        .iter()
+        .map(|r| r.records.iter().map(|rec| rec.estimate).collect())
+        .collect();
+    let n_trajectories: Vec<usize> = reports
+        .first()
+        .map(|r| r.records.iter().map(|rec| rec.n_trajectories).collect())
+        .unwrap_or_default();
+    check_estimates(
+        &estimates,
+        &n_trajectories,
+        truth,
+        truth_std_error,
+        confidence_level,
+    )
+}
+
+/// [`check_unbiasedness`] on the running estimates alone: `estimates[trial][iteration]`, with
+/// `n_trajectories[iteration]` counted trajectories per trial at each iteration. Iterations
+/// beyond the shortest trial are not tested.
+///
+/// # Errors
+/// Fewer than two trials, or a confidence level outside (0, 1).
+pub fn check_estimates(
+    estimates: &[Vec<f64>],
+    n_trajectories: &[usize],
+    truth: f64,
+    truth_std_error: f64,
+    confidence_level: f64,
+) -> Result<UnbiasednessCheck> {
+    if estimates.len() < 2 {
         return Err(Error::InvalidConfig {
             name: "trials",
-            reason: format!("need at least two trials, got {}", reports.len()),
+            reason: format!("need at least two trials, got {}", estimates.len()),
         });
     }
     if !(confidence_level > 0.0 && confidence_level < 1.0) {
@@ -67,13 +97,17 @@ pub fn check_unbiasedness(
             reason: format!("must lie strictly between 0 and 1, got {confidence_level}"),
         });
     }
-    let n_iterations = reports.iter().map(|r| r.records.len()).min().unwrap_or(0);
-    let m = reports.len() as f64;
+    let n_iterations = estimates
+        .iter()
+        .map(Vec::len)
+        .min()
+        .unwrap_or(0)
+        .min(n_trajectories.len());
+    let m = estimates.len() as f64;
     let mut iterations = Vec::with_capacity(n_iterations);
     for i in 0..n_iterations {
-        let estimates: Vec<f64> = reports.iter().map(|r| r.records[i].estimate).collect();
-        let mean = estimates.iter().sum::<f64>() / m;
-        let variance = estimates.iter().map(|e| (e - mean).powi(2)).sum::<f64>() / (m - 1.0);
+        let mean = estimates.iter().map(|e| e[i]).sum::<f64>() / m;
+        let variance = estimates.iter().map(|e| (e[i] - mean).powi(2)).sum::<f64>() / (m - 1.0);
         let std_error = (variance / m + truth_std_error * truth_std_error).sqrt();
         let z = if std_error > 0.0 {
             (mean - truth) / std_error
@@ -84,7 +118,7 @@ pub fn check_unbiasedness(
         };
         iterations.push(IterationTest {
             iteration: i,
-            n_trajectories: reports[0].records[i].n_trajectories,
+            n_trajectories: n_trajectories[i],
             mean_estimate: mean,
             std_error,
             z,
@@ -96,7 +130,7 @@ pub fn check_unbiasedness(
     Ok(UnbiasednessCheck {
         truth,
         truth_std_error,
-        n_trials: reports.len(),
+        n_trials: estimates.len(),
         confidence_level,
         passed: iterations.iter().all(|t| t.p_value > threshold),
         min_p_value,
