@@ -2,6 +2,7 @@
 //! `cargo xtask --help` for the list.
 
 mod estimate;
+mod reproduce;
 
 use std::process::ExitCode;
 
@@ -22,19 +23,17 @@ enum Command {
     /// Estimate a policy's value from logged trajectories (JSON Lines).
     Estimate(estimate::Args),
     /// Reproduce the paper's experiments and write a report.
-    Reproduce,
+    Reproduce(reproduce::Args),
+    /// Combine the output folders of sharded `reproduce --shard I/N` runs.
+    Merge(reproduce::MergeArgs),
 }
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Estimate(args) => estimate::run(&args),
-        Command::Reproduce => Err(anyhow::anyhow!(
-            "the experiments are not built yet: `cargo xtask reproduce` will run MC, BPG and \
-             Oracle-CEM on the 4x4 gridworld (π1, π2), MC, BPG, DR and DR-BPG on the stochastic \
-             gridworld, MC and BPG on cart-pole swing-up and acrobot, a step-size sweep and an \
-             unbiasedness check, and write results/REPORT.md"
-        )),
+        Command::Reproduce(args) => reproduce::run(&args),
+        Command::Merge(args) => reproduce::merge(&args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -30,9 +30,9 @@ impl Default for OracleCemConfig {
         Self {
             population: 20,
             elite_fraction: 0.2,
-            scoring_trajectories: 20,
-            initial_std: 0.5,
-            min_std: 0.05,
+            scoring_trajectories: 200,
+            initial_std: 0.05,
+            min_std: 0.005,
         }
     }
 }
@@ -75,6 +75,13 @@ impl OracleCemConfig {
 /// Oracle-CEM. Each iteration collects the k counted trajectories with the mean policy μ, then
 /// draws `population` candidates θ ~ N(μ, diag σ²), scores each by the uncentered variance
 /// (1/m) Σ IS² of m extra trajectories, and refits μ, σ to the elite candidates.
+///
+/// All candidates of an iteration are scored with the same random numbers (trajectory j of
+/// every candidate uses the generator `[CEM_SCORE, iteration, j]`): IS² is heavy-tailed, and
+/// with independent draws the ranking is dominated by which candidate happened to see a rare
+/// large weight. The defaults were chosen on the 4x4 gridworld with the exact oracle: with
+/// independent scoring, or 20–100 scoring trajectories, the mean policy ended with a *higher*
+/// exact MSE than πe.
 pub struct OracleCem<O, A, P> {
     config: OracleCemConfig,
     behavior: P,
@@ -142,7 +149,7 @@ where
             ope_core::seeding::rng_for(context.seed, &[stream::CEM_SAMPLE, iteration as u64]);
         let scoring = &mut self.scoring;
         let mut candidates = Vec::with_capacity(self.config.population);
-        for c in 0..self.config.population {
+        for _ in 0..self.config.population {
             let theta: Vec<f64> = mean
                 .iter()
                 .zip(&self.std)
@@ -159,7 +166,7 @@ where
                 None,
                 self.config.scoring_trajectories,
                 context.seed,
-                &[stream::CEM_SCORE, iteration as u64, c as u64],
+                &[stream::CEM_SCORE, iteration as u64],
                 scoring,
             ) {
                 Ok(()) => {

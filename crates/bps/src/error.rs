@@ -29,6 +29,10 @@ pub enum Error {
         evaluation_probability: f64,
     },
 
+    /// An exact computation exceeded the range of f64.
+    #[error("numerical overflow: {0}")]
+    NumericalOverflow(String),
+
     /// A configuration value is outside its valid range; checked before a run starts.
     #[error("invalid {name}: {reason}")]
     InvalidConfig {

@@ -199,10 +199,11 @@ impl<'a> ExactOracle<'a> {
         let last = &moments[self.mdp.horizon() * n_states..];
         let second_moment: f64 = last.iter().map(|m| m[2]).sum();
         if !second_moment.is_finite() {
-            return Err(Error::InvalidConfig {
-                name: "behavior policy",
-                reason: format!("the second moment of the estimator overflows ({second_moment})"),
-            });
+            return Err(Error::NumericalOverflow(format!(
+                "the second moment of the estimator under this behavior policy exceeds the \
+                 range of f64 ({second_moment}): the policy gives some actions of πe vanishing \
+                 probability"
+            )));
         }
         Ok(ExactMse {
             value: self.value,

@@ -31,7 +31,8 @@ pub(crate) mod stream {
     pub(crate) const BATCH: u64 = 0;
     /// Oracle-CEM's candidate draws: `[CEM_SAMPLE, iteration]`.
     pub(crate) const CEM_SAMPLE: u64 = 1;
-    /// Oracle-CEM's scoring trajectories: `[CEM_SCORE, iteration, candidate, trajectory]`.
+    /// Oracle-CEM's scoring trajectories, the same for every candidate of an iteration:
+    /// `[CEM_SCORE, iteration, trajectory]`.
     pub(crate) const CEM_SCORE: u64 = 2;
 }
 

@@ -1,0 +1,245 @@
+//! From trial records to MSE curves with confidence intervals, relative MSE to Monte Carlo on
+//! paired trials, and the exact comparisons of the tabular domains.
+
+use std::collections::BTreeMap;
+
+use serde::{Deserialize, Serialize};
+
+use super::config::{Experiment, Purpose};
+use super::run::{ExactBaselines, TrialRecord, Truth};
+
+/// The 0.975 quantile of the standard normal.
+const Z_95: f64 = 1.959_963_984_540_054;
+
+/// Per-iteration results of one method over its trials.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub(crate) struct MethodResults {
+    /// The number of trials.
+    pub(crate) n_trials: usize,
+    /// Counted trajectories per trial after each iteration.
+    pub(crate) n_trajectories: Vec<usize>,
+    /// The mean over trials of the running estimate.
+    pub(crate) mean_estimate: Vec<f64>,
+    /// The mean over trials of (estimate − ρ)².
+    pub(crate) mse: Vec<f64>,
+    /// A 95% normal interval for the MSE (lower end clamped at 0).
+    pub(crate) mse_ci95: Vec<[f64; 2]>,
+    /// MSE / MSE of MC at the same iteration (same number of trajectories), on paired trials;
+    /// `null` when the experiment has no MC.
+    pub(crate) relative_mse: Vec<Option<f64>>,
+    /// A 95% interval for the relative MSE (delta method on the log-ratio, paired trials).
+    pub(crate) relative_mse_ci95: Vec<Option<[f64; 2]>>,
+    /// The mean over trials of the batch's uncentered variance (1/k) Σ OPE².
+    pub(crate) mean_uncentered_variance: Vec<f64>,
+    /// How the trials ended, with counts.
+    pub(crate) terminations: BTreeMap<String, usize>,
+    /// Mean uncounted trajectories per trial (Oracle-CEM's scoring roll-outs).
+    pub(crate) mean_extra_trajectories: f64,
+    /// Tabular domains: mean and standard error over trials of the exact per-trajectory MSE of
+    /// the final behavior policy, over the trials where it is finite.
+    pub(crate) final_behavior_exact_mse: Option<[f64; 2]>,
+    /// The number of trials whose final behavior policy has an exact MSE beyond f64.
+    pub(crate) final_behavior_exact_mse_overflows: usize,
+}
+
+/// The aggregated results of one experiment: the content of `results.json`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub(crate) struct Results {
+    pub(crate) experiment: String,
+    pub(crate) config: Experiment,
+    pub(crate) truth: Truth,
+    /// Method keys in report order.
+    pub(crate) method_order: Vec<String>,
+    pub(crate) methods: BTreeMap<String, MethodResults>,
+    /// Tabular domains: the exact per-trajectory MSEs of MC and of the best softmax behavior
+    /// policies.
+    pub(crate) exact: Option<ExactBaselines>,
+    /// Unbiasedness experiments: the test at every iteration.
+    pub(crate) unbiasedness: Option<bps::UnbiasednessCheck>,
+}
+
+fn mean_and_variance(values: &[f64]) -> (f64, f64) {
+    let n = values.len() as f64;
+    let mean = values.iter().sum::<f64>() / n;
+    if values.len() < 2 {
+        return (mean, 0.0);
+    }
+    let variance = values.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / (n - 1.0);
+    (mean, variance)
+}
+
+/// The running estimate of a trial at iteration i; a trial that ended early keeps its last
+/// estimate (its data stops there).
+fn estimate_at(record: &TrialRecord, i: usize) -> f64 {
+    record.estimates[i.min(record.estimates.len() - 1)]
+}
+
+/// Aggregates the trials of every method of `experiment` (each list sorted by trial).
+pub(crate) fn aggregate(
+    experiment: &Experiment,
+    truth: Truth,
+    exact: Option<ExactBaselines>,
+    trials: &BTreeMap<String, Vec<TrialRecord>>,
+) -> anyhow::Result<Results> {
+    let iterations = experiment.iterations;
+    let n_trajectories: Vec<usize> = (1..=iterations)
+        .map(|i| i * experiment.batch_size)
+        .collect();
+    let squared_errors = |records: &[TrialRecord], i: usize| -> Vec<f64> {
+        records
+            .iter()
+            .map(|r| (estimate_at(r, i) - truth.value).powi(2))
+            .collect()
+    };
+    let mc = trials.get("mc");
+    let mut methods = BTreeMap::new();
+    for method in &experiment.methods {
+        let records = trials
+            .get(&method.key)
+            .filter(|r| !r.is_empty())
+            .ok_or_else(|| anyhow::anyhow!("{}: no trials of {}", experiment.name, method.key))?;
+        let t = records.len() as f64;
+        let mut results = MethodResults {
+            n_trials: records.len(),
+            n_trajectories: n_trajectories.clone(),
+            mean_estimate: Vec::with_capacity(iterations),
+            mse: Vec::with_capacity(iterations),
+            mse_ci95: Vec::with_capacity(iterations),
+            relative_mse: Vec::with_capacity(iterations),
+            relative_mse_ci95: Vec::with_capacity(iterations),
+            mean_uncentered_variance: Vec::with_capacity(iterations),
+            terminations: BTreeMap::new(),
+            mean_extra_trajectories: records
+                .iter()
+                .map(|r| r.n_extra_trajectories as f64)
+                .sum::<f64>()
+                / t,
+            final_behavior_exact_mse: None,
+            final_behavior_exact_mse_overflows: records
+                .iter()
+                .filter(|r| r.final_behavior_exact_mse_overflows)
+                .count(),
+        };
+        for i in 0..iterations {
+            let estimates: Vec<f64> = records.iter().map(|r| estimate_at(r, i)).collect();
+            results
+                .mean_estimate
+                .push(estimates.iter().sum::<f64>() / t);
+            let errors = squared_errors(records, i);
+            let (mse, variance) = mean_and_variance(&errors);
+            let half = Z_95 * (variance / t).sqrt();
+            results.mse.push(mse);
+            results.mse_ci95.push([(mse - half).max(0.0), mse + half]);
+            let (ratio, interval) = match mc {
+                Some(mc) if mc.len() == records.len() => {
+                    paired_ratio(&errors, &squared_errors(mc, i))
+                }
+                _ => (None, None),
+            };
+            results.relative_mse.push(ratio);
+            results.relative_mse_ci95.push(interval);
+            let variances: Vec<f64> = records
+                .iter()
+                .filter_map(|r| r.uncentered_variance.get(i).copied())
+                .collect();
+            results
+                .mean_uncentered_variance
+                .push(variances.iter().sum::<f64>() / variances.len().max(1) as f64);
+        }
+        for record in records {
+            *results
+                .terminations
+                .entry(record.termination.clone())
+                .or_default() += 1;
+        }
+        let exact_final: Vec<f64> = records
+            .iter()
+            .filter_map(|r| r.final_behavior_exact_mse)
+            .collect();
+        if !exact_final.is_empty() {
+            let (mean, variance) = mean_and_variance(&exact_final);
+            let n = exact_final.len() as f64;
+            results.final_behavior_exact_mse = Some([mean, (variance / n).sqrt()]);
+        }
+        methods.insert(method.key.clone(), results);
+    }
+    let unbiasedness = if experiment.purpose == Purpose::Unbiasedness {
+        let records = &trials[&experiment.methods[0].key];
+        let estimates: Vec<Vec<f64>> = records.iter().map(|r| r.estimates.clone()).collect();
+        Some(bps::check_estimates(
+            &estimates,
+            &n_trajectories,
+            truth.value,
+            truth.std_error,
+            0.99,
+        )?)
+    } else {
+        None
+    };
+    Ok(Results {
+        experiment: experiment.name.clone(),
+        config: experiment.clone(),
+        truth,
+        method_order: experiment.methods.iter().map(|m| m.key.clone()).collect(),
+        methods,
+        exact,
+        unbiasedness,
+    })
+}
+
+/// Ā/B̄ for paired samples a_t, b_t with a 95% interval from the delta method on log(Ā/B̄):
+/// Var ≈ (s_a²/Ā² + s_b²/B̄² − 2 s_ab/(ĀB̄)) / T.
+fn paired_ratio(a: &[f64], b: &[f64]) -> (Option<f64>, Option<[f64; 2]>) {
+    let t = a.len() as f64;
+    let (mean_a, var_a) = mean_and_variance(a);
+    let (mean_b, var_b) = mean_and_variance(b);
+    if !(mean_a > 0.0 && mean_b > 0.0) {
+        return (None, None);
+    }
+    let ratio = mean_a / mean_b;
+    if a.len() < 2 {
+        return (Some(ratio), None);
+    }
+    let covariance = a
+        .iter()
+        .zip(b)
+        .map(|(x, y)| (x - mean_a) * (y - mean_b))
+        .sum::<f64>()
+        / (t - 1.0);
+    let log_variance = (var_a / (mean_a * mean_a) + var_b / (mean_b * mean_b)
+        - 2.0 * covariance / (mean_a * mean_b))
+        .max(0.0)
+        / t;
+    let half = Z_95 * log_variance.sqrt();
+    (
+        Some(ratio),
+        Some([ratio * (-half).exp(), ratio * half.exp()]),
+    )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn paired_ratio_of_identical_samples_is_exactly_one() {
+        let a = [1.0, 2.0, 4.0];
+        let (ratio, interval) = paired_ratio(&a, &a);
+        assert_eq!(ratio, Some(1.0));
+        // Perfectly correlated: the log-variance is 1/4·... − 2·... + ... = 0, so the interval
+        // collapses to the point.
+        let [lo, hi] = interval.unwrap();
+        assert!((lo - 1.0).abs() < 1e-12 && (hi - 1.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn paired_ratio_matches_the_hand_computation() {
+        // a = (1, 3): mean 2, variance 2; b = (2, 2): mean 2, variance 0; covariance 0.
+        // Ratio 1; log-variance (2/4 + 0 − 0)/2 = 0.25, half-width 1.96·0.5.
+        let (ratio, interval) = paired_ratio(&[1.0, 3.0], &[2.0, 2.0]);
+        assert_eq!(ratio, Some(1.0));
+        let [lo, hi] = interval.unwrap();
+        assert!((lo - (-Z_95 * 0.5f64).exp()).abs() < 1e-12);
+        assert!((hi - (Z_95 * 0.5f64).exp()).abs() < 1e-12);
+    }
+}

@@ -1,0 +1,327 @@
+//! The experiments of SPEC §7 as configurations: one documented struct per experiment, the two
+//! profiles, and seeding in one place ([`trial_seed`]).
+
+use serde::{Deserialize, Serialize};
+
+/// One of the paper's four domains.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub(crate) enum Domain {
+    /// The deterministic 4x4 gridworld.
+    Gridworld,
+    /// The 10x10 gridworld with slips.
+    StochasticGridworld,
+    /// Cart-pole swing-up.
+    CartpoleSwingup,
+    /// Acrobot swing-up.
+    Acrobot,
+}
+
+impl Domain {
+    pub(crate) const ALL: [Domain; 4] = [
+        Domain::Gridworld,
+        Domain::StochasticGridworld,
+        Domain::CartpoleSwingup,
+        Domain::Acrobot,
+    ];
+
+    /// The name used on the command line and in file names.
+    pub(crate) fn name(self) -> &'static str {
+        match self {
+            Domain::Gridworld => "gridworld",
+            Domain::StochasticGridworld => "stochastic-gridworld",
+            Domain::CartpoleSwingup => "cartpole-swingup",
+            Domain::Acrobot => "acrobot",
+        }
+    }
+
+    pub(crate) fn is_tabular(self) -> bool {
+        matches!(self, Domain::Gridworld | Domain::StochasticGridworld)
+    }
+
+    /// SPEC §4: k = 100 trajectories per iteration on the gridworlds, 500 on the continuous
+    /// tasks.
+    pub(crate) fn batch_size(self) -> usize {
+        if self.is_tabular() { 100 } else { 500 }
+    }
+
+    /// The shipped evaluation policy the domain's experiments use by default (SPEC §6: the
+    /// stochastic gridworld uses its π1).
+    pub(crate) fn default_policy(self) -> &'static str {
+        match self {
+            Domain::Gridworld => "gridworld-pi1",
+            Domain::StochasticGridworld => "stochastic-gridworld-pi1",
+            Domain::CartpoleSwingup => "cartpole-swingup-pie",
+            Domain::Acrobot => "acrobot-pie",
+        }
+    }
+
+    /// BPG's step size α in the main experiments: the best of the paper's sweep
+    /// {1e-2, ..., 1e-6} in our `step-size` experiment (full profile) on this domain.
+    pub(crate) fn step_size(self) -> f64 {
+        match self {
+            Domain::Gridworld => 1e-5,
+            Domain::StochasticGridworld => 1e-5,
+            Domain::CartpoleSwingup => 1e-5,
+            Domain::Acrobot => 1e-5,
+        }
+    }
+}
+
+/// How a method is run.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "kebab-case")]
+pub(crate) enum MethodKind {
+    /// On-policy Monte Carlo.
+    Mc,
+    /// On-policy DR with the maximum-likelihood model of earlier batches.
+    Dr,
+    /// BPG with IS at step size α.
+    Bpg { step_size: f64 },
+    /// BPG with PDIS.
+    PdisBpg { step_size: f64 },
+    /// BPG with DR and the maximum-likelihood model of earlier batches.
+    DrBpg { step_size: f64 },
+    /// Oracle-CEM with the default settings of `bps::OracleCemConfig`.
+    OracleCem,
+}
+
+/// A method of an experiment: its key in the results and how it runs.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub(crate) struct Method {
+    /// The key in `results.json` (as `cargo xtask bpg --method`, plus `dr`; `bpg@1e-3` in the
+    /// step-size sweep).
+    pub(crate) key: String,
+    /// How it runs.
+    pub(crate) kind: MethodKind,
+}
+
+impl Method {
+    fn new(key: impl Into<String>, kind: MethodKind) -> Self {
+        Self {
+            key: key.into(),
+            kind,
+        }
+    }
+}
+
+/// What an experiment is for, which decides its report section.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub(crate) enum Purpose {
+    /// MSE against trajectories for several methods (SPEC §7.1–7.3).
+    Comparison,
+    /// BPG's final MSE against its step size (SPEC §7.4).
+    StepSize,
+    /// The mean estimate at every iteration against the truth (SPEC §7.5).
+    Unbiasedness,
+}
+
+/// One experiment: a domain, an evaluation policy, the methods compared and the budget.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub(crate) struct Experiment {
+    /// Its name (`gridworld-pi1`, `step-size-acrobot`, ...), also its output folder.
+    pub(crate) name: String,
+    /// What it shows.
+    pub(crate) purpose: Purpose,
+    /// The domain.
+    pub(crate) domain: Domain,
+    /// The shipped evaluation policy (a file stem in `data/policies/`).
+    pub(crate) policy: String,
+    /// The methods, in report order; the first is the reference for relative MSE where it is
+    /// MC.
+    pub(crate) methods: Vec<Method>,
+    /// Independent trials per method. Trial t of every method uses the same seed, so methods
+    /// are compared on paired trials (all start on-policy, from the same first batch).
+    pub(crate) trials: usize,
+    /// Iterations per trial.
+    pub(crate) iterations: usize,
+    /// k, trajectories per iteration.
+    pub(crate) batch_size: usize,
+    /// The run seed every trial seed derives from.
+    pub(crate) seed: u64,
+}
+
+/// The budget of a profile for one kind of experiment: (trials, iterations).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub(crate) enum Profile {
+    /// A few minutes on 2 cores: enough trials for the curves to mean something.
+    Quick,
+    /// Paper scale: at least 100 trials on the gridworlds.
+    Full,
+}
+
+impl Profile {
+    /// (trials, iterations) of the comparison experiments on `domain`.
+    fn comparison_budget(self, domain: Domain) -> (usize, usize) {
+        match (self, domain.is_tabular()) {
+            (Profile::Quick, true) => (40, 100),
+            (Profile::Quick, false) => (10, 30),
+            (Profile::Full, true) => (200, 300),
+            (Profile::Full, false) => (50, 150),
+        }
+    }
+
+    /// (trials, iterations) of each step size in the sweep on `domain`.
+    fn step_size_budget(self, domain: Domain) -> (usize, usize) {
+        match (self, domain.is_tabular()) {
+            (Profile::Quick, true) => (20, 50),
+            (Profile::Quick, false) => (4, 15),
+            (Profile::Full, true) => (100, 200),
+            (Profile::Full, false) => (20, 100),
+        }
+    }
+
+    /// (trials, iterations) of the unbiasedness check on `domain`.
+    fn unbiasedness_budget(self, domain: Domain) -> (usize, usize) {
+        match (self, domain.is_tabular()) {
+            (Profile::Quick, true) => (200, 10),
+            (Profile::Quick, false) => (20, 5),
+            (Profile::Full, true) => (1000, 20),
+            (Profile::Full, false) => (100, 10),
+        }
+    }
+}
+
+/// The step sizes of the sweep (the paper's range).
+pub(crate) const STEP_SIZES: [f64; 5] = [1e-2, 1e-3, 1e-4, 1e-5, 1e-6];
+
+/// The experiment groups `--only` accepts; each expands to one or more experiments.
+pub(crate) const GROUPS: [&str; 7] = [
+    "gridworld-pi1",
+    "gridworld-pi2",
+    "stochastic-gridworld",
+    "cartpole-swingup",
+    "acrobot",
+    "step-size",
+    "unbiasedness",
+];
+
+/// Every experiment of `profile`, in report order.
+pub(crate) fn experiments(profile: Profile, seed: u64) -> Vec<Experiment> {
+    let comparison = |name: &str, domain: Domain, policy: &str, methods: Vec<Method>| {
+        let (trials, iterations) = profile.comparison_budget(domain);
+        Experiment {
+            name: name.into(),
+            purpose: Purpose::Comparison,
+            domain,
+            policy: policy.into(),
+            methods,
+            trials,
+            iterations,
+            batch_size: domain.batch_size(),
+            seed,
+        }
+    };
+    let bpg = |domain: Domain| MethodKind::Bpg {
+        step_size: domain.step_size(),
+    };
+    let gridworld_methods = || {
+        vec![
+            Method::new("mc", MethodKind::Mc),
+            Method::new("bpg", bpg(Domain::Gridworld)),
+            Method::new("oracle-cem", MethodKind::OracleCem),
+        ]
+    };
+    let alpha = Domain::StochasticGridworld.step_size();
+    let mut list = vec![
+        comparison(
+            "gridworld-pi1",
+            Domain::Gridworld,
+            "gridworld-pi1",
+            gridworld_methods(),
+        ),
+        comparison(
+            "gridworld-pi2",
+            Domain::Gridworld,
+            "gridworld-pi2",
+            gridworld_methods(),
+        ),
+        comparison(
+            "stochastic-gridworld",
+            Domain::StochasticGridworld,
+            Domain::StochasticGridworld.default_policy(),
+            vec![
+                Method::new("mc", MethodKind::Mc),
+                Method::new("bpg", bpg(Domain::StochasticGridworld)),
+                Method::new("dr", MethodKind::Dr),
+                Method::new("dr-bpg", MethodKind::DrBpg { step_size: alpha }),
+                Method::new("pdis-bpg", MethodKind::PdisBpg { step_size: alpha }),
+            ],
+        ),
+    ];
+    for domain in [Domain::CartpoleSwingup, Domain::Acrobot] {
+        list.push(comparison(
+            domain.name(),
+            domain,
+            domain.default_policy(),
+            vec![
+                Method::new("mc", MethodKind::Mc),
+                Method::new("bpg", bpg(domain)),
+            ],
+        ));
+    }
+    for domain in Domain::ALL {
+        let (trials, iterations) = profile.step_size_budget(domain);
+        let mut methods = vec![Method::new("mc", MethodKind::Mc)];
+        methods.extend(STEP_SIZES.iter().map(|&step_size| {
+            Method::new(format!("bpg@{step_size:e}"), MethodKind::Bpg { step_size })
+        }));
+        list.push(Experiment {
+            name: format!("step-size-{}", domain.name()),
+            purpose: Purpose::StepSize,
+            domain,
+            policy: domain.default_policy().into(),
+            methods,
+            trials,
+            iterations,
+            batch_size: domain.batch_size(),
+            seed,
+        });
+    }
+    for domain in Domain::ALL {
+        let (trials, iterations) = profile.unbiasedness_budget(domain);
+        list.push(Experiment {
+            name: format!("unbiasedness-{}", domain.name()),
+            purpose: Purpose::Unbiasedness,
+            domain,
+            policy: domain.default_policy().into(),
+            methods: vec![Method::new("bpg", bpg(domain))],
+            trials,
+            iterations,
+            batch_size: domain.batch_size(),
+            seed,
+        });
+    }
+    list
+}
+
+/// Whether `experiment` belongs to the group `group` of `--only`.
+pub(crate) fn in_group(experiment: &Experiment, group: &str) -> bool {
+    experiment.name == group
+        || experiment.name.strip_prefix(group).is_some_and(|rest| {
+            rest.starts_with('-') && matches!(group, "step-size" | "unbiasedness")
+        })
+}
+
+/// 64-bit FNV-1a: a stable hash for names and configurations (the standard library's hasher
+/// may change between releases).
+pub(crate) fn fnv1a(bytes: &[u8]) -> u64 {
+    let mut hash = 0xcbf2_9ce4_8422_2325u64;
+    for &byte in bytes {
+        hash ^= u64::from(byte);
+        hash = hash.wrapping_mul(0x0100_0000_01b3);
+    }
+    hash
+}
+
+/// The seed of trial `trial` of `experiment`: the same for every method of the experiment
+/// (paired comparisons), different across experiments and trials. All randomness of a trial
+/// derives from it.
+pub(crate) fn trial_seed(experiment: &Experiment, trial: usize) -> u64 {
+    ope_core::seeding::derive_seed(
+        experiment.seed,
+        &[fnv1a(experiment.name.as_bytes()), trial as u64],
+    )
+}

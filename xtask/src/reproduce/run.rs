@@ -1,0 +1,327 @@
+//! Running one trial of one method of an experiment, and the record it leaves.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result, bail};
+use bps::exact::ExactOracle;
+use bps::{
+    BehaviorSearch, Bpg, BpgConfig, BpgEstimator, Executor, OnPolicy, OracleCem, OracleCemConfig,
+    Problem,
+};
+use ope_core::{DifferentiablePolicy, Environment, Estimator};
+use ope_envs::{Acrobot, CartPoleSwingUp, Gridworld};
+use ope_models::{MaximumLikelihoodConfig, MaximumLikelihoodModel};
+use ope_policies::{GaussianMlp, SoftmaxTable};
+use serde::{Deserialize, Serialize};
+
+use super::config::{Domain, Experiment, Method, MethodKind, trial_seed};
+
+/// What one trial of one method leaves behind: enough to aggregate MSE curves, and nothing that
+/// depends on the machine or the time.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub(crate) struct TrialRecord {
+    pub(crate) experiment: String,
+    pub(crate) method: String,
+    pub(crate) trial: usize,
+    pub(crate) seed: u64,
+    /// A hash of everything the trial's numbers depend on; a stored trial is reused only when
+    /// it matches.
+    pub(crate) config_hash: u64,
+    /// Counted trajectories after each iteration.
+    pub(crate) n_trajectories: Vec<usize>,
+    /// The running estimate after each iteration.
+    pub(crate) estimates: Vec<f64>,
+    /// The batch's uncentered variance (1/k) Σ OPE² at each iteration.
+    pub(crate) uncentered_variance: Vec<f64>,
+    /// Why the run ended (`max_iterations`, `support_lost`, ...).
+    pub(crate) termination: String,
+    /// The same, in words.
+    pub(crate) termination_detail: String,
+    /// Oracle-CEM's uncounted scoring trajectories.
+    pub(crate) n_extra_trajectories: usize,
+    /// Tabular domains: the exact per-trajectory MSE of the behavior policy the run ended with,
+    /// for the estimator the method uses (IS for MC, BPG and Oracle-CEM; PDIS for PDIS-BPG).
+    pub(crate) final_behavior_exact_mse: Option<f64>,
+    /// Whether that exact MSE exceeds the range of f64 (the behavior policy gives some actions
+    /// of πe vanishing probability).
+    pub(crate) final_behavior_exact_mse_overflows: bool,
+}
+
+/// The workspace root (xtask lives one level below it).
+pub(crate) fn workspace_root() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .parent()
+        .expect("xtask is inside the workspace")
+        .to_path_buf()
+}
+
+/// `data/policies/<name>.<extension>`.
+pub(crate) fn policy_path(name: &str, extension: &str) -> PathBuf {
+    workspace_root()
+        .join("data/policies")
+        .join(format!("{name}.{extension}"))
+}
+
+/// The ground truth ρ(πe) with its standard error (0 when exact).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub(crate) struct Truth {
+    pub(crate) value: f64,
+    pub(crate) std_error: f64,
+}
+
+/// Exact per-trajectory MSEs of a tabular experiment (SPEC §7 and the exact oracle).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub(crate) struct ExactBaselines {
+    /// Var(g) under πe: the per-trajectory MSE of on-policy MC.
+    pub(crate) mc: f64,
+    /// The per-trajectory MSE of IS under the best softmax behavior policy.
+    pub(crate) best_is: f64,
+    /// The same for PDIS.
+    pub(crate) best_pdis: f64,
+    /// (E|g|)² − ρ²: no behavior distribution at all does better with IS.
+    pub(crate) is_floor: Option<f64>,
+}
+
+/// A loaded domain: the environment and evaluation policy of an experiment.
+pub(crate) enum Setup {
+    Tabular {
+        gridworld: Gridworld,
+        policy: SoftmaxTable,
+    },
+    Cartpole {
+        environment: CartPoleSwingUp,
+        policy: GaussianMlp,
+    },
+    Acrobot {
+        environment: Acrobot,
+        policy: GaussianMlp,
+    },
+}
+
+impl Setup {
+    /// Loads the domain and the shipped evaluation policy of `experiment`.
+    pub(crate) fn load(experiment: &Experiment) -> Result<Self> {
+        Ok(match experiment.domain {
+            Domain::Gridworld | Domain::StochasticGridworld => {
+                let gridworld = if experiment.domain == Domain::Gridworld {
+                    Gridworld::deterministic()
+                } else {
+                    Gridworld::stochastic()
+                };
+                let path = policy_path(&experiment.policy, "json");
+                let policy = SoftmaxTable::load_json(&path)
+                    .with_context(|| format!("cannot load {}", path.display()))?;
+                policy.check_shape(gridworld.n_states(), 4)?;
+                Setup::Tabular { gridworld, policy }
+            }
+            Domain::CartpoleSwingup => Setup::Cartpole {
+                environment: CartPoleSwingUp::default(),
+                policy: load_mlp(&experiment.policy, 4)?,
+            },
+            Domain::Acrobot => Setup::Acrobot {
+                environment: Acrobot::default(),
+                policy: load_mlp(&experiment.policy, 6)?,
+            },
+        })
+    }
+
+    /// ρ(πe): exact for the gridworlds, the shipped Monte Carlo value otherwise.
+    pub(crate) fn truth(&self, experiment: &Experiment) -> Result<Truth> {
+        match self {
+            Setup::Tabular { gridworld, policy } => Ok(Truth {
+                value: gridworld.mdp().evaluate_policy(policy)?.value(),
+                std_error: 0.0,
+            }),
+            _ => shipped_truth(&experiment.policy),
+        }
+    }
+
+    /// The exact per-trajectory MSEs of MC and of the best softmax behavior policies.
+    pub(crate) fn exact_baselines(&self) -> Result<Option<ExactBaselines>> {
+        let Setup::Tabular { gridworld, policy } = self else {
+            return Ok(None);
+        };
+        let table = policy.probability_matrix();
+        let best = |estimator| -> Result<f64> {
+            let oracle = ExactOracle::new(gridworld.mdp(), table, estimator, None)?;
+            let best = oracle.best_behavior(
+                policy.theta(),
+                policy.temperature(),
+                bps::exact::DescentConfig::default(),
+            )?;
+            Ok(best.mse.mse_per_trajectory)
+        };
+        let is = ExactOracle::new(gridworld.mdp(), table, Estimator::Is, None)?;
+        Ok(Some(ExactBaselines {
+            mc: is.mse(table)?.mse_per_trajectory,
+            best_is: best(Estimator::Is)?,
+            best_pdis: best(Estimator::Pdis)?,
+            is_floor: is.importance_sampling_floor(),
+        }))
+    }
+}
+
+fn load_mlp(name: &str, observation_dim: usize) -> Result<GaussianMlp> {
+    let path = policy_path(name, "bin");
+    let policy: GaussianMlp = ope_policies::checkpoint::load(&path)
+        .with_context(|| format!("cannot load {}", path.display()))?;
+    policy.check_dims(observation_dim, 1)?;
+    Ok(policy)
+}
+
+/// The Monte Carlo ground truth stored beside a shipped continuous policy.
+fn shipped_truth(name: &str) -> Result<Truth> {
+    let path = policy_path(name, "meta.json");
+    let text = std::fs::read_to_string(&path)
+        .with_context(|| format!("cannot read the ground truth in {}", path.display()))?;
+    let meta: serde_json::Value = serde_json::from_str(&text)
+        .with_context(|| format!("{} is not valid JSON", path.display()))?;
+    let value = meta["value"].as_f64();
+    let std_error = meta["std_error"].as_f64();
+    match (value, std_error) {
+        (Some(value), Some(std_error)) if value.is_finite() && std_error.is_finite() => {
+            Ok(Truth { value, std_error })
+        }
+        _ => bail!(
+            "{} has no finite \"value\" and \"std_error\"",
+            path.display()
+        ),
+    }
+}
+
+/// Runs trial `trial` of `method`.
+pub(crate) fn run_trial(
+    setup: &Setup,
+    experiment: &Experiment,
+    method: &Method,
+    trial: usize,
+    config_hash: u64,
+) -> Result<TrialRecord> {
+    let seed = trial_seed(experiment, trial);
+    let (report, final_mse): (_, Result<Option<f64>, bps::Error>) = match setup {
+        Setup::Tabular { gridworld, policy } => {
+            let report = run_generic(gridworld, policy, experiment, method, seed, || {
+                MaximumLikelihoodModel::with_policy(
+                    MaximumLikelihoodConfig::for_mdp(gridworld.mdp()),
+                    policy,
+                )
+                .map(|m| Box::new(m) as _)
+                .map_err(Into::into)
+            })?;
+            let final_mse =
+                final_behavior_mse(gridworld, policy, method, &report.behavior_parameters);
+            (report, final_mse)
+        }
+        Setup::Cartpole {
+            environment,
+            policy,
+        } => (
+            run_generic(environment, policy, experiment, method, seed, no_model)?,
+            Ok(None),
+        ),
+        Setup::Acrobot {
+            environment,
+            policy,
+        } => (
+            run_generic(environment, policy, experiment, method, seed, no_model)?,
+            Ok(None),
+        ),
+    };
+    let (final_behavior_exact_mse, final_behavior_exact_mse_overflows) = match final_mse {
+        Ok(mse) => (mse, false),
+        Err(bps::Error::NumericalOverflow(_)) => (None, true),
+        Err(error) => return Err(error.into()),
+    };
+    Ok(TrialRecord {
+        experiment: experiment.name.clone(),
+        method: method.key.clone(),
+        trial,
+        seed,
+        config_hash,
+        n_trajectories: report.records.iter().map(|r| r.n_trajectories).collect(),
+        estimates: report.records.iter().map(|r| r.estimate).collect(),
+        uncentered_variance: report
+            .records
+            .iter()
+            .map(|r| r.uncentered_variance)
+            .collect(),
+        termination: report.termination.name().into(),
+        termination_detail: report.termination.to_string(),
+        n_extra_trajectories: report.last().n_extra_trajectories,
+        final_behavior_exact_mse,
+        final_behavior_exact_mse_overflows,
+    })
+}
+
+type BoxedModel<O, A> = Box<dyn ope_models::LearnedModel<O, A>>;
+
+fn no_model<O, A>() -> Result<BoxedModel<O, A>> {
+    bail!("DR methods need a tabular domain")
+}
+
+fn run_generic<E, P>(
+    environment: &E,
+    policy: &P,
+    experiment: &Experiment,
+    method: &Method,
+    seed: u64,
+    model: impl Fn() -> Result<BoxedModel<E::Observation, E::Action>>,
+) -> Result<bps::RunReport>
+where
+    E: Environment,
+    E::Observation: 'static,
+    E::Action: 'static,
+    P: DifferentiablePolicy<E::Observation, E::Action> + Clone + 'static,
+{
+    let bpg = |estimator, step_size| BpgConfig {
+        estimator,
+        step_size,
+        ..BpgConfig::default()
+    };
+    let search: Box<dyn BehaviorSearch<E, P>> = match method.kind {
+        MethodKind::Mc => Box::new(OnPolicy::monte_carlo(policy)),
+        MethodKind::Dr => Box::new(OnPolicy::doubly_robust(policy, model()?)),
+        MethodKind::Bpg { step_size } => {
+            Box::new(Bpg::new(policy, bpg(BpgEstimator::Is, step_size))?)
+        }
+        MethodKind::PdisBpg { step_size } => {
+            Box::new(Bpg::new(policy, bpg(BpgEstimator::Pdis, step_size))?)
+        }
+        MethodKind::DrBpg { step_size } => Box::new(Bpg::with_model(
+            policy,
+            bpg(BpgEstimator::Dr, step_size),
+            model()?,
+        )?),
+        MethodKind::OracleCem => Box::new(OracleCem::new(policy, OracleCemConfig::default())?),
+    };
+    let problem = Problem {
+        environment,
+        evaluation_policy: policy,
+        batch_size: experiment.batch_size,
+        seed,
+    };
+    Ok(Executor::new(problem, search, experiment.iterations).run()?)
+}
+
+/// The exact per-trajectory MSE of the behavior policy a tabular run ended with.
+fn final_behavior_mse(
+    gridworld: &Gridworld,
+    evaluation: &SoftmaxTable,
+    method: &Method,
+    parameters: &[f64],
+) -> Result<Option<f64>, bps::Error> {
+    let estimator = match method.kind {
+        MethodKind::Mc | MethodKind::Bpg { .. } | MethodKind::OracleCem => Estimator::Is,
+        MethodKind::PdisBpg { .. } => Estimator::Pdis,
+        MethodKind::Dr | MethodKind::DrBpg { .. } => return Ok(None),
+    };
+    let oracle = ExactOracle::new(
+        gridworld.mdp(),
+        evaluation.probability_matrix(),
+        estimator,
+        None,
+    )?;
+    let behavior =
+        bps::exact::softmax_table(parameters, evaluation.n_actions(), evaluation.temperature())?;
+    Ok(Some(oracle.mse(&behavior)?.mse_per_trajectory))
+}
