@@ -11,6 +11,32 @@
 //!   [`OracleCem`].
 //! - [`collect`]: reproducible parallel collection; trajectory j of iteration i draws from its
 //!   own generator, so results do not depend on the number of threads.
+//! - [`exact`]: on tabular domains, the exact MSE of any softmax behavior policy, its gradient,
+//!   and the best softmax behavior policy — the limit BPG is trying to reach.
+//! - [`unbiasedness`]: the check that the mean estimate over many trials equals ρ(πe).
+//!
+//! ## Example: BPG against Monte Carlo on the 4x4 gridworld
+//!
+//! ```
+//! use bps::{Bpg, BpgConfig, Executor, OnPolicy, Problem};
+//! use ope_envs::Gridworld;
+//! use ope_policies::SoftmaxTable;
+//!
+//! let gridworld = Gridworld::deterministic();
+//! let evaluation = SoftmaxTable::uniform(16, 4)?; // πe: uniform random
+//! let problem = || Problem { environment: &gridworld, evaluation_policy: &evaluation, batch_size: 100, seed: 1 };
+//!
+//! let config = BpgConfig { step_size: 2e-5, ..BpgConfig::default() };
+//! let bpg = Executor::new(problem(), Bpg::new(&evaluation, config)?, 20).run()?;
+//! let mc = Executor::new(problem(), OnPolicy::monte_carlo(&evaluation), 20).run()?;
+//!
+//! let (b, m) = (bpg.last(), mc.last());
+//! println!("BPG {:.2} ± {:.2}, MC {:.2} ± {:.2}", b.estimate, b.std_error, m.estimate, m.std_error);
+//! assert_eq!(b.n_trajectories, 2000);
+//! // The behavior policy has moved away from πe, lowering E[IS²] (the uncentered variance).
+//! assert!(b.kl_divergence.unwrap() > 0.0);
+//! # Ok::<(), Box<dyn std::error::Error>>(())
+//! ```
 
 pub mod bpg;
 pub mod cem;
