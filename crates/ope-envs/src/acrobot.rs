@@ -30,8 +30,14 @@
 //!
 //! Each action applies τ = clip(torque_scale · a, −max_torque, max_torque) for `substeps`
 //! semi-implicit Euler substeps of `substep_time` (velocities first, from the accelerations at
-//! the substep's start, then angles with the new velocities). Unlike gymnasium, angles are not
-//! wrapped and velocities are not clipped (SPEC §4 does neither).
+//! the substep's start, then angles with the new velocities). Angles are not wrapped.
+//!
+//! **Decision** (SPEC §4 is silent): after each substep the velocities are clipped to
+//! |θ̇1| ≤ 4π and |θ̇2| ≤ 9π, as in gymnasium's Acrobot-v1 whose equations these are. With
+//! τ up to 50 N m against inertias of 0.04 kg m², a policy that holds the torque at its limit
+//! spins the elbow up by hundreds of rad/s within an episode; unclipped, the θ̇² terms then
+//! make the explicit integration diverge to infinity in a few substeps. Set the limits to
+//! `f64::INFINITY` for the unclipped dynamics.
 
 use ope_core::{Environment, Transition};
 use rand::{Rng, RngExt};
@@ -75,6 +81,10 @@ pub struct AcrobotConfig {
     pub substep_time: f64,
     /// Substeps per action, 2.
     pub substeps: usize,
+    /// The limit on |θ̇1| after each substep (rad/s), 4π (gymnasium's `MAX_VEL_1`).
+    pub max_velocity_1: f64,
+    /// The limit on |θ̇2| after each substep (rad/s), 9π (gymnasium's `MAX_VEL_2`).
+    pub max_velocity_2: f64,
     /// L, the largest number of actions in an episode, 50.
     pub horizon: usize,
     /// γ, 1.
@@ -101,6 +111,8 @@ impl Default for AcrobotConfig {
             max_torque: 50.0,
             substep_time: 0.01,
             substeps: 2,
+            max_velocity_1: 4.0 * std::f64::consts::PI,
+            max_velocity_2: 9.0 * std::f64::consts::PI,
             horizon: 50,
             discount: 1.0,
             initial_angle_std: 0.1,
@@ -136,6 +148,18 @@ impl AcrobotConfig {
                 "substeps",
                 "must be at least 1, got 0".to_string(),
             ));
+        }
+        for (name, limit) in [
+            ("max_velocity_1", self.max_velocity_1),
+            ("max_velocity_2", self.max_velocity_2),
+        ] {
+            if !(limit > 0.0) {
+                return Err(invalid(
+                    CONTEXT,
+                    name,
+                    format!("must be positive (or infinite), got {limit}"),
+                ));
+            }
         }
         check_horizon(CONTEXT, self.horizon)?;
         check_discount(CONTEXT, self.discount)?;
@@ -318,8 +342,10 @@ impl Environment for Acrobot {
         for _ in 0..self.config.substeps {
             let (ddtheta1, ddtheta2) = self.accelerations(*state, torque);
             let [theta1, theta2, dtheta1, dtheta2] = *state;
-            let dtheta1 = dtheta1 + dt * ddtheta1;
-            let dtheta2 = dtheta2 + dt * ddtheta2;
+            let limit_1 = self.config.max_velocity_1;
+            let limit_2 = self.config.max_velocity_2;
+            let dtheta1 = (dtheta1 + dt * ddtheta1).clamp(-limit_1, limit_1);
+            let dtheta2 = (dtheta2 + dt * ddtheta2).clamp(-limit_2, limit_2);
             *state = [
                 theta1 + dt * dtheta1,
                 theta2 + dt * dtheta2,

@@ -269,3 +269,45 @@ fn bad_constants_are_errors() {
     assert_eq!(bad(|c| c.discount = 2.0), "discount");
     assert!(Acrobot::new(AcrobotConfig::default()).is_ok());
 }
+
+#[test]
+fn velocity_clipping_keeps_full_torque_finite() {
+    // Holding the elbow torque at +50 N m for the whole episode: with the default limits the
+    // velocities stay within |θ̇1| ≤ 4π, |θ̇2| ≤ 9π and everything is finite; without limits the
+    // same run spins far past them (an elbow at ~100 rad/s turns a radian per substep, where the
+    // explicit integration stops meaning anything; under feedback policies it overflows).
+    let run = |config: AcrobotConfig| {
+        let acrobot = Acrobot::new(config).unwrap();
+        let mut rng = ope_core::seeding::rng_for(0, &[]);
+        let mut state = acrobot.reset(&mut rng);
+        let mut peak = 0.0f64;
+        for _ in 0..acrobot.horizon() {
+            acrobot.step(&mut state, &[1.0], &mut rng).unwrap();
+            peak = peak.max(state[2].abs()).max(state[3].abs());
+            if !peak.is_finite() {
+                break;
+            }
+        }
+        (state, peak)
+    };
+    let (state, _) = run(AcrobotConfig::default());
+    assert!(state.iter().all(|x| x.is_finite()));
+    assert!(state[2].abs() <= 4.0 * std::f64::consts::PI + 1e-12);
+    assert!(state[3].abs() <= 9.0 * std::f64::consts::PI + 1e-12);
+    let (_, unclipped_peak) = run(AcrobotConfig {
+        max_velocity_1: f64::INFINITY,
+        max_velocity_2: f64::INFINITY,
+        ..AcrobotConfig::default()
+    });
+    assert!(
+        unclipped_peak > 50.0,
+        "unclipped peak velocity {unclipped_peak}"
+    );
+    assert!(
+        Acrobot::new(AcrobotConfig {
+            max_velocity_1: 0.0,
+            ..AcrobotConfig::default()
+        })
+        .is_err()
+    );
+}
