@@ -153,7 +153,7 @@ impl AcrobotConfig {
             ("max_velocity_1", self.max_velocity_1),
             ("max_velocity_2", self.max_velocity_2),
         ] {
-            if !(limit > 0.0) {
+            if limit.is_nan() || limit <= 0.0 {
                 return Err(invalid(
                     CONTEXT,
                     name,

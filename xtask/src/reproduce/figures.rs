@@ -7,6 +7,7 @@ use std::sync::Once;
 
 use anyhow::{Result, anyhow};
 use plotters::coord::Shift;
+use plotters::coord::combinators::LogCoord;
 use plotters::prelude::*;
 
 use super::aggregate::Results;
@@ -71,11 +72,64 @@ fn log_range(values: impl Iterator<Item = f64>) -> Option<std::ops::Range<f64>> 
     })
 }
 
-fn mse_chart<DB: DrawingBackend>(root: DrawingArea<DB, Shift>, results: &Results) -> Result<()>
+/// A log-log chart with a caption and labelled axes.
+type LogChart<'a, DB> = ChartContext<'a, DB, Cartesian2d<LogCoord<f64>, LogCoord<f64>>>;
+
+fn log_chart<'a, DB: DrawingBackend>(
+    root: &'a DrawingArea<DB, Shift>,
+    caption: String,
+    x: (std::ops::Range<f64>, &str),
+    y: (std::ops::Range<f64>, &str),
+) -> Result<LogChart<'a, DB>>
 where
     DB::ErrorType: 'static,
 {
     root.fill(&WHITE).map_err(|e| anyhow!("{e}"))?;
+    let mut chart = ChartBuilder::on(root)
+        .caption(caption, ("sans-serif", 24))
+        .margin(15)
+        .x_label_area_size(45)
+        .y_label_area_size(75)
+        .build_cartesian_2d(x.0.log_scale(), y.0.log_scale())
+        .map_err(|e| anyhow!("{e}"))?;
+    chart
+        .configure_mesh()
+        .x_desc(x.1)
+        .y_desc(y.1)
+        .label_style(("sans-serif", 14))
+        .draw()
+        .map_err(|e| anyhow!("{e}"))?;
+    Ok(chart)
+}
+
+/// Draws the legend and writes the figure out.
+fn finish<'a, DB: DrawingBackend + 'a>(
+    mut chart: LogChart<'a, DB>,
+    root: &DrawingArea<DB, Shift>,
+) -> Result<()>
+where
+    DB::ErrorType: 'static,
+{
+    chart
+        .configure_series_labels()
+        .background_style(WHITE.mix(0.8))
+        .border_style(BLACK)
+        .label_font(("sans-serif", 14))
+        .draw()
+        .map_err(|e| anyhow!("{e}"))?;
+    root.present().map_err(|e| anyhow!("{e}"))?;
+    Ok(())
+}
+
+/// A legend entry: a short line in the series' style.
+fn legend_line(style: ShapeStyle) -> impl Fn((i32, i32)) -> PathElement<(i32, i32)> {
+    move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], style)
+}
+
+fn mse_chart<DB: DrawingBackend>(root: DrawingArea<DB, Shift>, results: &Results) -> Result<()>
+where
+    DB::ErrorType: 'static,
+{
     let methods: Vec<_> = results
         .method_order
         .iter()
@@ -94,23 +148,13 @@ where
             .chain(m.mse_ci95.iter().flat_map(|ci| [ci[0], ci[1]]))
     }))
     .unwrap_or(1e-3..1.0);
-    let mut chart = ChartBuilder::on(&root)
-        .caption(
-            format!("{}: MSE of the estimate", results.experiment),
-            ("sans-serif", 24),
-        )
-        .margin(15)
-        .x_label_area_size(45)
-        .y_label_area_size(75)
-        .build_cartesian_2d(x_range.log_scale(), y_range.log_scale())
-        .map_err(|e| anyhow!("{e}"))?;
-    chart
-        .configure_mesh()
-        .x_desc("trajectories")
-        .y_desc("mean squared error")
-        .label_style(("sans-serif", 14))
-        .draw()
-        .map_err(|e| anyhow!("{e}"))?;
+    let caption = format!("{}: MSE of the estimate", results.experiment);
+    let mut chart = log_chart(
+        &root,
+        caption,
+        (x_range, "trajectories"),
+        (y_range, "mean squared error"),
+    )?;
     for (i, (key, m)) in methods.iter().enumerate() {
         let colour = colour(i);
         // The 95% band: upper edge forwards, lower edge backwards (positive values only).
@@ -144,15 +188,7 @@ where
                 PathElement::new(vec![(x, y), (x + 20, y)], colour.stroke_width(2))
             });
     }
-    chart
-        .configure_series_labels()
-        .background_style(WHITE.mix(0.8))
-        .border_style(BLACK)
-        .label_font(("sans-serif", 14))
-        .draw()
-        .map_err(|e| anyhow!("{e}"))?;
-    root.present().map_err(|e| anyhow!("{e}"))?;
-    Ok(())
+    finish(chart, &root)
 }
 
 /// A floor for band edges on a log axis: a tenth of the smallest positive MSE.
@@ -168,7 +204,6 @@ fn relative_chart<DB: DrawingBackend>(root: DrawingArea<DB, Shift>, results: &Re
 where
     DB::ErrorType: 'static,
 {
-    root.fill(&WHITE).map_err(|e| anyhow!("{e}"))?;
     let methods: Vec<_> = results
         .method_order
         .iter()
@@ -188,23 +223,13 @@ where
             .chain([0.5, 2.0]),
     )
     .unwrap_or(0.1..10.0);
-    let mut chart = ChartBuilder::on(&root)
-        .caption(
-            format!("{}: MSE relative to Monte Carlo", results.experiment),
-            ("sans-serif", 24),
-        )
-        .margin(15)
-        .x_label_area_size(45)
-        .y_label_area_size(75)
-        .build_cartesian_2d(x_range.clone().log_scale(), y_range.log_scale())
-        .map_err(|e| anyhow!("{e}"))?;
-    chart
-        .configure_mesh()
-        .x_desc("trajectories")
-        .y_desc("MSE / MSE of MC")
-        .label_style(("sans-serif", 14))
-        .draw()
-        .map_err(|e| anyhow!("{e}"))?;
+    let caption = format!("{}: MSE relative to Monte Carlo", results.experiment);
+    let mut chart = log_chart(
+        &root,
+        caption,
+        (x_range.clone(), "trajectories"),
+        (y_range, "MSE / MSE of MC"),
+    )?;
     chart
         .draw_series(LineSeries::new(
             [(x_range.start, 1.0), (x_range.end, 1.0)],
@@ -227,15 +252,7 @@ where
                 PathElement::new(vec![(x, y), (x + 20, y)], colour.stroke_width(2))
             });
     }
-    chart
-        .configure_series_labels()
-        .background_style(WHITE.mix(0.8))
-        .border_style(BLACK)
-        .label_font(("sans-serif", 14))
-        .draw()
-        .map_err(|e| anyhow!("{e}"))?;
-    root.present().map_err(|e| anyhow!("{e}"))?;
-    Ok(())
+    finish(chart, &root)
 }
 
 fn step_size_chart<DB: DrawingBackend>(
@@ -245,7 +262,6 @@ fn step_size_chart<DB: DrawingBackend>(
 where
     DB::ErrorType: 'static,
 {
-    root.fill(&WHITE).map_err(|e| anyhow!("{e}"))?;
     let points: Vec<(f64, f64, [f64; 2])> = results
         .method_order
         .iter()
@@ -262,23 +278,13 @@ where
     let x_range = log_range(points.iter().map(|p| p.0)).ok_or_else(|| anyhow!("no step sizes"))?;
     let y_range =
         log_range(points.iter().flat_map(|p| [p.1, p.2[0], p.2[1]]).chain(mc)).unwrap_or(1e-3..1.0);
-    let mut chart = ChartBuilder::on(&root)
-        .caption(
-            format!("{}: final MSE of BPG against α", results.experiment),
-            ("sans-serif", 24),
-        )
-        .margin(15)
-        .x_label_area_size(45)
-        .y_label_area_size(75)
-        .build_cartesian_2d(x_range.clone().log_scale(), y_range.log_scale())
-        .map_err(|e| anyhow!("{e}"))?;
-    chart
-        .configure_mesh()
-        .x_desc("step size α")
-        .y_desc("final mean squared error")
-        .label_style(("sans-serif", 14))
-        .draw()
-        .map_err(|e| anyhow!("{e}"))?;
+    let caption = format!("{}: final MSE of BPG against α", results.experiment);
+    let mut chart = log_chart(
+        &root,
+        caption,
+        (x_range.clone(), "step size α"),
+        (y_range, "final mean squared error"),
+    )?;
     if let Some(mc) = mc {
         chart
             .draw_series(LineSeries::new(
@@ -287,7 +293,7 @@ where
             ))
             .map_err(|e| anyhow!("{e}"))?
             .label("MC")
-            .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], BLACK.stroke_width(1)));
+            .legend(legend_line(BLACK.stroke_width(1)));
     }
     let blue = colour(1);
     chart
@@ -297,7 +303,7 @@ where
         ))
         .map_err(|e| anyhow!("{e}"))?
         .label("BPG")
-        .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], blue.stroke_width(2)));
+        .legend(legend_line(blue.stroke_width(2)));
     let floor = y_lower(&points.iter().map(|p| p.1).collect::<Vec<_>>());
     chart
         .draw_series(
@@ -306,15 +312,7 @@ where
             }),
         )
         .map_err(|e| anyhow!("{e}"))?;
-    chart
-        .configure_series_labels()
-        .background_style(WHITE.mix(0.8))
-        .border_style(BLACK)
-        .label_font(("sans-serif", 14))
-        .draw()
-        .map_err(|e| anyhow!("{e}"))?;
-    root.present().map_err(|e| anyhow!("{e}"))?;
-    Ok(())
+    finish(chart, &root)
 }
 
 /// Draws the figures of one experiment into `dir`.
