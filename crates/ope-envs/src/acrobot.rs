@@ -31,7 +31,15 @@
 //! Each action applies τ = clip(torque_scale · a, −max_torque, max_torque) for `substeps`
 //! semi-implicit Euler substeps of `substep_time` (velocities first, from the accelerations at
 //! the substep's start, then angles with the new velocities). Unlike gymnasium, angles are not
-//! wrapped and velocities are not clipped (SPEC §4 does neither).
+//! wrapped and velocities are not clipped to gymnasium's bounds (SPEC §4 does neither).
+//!
+//! **Speed limit** (a decision SPEC §4 does not make): after each substep's velocity update
+//! the links' absolute angular speeds |φ̇1|, |φ̇2| are capped at `max_angular_speed`, default
+//! 50π rad/s. That is Box2D's limit in rllab's `DoublePendulumEnv` (Box2D never rotates a body
+//! by more than π/2 in one step, and rllab's world steps 0.01 s). Without it the explicit
+//! integration diverges: a constant full torque (a = 1) drives the state to infinity within
+//! the 50 actions, so a strong policy's roll-outs would end in NaN. A substep that stays
+//! under the limit is computed exactly as without it.
 
 use ope_core::{Environment, Transition};
 use rand::{Rng, RngExt};
@@ -83,6 +91,16 @@ pub struct AcrobotConfig {
     pub initial_angle_std: f64,
     /// The standard deviation of the initial absolute angular velocities φ̇1, φ̇2 (rad/s), 0.01.
     pub initial_velocity_std: f64,
+    /// The cap on the absolute angular speeds |φ̇1|, |φ̇2| (rad/s) after every substep, 50π
+    /// (Box2D's π/2 per 0.01 s step; see the module documentation). `f64::INFINITY` disables
+    /// it.
+    #[serde(default = "default_max_angular_speed")]
+    pub max_angular_speed: f64,
+}
+
+/// 50π rad/s: Box2D's maximum rotation of π/2 per step, for rllab's 0.01 s step.
+fn default_max_angular_speed() -> f64 {
+    0.5 * std::f64::consts::PI / 0.01
 }
 
 impl Default for AcrobotConfig {
@@ -105,6 +123,7 @@ impl Default for AcrobotConfig {
             discount: 1.0,
             initial_angle_std: 0.1,
             initial_velocity_std: 0.01,
+            max_angular_speed: default_max_angular_speed(),
         }
     }
 }
@@ -116,7 +135,8 @@ impl AcrobotConfig {
     /// [`crate::Error::InvalidParameter`] naming the field: masses, lengths, centre-of-mass
     /// distances and the substep time must be finite and positive, inertias, the maximum torque
     /// and the initial deviations finite and non-negative, g and the torque scale finite, the
-    /// substeps and the horizon at least 1, and the discount in \[0, 1\].
+    /// substeps and the horizon at least 1, the discount in \[0, 1\], and the maximum angular
+    /// speed positive.
     pub fn validate(&self) -> Result<()> {
         check_positive(CONTEXT, "link_mass_1", self.link_mass_1)?;
         check_positive(CONTEXT, "link_mass_2", self.link_mass_2)?;
@@ -140,7 +160,18 @@ impl AcrobotConfig {
         check_horizon(CONTEXT, self.horizon)?;
         check_discount(CONTEXT, self.discount)?;
         check_non_negative(CONTEXT, "initial_angle_std", self.initial_angle_std)?;
-        check_non_negative(CONTEXT, "initial_velocity_std", self.initial_velocity_std)
+        check_non_negative(CONTEXT, "initial_velocity_std", self.initial_velocity_std)?;
+        if self.max_angular_speed.is_nan() || self.max_angular_speed <= 0.0 {
+            return Err(invalid(
+                CONTEXT,
+                "max_angular_speed",
+                format!(
+                    "must be positive (or infinite), got {}",
+                    self.max_angular_speed
+                ),
+            ));
+        }
+        Ok(())
     }
 }
 
@@ -318,8 +349,17 @@ impl Environment for Acrobot {
         for _ in 0..self.config.substeps {
             let (ddtheta1, ddtheta2) = self.accelerations(*state, torque);
             let [theta1, theta2, dtheta1, dtheta2] = *state;
-            let dtheta1 = dtheta1 + dt * ddtheta1;
-            let dtheta2 = dtheta2 + dt * ddtheta2;
+            let mut dtheta1 = dtheta1 + dt * ddtheta1;
+            let mut dtheta2 = dtheta2 + dt * ddtheta2;
+            let limit = self.config.max_angular_speed;
+            let dphi2 = dtheta1 + dtheta2;
+            if dtheta1.abs() > limit || dphi2.abs() > limit {
+                // Only then recompute θ̇2 from the capped absolute speeds, so that a substep
+                // under the limit keeps its bits.
+                let dphi1 = dtheta1.clamp(-limit, limit);
+                dtheta1 = dphi1;
+                dtheta2 = dphi2.clamp(-limit, limit) - dphi1;
+            }
             *state = [
                 theta1 + dt * dtheta1,
                 theta2 + dt * dtheta2,

@@ -269,3 +269,51 @@ fn bad_constants_are_errors() {
     assert_eq!(bad(|c| c.discount = 2.0), "discount");
     assert!(Acrobot::new(AcrobotConfig::default()).is_ok());
 }
+
+/// A constant full torque (a = 1, τ = 50) for the whole horizon from 20 initial states:
+/// without the speed limit the explicit integration diverges to a non-finite state for some of
+/// them; with the default limit of 50π rad/s (Box2D's in rllab) every absolute angular speed
+/// stays within it and every state stays finite.
+#[test]
+fn the_speed_limit_keeps_full_torque_roll_outs_finite() {
+    let limit = AcrobotConfig::default().max_angular_speed;
+    assert_eq!(limit, 50.0 * PI);
+    let unlimited = Acrobot::new(AcrobotConfig {
+        max_angular_speed: f64::INFINITY,
+        ..AcrobotConfig::default()
+    })
+    .unwrap();
+    let acrobot = Acrobot::default();
+    let mut n_diverged = 0;
+    for i in 0..20 {
+        let start = acrobot.reset(&mut rng_for(5, &[i]));
+        let mut rng = rng_for(0, &[0]);
+        let mut state = start;
+        for _ in 0..50 {
+            unlimited.step(&mut state, &[1.0], &mut rng).unwrap();
+        }
+        n_diverged += usize::from(!state.iter().all(|v| v.is_finite()));
+
+        let mut state = start;
+        for _ in 0..50 {
+            acrobot.step(&mut state, &[1.0], &mut rng).unwrap();
+            let [_, _, dtheta1, dtheta2] = state;
+            assert!(state.iter().all(|v| v.is_finite()), "{state:?}");
+            let dphi2 = dtheta1 + dtheta2;
+            // φ̇2 is recomputed as (capped φ̇2 − φ̇1) + φ̇1: within a rounding of the limit.
+            assert!(dtheta1.abs() <= limit && dphi2.abs() <= limit * (1.0 + 1e-12));
+        }
+    }
+    assert!(n_diverged > 0, "some unlimited roll-outs diverge");
+    let bad = AcrobotConfig {
+        max_angular_speed: f64::NAN,
+        ..AcrobotConfig::default()
+    };
+    assert!(matches!(
+        Acrobot::new(bad),
+        Err(Error::InvalidParameter {
+            name: "max_angular_speed",
+            ..
+        })
+    ));
+}
