@@ -70,6 +70,16 @@ pub enum Error {
         reason: String,
     },
 
+    /// Training could not go on: the caller's evaluation callback failed, a configuration value
+    /// is out of range, or a computed quantity is not finite.
+    #[error("{algorithm}: {reason}")]
+    Training {
+        /// `"REINFORCE"`, `"TRPO"` or `"linear baseline"`.
+        algorithm: &'static str,
+        /// What went wrong, with the iteration where it happened.
+        reason: String,
+    },
+
     /// Reading or writing a file failed.
     #[error("cannot {action} {path}: {source}")]
     Io {

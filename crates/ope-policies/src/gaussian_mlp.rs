@@ -386,8 +386,9 @@ impl GaussianMlp {
         }
         self.parameters.copy_from_slice(parameters);
         for ((s, inv), &l) in self.std.iter_mut().zip(&mut self.inv_std).zip(log_std) {
-            *s = l.exp();
-            *inv = (-l).exp();
+            // The pure-Rust libm: the same bits on every CPU (glibc's exp does not promise it).
+            *s = libm::exp(l);
+            *inv = libm::exp(-l);
         }
         self.log_density_at_mean = -log_std.iter().map(|l| l + HALF_LN_2PI).sum::<f64>();
         for layer in &self.layers {

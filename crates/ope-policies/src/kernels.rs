@@ -359,6 +359,81 @@ mod tests {
         }
     }
 
+    /// The portable kernels give the same bits whichever instruction set pulp dispatches to:
+    /// the loops are run here under pulp's scalar fallback and, where the CPU has it, under
+    /// AVX2+FMA (x86-64-v3; the workspace does not enable pulp's AVX-512 level, so these are
+    /// the only two paths). Rust never contracts `a * b + c` into a fused multiply-add and the
+    /// loops vectorise across independent outputs only, so no sum is reordered; this test
+    /// checks that on inputs whose products and sums all round.
+    #[test]
+    fn portable_kernels_do_not_depend_on_the_instruction_set() {
+        use pulp::Simd;
+        let scalar = IsaJob::new();
+        let mut job = scalar.clone();
+        pulp::Scalar::new().vectorize(
+            #[inline(always)]
+            || job.run(),
+        );
+        let scalar = job;
+        let mut job = IsaJob::new();
+        with_simd(
+            #[inline(always)]
+            || job.run(),
+        );
+        assert_eq!(scalar, job, "pulp's dispatched level differs from scalar");
+        #[cfg(target_arch = "x86_64")]
+        if let Some(v3) = pulp::x86::V3::try_new() {
+            let mut job = IsaJob::new();
+            v3.vectorize(
+                #[inline(always)]
+                || job.run(),
+            );
+            assert_eq!(scalar, job, "AVX2+FMA differs from scalar");
+        }
+    }
+
+    /// The buffers of the instruction-set test; `run` is inlined into each dispatch so that
+    /// its loops are compiled for that instruction set.
+    #[derive(Debug, Clone, PartialEq)]
+    struct IsaJob {
+        input: Vec<f64>,
+        weights: Vec<f64>,
+        delta: Vec<f64>,
+        output: Vec<f64>,
+        grad: Vec<f64>,
+        activations: Vec<f64>,
+    }
+
+    impl IsaJob {
+        const N: usize = 13;
+        const D_IN: usize = 35;
+        const D_OUT: usize = 37;
+
+        fn new() -> Self {
+            // Irrational-looking values: every product and sum rounds.
+            let value = |i: usize| ((i as f64 + 0.5) * 0.618_033_988_749_895).sin() * 1.7;
+            let (n, d_in, d_out) = (Self::N, Self::D_IN, Self::D_OUT);
+            Self {
+                input: (0..n * d_in).map(value).collect(),
+                weights: (0..d_in * d_out).map(|i| value(i + 1000)).collect(),
+                delta: (0..n * d_out).map(|i| value(i + 5000)).collect(),
+                output: vec![0.25; n * d_out],
+                grad: vec![0.5; d_in * d_out],
+                activations: (0..n * d_out).map(|i| value(i + 9000) * 12.0).collect(),
+            }
+        }
+
+        #[inline(always)]
+        fn run(&mut self) {
+            let (d_in, d_out) = (Self::D_IN, Self::D_OUT);
+            accumulate_rows(&self.input, d_in, &self.weights, d_out, &mut self.output);
+            accumulate_outer_products(&self.input, d_in, &self.delta, d_out, &mut self.grad);
+            for a in self.activations.iter_mut() {
+                *a = tanh(*a);
+            }
+        }
+    }
+
     fn check_kernels_agree(n: usize, d_in: usize, d_out: usize) {
         let value = |i: usize| ((i * 7919) % 17) as f64 / 8.0 - 1.0;
         let input: Vec<f64> = (0..n * d_in).map(value).collect();

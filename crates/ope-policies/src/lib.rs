@@ -12,6 +12,8 @@
 //!   TRPO needs (means, the closed-form KL and its gradient, Fisher-vector products).
 //! - [`checkpoint`]: compact binary files (a versioned header and a bincode payload) for every
 //!   policy.
+//! - [`training`]: REINFORCE for softmax tables and TRPO (with rllab's linear feature
+//!   baseline) for Gaussian MLPs, on any [`ope_core::Environment`].
 //!
 //! ## Example: the weighted score of a batch
 //!
@@ -38,6 +40,7 @@ mod error;
 mod gaussian_mlp;
 mod kernels;
 mod softmax_table;
+pub mod training;
 
 pub use action::ContinuousAction;
 pub use error::{Error, Result};

@@ -198,7 +198,10 @@ impl SoftmaxTable {
 
     /// Recomputes π, log π and the cumulative probabilities from θ, state by state, with the
     /// log-sum-exp shift by the row maximum so that any finite θ gives finite log π for the
-    /// row's best action and no overflow.
+    /// row's best action and no overflow. exp and ln come from the pure-Rust `libm` crate, not
+    /// the platform's libm: glibc picks FMA or SSE2 code for them at run time and the two
+    /// differ in the last bit for about 1 argument in 1,500, which would make trained tables
+    /// differ between machines.
     fn refresh_cache(&mut self) {
         let a_count = self.n_actions;
         for s in 0..self.n_states {
@@ -206,17 +209,19 @@ impl SoftmaxTable {
             let theta = &self.theta[range.clone()];
             let max = theta.iter().fold(f64::NEG_INFINITY, |m, &t| m.max(t));
             let log_probs = &mut self.log_probabilities[range.clone()];
-            let mut sum = 0.0;
-            for (lp, &t) in log_probs.iter_mut().zip(theta) {
-                *lp = (t - max) / self.temperature;
-                sum += lp.exp();
-            }
-            // sum ≥ 1 (the maximum contributes exp(0)), so its log is finite.
-            let log_sum = sum.ln();
             let probs = &mut self.probabilities[range.clone()];
+            let mut sum = 0.0;
+            for ((lp, p), &t) in log_probs.iter_mut().zip(probs.iter_mut()).zip(theta) {
+                *lp = (t - max) / self.temperature;
+                *p = libm::exp(*lp);
+                sum += *p;
+            }
+            // sum ≥ 1 (the maximum contributes exp(0)), so its log is finite. π = e^z / Σ e^z
+            // by division, so equal preferences give exactly 1/A.
+            let log_sum = libm::log(sum);
             for (p, lp) in probs.iter_mut().zip(log_probs.iter_mut()) {
                 *lp -= log_sum;
-                *p = lp.exp();
+                *p /= sum;
             }
             let cumulative = &mut self.cumulative[range];
             let mut running = 0.0;
