@@ -1,7 +1,12 @@
 //! `cargo xtask`: the project's command line. One module per subcommand; run
 //! `cargo xtask --help` for the list.
 
+mod domains;
 mod estimate;
+mod ground_truth;
+mod plot;
+mod progress;
+mod train_policies;
 
 use std::process::ExitCode;
 
@@ -21,6 +26,10 @@ struct Cli {
 enum Command {
     /// Estimate a policy's value from logged trajectories (JSON Lines).
     Estimate(estimate::Args),
+    /// The true value of a policy: exact on the gridworlds, Monte Carlo otherwise.
+    GroundTruth(ground_truth::Args),
+    /// Train the shipped evaluation policies (REINFORCE, TRPO); --check verifies them.
+    TrainPolicies(train_policies::Args),
     /// Reproduce the paper's experiments and write a report.
     Reproduce,
 }
@@ -29,6 +38,8 @@ fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Estimate(args) => estimate::run(&args),
+        Command::GroundTruth(args) => ground_truth::run(&args),
+        Command::TrainPolicies(args) => train_policies::run(&args),
         Command::Reproduce => Err(anyhow::anyhow!(
             "the experiments are not built yet: `cargo xtask reproduce` will run MC, BPG and \
              Oracle-CEM on the 4x4 gridworld (π1, π2), MC, BPG, DR and DR-BPG on the stochastic \
