@@ -20,7 +20,7 @@ pub(crate) struct Args {
     /// 1,000,000 on the continuous domains).
     #[arg(long)]
     rollouts: Option<usize>,
-    /// Seed of the Monte Carlo roll-outs (roll-out i uses rng_for(seed, [i])).
+    /// Seed of the Monte Carlo roll-outs (roll-out i is seeded from the pair seed, i).
     #[arg(long, default_value_t = GROUND_TRUTH_SEED)]
     seed: u64,
     /// Print one JSON object instead of a sentence.
