@@ -300,16 +300,19 @@ pub(crate) fn monte_carlo(
     progress: &AtomicU64,
 ) -> Result<MonteCarloValue> {
     use ope_envs::monte_carlo_value_with_progress as mc;
+    // ope-envs' roll-out error already quotes its source: flatten it so that the message is
+    // not repeated by the error chain.
+    let flat = |e: ope_envs::Error| anyhow::anyhow!("{e}");
     let value = match (domain, policy) {
         (Domain::Gridworld | Domain::StochasticGridworld, DomainPolicy::Table(table)) => {
             let gridworld = domain.gridworld().expect("a gridworld");
-            mc(&gridworld, table, n_rollouts, seed, progress)?
+            mc(&gridworld, table, n_rollouts, seed, progress).map_err(flat)?
         }
         (Domain::CartPoleSwingUp, DomainPolicy::Gaussian(mlp)) => {
-            mc(&CartPoleSwingUp::default(), mlp, n_rollouts, seed, progress)?
+            mc(&CartPoleSwingUp::default(), mlp, n_rollouts, seed, progress).map_err(flat)?
         }
         (Domain::Acrobot, DomainPolicy::Gaussian(mlp)) => {
-            mc(&Acrobot::default(), mlp, n_rollouts, seed, progress)?
+            mc(&Acrobot::default(), mlp, n_rollouts, seed, progress).map_err(flat)?
         }
         _ => bail!("the policy does not fit {}", domain.name()),
     };
