@@ -1,8 +1,13 @@
 //! `cargo xtask`: the project's command line. One module per subcommand; run
 //! `cargo xtask --help` for the list.
 
+mod domains;
 mod estimate;
+mod ground_truth;
+mod plot;
+mod progress;
 mod reproduce;
+mod train_policies;
 
 use std::process::ExitCode;
 
@@ -22,6 +27,10 @@ struct Cli {
 enum Command {
     /// Estimate a policy's value from logged trajectories (JSON Lines).
     Estimate(estimate::Args),
+    /// The true value of a policy: exact on the gridworlds, Monte Carlo otherwise.
+    GroundTruth(ground_truth::Args),
+    /// Train the shipped evaluation policies (REINFORCE, TRPO); --check verifies them.
+    TrainPolicies(train_policies::Args),
     /// Reproduce the paper's experiments and write a report.
     Reproduce(reproduce::Args),
     /// Combine the output folders of sharded `reproduce --shard I/N` runs.
@@ -32,6 +41,8 @@ fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Estimate(args) => estimate::run(&args),
+        Command::GroundTruth(args) => ground_truth::run(&args),
+        Command::TrainPolicies(args) => train_policies::run(&args),
         Command::Reproduce(args) => reproduce::run(&args),
         Command::Merge(args) => reproduce::merge(&args),
     };

@@ -270,44 +270,50 @@ fn bad_constants_are_errors() {
     assert!(Acrobot::new(AcrobotConfig::default()).is_ok());
 }
 
+/// A constant full torque (a = 1, τ = 50) for the whole horizon from 20 initial states:
+/// without the speed limit the explicit integration diverges to a non-finite state for some of
+/// them; with the default limit of 50π rad/s (Box2D's in rllab) every absolute angular speed
+/// stays within it and every state stays finite.
 #[test]
-fn velocity_clipping_keeps_full_torque_finite() {
-    // Holding the elbow torque at +50 N m for the whole episode: with the default limits the
-    // velocities stay within |θ̇1| ≤ 4π, |θ̇2| ≤ 9π and everything is finite; without limits the
-    // same run spins far past them (an elbow at ~100 rad/s turns a radian per substep, where the
-    // explicit integration stops meaning anything; under feedback policies it overflows).
-    let run = |config: AcrobotConfig| {
-        let acrobot = Acrobot::new(config).unwrap();
-        let mut rng = ope_core::seeding::rng_for(0, &[]);
-        let mut state = acrobot.reset(&mut rng);
-        let mut peak = 0.0f64;
-        for _ in 0..acrobot.horizon() {
-            acrobot.step(&mut state, &[1.0], &mut rng).unwrap();
-            peak = peak.max(state[2].abs()).max(state[3].abs());
-            if !peak.is_finite() {
-                break;
-            }
-        }
-        (state, peak)
-    };
-    let (state, _) = run(AcrobotConfig::default());
-    assert!(state.iter().all(|x| x.is_finite()));
-    assert!(state[2].abs() <= 4.0 * std::f64::consts::PI + 1e-12);
-    assert!(state[3].abs() <= 9.0 * std::f64::consts::PI + 1e-12);
-    let (_, unclipped_peak) = run(AcrobotConfig {
-        max_velocity_1: f64::INFINITY,
-        max_velocity_2: f64::INFINITY,
+fn the_speed_limit_keeps_full_torque_roll_outs_finite() {
+    let limit = AcrobotConfig::default().max_angular_speed;
+    assert_eq!(limit, 50.0 * PI);
+    let unlimited = Acrobot::new(AcrobotConfig {
+        max_angular_speed: f64::INFINITY,
         ..AcrobotConfig::default()
-    });
-    assert!(
-        unclipped_peak > 50.0,
-        "unclipped peak velocity {unclipped_peak}"
-    );
-    assert!(
-        Acrobot::new(AcrobotConfig {
-            max_velocity_1: 0.0,
-            ..AcrobotConfig::default()
+    })
+    .unwrap();
+    let acrobot = Acrobot::default();
+    let mut n_diverged = 0;
+    for i in 0..20 {
+        let start = acrobot.reset(&mut rng_for(5, &[i]));
+        let mut rng = rng_for(0, &[0]);
+        let mut state = start;
+        for _ in 0..50 {
+            unlimited.step(&mut state, &[1.0], &mut rng).unwrap();
+        }
+        n_diverged += usize::from(!state.iter().all(|v| v.is_finite()));
+
+        let mut state = start;
+        for _ in 0..50 {
+            acrobot.step(&mut state, &[1.0], &mut rng).unwrap();
+            let [_, _, dtheta1, dtheta2] = state;
+            assert!(state.iter().all(|v| v.is_finite()), "{state:?}");
+            let dphi2 = dtheta1 + dtheta2;
+            // φ̇2 is recomputed as (capped φ̇2 − φ̇1) + φ̇1: within a rounding of the limit.
+            assert!(dtheta1.abs() <= limit && dphi2.abs() <= limit * (1.0 + 1e-12));
+        }
+    }
+    assert!(n_diverged > 0, "some unlimited roll-outs diverge");
+    let bad = AcrobotConfig {
+        max_angular_speed: f64::NAN,
+        ..AcrobotConfig::default()
+    };
+    assert!(matches!(
+        Acrobot::new(bad),
+        Err(Error::InvalidParameter {
+            name: "max_angular_speed",
+            ..
         })
-        .is_err()
-    );
+    ));
 }

@@ -1,9 +1,8 @@
 //! Figures of an experiment, as SVG and PNG: MSE against trajectories on log axes with 95%
-//! bands, relative MSE to MC, and the step-size sweep. PNG text uses the DejaVu Sans font
-//! shipped in `xtask/assets` (a fresh machine may have no fonts).
+//! bands, relative MSE to MC, and the step-size sweep, with the font and palette of
+//! [`crate::plot`].
 
 use std::path::Path;
-use std::sync::Once;
 
 use anyhow::{Result, anyhow};
 use plotters::coord::Shift;
@@ -14,35 +13,18 @@ use super::aggregate::Results;
 
 const WIDTH: u32 = 900;
 const HEIGHT: u32 = 600;
-const FONT: &[u8] = include_bytes!("../../assets/DejaVuSans.ttf");
-
-fn register_font() -> Result<()> {
-    static ONCE: Once = Once::new();
-    let mut result = Ok(());
-    ONCE.call_once(|| {
-        result = plotters::style::register_font("sans-serif", FontStyle::Normal, FONT)
-            .map_err(|_| anyhow!("the embedded font cannot be read"));
-    });
-    result
-}
-
+/// Black for Monte Carlo, then the shared palette.
 fn colour(i: usize) -> RGBColor {
-    const PALETTE: [RGBColor; 7] = [
-        RGBColor(0, 0, 0),
-        RGBColor(31, 119, 180),
-        RGBColor(214, 39, 40),
-        RGBColor(44, 160, 44),
-        RGBColor(148, 103, 189),
-        RGBColor(255, 127, 14),
-        RGBColor(140, 86, 75),
-    ];
-    PALETTE[i % PALETTE.len()]
+    match i {
+        0 => BLACK,
+        _ => crate::plot::PALETTE[(i - 1) % crate::plot::PALETTE.len()],
+    }
 }
 
 /// Draws `$chart(root, $results)` into `<stem>.svg` and `<stem>.png` in `$dir`.
 macro_rules! both {
     ($dir:expr, $stem:expr, $chart:ident, $results:expr) => {{
-        register_font()?;
+        crate::plot::register_font()?;
         let svg = $dir.join(format!("{}.svg", $stem));
         $chart(
             SVGBackend::new(&svg, (WIDTH, HEIGHT)).into_drawing_area(),
