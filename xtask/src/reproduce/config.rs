@@ -55,17 +55,6 @@ impl Domain {
             Domain::Acrobot => "acrobot-pie",
         }
     }
-
-    /// BPG's step size α in the main experiments: the best of the paper's sweep
-    /// {1e-2, ..., 1e-6} in our `step-size` experiment (full profile) on this domain.
-    pub(crate) fn step_size(self) -> f64 {
-        match self {
-            Domain::Gridworld => 1e-5,
-            Domain::StochasticGridworld => 1e-5,
-            Domain::CartpoleSwingup => 1e-5,
-            Domain::Acrobot => 1e-5,
-        }
-    }
 }
 
 /// How a method is run.
@@ -184,8 +173,32 @@ impl Profile {
     }
 }
 
-/// The step sizes of the sweep (the paper's range).
-pub(crate) const STEP_SIZES: [f64; 5] = [1e-2, 1e-3, 1e-4, 1e-5, 1e-6];
+/// The step sizes of the sweep on a domain: the paper's range {1e-2, ..., 1e-6}, extended
+/// down to 1e-10 on the continuous domains, where every step size of the paper's range makes
+/// the behavior policy collapse (SPEC §3: when the best sits at an end of the range, extend
+/// the sweep past it).
+pub(crate) fn step_sizes(domain: Domain) -> &'static [f64] {
+    if domain.is_tabular() {
+        &[1e-2, 1e-3, 1e-4, 1e-5, 1e-6]
+    } else {
+        &[1e-2, 1e-3, 1e-4, 1e-5, 1e-6, 1e-7, 1e-8, 1e-9, 1e-10]
+    }
+}
+
+/// BPG's step size α in the comparison experiments. Chosen with the `step-size` sweep and the
+/// exact oracle (the exact MSE of the behavior policy after 100 iterations, 8 trials): on the
+/// 4x4 gridworld π1 is best at 1e-4 and diverges in some trials at 1e-3, while π2 (nearly
+/// deterministic, so its scores are small) is best at 1e-3; the stochastic gridworld's π1 at
+/// 1e-4. On cart-pole 1e-8 is the largest that does not collapse the behavior policy; on
+/// acrobot even 1e-9 collapses it within 100 iterations, so it runs at 1e-10.
+fn comparison_step_size(name: &str) -> f64 {
+    match name {
+        "gridworld-pi2" => 1e-3,
+        "cartpole-swingup" => 1e-8,
+        "acrobot" => 1e-10,
+        _ => 1e-4,
+    }
+}
 
 /// The experiment groups `--only` accepts; each expands to one or more experiments.
 pub(crate) const GROUPS: [&str; 7] = [
@@ -214,29 +227,29 @@ pub(crate) fn experiments(profile: Profile, seed: u64) -> Vec<Experiment> {
             seed,
         }
     };
-    let bpg = |domain: Domain| MethodKind::Bpg {
-        step_size: domain.step_size(),
+    let bpg = |name: &str| MethodKind::Bpg {
+        step_size: comparison_step_size(name),
     };
-    let gridworld_methods = || {
+    let gridworld_methods = |name: &str| {
         vec![
             Method::new("mc", MethodKind::Mc),
-            Method::new("bpg", bpg(Domain::Gridworld)),
+            Method::new("bpg", bpg(name)),
             Method::new("oracle-cem", MethodKind::OracleCem),
         ]
     };
-    let alpha = Domain::StochasticGridworld.step_size();
+    let alpha = comparison_step_size("stochastic-gridworld");
     let mut list = vec![
         comparison(
             "gridworld-pi1",
             Domain::Gridworld,
             "gridworld-pi1",
-            gridworld_methods(),
+            gridworld_methods("gridworld-pi1"),
         ),
         comparison(
             "gridworld-pi2",
             Domain::Gridworld,
             "gridworld-pi2",
-            gridworld_methods(),
+            gridworld_methods("gridworld-pi2"),
         ),
         comparison(
             "stochastic-gridworld",
@@ -244,7 +257,7 @@ pub(crate) fn experiments(profile: Profile, seed: u64) -> Vec<Experiment> {
             Domain::StochasticGridworld.default_policy(),
             vec![
                 Method::new("mc", MethodKind::Mc),
-                Method::new("bpg", bpg(Domain::StochasticGridworld)),
+                Method::new("bpg", bpg("stochastic-gridworld")),
                 Method::new("dr", MethodKind::Dr),
                 Method::new("dr-bpg", MethodKind::DrBpg { step_size: alpha }),
                 Method::new("pdis-bpg", MethodKind::PdisBpg { step_size: alpha }),
@@ -258,14 +271,14 @@ pub(crate) fn experiments(profile: Profile, seed: u64) -> Vec<Experiment> {
             domain.default_policy(),
             vec![
                 Method::new("mc", MethodKind::Mc),
-                Method::new("bpg", bpg(domain)),
+                Method::new("bpg", bpg(domain.name())),
             ],
         ));
     }
     for domain in Domain::ALL {
         let (trials, iterations) = profile.step_size_budget(domain);
         let mut methods = vec![Method::new("mc", MethodKind::Mc)];
-        methods.extend(STEP_SIZES.iter().map(|&step_size| {
+        methods.extend(step_sizes(domain).iter().map(|&step_size| {
             Method::new(format!("bpg@{step_size:e}"), MethodKind::Bpg { step_size })
         }));
         list.push(Experiment {
@@ -287,7 +300,7 @@ pub(crate) fn experiments(profile: Profile, seed: u64) -> Vec<Experiment> {
             purpose: Purpose::Unbiasedness,
             domain,
             policy: domain.default_policy().into(),
-            methods: vec![Method::new("bpg", bpg(domain))],
+            methods: vec![Method::new("bpg", bpg(comparison_name(domain)))],
             trials,
             iterations,
             batch_size: domain.batch_size(),
@@ -295,6 +308,15 @@ pub(crate) fn experiments(profile: Profile, seed: u64) -> Vec<Experiment> {
         });
     }
     list
+}
+
+/// The comparison experiment whose evaluation policy and step size a domain's sweep and
+/// unbiasedness check share.
+fn comparison_name(domain: Domain) -> &'static str {
+    match domain {
+        Domain::Gridworld => "gridworld-pi1",
+        other => other.name(),
+    }
 }
 
 /// Whether `experiment` belongs to the group `group` of `--only`.

@@ -179,6 +179,12 @@ pub(crate) fn section(results: &Results) -> String {
                     let last = |k: &String| *results.methods[k].mse.last().unwrap();
                     last(a).total_cmp(&last(b))
                 });
+            if !config.domain.is_tabular() {
+                let _ = writeln!(
+                    text,
+                    "- The sweep extends below the paper's range (1e-2 … 1e-6) down to 1e-10: on this domain every step size of the paper's range collapses the behavior policy."
+                );
+            }
             if let Some(best) = best {
                 let _ = writeln!(text, "- The lowest final MSE is at **{best}**.");
                 let order = &results.method_order;
