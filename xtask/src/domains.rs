@@ -16,16 +16,20 @@ use ope_policies::{GaussianMlp, MlpConfig, SoftmaxTable};
 /// the shipped continuous policies' values were computed with.
 pub(crate) const GROUND_TRUTH_SEED: u64 = 20_170_806;
 
-/// One of the paper's four domains.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+/// One of the paper's four domains; serialised by its command-line name.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
 pub(crate) enum Domain {
     /// The deterministic 4x4 gridworld.
+    #[serde(rename = "gridworld")]
     Gridworld,
     /// The 10x10 gridworld with slips.
+    #[serde(rename = "stochastic-gridworld")]
     StochasticGridworld,
     /// Cart-pole swing-up.
+    #[serde(rename = "cartpole-swingup")]
     CartPoleSwingUp,
     /// Acrobot swing-up.
+    #[serde(rename = "acrobot")]
     Acrobot,
 }
 
@@ -103,6 +107,67 @@ impl Domain {
     pub(crate) fn shipped_file(self, name: &str) -> String {
         let extension = if self.is_tabular() { "json" } else { "bin" };
         format!("{}-{name}.{extension}", self.name())
+    }
+}
+
+/// A domain's environment with an evaluation policy of its class, ready to run.
+pub(crate) enum Loaded {
+    /// A gridworld and a softmax table.
+    Tabular {
+        gridworld: Gridworld,
+        policy: SoftmaxTable,
+    },
+    /// Cart-pole swing-up and a Gaussian MLP.
+    CartPole {
+        environment: CartPoleSwingUp,
+        policy: GaussianMlp,
+    },
+    /// Acrobot and a Gaussian MLP.
+    Acrobot {
+        environment: Acrobot,
+        policy: GaussianMlp,
+    },
+}
+
+impl Loaded {
+    /// Pairs `domain` with `policy`, which must be of the domain's class.
+    pub(crate) fn new(domain: Domain, policy: DomainPolicy) -> Result<Self> {
+        Ok(match (domain, policy) {
+            (Domain::Gridworld | Domain::StochasticGridworld, DomainPolicy::Table(policy)) => {
+                Loaded::Tabular {
+                    gridworld: domain.gridworld().expect("a tabular domain"),
+                    policy,
+                }
+            }
+            (Domain::CartPoleSwingUp, DomainPolicy::Gaussian(policy)) => Loaded::CartPole {
+                environment: CartPoleSwingUp::default(),
+                policy,
+            },
+            (Domain::Acrobot, DomainPolicy::Gaussian(policy)) => Loaded::Acrobot {
+                environment: Acrobot::default(),
+                policy,
+            },
+            _ => bail!("the policy does not fit {}", domain.name()),
+        })
+    }
+}
+
+/// The ground truth stored beside a shipped policy, `<domain>-<name>.meta.json`: its value and
+/// standard error (0 when exact).
+pub(crate) fn shipped_truth(domain: Domain, name: &str) -> Result<(f64, f64)> {
+    let path = shipped_policies_dir().join(format!("{}-{name}.meta.json", domain.name()));
+    let text = std::fs::read_to_string(&path)
+        .with_context(|| format!("cannot read the ground truth in {}", path.display()))?;
+    let meta: serde_json::Value = serde_json::from_str(&text)
+        .with_context(|| format!("{} is not valid JSON", path.display()))?;
+    match (meta["value"].as_f64(), meta["std_error"].as_f64()) {
+        (Some(value), Some(std_error)) if value.is_finite() && std_error.is_finite() => {
+            Ok((value, std_error))
+        }
+        _ => bail!(
+            "{} has no finite \"value\" and \"std_error\"",
+            path.display()
+        ),
     }
 }
 

@@ -3,58 +3,17 @@
 
 use serde::{Deserialize, Serialize};
 
-/// One of the paper's four domains.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
-#[serde(rename_all = "kebab-case")]
-pub(crate) enum Domain {
-    /// The deterministic 4x4 gridworld.
-    Gridworld,
-    /// The 10x10 gridworld with slips.
-    StochasticGridworld,
-    /// Cart-pole swing-up.
-    CartpoleSwingup,
-    /// Acrobot swing-up.
-    Acrobot,
+use crate::domains::Domain;
+
+/// SPEC §4: k = 100 trajectories per iteration on the gridworlds, 500 on the continuous tasks.
+pub(crate) fn batch_size(domain: Domain) -> usize {
+    if domain.is_tabular() { 100 } else { 500 }
 }
 
-impl Domain {
-    pub(crate) const ALL: [Domain; 4] = [
-        Domain::Gridworld,
-        Domain::StochasticGridworld,
-        Domain::CartpoleSwingup,
-        Domain::Acrobot,
-    ];
-
-    /// The name used on the command line and in file names.
-    pub(crate) fn name(self) -> &'static str {
-        match self {
-            Domain::Gridworld => "gridworld",
-            Domain::StochasticGridworld => "stochastic-gridworld",
-            Domain::CartpoleSwingup => "cartpole-swingup",
-            Domain::Acrobot => "acrobot",
-        }
-    }
-
-    pub(crate) fn is_tabular(self) -> bool {
-        matches!(self, Domain::Gridworld | Domain::StochasticGridworld)
-    }
-
-    /// SPEC §4: k = 100 trajectories per iteration on the gridworlds, 500 on the continuous
-    /// tasks.
-    pub(crate) fn batch_size(self) -> usize {
-        if self.is_tabular() { 100 } else { 500 }
-    }
-
-    /// The shipped evaluation policy the domain's experiments use by default (SPEC §6: the
-    /// stochastic gridworld uses its π1).
-    pub(crate) fn default_policy(self) -> &'static str {
-        match self {
-            Domain::Gridworld => "gridworld-pi1",
-            Domain::StochasticGridworld => "stochastic-gridworld-pi1",
-            Domain::CartpoleSwingup => "cartpole-swingup-pie",
-            Domain::Acrobot => "acrobot-pie",
-        }
-    }
+/// The shipped evaluation policy a domain's sweep and unbiasedness check use (SPEC §6: the
+/// stochastic gridworld's experiments use its π1).
+fn default_policy(domain: Domain) -> &'static str {
+    if domain.is_tabular() { "pi1" } else { "pie" }
 }
 
 /// How a method is run.
@@ -115,7 +74,7 @@ pub(crate) struct Experiment {
     pub(crate) purpose: Purpose,
     /// The domain.
     pub(crate) domain: Domain,
-    /// The shipped evaluation policy (a file stem in `data/policies/`).
+    /// The shipped evaluation policy (`pi1`, `pi2` or `pie`).
     pub(crate) policy: String,
     /// The methods, in report order; the first is the reference for relative MSE where it is
     /// MC.
@@ -223,7 +182,7 @@ pub(crate) fn experiments(profile: Profile, seed: u64) -> Vec<Experiment> {
             methods,
             trials,
             iterations,
-            batch_size: domain.batch_size(),
+            batch_size: batch_size(domain),
             seed,
         }
     };
@@ -242,19 +201,19 @@ pub(crate) fn experiments(profile: Profile, seed: u64) -> Vec<Experiment> {
         comparison(
             "gridworld-pi1",
             Domain::Gridworld,
-            "gridworld-pi1",
+            "pi1",
             gridworld_methods("gridworld-pi1"),
         ),
         comparison(
             "gridworld-pi2",
             Domain::Gridworld,
-            "gridworld-pi2",
+            "pi2",
             gridworld_methods("gridworld-pi2"),
         ),
         comparison(
             "stochastic-gridworld",
             Domain::StochasticGridworld,
-            Domain::StochasticGridworld.default_policy(),
+            default_policy(Domain::StochasticGridworld),
             vec![
                 Method::new("mc", MethodKind::Mc),
                 Method::new("bpg", bpg("stochastic-gridworld")),
@@ -264,11 +223,11 @@ pub(crate) fn experiments(profile: Profile, seed: u64) -> Vec<Experiment> {
             ],
         ),
     ];
-    for domain in [Domain::CartpoleSwingup, Domain::Acrobot] {
+    for domain in [Domain::CartPoleSwingUp, Domain::Acrobot] {
         list.push(comparison(
             domain.name(),
             domain,
-            domain.default_policy(),
+            default_policy(domain),
             vec![
                 Method::new("mc", MethodKind::Mc),
                 Method::new("bpg", bpg(domain.name())),
@@ -285,11 +244,11 @@ pub(crate) fn experiments(profile: Profile, seed: u64) -> Vec<Experiment> {
             name: format!("step-size-{}", domain.name()),
             purpose: Purpose::StepSize,
             domain,
-            policy: domain.default_policy().into(),
+            policy: default_policy(domain).into(),
             methods,
             trials,
             iterations,
-            batch_size: domain.batch_size(),
+            batch_size: batch_size(domain),
             seed,
         });
     }
@@ -299,11 +258,11 @@ pub(crate) fn experiments(profile: Profile, seed: u64) -> Vec<Experiment> {
             name: format!("unbiasedness-{}", domain.name()),
             purpose: Purpose::Unbiasedness,
             domain,
-            policy: domain.default_policy().into(),
+            policy: default_policy(domain).into(),
             methods: vec![Method::new("bpg", bpg(comparison_name(domain)))],
             trials,
             iterations,
-            batch_size: domain.batch_size(),
+            batch_size: batch_size(domain),
             seed,
         });
     }

@@ -23,8 +23,9 @@ use std::time::Instant;
 use anyhow::{Context, Result, bail};
 use rayon::prelude::*;
 
+use crate::domains::Loaded;
 use config::{Experiment, GROUPS, Profile};
-use run::{Setup, TrialRecord};
+use run::TrialRecord;
 use store::Shard;
 
 /// Flags of `cargo xtask reproduce`.
@@ -104,29 +105,22 @@ fn select(args: &Args) -> Result<Vec<Experiment>> {
     Ok(selected)
 }
 
-/// A loaded experiment: its configuration, environment and policy, and per method the hash
-/// stored trials must carry.
-struct Loaded {
+/// An experiment ready to run: its configuration, environment and policy, and per method the
+/// hash stored trials must carry.
+struct Prepared {
     experiment: Experiment,
-    setup: Setup,
+    setup: Loaded,
     hashes: Vec<u64>,
 }
 
-fn load(experiment: Experiment) -> Result<Loaded> {
-    let setup = Setup::load(&experiment)?;
-    let extension = if experiment.domain.is_tabular() {
-        "json"
-    } else {
-        "bin"
-    };
-    let path = run::policy_path(&experiment.policy, extension);
-    let bytes = std::fs::read(&path).with_context(|| format!("cannot read {}", path.display()))?;
+fn prepare(experiment: Experiment) -> Result<Prepared> {
+    let (setup, bytes) = run::load(&experiment)?;
     let hashes = experiment
         .methods
         .iter()
         .map(|m| store::config_hash(&experiment, m, &bytes))
         .collect();
-    Ok(Loaded {
+    Ok(Prepared {
         experiment,
         setup,
         hashes,
@@ -202,7 +196,10 @@ pub(crate) fn run(args: &Args) -> Result<()> {
         pool = pool.num_threads(threads);
     }
     let pool = pool.build().context("cannot start the worker threads")?;
-    let loaded: Vec<Loaded> = experiments.into_iter().map(load).collect::<Result<_>>()?;
+    let loaded: Vec<Prepared> = experiments
+        .into_iter()
+        .map(prepare)
+        .collect::<Result<_>>()?;
     for l in &loaded {
         store::save_config(&args.out, &l.experiment)?;
     }
@@ -294,7 +291,7 @@ pub(crate) fn merge(args: &MergeArgs) -> Result<()> {
             .position(|n| *n == e.name)
             .unwrap_or(usize::MAX)
     });
-    let loaded: Vec<Loaded> = present.into_iter().map(load).collect::<Result<_>>()?;
+    let loaded: Vec<Prepared> = present.into_iter().map(prepare).collect::<Result<_>>()?;
     let report = finish(target, &loaded, &command_line())?;
     println!("merged {copied} trial files; report: {}", report.display());
     Ok(())
@@ -302,7 +299,7 @@ pub(crate) fn merge(args: &MergeArgs) -> Result<()> {
 
 /// Aggregates every experiment from its trial files, writes results, tables and figures, and
 /// the report.
-fn finish(out: &Path, loaded: &[Loaded], command: &str) -> Result<PathBuf> {
+fn finish(out: &Path, loaded: &[Prepared], command: &str) -> Result<PathBuf> {
     let mut sections = Vec::new();
     for l in loaded {
         let experiment = &l.experiment;
@@ -322,9 +319,9 @@ fn finish(out: &Path, loaded: &[Loaded], command: &str) -> Result<PathBuf> {
             }
             trials.insert(method.key.clone(), records);
         }
-        let truth = l.setup.truth(experiment)?;
+        let truth = run::truth(&l.setup, experiment)?;
         let exact = if experiment.purpose == config::Purpose::Comparison {
-            l.setup.exact_baselines()?
+            run::exact_baselines(&l.setup)?
         } else {
             None
         };
@@ -360,7 +357,7 @@ fn git_commit() -> String {
     let git = |args: &[&str]| {
         std::process::Command::new("git")
             .args(args)
-            .current_dir(run::workspace_root())
+            .current_dir(crate::domains::workspace_root())
             .output()
             .ok()
             .filter(|o| o.status.success())

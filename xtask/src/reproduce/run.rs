@@ -1,7 +1,5 @@
 //! Running one trial of one method of an experiment, and the record it leaves.
 
-use std::path::{Path, PathBuf};
-
 use anyhow::{Context, Result, bail};
 use bps::exact::ExactOracle;
 use bps::{
@@ -9,12 +7,13 @@ use bps::{
     Problem,
 };
 use ope_core::{DifferentiablePolicy, Environment, Estimator};
-use ope_envs::{Acrobot, CartPoleSwingUp, Gridworld};
+use ope_envs::Gridworld;
 use ope_models::{MaximumLikelihoodConfig, MaximumLikelihoodModel};
-use ope_policies::{GaussianMlp, SoftmaxTable};
+use ope_policies::SoftmaxTable;
 use serde::{Deserialize, Serialize};
 
-use super::config::{Domain, Experiment, Method, MethodKind, trial_seed};
+use super::config::{Experiment, Method, MethodKind, trial_seed};
+use crate::domains::{self, Loaded};
 
 /// What one trial of one method leaves behind: enough to aggregate MSE curves, and nothing that
 /// depends on the machine or the time.
@@ -47,21 +46,6 @@ pub(crate) struct TrialRecord {
     pub(crate) final_behavior_exact_mse_overflows: bool,
 }
 
-/// The workspace root (xtask lives one level below it).
-pub(crate) fn workspace_root() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR"))
-        .parent()
-        .expect("xtask is inside the workspace")
-        .to_path_buf()
-}
-
-/// `data/policies/<name>.<extension>`.
-pub(crate) fn policy_path(name: &str, extension: &str) -> PathBuf {
-    workspace_root()
-        .join("data/policies")
-        .join(format!("{name}.{extension}"))
-}
-
 /// The ground truth ρ(πe) with its standard error (0 when exact).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub(crate) struct Truth {
@@ -82,124 +66,66 @@ pub(crate) struct ExactBaselines {
     pub(crate) is_floor: Option<f64>,
 }
 
-/// A loaded domain: the environment and evaluation policy of an experiment.
-pub(crate) enum Setup {
-    Tabular {
-        gridworld: Gridworld,
-        policy: SoftmaxTable,
-    },
-    Cartpole {
-        environment: CartPoleSwingUp,
-        policy: GaussianMlp,
-    },
-    Acrobot {
-        environment: Acrobot,
-        policy: GaussianMlp,
-    },
+/// Loads the domain and the shipped evaluation policy of `experiment`, and the bytes of the
+/// policy's file (part of every trial's configuration hash).
+pub(crate) fn load(experiment: &Experiment) -> Result<(Loaded, Vec<u8>)> {
+    let domain = experiment.domain;
+    let dir = domains::shipped_policies_dir();
+    let policy = domains::resolve_policy(domain, &experiment.policy, &dir)?;
+    let path = dir.join(domain.shipped_file(&experiment.policy));
+    let bytes = std::fs::read(&path).with_context(|| format!("cannot read {}", path.display()))?;
+    Ok((Loaded::new(domain, policy)?, bytes))
 }
 
-impl Setup {
-    /// Loads the domain and the shipped evaluation policy of `experiment`.
-    pub(crate) fn load(experiment: &Experiment) -> Result<Self> {
-        Ok(match experiment.domain {
-            Domain::Gridworld | Domain::StochasticGridworld => {
-                let gridworld = if experiment.domain == Domain::Gridworld {
-                    Gridworld::deterministic()
-                } else {
-                    Gridworld::stochastic()
-                };
-                let path = policy_path(&experiment.policy, "json");
-                let policy = SoftmaxTable::load_json(&path)
-                    .with_context(|| format!("cannot load {}", path.display()))?;
-                policy.check_shape(gridworld.n_states(), 4)?;
-                Setup::Tabular { gridworld, policy }
-            }
-            Domain::CartpoleSwingup => Setup::Cartpole {
-                environment: CartPoleSwingUp::default(),
-                policy: load_mlp(&experiment.policy, 4)?,
-            },
-            Domain::Acrobot => Setup::Acrobot {
-                environment: Acrobot::default(),
-                policy: load_mlp(&experiment.policy, 6)?,
-            },
-        })
-    }
-
-    /// ρ(πe): exact for the gridworlds, the shipped Monte Carlo value otherwise.
-    pub(crate) fn truth(&self, experiment: &Experiment) -> Result<Truth> {
-        match self {
-            Setup::Tabular { gridworld, policy } => Ok(Truth {
-                value: gridworld.mdp().evaluate_policy(policy)?.value(),
-                std_error: 0.0,
-            }),
-            _ => shipped_truth(&experiment.policy),
-        }
-    }
-
-    /// The exact per-trajectory MSEs of MC and of the best softmax behavior policies.
-    pub(crate) fn exact_baselines(&self) -> Result<Option<ExactBaselines>> {
-        let Setup::Tabular { gridworld, policy } = self else {
-            return Ok(None);
-        };
-        let table = policy.probability_matrix();
-        let best = |estimator| -> Result<f64> {
-            let oracle = ExactOracle::new(gridworld.mdp(), table, estimator, None)?;
-            let best = oracle.best_behavior(
-                policy.theta(),
-                policy.temperature(),
-                bps::exact::DescentConfig::default(),
-            )?;
-            Ok(best.mse.mse_per_trajectory)
-        };
-        let is = ExactOracle::new(gridworld.mdp(), table, Estimator::Is, None)?;
-        Ok(Some(ExactBaselines {
-            mc: is.mse(table)?.mse_per_trajectory,
-            best_is: best(Estimator::Is)?,
-            best_pdis: best(Estimator::Pdis)?,
-            is_floor: is.importance_sampling_floor(),
-        }))
-    }
-}
-
-fn load_mlp(name: &str, observation_dim: usize) -> Result<GaussianMlp> {
-    let path = policy_path(name, "bin");
-    let policy: GaussianMlp = ope_policies::checkpoint::load(&path)
-        .with_context(|| format!("cannot load {}", path.display()))?;
-    policy.check_dims(observation_dim, 1)?;
-    Ok(policy)
-}
-
-/// The Monte Carlo ground truth stored beside a shipped continuous policy.
-fn shipped_truth(name: &str) -> Result<Truth> {
-    let path = policy_path(name, "meta.json");
-    let text = std::fs::read_to_string(&path)
-        .with_context(|| format!("cannot read the ground truth in {}", path.display()))?;
-    let meta: serde_json::Value = serde_json::from_str(&text)
-        .with_context(|| format!("{} is not valid JSON", path.display()))?;
-    let value = meta["value"].as_f64();
-    let std_error = meta["std_error"].as_f64();
-    match (value, std_error) {
-        (Some(value), Some(std_error)) if value.is_finite() && std_error.is_finite() => {
+/// ρ(πe): exact for the gridworlds, the shipped Monte Carlo value otherwise.
+pub(crate) fn truth(loaded: &Loaded, experiment: &Experiment) -> Result<Truth> {
+    match loaded {
+        Loaded::Tabular { policy, .. } => Ok(Truth {
+            value: domains::exact_value(experiment.domain, policy)?,
+            std_error: 0.0,
+        }),
+        _ => {
+            let (value, std_error) = domains::shipped_truth(experiment.domain, &experiment.policy)?;
             Ok(Truth { value, std_error })
         }
-        _ => bail!(
-            "{} has no finite \"value\" and \"std_error\"",
-            path.display()
-        ),
     }
+}
+
+/// The exact per-trajectory MSEs of MC and of the best softmax behavior policies.
+pub(crate) fn exact_baselines(loaded: &Loaded) -> Result<Option<ExactBaselines>> {
+    let Loaded::Tabular { gridworld, policy } = loaded else {
+        return Ok(None);
+    };
+    let table = policy.probability_matrix();
+    let best = |estimator| -> Result<f64> {
+        let oracle = ExactOracle::new(gridworld.mdp(), table, estimator, None)?;
+        let best = oracle.best_behavior(
+            policy.theta(),
+            policy.temperature(),
+            bps::exact::DescentConfig::default(),
+        )?;
+        Ok(best.mse.mse_per_trajectory)
+    };
+    let is = ExactOracle::new(gridworld.mdp(), table, Estimator::Is, None)?;
+    Ok(Some(ExactBaselines {
+        mc: is.mse(table)?.mse_per_trajectory,
+        best_is: best(Estimator::Is)?,
+        best_pdis: best(Estimator::Pdis)?,
+        is_floor: is.importance_sampling_floor(),
+    }))
 }
 
 /// Runs trial `trial` of `method`.
 pub(crate) fn run_trial(
-    setup: &Setup,
+    loaded: &Loaded,
     experiment: &Experiment,
     method: &Method,
     trial: usize,
     config_hash: u64,
 ) -> Result<TrialRecord> {
     let seed = trial_seed(experiment, trial);
-    let (report, final_mse): (_, Result<Option<f64>, bps::Error>) = match setup {
-        Setup::Tabular { gridworld, policy } => {
+    let (report, final_mse): (_, Result<Option<f64>, bps::Error>) = match loaded {
+        Loaded::Tabular { gridworld, policy } => {
             let report = run_generic(gridworld, policy, experiment, method, seed, || {
                 MaximumLikelihoodModel::with_policy(
                     MaximumLikelihoodConfig::for_mdp(gridworld.mdp()),
@@ -212,14 +138,14 @@ pub(crate) fn run_trial(
                 final_behavior_mse(gridworld, policy, method, &report.behavior_parameters);
             (report, final_mse)
         }
-        Setup::Cartpole {
+        Loaded::CartPole {
             environment,
             policy,
         } => (
             run_generic(environment, policy, experiment, method, seed, no_model)?,
             Ok(None),
         ),
-        Setup::Acrobot {
+        Loaded::Acrobot {
             environment,
             policy,
         } => (
