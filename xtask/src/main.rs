@@ -1,6 +1,7 @@
 //! `cargo xtask`: the project's command line. One module per subcommand; run
 //! `cargo xtask --help` for the list.
 
+mod bpg;
 mod domains;
 mod estimate;
 mod ground_truth;
@@ -31,6 +32,8 @@ enum Command {
     GroundTruth(ground_truth::Args),
     /// Train the shipped evaluation policies (REINFORCE, TRPO); --check verifies them.
     TrainPolicies(train_policies::Args),
+    /// One behavior policy search run (BPG, PDIS-BPG, DR-BPG, Oracle-CEM or MC).
+    Bpg(bpg::Args),
     /// Reproduce the paper's experiments and write a report.
     Reproduce(reproduce::Args),
     /// Combine the output folders of sharded `reproduce --shard I/N` runs.
@@ -43,6 +46,7 @@ fn main() -> ExitCode {
         Command::Estimate(args) => estimate::run(&args),
         Command::GroundTruth(args) => ground_truth::run(&args),
         Command::TrainPolicies(args) => train_policies::run(&args),
+        Command::Bpg(args) => bpg::run(&args),
         Command::Reproduce(args) => reproduce::run(&args),
         Command::Merge(args) => reproduce::merge(&args),
     };

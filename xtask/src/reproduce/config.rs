@@ -144,17 +144,18 @@ pub(crate) fn step_sizes(domain: Domain) -> &'static [f64] {
     }
 }
 
-/// BPG's step size α in the comparison experiments. Chosen with the `step-size` sweep and the
+/// BPG's step size α for an evaluation policy of a domain, in the comparison experiments and
+/// as `cargo xtask bpg`'s default. Chosen with the `step-size` sweep and the
 /// exact oracle (the exact MSE of the behavior policy after 100 iterations, 8 trials): on the
 /// 4x4 gridworld π1 is best at 1e-4 and diverges in some trials at 1e-3, while π2 (nearly
 /// deterministic, so its scores are small) is best at 1e-3; the stochastic gridworld's π1 at
 /// 1e-4. On cart-pole 1e-8 is the largest that does not collapse the behavior policy; on
 /// acrobot even 1e-9 collapses it within 100 iterations, so it runs at 1e-10.
-fn comparison_step_size(name: &str) -> f64 {
-    match name {
-        "gridworld-pi2" => 1e-3,
-        "cartpole-swingup" => 1e-8,
-        "acrobot" => 1e-10,
+pub(crate) fn default_step_size(domain: Domain, policy: &str) -> f64 {
+    match (domain, policy) {
+        (Domain::Gridworld, "pi2") => 1e-3,
+        (Domain::CartPoleSwingUp, _) => 1e-8,
+        (Domain::Acrobot, _) => 1e-10,
         _ => 1e-4,
     }
 }
@@ -186,29 +187,29 @@ pub(crate) fn experiments(profile: Profile, seed: u64) -> Vec<Experiment> {
             seed,
         }
     };
-    let bpg = |name: &str| MethodKind::Bpg {
-        step_size: comparison_step_size(name),
+    let bpg = |domain: Domain, policy: &str| MethodKind::Bpg {
+        step_size: default_step_size(domain, policy),
     };
-    let gridworld_methods = |name: &str| {
+    let gridworld_methods = |policy: &str| {
         vec![
             Method::new("mc", MethodKind::Mc),
-            Method::new("bpg", bpg(name)),
+            Method::new("bpg", bpg(Domain::Gridworld, policy)),
             Method::new("oracle-cem", MethodKind::OracleCem),
         ]
     };
-    let alpha = comparison_step_size("stochastic-gridworld");
+    let alpha = default_step_size(Domain::StochasticGridworld, "pi1");
     let mut list = vec![
         comparison(
             "gridworld-pi1",
             Domain::Gridworld,
             "pi1",
-            gridworld_methods("gridworld-pi1"),
+            gridworld_methods("pi1"),
         ),
         comparison(
             "gridworld-pi2",
             Domain::Gridworld,
             "pi2",
-            gridworld_methods("gridworld-pi2"),
+            gridworld_methods("pi2"),
         ),
         comparison(
             "stochastic-gridworld",
@@ -216,7 +217,7 @@ pub(crate) fn experiments(profile: Profile, seed: u64) -> Vec<Experiment> {
             default_policy(Domain::StochasticGridworld),
             vec![
                 Method::new("mc", MethodKind::Mc),
-                Method::new("bpg", bpg("stochastic-gridworld")),
+                Method::new("bpg", bpg(Domain::StochasticGridworld, "pi1")),
                 Method::new("dr", MethodKind::Dr),
                 Method::new("dr-bpg", MethodKind::DrBpg { step_size: alpha }),
                 Method::new("pdis-bpg", MethodKind::PdisBpg { step_size: alpha }),
@@ -230,7 +231,7 @@ pub(crate) fn experiments(profile: Profile, seed: u64) -> Vec<Experiment> {
             default_policy(domain),
             vec![
                 Method::new("mc", MethodKind::Mc),
-                Method::new("bpg", bpg(domain.name())),
+                Method::new("bpg", bpg(domain, "pie")),
             ],
         ));
     }
@@ -259,7 +260,7 @@ pub(crate) fn experiments(profile: Profile, seed: u64) -> Vec<Experiment> {
             purpose: Purpose::Unbiasedness,
             domain,
             policy: default_policy(domain).into(),
-            methods: vec![Method::new("bpg", bpg(comparison_name(domain)))],
+            methods: vec![Method::new("bpg", bpg(domain, default_policy(domain)))],
             trials,
             iterations,
             batch_size: batch_size(domain),
@@ -267,15 +268,6 @@ pub(crate) fn experiments(profile: Profile, seed: u64) -> Vec<Experiment> {
         });
     }
     list
-}
-
-/// The comparison experiment whose evaluation policy and step size a domain's sweep and
-/// unbiasedness check share.
-fn comparison_name(domain: Domain) -> &'static str {
-    match domain {
-        Domain::Gridworld => "gridworld-pi1",
-        other => other.name(),
-    }
 }
 
 /// Whether `experiment` belongs to the group `group` of `--only`.

@@ -7,10 +7,10 @@
 //! `results.json`.
 
 mod aggregate;
-mod config;
+pub(crate) mod config;
 mod figures;
 mod report;
-mod run;
+pub(crate) mod run;
 mod store;
 
 use std::collections::BTreeMap;

@@ -115,6 +115,48 @@ pub(crate) fn exact_baselines(loaded: &Loaded) -> Result<Option<ExactBaselines>>
     }))
 }
 
+/// One run of a method: what `cargo xtask bpg` and every trial of `reproduce` execute.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(crate) struct RunSpec {
+    /// The method and its step size.
+    pub(crate) kind: MethodKind,
+    /// Iterations.
+    pub(crate) iterations: usize,
+    /// k, trajectories per iteration.
+    pub(crate) batch_size: usize,
+    /// The run's seed.
+    pub(crate) seed: u64,
+}
+
+/// Runs `spec` on `loaded`, showing every iteration's record to `observer`.
+pub(crate) fn run_search(
+    loaded: &Loaded,
+    spec: &RunSpec,
+    observer: &mut (dyn FnMut(&bps::IterationRecord) + Send),
+) -> Result<bps::RunReport> {
+    match loaded {
+        Loaded::Tabular { gridworld, policy } => {
+            let model = || {
+                MaximumLikelihoodModel::with_policy(
+                    MaximumLikelihoodConfig::for_mdp(gridworld.mdp()),
+                    policy,
+                )
+                .map(|m| Box::new(m) as _)
+                .map_err(Into::into)
+            };
+            run_generic(gridworld, policy, spec, model, observer)
+        }
+        Loaded::CartPole {
+            environment,
+            policy,
+        } => run_generic(environment, policy, spec, no_model, observer),
+        Loaded::Acrobot {
+            environment,
+            policy,
+        } => run_generic(environment, policy, spec, no_model, observer),
+    }
+}
+
 /// Runs trial `trial` of `method`.
 pub(crate) fn run_trial(
     loaded: &Loaded,
@@ -124,34 +166,18 @@ pub(crate) fn run_trial(
     config_hash: u64,
 ) -> Result<TrialRecord> {
     let seed = trial_seed(experiment, trial);
-    let (report, final_mse): (_, Result<Option<f64>, bps::Error>) = match loaded {
+    let spec = RunSpec {
+        kind: method.kind,
+        iterations: experiment.iterations,
+        batch_size: experiment.batch_size,
+        seed,
+    };
+    let report = run_search(loaded, &spec, &mut |_| {})?;
+    let final_mse = match loaded {
         Loaded::Tabular { gridworld, policy } => {
-            let report = run_generic(gridworld, policy, experiment, method, seed, || {
-                MaximumLikelihoodModel::with_policy(
-                    MaximumLikelihoodConfig::for_mdp(gridworld.mdp()),
-                    policy,
-                )
-                .map(|m| Box::new(m) as _)
-                .map_err(Into::into)
-            })?;
-            let final_mse =
-                final_behavior_mse(gridworld, policy, method, &report.behavior_parameters);
-            (report, final_mse)
+            final_behavior_mse(gridworld, policy, method, &report.behavior_parameters)
         }
-        Loaded::CartPole {
-            environment,
-            policy,
-        } => (
-            run_generic(environment, policy, experiment, method, seed, no_model)?,
-            Ok(None),
-        ),
-        Loaded::Acrobot {
-            environment,
-            policy,
-        } => (
-            run_generic(environment, policy, experiment, method, seed, no_model)?,
-            Ok(None),
-        ),
+        _ => Ok(None),
     };
     let (final_behavior_exact_mse, final_behavior_exact_mse_overflows) = match final_mse {
         Ok(mse) => (mse, false),
@@ -182,16 +208,15 @@ pub(crate) fn run_trial(
 type BoxedModel<O, A> = Box<dyn ope_models::LearnedModel<O, A>>;
 
 fn no_model<O, A>() -> Result<BoxedModel<O, A>> {
-    bail!("DR methods need a tabular domain")
+    bail!("DR methods need a tabular domain (a model of the MDP)")
 }
 
 fn run_generic<E, P>(
     environment: &E,
     policy: &P,
-    experiment: &Experiment,
-    method: &Method,
-    seed: u64,
+    spec: &RunSpec,
     model: impl Fn() -> Result<BoxedModel<E::Observation, E::Action>>,
+    observer: &mut (dyn FnMut(&bps::IterationRecord) + Send),
 ) -> Result<bps::RunReport>
 where
     E: Environment,
@@ -204,7 +229,7 @@ where
         step_size,
         ..BpgConfig::default()
     };
-    let search: Box<dyn BehaviorSearch<E, P>> = match method.kind {
+    let search: Box<dyn BehaviorSearch<E, P>> = match spec.kind {
         MethodKind::Mc => Box::new(OnPolicy::monte_carlo(policy)),
         MethodKind::Dr => Box::new(OnPolicy::doubly_robust(policy, model()?)),
         MethodKind::Bpg { step_size } => {
@@ -223,10 +248,12 @@ where
     let problem = Problem {
         environment,
         evaluation_policy: policy,
-        batch_size: experiment.batch_size,
-        seed,
+        batch_size: spec.batch_size,
+        seed: spec.seed,
     };
-    Ok(Executor::new(problem, search, experiment.iterations).run()?)
+    Ok(Executor::new(problem, search, spec.iterations)
+        .with_observer(observer)
+        .run()?)
 }
 
 /// The exact per-trajectory MSE of the behavior policy a tabular run ended with.
