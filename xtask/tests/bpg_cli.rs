@@ -26,6 +26,7 @@ const SMALL: [&str; 8] = [
 
 #[test]
 fn every_method_prints_the_documented_json() {
+    let mut firsts = Vec::new();
     for method in ["mc", "bpg", "pdis-bpg", "dr-bpg", "oracle-cem"] {
         let output = bpg(&[&SMALL[..], &["--method", method, "--json"]].concat(), "2");
         assert!(
@@ -44,12 +45,15 @@ fn every_method_prints_the_documented_json() {
         assert_eq!(iterations.len(), 4);
         assert_eq!(iterations[3]["n_trajectories"], 80);
         assert_eq!(iterations[3]["estimate"], json["estimate"]);
-        // Every method starts on-policy from the same seed: the first batch is the same.
-        assert_eq!(
-            iterations[0]["uncentered_variance"].as_f64().unwrap() > 0.0,
-            true
-        );
+        firsts.push(iterations[0]["estimate"].as_f64().unwrap());
     }
+    // Every method starts on-policy with the same seed: the first batch, and so its estimate,
+    // is the same (DR-BPG's first model has seen no data, so it is PDIS, which on-policy is the
+    // return).
+    assert!(
+        firsts.windows(2).all(|w| (w[0] - w[1]).abs() < 1e-9),
+        "{firsts:?}"
+    );
 }
 
 #[test]
