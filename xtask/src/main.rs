@@ -4,6 +4,7 @@
 mod bpg;
 mod domains;
 mod estimate;
+mod exact_mse;
 mod ground_truth;
 mod plot;
 mod progress;
@@ -32,6 +33,10 @@ enum Command {
     GroundTruth(ground_truth::Args),
     /// Train the shipped evaluation policies (REINFORCE, TRPO); --check verifies them.
     TrainPolicies(train_policies::Args),
+    /// The exact per-trajectory MSE of IS, PDIS or DR under a behavior policy (gridworlds).
+    ExactMse(exact_mse::Args),
+    /// The best softmax behavior policy by descent on the exact MSE (gridworlds).
+    BestBehavior(exact_mse::BestArgs),
     /// One behavior policy search run (BPG, PDIS-BPG, DR-BPG, Oracle-CEM or MC).
     Bpg(bpg::Args),
     /// Reproduce the paper's experiments and write a report.
@@ -47,6 +52,8 @@ fn main() -> ExitCode {
         Command::GroundTruth(args) => ground_truth::run(&args),
         Command::TrainPolicies(args) => train_policies::run(&args),
         Command::Bpg(args) => bpg::run(&args),
+        Command::ExactMse(args) => exact_mse::run(&args),
+        Command::BestBehavior(args) => exact_mse::best(&args),
         Command::Reproduce(args) => reproduce::run(&args),
         Command::Merge(args) => reproduce::merge(&args),
     };
