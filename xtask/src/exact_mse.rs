@@ -179,7 +179,9 @@ struct BestJson<'a> {
     value: f64,
     on_policy_mse_per_trajectory: f64,
     best_mse_per_trajectory: f64,
-    ratio: f64,
+    /// best / on-policy; null when the on-policy MSE is 0 to rounding (DR with an exact model
+    /// of deterministic dynamics), where there is nothing to reduce.
+    ratio: Option<f64>,
     importance_sampling_floor: Option<f64>,
     iterations: usize,
     converged: bool,
@@ -212,13 +214,15 @@ pub(crate) fn best(args: &BestArgs) -> Result<()> {
         .then(|| oracle.importance_sampling_floor())
         .flatten();
     let (on_policy, found) = (best.initial.mse_per_trajectory, best.mse.mse_per_trajectory);
+    let rho2 = best.mse.value * best.mse.value;
+    let ratio = (on_policy > 1e-12 * rho2.max(1.0)).then(|| found / on_policy);
     if args.common.json {
         let output = BestJson {
             estimator: &args.common.estimator,
             value: best.mse.value,
             on_policy_mse_per_trajectory: on_policy,
             best_mse_per_trajectory: found,
-            ratio: found / on_policy,
+            ratio,
             importance_sampling_floor: floor,
             iterations: best.history.len() - 1,
             converged: best.converged,
@@ -226,13 +230,21 @@ pub(crate) fn best(args: &BestArgs) -> Result<()> {
             out: args.out.display().to_string(),
         };
         println!("{}", serde_json::to_string(&output)?);
+    } else if ratio.is_none() {
+        println!(
+            "{} on {} with πe = {} already has zero MSE on-policy (to rounding): there is nothing for a behavior policy to reduce; πe written to {}",
+            args.common.estimator.to_uppercase(),
+            setup.domain.name(),
+            args.common.eval,
+            args.out.display()
+        );
     } else {
         println!(
             "best softmax behavior policy for {} on {} with πe = {}: per-trajectory MSE {found:.6} against {on_policy:.6} on-policy (ratio {:.4}); {} L-BFGS steps in {seconds:.2}s{}; written to {}",
             args.common.estimator.to_uppercase(),
             setup.domain.name(),
             args.common.eval,
-            found / on_policy,
+            ratio.unwrap_or(1.0),
             best.history.len() - 1,
             if best.converged {
                 ""

@@ -39,8 +39,26 @@ fn on_policy_exact_mse_is_the_variance_of_the_return_for_is_and_pdis() {
     assert!((is["value"].as_f64().unwrap() - 10.870021188908543).abs() < 1e-9);
     let m = |j: &serde_json::Value| j["mse_per_trajectory"].as_f64().unwrap();
     assert!((m(&is) - m(&pdis)).abs() < 1e-9 * m(&is));
-    let v = is["value"].as_f64().unwrap();
-    assert!((is["second_moment"].as_f64().unwrap() - v * v - m(&is)).abs() < 1e-9 * m(&is));
+    // The variance of the return, by a different route: the exact distribution of g(H) under π1
+    // (integer rewards, γ = 1) from the shipped table.
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .parent()
+        .unwrap();
+    let pi1 = ope_policies::SoftmaxTable::load_json(root.join("data/policies/gridworld-pi1.json"))
+        .unwrap();
+    let gridworld = ope_envs::Gridworld::deterministic();
+    let distribution =
+        bps::exact::return_distribution(gridworld.mdp(), pi1.probability_matrix()).unwrap();
+    let mean: f64 = distribution.iter().map(|(g, p)| g * p).sum();
+    let variance: f64 = distribution
+        .iter()
+        .map(|(g, p)| (g - mean).powi(2) * p)
+        .sum();
+    assert!(
+        (m(&is) - variance).abs() <= 1e-9 * variance,
+        "{} vs {variance}",
+        m(&is)
+    );
     assert!(is["gradient_norm"].as_f64().unwrap() > 0.0);
 }
 

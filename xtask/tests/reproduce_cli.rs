@@ -216,6 +216,36 @@ fn report_table_of_a_tiny_run() {
         .map(|line| format!("{line}\n"))
         .collect();
     insta::assert_snapshot!(table);
+    // The MC row, recomputed from the trial files: the mean over trials of the squared error of
+    // the last running estimate against the exact ρ(π1) of data/policies/gridworld-pi1.meta.json.
+    let truth = 10.870021188908543;
+    let dir = out.join("gridworld-pi1/trials/mc");
+    let mut errors = Vec::new();
+    for entry in std::fs::read_dir(&dir).unwrap() {
+        let trial: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(entry.unwrap().path()).unwrap()).unwrap();
+        let last = trial["estimates"]
+            .as_array()
+            .unwrap()
+            .last()
+            .unwrap()
+            .as_f64()
+            .unwrap();
+        errors.push((last - truth).powi(2));
+    }
+    assert_eq!(errors.len(), 3);
+    let results: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(out.join("gridworld-pi1/results.json")).unwrap(),
+    )
+    .unwrap();
+    let mse = results["methods"]["mc"]["mse"]
+        .as_array()
+        .unwrap()
+        .last()
+        .unwrap()
+        .as_f64()
+        .unwrap();
+    assert!((mse - errors.iter().sum::<f64>() / 3.0).abs() < 1e-12);
     let _ = std::fs::remove_dir_all(&out);
 }
 

@@ -132,7 +132,7 @@ impl<'a> ExactOracle<'a> {
                             }
                             _ => 0.0,
                         };
-                        row.push(discount * (outcome.reward - q_hat + gamma * v_next));
+                        row.push(discount * td_error(outcome.reward, q_hat, gamma * v_next));
                     }
                 }
             }
@@ -205,10 +205,12 @@ impl<'a> ExactOracle<'a> {
                  probability"
             )));
         }
+        // E[OPE²] ≥ ρ² for an unbiased estimator; rounding can put the difference a few ulp
+        // below 0 when the variance is 0.
         Ok(ExactMse {
             value: self.value,
             second_moment,
-            mse_per_trajectory: second_moment - self.value * self.value,
+            mse_per_trajectory: (second_moment - self.value * self.value).max(0.0),
         })
     }
 
@@ -353,6 +355,20 @@ impl<'a> ExactOracle<'a> {
             std::mem::swap(&mut adjoint, &mut adjoint_next);
         }
         d_behavior
+    }
+}
+
+/// δ = R − q̂ + γv̂', snapped to exactly 0 when it is within rounding of 0. With an exact model
+/// of deterministic dynamics δ is 0 in exact arithmetic, but its floating-point value is a few
+/// ulp; the recursion multiplies it by E[W²], which can exceed 1e39 for a distant behavior
+/// policy, and would report a large MSE for an estimator whose MSE is 0.
+fn td_error(reward: f64, q_hat: f64, next_value: f64) -> f64 {
+    let delta = reward - q_hat + next_value;
+    let scale = reward.abs() + q_hat.abs() + next_value.abs();
+    if delta.abs() <= 8.0 * f64::EPSILON * scale {
+        0.0
+    } else {
+        delta
     }
 }
 

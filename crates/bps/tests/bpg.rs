@@ -24,6 +24,24 @@ fn uniform() -> SoftmaxTable {
 }
 
 fn run(method: &str, step_size: f64, iterations: usize, batch_size: usize, seed: u64) -> RunReport {
+    run_with_baseline(
+        method,
+        step_size,
+        iterations,
+        batch_size,
+        seed,
+        BaselineRule::PreviousBatchMean,
+    )
+}
+
+fn run_with_baseline(
+    method: &str,
+    step_size: f64,
+    iterations: usize,
+    batch_size: usize,
+    seed: u64,
+    baseline: BaselineRule,
+) -> RunReport {
     let gridworld = Gridworld::deterministic();
     let evaluation = uniform();
     let problem = Problem {
@@ -35,6 +53,7 @@ fn run(method: &str, step_size: f64, iterations: usize, batch_size: usize, seed:
     let config = |estimator| BpgConfig {
         estimator,
         step_size,
+        baseline,
         ..BpgConfig::default()
     };
     match method {
@@ -162,37 +181,41 @@ fn the_mean_sampled_bpg_gradient_equals_the_exact_gradient() {
     // One BPG iteration from θ = θe moves θ by −α ĝ, so ĝ = (θ0 − θ1)/α. Over 400 independent
     // batches of 100 trajectories the mean of ĝ must match the exact gradient of E[IS²] (the
     // exact oracle) in every coordinate within 4.5 standard errors of the mean: with 64
-    // coordinates, a correct implementation fails with probability below 64 · 6.8e-6 < 5e-4.
-    let gridworld = Gridworld::deterministic();
-    let evaluation = uniform();
-    let alpha = 1e-6;
-    let samples: Vec<Vec<f64>> = (0..400u64)
-        .into_par_iter()
-        .map(|t| {
-            let report = run("bpg", alpha, 1, 100, 1000 + t);
-            evaluation
-                .parameters()
-                .iter()
-                .zip(&report.behavior_parameters)
-                .map(|(a, b)| (a - b) / alpha)
-                .collect()
-        })
-        .collect();
-    let table = evaluation.probability_matrix().to_vec();
-    let oracle = ExactOracle::new(gridworld.mdp(), &table, Estimator::Is, None).unwrap();
-    let (_, exact) = oracle
-        .mse_and_gradient(evaluation.parameters(), 1.0)
-        .unwrap();
-    let n = samples.len() as f64;
-    for k in 0..exact.len() {
-        let mean = samples.iter().map(|g| g[k]).sum::<f64>() / n;
-        let variance = samples.iter().map(|g| (g[k] - mean).powi(2)).sum::<f64>() / (n - 1.0);
-        let se = (variance / n).sqrt();
-        assert!(
-            (mean - exact[k]).abs() <= 4.5 * se + 1e-9 * exact[k].abs(),
-            "coordinate {k}: sampled mean {mean} ± {se}, exact {}",
-            exact[k]
-        );
+    // coordinates and two baselines, a correct implementation fails with probability below
+    // 2 · 64 · 6.8e-6 < 1e-3. The first iteration's baseline is leave-one-out (unbiased because
+    // it never uses the trajectory it is applied to); without a baseline the mean is the same.
+    for baseline in [BaselineRule::PreviousBatchMean, BaselineRule::None] {
+        let gridworld = Gridworld::deterministic();
+        let evaluation = uniform();
+        let alpha = 1e-6;
+        let samples: Vec<Vec<f64>> = (0..400u64)
+            .into_par_iter()
+            .map(|t| {
+                let report = run_with_baseline("bpg", alpha, 1, 100, 1000 + t, baseline);
+                evaluation
+                    .parameters()
+                    .iter()
+                    .zip(&report.behavior_parameters)
+                    .map(|(a, b)| (a - b) / alpha)
+                    .collect()
+            })
+            .collect();
+        let table = evaluation.probability_matrix().to_vec();
+        let oracle = ExactOracle::new(gridworld.mdp(), &table, Estimator::Is, None).unwrap();
+        let (_, exact) = oracle
+            .mse_and_gradient(evaluation.parameters(), 1.0)
+            .unwrap();
+        let n = samples.len() as f64;
+        for k in 0..exact.len() {
+            let mean = samples.iter().map(|g| g[k]).sum::<f64>() / n;
+            let variance = samples.iter().map(|g| (g[k] - mean).powi(2)).sum::<f64>() / (n - 1.0);
+            let se = (variance / n).sqrt();
+            assert!(
+                (mean - exact[k]).abs() <= 4.5 * se + 1e-9 * exact[k].abs(),
+                "coordinate {k}: sampled mean {mean} ± {se}, exact {}",
+                exact[k]
+            );
+        }
     }
 }
 

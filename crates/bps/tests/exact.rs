@@ -200,7 +200,7 @@ fn exact_gradient_matches_finite_differences_on_both_gridworlds() {
 
 #[test]
 fn descent_lowers_the_mse_monotonically_below_on_policy() {
-    // Uniform πe on the 4x4 gridworld (the shipped π1 and π2 are tested in bps-integration-tests).
+    // Uniform πe on the 4x4 gridworld (the shipped π1 and π2 are tested in xtask/tests/exact_cli.rs).
     let gridworld = Gridworld::deterministic();
     let mdp = gridworld.mdp();
     let uniform_logits = vec![0.0; mdp.n_states() * 4];
@@ -247,4 +247,33 @@ fn a_behavior_policy_that_never_takes_an_action_of_pi_e_is_an_error() {
         "DR needs a model"
     );
     assert!(ExactOracle::new(&mdp, &evaluation, Estimator::Wis, None).is_err());
+}
+
+#[test]
+fn dr_with_the_exact_model_of_deterministic_dynamics_has_zero_mse() {
+    // On the deterministic 4x4 grid, q̂(s,a) = R(s,a) + v̂(s') exactly, so every δ_t is 0 and
+    // DR = v̂(S_0) = ρ(πe) for every trajectory and every behavior policy: MSE 0. (Rounding in δ,
+    // multiplied by E[W²] ~ 1e39 for a distant behavior policy, once made this 1e28.)
+    let gridworld = Gridworld::deterministic();
+    let mdp = gridworld.mdp();
+    let n = mdp.n_states() * 4;
+    let evaluation = random_table(mdp.n_states(), 4, 21);
+    let model = mdp.evaluate_table(&evaluation).unwrap();
+    let oracle = ExactOracle::new(mdp, &evaluation, Estimator::Dr, Some(&model)).unwrap();
+    for seed in 22..26 {
+        let behavior = random_table(mdp.n_states(), 4, seed);
+        let mse = oracle.mse(&behavior).unwrap();
+        // E[DR²] = ρ² up to the rounding of two sums of ~10⁴: relative 1e-12.
+        let rho2 = mse.value * mse.value;
+        assert!(
+            mse.mse_per_trajectory <= 1e-12 * rho2,
+            "seed {seed}: {mse:?}"
+        );
+    }
+    let (mse, gradient) = oracle.mse_and_gradient(&vec![0.3; n], 1.0).unwrap();
+    let rho2 = mse.value * mse.value;
+    assert!(
+        gradient.iter().all(|g| g.abs() <= 1e-12 * rho2),
+        "no behavior policy changes a zero MSE: {gradient:?}"
+    );
 }

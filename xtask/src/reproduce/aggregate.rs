@@ -220,6 +220,95 @@ fn paired_ratio(a: &[f64], b: &[f64]) -> (Option<f64>, Option<[f64; 2]>) {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::domains::Domain;
+    use crate::reproduce::config::{Method, MethodKind};
+
+    fn record(method: &str, trial: usize, estimates: &[f64], termination: &str) -> TrialRecord {
+        TrialRecord {
+            experiment: "test".into(),
+            method: method.into(),
+            trial,
+            seed: trial as u64,
+            config_hash: 0,
+            commit: "test".into(),
+            n_trajectories: (1..=estimates.len()).map(|i| 10 * i).collect(),
+            estimates: estimates.to_vec(),
+            uncentered_variance: vec![1.0; estimates.len()],
+            termination: termination.into(),
+            termination_detail: String::new(),
+            n_extra_trajectories: 0,
+            final_behavior_exact_mse: None,
+            final_behavior_exact_mse_overflows: false,
+        }
+    }
+
+    #[test]
+    fn aggregate_matches_the_hand_computation() {
+        let experiment = Experiment {
+            name: "test".into(),
+            purpose: Purpose::Comparison,
+            domain: Domain::Gridworld,
+            policy: "pi1".into(),
+            methods: vec![
+                Method {
+                    key: "mc".into(),
+                    kind: MethodKind::Mc,
+                },
+                Method {
+                    key: "bpg".into(),
+                    kind: MethodKind::Bpg { step_size: 1e-4 },
+                },
+            ],
+            trials: 3,
+            iterations: 2,
+            batch_size: 10,
+            seed: 0,
+        };
+        let mut trials = BTreeMap::new();
+        trials.insert(
+            "mc".to_string(),
+            vec![
+                record("mc", 0, &[1.5, 1.2], "max_iterations"),
+                record("mc", 1, &[0.5, 0.9], "max_iterations"),
+                record("mc", 2, &[1.0, 1.0], "max_iterations"),
+            ],
+        );
+        // Trial 1 of BPG stopped after one iteration: it keeps 0.8 at iteration 1.
+        trials.insert(
+            "bpg".to_string(),
+            vec![
+                record("bpg", 0, &[1.2, 1.1], "max_iterations"),
+                record("bpg", 1, &[0.8], "support_lost"),
+                record("bpg", 2, &[1.1, 1.0], "max_iterations"),
+            ],
+        );
+        let truth = Truth {
+            value: 1.0,
+            std_error: 0.0,
+        };
+        let results = aggregate(&experiment, truth, None, &trials).unwrap();
+        let close = |a: f64, b: f64| (a - b).abs() < 1e-12;
+        let mc = &results.methods["mc"];
+        // Iteration 0: squared errors 0.25, 0.25, 0 → MSE 1/6; sample variance 1/48, standard
+        // error √(1/48/3) = 1/12, interval 1/6 ± 1.96/12.
+        assert!(close(mc.mse[0], 1.0 / 6.0));
+        assert!(close(mc.mse_ci95[0][0], 1.0 / 6.0 - Z_95 / 12.0));
+        assert!(close(mc.mse_ci95[0][1], 1.0 / 6.0 + Z_95 / 12.0));
+        // Iteration 1: 0.04, 0.01, 0 → 0.05/3.
+        assert!(close(mc.mse[1], 0.05 / 3.0));
+        assert!(close(mc.mean_estimate[1], (1.2 + 0.9 + 1.0) / 3.0));
+        assert_eq!(mc.n_trajectories, vec![10, 20]);
+        let bpg = &results.methods["bpg"];
+        // Iteration 0: 0.04, 0.04, 0.01 → 0.03; relative to MC 0.03/(1/6) = 0.18.
+        assert!(close(bpg.mse[0], 0.03));
+        assert!(close(bpg.relative_mse[0].unwrap(), 0.18));
+        // Iteration 1, with the carried 0.8: 0.01, 0.04, 0 → 0.05/3, the same as MC.
+        assert!(close(bpg.mse[1], 0.05 / 3.0));
+        assert!(close(bpg.relative_mse[1].unwrap(), 1.0));
+        assert_eq!(bpg.terminations["support_lost"], 1);
+        assert_eq!(bpg.terminations["max_iterations"], 2);
+        assert_eq!(mc.relative_mse[1], Some(1.0));
+    }
 
     #[test]
     fn paired_ratio_of_identical_samples_is_exactly_one() {

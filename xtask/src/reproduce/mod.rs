@@ -310,9 +310,12 @@ fn finish(out: &Path, loaded: &[Prepared], command: &str) -> Result<PathBuf> {
                 let path = store::trial_path(out, &experiment.name, &method.key, trial);
                 let record = store::load_trial(&path, l.hashes[m])?.with_context(|| {
                     format!(
-                        "{}: trial {trial} of {} is missing; run the remaining shards or rerun \
-                         `cargo xtask reproduce` with the same flags",
-                        experiment.name, method.key
+                        "{}: trial {trial} of {} is missing, or was run by another version of \
+                         the code or configuration; run the remaining shards, or rerun \
+                         `cargo xtask reproduce` with the same flags, at commit {}",
+                        experiment.name,
+                        method.key,
+                        git_commit()
                     )
                 })?;
                 records.push(record);
@@ -339,7 +342,8 @@ fn finish(out: &Path, loaded: &[Prepared], command: &str) -> Result<PathBuf> {
          \"MSE / MC\" compares each method with on-policy Monte Carlo on paired trials (the same \
          seeds, so every method starts from the same first batch), with a 95% interval from the \
          delta method on the log-ratio. A method beat MC significantly when that interval lies \
-         below 1.\n\n",
+         below 1. A trial that stopped early (see \"ended\") keeps its last estimate at the \
+         later iterations.\n\n",
         git_commit()
     );
     store::write_atomically(&path, (header + &sections.concat()).as_bytes())?;
@@ -352,8 +356,13 @@ fn command_line() -> String {
     format!("cargo xtask {}", args.join(" "))
 }
 
-/// The current commit, with `-dirty` when the tree has uncommitted changes.
-fn git_commit() -> String {
+/// The current commit, with `-dirty` when the tree has uncommitted changes (computed once).
+pub(crate) fn git_commit() -> String {
+    static COMMIT: std::sync::OnceLock<String> = std::sync::OnceLock::new();
+    COMMIT.get_or_init(read_git_commit).clone()
+}
+
+fn read_git_commit() -> String {
     let git = |args: &[&str]| {
         std::process::Command::new("git")
             .args(args)

@@ -158,6 +158,29 @@ pub(crate) fn section(results: &Results) -> String {
                     );
                 }
             }
+            for key in &results.method_order {
+                let m = &results.methods[key];
+                if m.mean_extra_trajectories > 0.0 {
+                    let counted = *m.n_trajectories.last().unwrap() as f64;
+                    let _ = writeln!(
+                        text,
+                        "- {key} also ran {} uncounted scoring trajectories per trial on average ({}× its counted budget): the \"oracle\".",
+                        sig(m.mean_extra_trajectories),
+                        sig(m.mean_extra_trajectories / counted)
+                    );
+                }
+            }
+            if results.truth.std_error > 0.0 {
+                if let Some(mc) = results.methods.get("mc") {
+                    let se2 = results.truth.std_error * results.truth.std_error;
+                    let _ = writeln!(
+                        text,
+                        "- The truth is itself a Monte Carlo estimate: every MSE above includes its variance, se² = {} ({:.1}% of MC's final MSE).",
+                        sig(se2),
+                        100.0 * se2 / mc.mse.last().unwrap()
+                    );
+                }
+            }
             if let Some(exact) = &results.exact {
                 text.push('\n');
                 text.push_str(&exact_paragraph(results, exact));

@@ -26,6 +26,8 @@ pub(crate) struct TrialRecord {
     /// A hash of everything the trial's numbers depend on; a stored trial is reused only when
     /// it matches.
     pub(crate) config_hash: u64,
+    /// The commit of the code that ran it (`-dirty` when the tree had uncommitted changes).
+    pub(crate) commit: String,
     /// Counted trajectories after each iteration.
     pub(crate) n_trajectories: Vec<usize>,
     /// The running estimate after each iteration.
@@ -41,8 +43,8 @@ pub(crate) struct TrialRecord {
     /// Tabular domains: the exact per-trajectory MSE of the behavior policy the run ended with,
     /// for the estimator the method uses (IS for MC, BPG and Oracle-CEM; PDIS for PDIS-BPG).
     pub(crate) final_behavior_exact_mse: Option<f64>,
-    /// Whether that exact MSE exceeds the range of f64 (the behavior policy gives some actions
-    /// of πe vanishing probability).
+    /// Whether that exact MSE is infinite or exceeds the range of f64 (the behavior policy
+    /// gives some actions of πe zero or vanishing probability).
     pub(crate) final_behavior_exact_mse_overflows: bool,
 }
 
@@ -181,7 +183,11 @@ pub(crate) fn run_trial(
     };
     let (final_behavior_exact_mse, final_behavior_exact_mse_overflows) = match final_mse {
         Ok(mse) => (mse, false),
-        Err(bps::Error::NumericalOverflow(_)) => (None, true),
+        // A behavior policy that gives an action of πe probability 0 (or so little that the
+        // second moment leaves f64) has an infinite exact MSE: recorded, not fatal.
+        Err(bps::Error::NumericalOverflow(_) | bps::Error::InfiniteSecondMoment { .. }) => {
+            (None, true)
+        }
         Err(error) => return Err(error.into()),
     };
     Ok(TrialRecord {
@@ -190,6 +196,7 @@ pub(crate) fn run_trial(
         trial,
         seed,
         config_hash,
+        commit: super::git_commit(),
         n_trajectories: report.records.iter().map(|r| r.n_trajectories).collect(),
         estimates: report.records.iter().map(|r| r.estimate).collect(),
         uncentered_variance: report

@@ -12,11 +12,13 @@ use super::config::{Experiment, Method, fnv1a};
 use super::run::TrialRecord;
 
 /// The version of the trial-file format; bump it when [`TrialRecord`] changes meaning.
-const TRIAL_FORMAT: u32 = 1;
+const TRIAL_FORMAT: u32 = 2;
 
 /// The hash a stored trial must carry to be reused: it covers everything a trial's numbers
-/// depend on (the experiment's settings except the number of trials, the method, and the
-/// evaluation policy file's bytes).
+/// depend on — the experiment's settings except the number of trials, the method, the
+/// evaluation policy file's bytes, the methods' in-code defaults, and the commit of the code.
+/// So a resume or a merge never mixes trials of different code versions; uncommitted changes
+/// are only flagged (`-dirty`), not hashed.
 pub(crate) fn config_hash(experiment: &Experiment, method: &Method, policy_bytes: &[u8]) -> u64 {
     let key = serde_json::json!({
         "name": experiment.name,
@@ -28,6 +30,10 @@ pub(crate) fn config_hash(experiment: &Experiment, method: &Method, policy_bytes
         "method": method,
         "policy_hash": fnv1a(policy_bytes),
         "format": TRIAL_FORMAT,
+        "bpg_defaults": bps::BpgConfig::default(),
+        "oracle_cem_defaults": bps::OracleCemConfig::default(),
+        "chunks": bps::collect::DEFAULT_N_CHUNKS,
+        "commit": super::git_commit(),
     });
     fnv1a(key.to_string().as_bytes())
 }
