@@ -44,7 +44,10 @@ pub enum Termination {
         iteration: usize,
     },
     /// An iteration's data could not be represented (an importance weight or a gradient
-    /// coefficient overflowed); that batch is not part of the estimate.
+    /// coefficient overflowed); that batch is not part of the estimate. Dropping a batch
+    /// because of its own values selects against large estimates, so the run's estimate is no
+    /// longer exactly unbiased; a run that ends this way has a step size or behavior policy far
+    /// outside what the estimator can represent, and its report says so.
     NumericalOverflow {
         /// The iteration whose batch was dropped.
         iteration: usize,

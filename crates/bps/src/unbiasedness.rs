@@ -17,9 +17,14 @@ pub struct IterationTest {
     pub mean_estimate: f64,
     /// Its standard error over trials, combined with the truth's: √(s²/M + se_truth²).
     pub std_error: f64,
-    /// z = (mean − truth) / std_error.
-    pub z: f64,
-    /// The two-sided p-value of z under the standard normal.
+    /// t = (mean − truth) / std_error.
+    pub statistic: f64,
+    /// The degrees of freedom of t: M − 1 for an exact truth; with a Monte Carlo truth, the
+    /// Welch–Satterthwaite value (s²/M + se²)² / ((s²/M)²/(M − 1)), the truth's own degrees of
+    /// freedom being effectively infinite.
+    pub degrees_of_freedom: f64,
+    /// The two-sided p-value of t under Student's t with those degrees of freedom (with M in
+    /// the tens a normal approximation would reject too often).
     pub p_value: f64,
 }
 
@@ -108,11 +113,17 @@ pub fn check_estimates(
     for i in 0..n_iterations {
         let mean = estimates.iter().map(|e| e[i]).sum::<f64>() / m;
         let variance = estimates.iter().map(|e| (e[i] - mean).powi(2)).sum::<f64>() / (m - 1.0);
-        let std_error = (variance / m + truth_std_error * truth_std_error).sqrt();
-        let z = if std_error > 0.0 {
+        let (sampling, truth_variance) = (variance / m, truth_std_error * truth_std_error);
+        let std_error = (sampling + truth_variance).sqrt();
+        let statistic = if std_error > 0.0 {
             (mean - truth) / std_error
         } else if mean == truth {
             0.0
+        } else {
+            f64::INFINITY
+        };
+        let degrees_of_freedom = if sampling > 0.0 {
+            (sampling + truth_variance).powi(2) / (sampling * sampling / (m - 1.0))
         } else {
             f64::INFINITY
         };
@@ -121,8 +132,9 @@ pub fn check_estimates(
             n_trajectories: n_trajectories[i],
             mean_estimate: mean,
             std_error,
-            z,
-            p_value: two_sided_p_value(z),
+            statistic,
+            degrees_of_freedom,
+            p_value: two_sided_t_p_value(statistic, degrees_of_freedom),
         });
     }
     let min_p_value = iterations.iter().map(|t| t.p_value).fold(1.0, f64::min);
@@ -136,6 +148,21 @@ pub fn check_estimates(
         min_p_value,
         iterations,
     })
+}
+
+/// P(|T| ≥ |t|) for Student's t with `degrees_of_freedom` (the normal when infinite).
+pub fn two_sided_t_p_value(t: f64, degrees_of_freedom: f64) -> f64 {
+    use statrs::distribution::{ContinuousCDF, StudentsT};
+    if t.is_nan() || degrees_of_freedom.is_nan() {
+        return f64::NAN;
+    }
+    if t.is_infinite() {
+        return 0.0;
+    }
+    match StudentsT::new(0.0, 1.0, degrees_of_freedom) {
+        Ok(distribution) if degrees_of_freedom.is_finite() => 2.0 * distribution.cdf(-t.abs()),
+        _ => two_sided_p_value(t),
+    }
 }
 
 /// P(|Z| ≥ |z|) for a standard normal Z: erfc(|z|/√2).
@@ -182,5 +209,12 @@ mod tests {
         }
         // z = 1.959964 is the two-sided 5% point.
         assert!((two_sided_p_value(1.959_964) - 0.05).abs() < 1e-6);
+        // Student's t: the two-sided 5% points for 4 and 19 degrees of freedom are 2.776445
+        // and 2.093024 (standard tables); for 1 degree of freedom P(|T| > 1) = 1/2 exactly
+        // (the Cauchy distribution).
+        assert!((two_sided_t_p_value(2.776_445, 4.0) - 0.05).abs() < 1e-6);
+        assert!((two_sided_t_p_value(2.093_024, 19.0) - 0.05).abs() < 1e-6);
+        assert!((two_sided_t_p_value(1.0, 1.0) - 0.5).abs() < 1e-12);
+        assert_eq!(two_sided_t_p_value(f64::INFINITY, 5.0), 0.0);
     }
 }

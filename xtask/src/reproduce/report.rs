@@ -243,7 +243,7 @@ pub(crate) fn section(results: &Results) -> String {
         }
         Purpose::Unbiasedness => {
             if let Some(check) = &results.unbiasedness {
-                text.push_str("| iteration | trajectories | mean estimate | standard error | z | p |\n|---|---|---|---|---|---|\n");
+                text.push_str("| iteration | trajectories | mean estimate | standard error | t | d.f. | p |\n|---|---|---|---|---|---|---|\n");
                 let n = check.iterations.len();
                 let shown: Vec<usize> = if n <= 6 {
                     (0..n).collect()
@@ -254,12 +254,13 @@ pub(crate) fn section(results: &Results) -> String {
                     let t = &check.iterations[i];
                     let _ = writeln!(
                         text,
-                        "| {} | {} | {} | {} | {:.2} | {:.3} |",
+                        "| {} | {} | {} | {} | {:.2} | {:.0} | {:.3} |",
                         t.iteration,
                         t.n_trajectories,
                         sig(t.mean_estimate),
                         sig(t.std_error),
-                        t.z,
+                        t.statistic,
+                        t.degrees_of_freedom,
                         t.p_value
                     );
                 }
