@@ -2,7 +2,15 @@
 //! `cargo xtask --help` for the list.
 
 mod bench;
+mod bpg;
+mod domains;
 mod estimate;
+mod exact_mse;
+mod ground_truth;
+mod plot;
+mod progress;
+mod reproduce;
+mod train_policies;
 
 use std::process::ExitCode;
 
@@ -24,8 +32,20 @@ enum Command {
     Estimate(estimate::Args),
     /// Measure environment steps per second during BPG against a bare loop.
     Bench(bench::Args),
+    /// The true value of a policy: exact on the gridworlds, Monte Carlo otherwise.
+    GroundTruth(ground_truth::Args),
+    /// Train the shipped evaluation policies (REINFORCE, TRPO); --check verifies them.
+    TrainPolicies(train_policies::Args),
+    /// The exact per-trajectory MSE of IS, PDIS or DR under a behavior policy (gridworlds).
+    ExactMse(exact_mse::Args),
+    /// The best softmax behavior policy by descent on the exact MSE (gridworlds).
+    BestBehavior(exact_mse::BestArgs),
+    /// One behavior policy search run (BPG, PDIS-BPG, DR-BPG, Oracle-CEM or MC).
+    Bpg(bpg::Args),
     /// Reproduce the paper's experiments and write a report.
-    Reproduce,
+    Reproduce(reproduce::Args),
+    /// Combine the output folders of sharded `reproduce --shard I/N` runs.
+    Merge(reproduce::MergeArgs),
 }
 
 fn main() -> ExitCode {
@@ -33,12 +53,13 @@ fn main() -> ExitCode {
     let result = match cli.command {
         Command::Estimate(args) => estimate::run(&args),
         Command::Bench(args) => bench::run(&args),
-        Command::Reproduce => Err(anyhow::anyhow!(
-            "the experiments are not built yet: `cargo xtask reproduce` will run MC, BPG and \
-             Oracle-CEM on the 4x4 gridworld (π1, π2), MC, BPG, DR and DR-BPG on the stochastic \
-             gridworld, MC and BPG on cart-pole swing-up and acrobot, a step-size sweep and an \
-             unbiasedness check, and write results/REPORT.md"
-        )),
+        Command::GroundTruth(args) => ground_truth::run(&args),
+        Command::TrainPolicies(args) => train_policies::run(&args),
+        Command::Bpg(args) => bpg::run(&args),
+        Command::ExactMse(args) => exact_mse::run(&args),
+        Command::BestBehavior(args) => exact_mse::best(&args),
+        Command::Reproduce(args) => reproduce::run(&args),
+        Command::Merge(args) => reproduce::merge(&args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

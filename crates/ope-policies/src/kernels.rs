@@ -556,6 +556,108 @@ mod tests {
         }
     }
 
+    /// The portable kernels give the same bits whichever instruction set pulp dispatches to,
+    /// and whichever row blocking the register width selects (1 row of 16 columns for SSE2, 2
+    /// for AVX2, 4 for AVX-512): the loops are run here under pulp's scalar fallback with every
+    /// blocking, under the dispatched level, and, where the CPU has them, under AVX2+FMA
+    /// (x86-64-v3) and AVX-512 (x86-64-v4). Rust never contracts `a * b + c` into a fused
+    /// multiply-add and the loops vectorise across independent outputs only, so no sum is
+    /// reordered; this test checks that on inputs whose products and sums all round.
+    #[test]
+    fn portable_kernels_do_not_depend_on_the_instruction_set() {
+        use pulp::Simd;
+        let mut scalar = IsaJob::new();
+        pulp::Scalar::new().vectorize(
+            #[inline(always)]
+            || scalar.run(8),
+        );
+        for width in [32, 64] {
+            let mut job = IsaJob::new();
+            pulp::Scalar::new().vectorize(
+                #[inline(always)]
+                || job.run(width),
+            );
+            assert_eq!(
+                scalar, job,
+                "the blocking for {width}-byte registers differs"
+            );
+        }
+        let mut job = IsaJob::new();
+        with_simd(
+            #[inline(always)]
+            |width| job.run(width),
+        );
+        assert_eq!(scalar, job, "pulp's dispatched level differs from scalar");
+        #[cfg(target_arch = "x86_64")]
+        if let Some(v3) = pulp::x86::V3::try_new() {
+            let mut job = IsaJob::new();
+            v3.vectorize(
+                #[inline(always)]
+                || job.run(32),
+            );
+            assert_eq!(scalar, job, "AVX2+FMA differs from scalar");
+        }
+        #[cfg(target_arch = "x86_64")]
+        if let Some(v4) = pulp::x86::V4::try_new() {
+            let mut job = IsaJob::new();
+            v4.vectorize(
+                #[inline(always)]
+                || job.run(64),
+            );
+            assert_eq!(scalar, job, "AVX-512 differs from scalar");
+        }
+    }
+
+    /// The buffers of the instruction-set test; `run` is inlined into each dispatch so that
+    /// its loops are compiled for that instruction set.
+    #[derive(Debug, Clone, PartialEq)]
+    struct IsaJob {
+        input: Vec<f64>,
+        weights: Vec<f64>,
+        delta: Vec<f64>,
+        output: Vec<f64>,
+        grad: Vec<f64>,
+        activations: Vec<f64>,
+    }
+
+    impl IsaJob {
+        const N: usize = 13;
+        const D_IN: usize = 35;
+        const D_OUT: usize = 37;
+
+        fn new() -> Self {
+            // Irrational-looking values: every product and sum rounds.
+            let value = |i: usize| ((i as f64 + 0.5) * 0.618_033_988_749_895).sin() * 1.7;
+            let (n, d_in, d_out) = (Self::N, Self::D_IN, Self::D_OUT);
+            Self {
+                input: (0..n * d_in).map(value).collect(),
+                weights: (0..d_in * d_out).map(|i| value(i + 1000)).collect(),
+                delta: (0..n * d_out).map(|i| value(i + 5000)).collect(),
+                output: vec![0.25; n * d_out],
+                grad: vec![0.5; d_in * d_out],
+                activations: (0..n * d_out).map(|i| value(i + 9000) * 12.0).collect(),
+            }
+        }
+
+        #[inline(always)]
+        fn run(&mut self, width: usize) {
+            let (d_in, d_out) = (Self::D_IN, Self::D_OUT);
+            accumulate_rows(
+                width,
+                &self.input,
+                d_in,
+                &self.weights,
+                d_out,
+                &mut self.output,
+                Start::Output,
+            );
+            accumulate_outer_products(width, &self.input, d_in, &self.delta, d_out, &mut self.grad);
+            for a in self.activations.iter_mut() {
+                *a = tanh(*a);
+            }
+        }
+    }
+
     fn check_kernels_agree(n: usize, d_in: usize, d_out: usize) {
         let value = |i: usize| ((i * 7919) % 17) as f64 / 8.0 - 1.0;
         let input: Vec<f64> = (0..n * d_in).map(value).collect();

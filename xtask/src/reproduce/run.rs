@@ -1,0 +1,287 @@
+//! Running one trial of one method of an experiment, and the record it leaves.
+
+use anyhow::{Context, Result, bail};
+use bps::exact::ExactOracle;
+use bps::{
+    BehaviorSearch, Bpg, BpgConfig, BpgEstimator, Executor, OnPolicy, OracleCem, OracleCemConfig,
+    Problem,
+};
+use ope_core::{DifferentiablePolicy, Environment, Estimator};
+use ope_envs::Gridworld;
+use ope_models::{MaximumLikelihoodConfig, MaximumLikelihoodModel};
+use ope_policies::SoftmaxTable;
+use serde::{Deserialize, Serialize};
+
+use super::config::{Experiment, Method, MethodKind, trial_seed};
+use crate::domains::{self, Loaded};
+
+/// What one trial of one method leaves behind: enough to aggregate MSE curves, and nothing that
+/// depends on the machine or the time.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub(crate) struct TrialRecord {
+    pub(crate) experiment: String,
+    pub(crate) method: String,
+    pub(crate) trial: usize,
+    pub(crate) seed: u64,
+    /// A hash of everything the trial's numbers depend on; a stored trial is reused only when
+    /// it matches.
+    pub(crate) config_hash: u64,
+    /// The commit of the code that ran it (`-dirty` when the tree had uncommitted changes).
+    pub(crate) commit: String,
+    /// Counted trajectories after each iteration.
+    pub(crate) n_trajectories: Vec<usize>,
+    /// The running estimate after each iteration.
+    pub(crate) estimates: Vec<f64>,
+    /// The batch's uncentered variance (1/k) Σ OPE² at each iteration.
+    pub(crate) uncentered_variance: Vec<f64>,
+    /// Why the run ended (`max_iterations`, `support_lost`, ...).
+    pub(crate) termination: String,
+    /// The same, in words.
+    pub(crate) termination_detail: String,
+    /// Oracle-CEM's uncounted scoring trajectories.
+    pub(crate) n_extra_trajectories: usize,
+    /// Tabular domains: the exact per-trajectory MSE of the behavior policy the run ended with,
+    /// for the estimator the method uses (IS for MC, BPG and Oracle-CEM; PDIS for PDIS-BPG).
+    pub(crate) final_behavior_exact_mse: Option<f64>,
+    /// Whether that exact MSE is infinite or exceeds the range of f64 (the behavior policy
+    /// gives some actions of πe zero or vanishing probability).
+    pub(crate) final_behavior_exact_mse_overflows: bool,
+}
+
+/// The ground truth ρ(πe) with its standard error (0 when exact).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub(crate) struct Truth {
+    pub(crate) value: f64,
+    pub(crate) std_error: f64,
+}
+
+/// Exact per-trajectory MSEs of a tabular experiment (SPEC §7 and the exact oracle).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub(crate) struct ExactBaselines {
+    /// Var(g) under πe: the per-trajectory MSE of on-policy MC.
+    pub(crate) mc: f64,
+    /// The per-trajectory MSE of IS under the best softmax behavior policy.
+    pub(crate) best_is: f64,
+    /// The same for PDIS.
+    pub(crate) best_pdis: f64,
+    /// (E|g|)² − ρ²: no behavior distribution at all does better with IS.
+    pub(crate) is_floor: Option<f64>,
+}
+
+/// Loads the domain and the shipped evaluation policy of `experiment`, and the bytes of the
+/// policy's file (part of every trial's configuration hash).
+pub(crate) fn load(experiment: &Experiment) -> Result<(Loaded, Vec<u8>)> {
+    let domain = experiment.domain;
+    let dir = domains::shipped_policies_dir();
+    let policy = domains::resolve_policy(domain, &experiment.policy, &dir)?;
+    let path = dir.join(domain.shipped_file(&experiment.policy));
+    let bytes = std::fs::read(&path).with_context(|| format!("cannot read {}", path.display()))?;
+    Ok((Loaded::new(domain, policy)?, bytes))
+}
+
+/// ρ(πe): exact for the gridworlds, the shipped Monte Carlo value otherwise.
+pub(crate) fn truth(loaded: &Loaded, experiment: &Experiment) -> Result<Truth> {
+    match loaded {
+        Loaded::Tabular { policy, .. } => Ok(Truth {
+            value: domains::exact_value(experiment.domain, policy)?,
+            std_error: 0.0,
+        }),
+        _ => {
+            let (value, std_error) = domains::shipped_truth(experiment.domain, &experiment.policy)?;
+            Ok(Truth { value, std_error })
+        }
+    }
+}
+
+/// The exact per-trajectory MSEs of MC and of the best softmax behavior policies.
+pub(crate) fn exact_baselines(loaded: &Loaded) -> Result<Option<ExactBaselines>> {
+    let Loaded::Tabular { gridworld, policy } = loaded else {
+        return Ok(None);
+    };
+    let table = policy.probability_matrix();
+    let best = |estimator| -> Result<f64> {
+        let oracle = ExactOracle::new(gridworld.mdp(), table, estimator, None)?;
+        let best = oracle.best_behavior(
+            policy.theta(),
+            policy.temperature(),
+            bps::exact::DescentConfig::default(),
+        )?;
+        Ok(best.mse.mse_per_trajectory)
+    };
+    let is = ExactOracle::new(gridworld.mdp(), table, Estimator::Is, None)?;
+    Ok(Some(ExactBaselines {
+        mc: is.mse(table)?.mse_per_trajectory,
+        best_is: best(Estimator::Is)?,
+        best_pdis: best(Estimator::Pdis)?,
+        is_floor: is.importance_sampling_floor(),
+    }))
+}
+
+/// One run of a method: what `cargo xtask bpg` and every trial of `reproduce` execute.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(crate) struct RunSpec {
+    /// The method and its step size.
+    pub(crate) kind: MethodKind,
+    /// Iterations.
+    pub(crate) iterations: usize,
+    /// k, trajectories per iteration.
+    pub(crate) batch_size: usize,
+    /// The run's seed.
+    pub(crate) seed: u64,
+}
+
+/// Runs `spec` on `loaded`, showing every iteration's record to `observer`.
+pub(crate) fn run_search(
+    loaded: &Loaded,
+    spec: &RunSpec,
+    observer: &mut (dyn FnMut(&bps::IterationRecord) + Send),
+) -> Result<bps::RunReport> {
+    match loaded {
+        Loaded::Tabular { gridworld, policy } => {
+            let model = || {
+                MaximumLikelihoodModel::with_policy(
+                    MaximumLikelihoodConfig::for_mdp(gridworld.mdp()),
+                    policy,
+                )
+                .map(|m| Box::new(m) as _)
+                .map_err(Into::into)
+            };
+            run_generic(gridworld, policy, spec, model, observer)
+        }
+        Loaded::CartPole {
+            environment,
+            policy,
+        } => run_generic(environment, policy, spec, no_model, observer),
+        Loaded::Acrobot {
+            environment,
+            policy,
+        } => run_generic(environment, policy, spec, no_model, observer),
+    }
+}
+
+/// Runs trial `trial` of `method`.
+pub(crate) fn run_trial(
+    loaded: &Loaded,
+    experiment: &Experiment,
+    method: &Method,
+    trial: usize,
+    config_hash: u64,
+) -> Result<TrialRecord> {
+    let seed = trial_seed(experiment, trial);
+    let spec = RunSpec {
+        kind: method.kind,
+        iterations: experiment.iterations,
+        batch_size: experiment.batch_size,
+        seed,
+    };
+    let report = run_search(loaded, &spec, &mut |_| {})?;
+    let final_mse = match loaded {
+        Loaded::Tabular { gridworld, policy } => {
+            final_behavior_mse(gridworld, policy, method, &report.behavior_parameters)
+        }
+        _ => Ok(None),
+    };
+    let (final_behavior_exact_mse, final_behavior_exact_mse_overflows) = match final_mse {
+        Ok(mse) => (mse, false),
+        // A behavior policy that gives an action of πe probability 0 (or so little that the
+        // second moment leaves f64) has an infinite exact MSE: recorded, not fatal.
+        Err(bps::Error::NumericalOverflow(_) | bps::Error::InfiniteSecondMoment { .. }) => {
+            (None, true)
+        }
+        Err(error) => return Err(error.into()),
+    };
+    Ok(TrialRecord {
+        experiment: experiment.name.clone(),
+        method: method.key.clone(),
+        trial,
+        seed,
+        config_hash,
+        commit: super::git_commit(),
+        n_trajectories: report.records.iter().map(|r| r.n_trajectories).collect(),
+        estimates: report.records.iter().map(|r| r.estimate).collect(),
+        uncentered_variance: report
+            .records
+            .iter()
+            .map(|r| r.uncentered_variance)
+            .collect(),
+        termination: report.termination.name().into(),
+        termination_detail: report.termination.to_string(),
+        n_extra_trajectories: report.last().n_extra_trajectories,
+        final_behavior_exact_mse,
+        final_behavior_exact_mse_overflows,
+    })
+}
+
+type BoxedModel<O, A> = Box<dyn ope_models::LearnedModel<O, A>>;
+
+fn no_model<O, A>() -> Result<BoxedModel<O, A>> {
+    bail!("DR methods need a tabular domain (a model of the MDP)")
+}
+
+fn run_generic<E, P>(
+    environment: &E,
+    policy: &P,
+    spec: &RunSpec,
+    model: impl Fn() -> Result<BoxedModel<E::Observation, E::Action>>,
+    observer: &mut (dyn FnMut(&bps::IterationRecord) + Send),
+) -> Result<bps::RunReport>
+where
+    E: Environment,
+    E::Observation: 'static,
+    E::Action: 'static,
+    P: DifferentiablePolicy<E::Observation, E::Action> + Clone + 'static,
+{
+    let bpg = |estimator, step_size| BpgConfig {
+        estimator,
+        step_size,
+        ..BpgConfig::default()
+    };
+    let search: Box<dyn BehaviorSearch<E, P>> = match spec.kind {
+        MethodKind::Mc => Box::new(OnPolicy::monte_carlo(policy)),
+        MethodKind::Dr => Box::new(OnPolicy::doubly_robust(policy, model()?)),
+        MethodKind::Bpg { step_size } => {
+            Box::new(Bpg::new(policy, bpg(BpgEstimator::Is, step_size))?)
+        }
+        MethodKind::PdisBpg { step_size } => {
+            Box::new(Bpg::new(policy, bpg(BpgEstimator::Pdis, step_size))?)
+        }
+        MethodKind::DrBpg { step_size } => Box::new(Bpg::with_model(
+            policy,
+            bpg(BpgEstimator::Dr, step_size),
+            model()?,
+        )?),
+        MethodKind::OracleCem => Box::new(OracleCem::new(policy, OracleCemConfig::default())?),
+    };
+    let problem = Problem {
+        environment,
+        evaluation_policy: policy,
+        batch_size: spec.batch_size,
+        seed: spec.seed,
+    };
+    Ok(Executor::new(problem, search, spec.iterations)
+        .with_observer(observer)
+        .run()?)
+}
+
+/// The exact per-trajectory MSE of the behavior policy a tabular run ended with.
+fn final_behavior_mse(
+    gridworld: &Gridworld,
+    evaluation: &SoftmaxTable,
+    method: &Method,
+    parameters: &[f64],
+) -> Result<Option<f64>, bps::Error> {
+    let estimator = match method.kind {
+        MethodKind::Mc | MethodKind::Bpg { .. } | MethodKind::OracleCem => Estimator::Is,
+        MethodKind::PdisBpg { .. } => Estimator::Pdis,
+        MethodKind::Dr | MethodKind::DrBpg { .. } => return Ok(None),
+    };
+    let oracle = ExactOracle::new(
+        gridworld.mdp(),
+        evaluation.probability_matrix(),
+        estimator,
+        None,
+    )?;
+    let behavior =
+        bps::exact::softmax_table(parameters, evaluation.n_actions(), evaluation.temperature())?;
+    Ok(Some(oracle.mse(&behavior)?.mse_per_trajectory))
+}
