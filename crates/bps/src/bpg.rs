@@ -42,6 +42,11 @@ pub enum BaselineRule {
     /// IS² weighted by trajectory length, which is the paper's b_i = E\[IS²\] when all
     /// trajectories have the same length); at the first iteration, the leave-one-out mean over
     /// the current batch.
+    ///
+    /// Weighting by steps rather than by trajectories is deliberate: the gradient's term from a
+    /// trajectory is (−IS² − β) Σ_t ∇ log π for IS, and ‖Σ_t ∇ log π‖² grows with its length, so
+    /// the variance-minimising constant, −E\[IS² ‖Σ_t ∇ log π‖²\] / E\[‖Σ_t ∇ log π‖²\], weights
+    /// long trajectories more; the step-weighted mean is the cheap estimate of that.
     PreviousBatchMean,
 }
 
@@ -55,7 +60,8 @@ pub struct BpgConfig {
     /// The baseline β.
     pub baseline: BaselineRule,
     /// At most this many visited states are used per iteration for the reported KL divergence
-    /// and the support check (evenly spaced through the batch).
+    /// and the support check (evenly spaced through the batch). Policies that can enumerate
+    /// their table (softmax tables) are checked for support over the whole table instead.
     pub monitored_states: usize,
 }
 
@@ -257,6 +263,7 @@ where
         let previous = self.behavior.parameters().to_vec();
         self.behavior.set_parameters(&proposal)?;
         if context.collector.support_lost(
+            context.evaluation_policy,
             &self.behavior,
             context.batch_size,
             self.config.monitored_states,

@@ -485,9 +485,20 @@ where
     /// Whether `behavior` gives an action of the last batch that the evaluation policy takes so
     /// little probability that the importance ratio of that single step would exceed
     /// e^[`MAX_LOG_WEIGHT`]: a sign that the behavior policy has (numerically) stopped
-    /// covering πe. Checks up to `max_states` steps, evenly spaced through the batch, in one
-    /// batched call.
-    pub fn support_lost(&mut self, behavior: &P, n_trajectories: usize, max_states: usize) -> bool {
+    /// covering πe. When the policy class can enumerate its table
+    /// ([`Policy::max_log_ratio`]), every state and action is checked, visited or not;
+    /// otherwise up to `max_states` steps of the last batch (`n_trajectories` trajectories),
+    /// evenly spaced, in one batched call.
+    pub fn support_lost(
+        &mut self,
+        evaluation: &P,
+        behavior: &P,
+        n_trajectories: usize,
+        max_states: usize,
+    ) -> bool {
+        if let Some(max_log_ratio) = evaluation.max_log_ratio(behavior) {
+            return max_log_ratio.is_nan() || max_log_ratio > MAX_LOG_WEIGHT;
+        }
         self.gather_monitored(n_trajectories, max_states);
         // Only steps πe can take matter.
         let mut kept = 0;

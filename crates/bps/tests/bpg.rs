@@ -260,6 +260,33 @@ fn a_step_that_drops_an_action_of_pi_e_is_refused() {
 }
 
 #[test]
+fn lost_support_is_found_at_states_the_batch_did_not_monitor() {
+    // With no monitored states, the sampled check sees nothing; a softmax table is checked over
+    // its whole table instead, so the step of the test above is still refused.
+    let gridworld = Gridworld::deterministic();
+    let evaluation = uniform();
+    let problem = Problem {
+        environment: &gridworld,
+        evaluation_policy: &evaluation,
+        batch_size: 10,
+        seed: 1,
+    };
+    let config = BpgConfig {
+        step_size: 1e3,
+        monitored_states: 0,
+        ..BpgConfig::default()
+    };
+    let report = Executor::new(problem, Bpg::new(&evaluation, config).unwrap(), 3)
+        .run()
+        .unwrap();
+    assert_eq!(
+        report.termination,
+        Termination::SupportLost { iteration: 0 }
+    );
+    assert_eq!(report.behavior_parameters, uniform().parameters());
+}
+
+#[test]
 fn freezing_keeps_collecting_with_the_best_policy() {
     let gridworld = Gridworld::deterministic();
     let evaluation = uniform();

@@ -609,7 +609,10 @@ impl Estimator {
             (mean, se)
         } else {
             let all: Vec<usize> = (0..data.len()).collect();
-            (self.weighted_value(data, &all)?, None)
+            let value = self
+                .weighted_value(data, &all)?
+                .ok_or_else(all_weights_zero)?;
+            (value, None)
         };
         if !value.is_finite() {
             return Err(Error::NonFinite {
@@ -631,6 +634,15 @@ impl Estimator {
     /// A percentile bootstrap interval at `level` (for example 0.95) from `n_resamples`
     /// resamples of the trajectories with replacement, seeded by `seed`. Works for every
     /// estimator, the weighted ones included.
+    ///
+    /// For WIS, WPDIS and WDR a resample in which every importance weight is zero has no
+    /// estimate; such resamples are left out, so the interval is conditional on the estimate
+    /// being defined.
+    ///
+    /// # Errors
+    /// [`Error::EmptyDataset`]; [`Error::InvalidParameter`] for a `level` outside (0, 1), fewer
+    /// than 2 resamples, or a weighted estimator whose estimate is undefined in more than half
+    /// of the resamples (too few trajectories carry weight).
     pub fn bootstrap_ci(
         self,
         data: &OffPolicyData,
@@ -667,10 +679,22 @@ impl Estimator {
                 *index = rng.random_range(0..n);
             }
             let estimate = match &per_trajectory {
-                Some(values) => indices.iter().map(|&i| values[i]).sum::<f64>() / n as f64,
+                Some(values) => Some(indices.iter().map(|&i| values[i]).sum::<f64>() / n as f64),
                 None => self.weighted_value(data, &indices)?,
             };
-            estimates.push(estimate);
+            // A resample whose weights are all zero has no self-normalised estimate: it is left
+            // out, so the interval is conditional on the estimate being defined.
+            estimates.extend(estimate);
+        }
+        if estimates.len() * 2 < n_resamples {
+            return Err(Error::InvalidParameter {
+                name: "data",
+                reason: format!(
+                    "only {} of {n_resamples} bootstrap resamples have a nonzero importance \
+                     weight: too few trajectories carry weight for a self-normalised interval",
+                    estimates.len()
+                ),
+            });
         }
         estimates.sort_by(f64::total_cmp);
         let alpha = (1.0 - level) / 2.0;
@@ -680,8 +704,9 @@ impl Estimator {
         ])
     }
 
-    /// WIS, WPDIS or WDR over the trajectories listed in `indices` (repeats allowed).
-    fn weighted_value(self, data: &OffPolicyData, indices: &[usize]) -> Result<f64> {
+    /// WIS, WPDIS or WDR over the trajectories listed in `indices` (repeats allowed); `None`
+    /// when every weight is zero and the self-normalised estimate is undefined.
+    fn weighted_value(self, data: &OffPolicyData, indices: &[usize]) -> Result<Option<f64>> {
         let discount = data.discount();
         match self {
             Estimator::Wis => {
@@ -693,11 +718,7 @@ impl Estimator {
                     numerator += w * g;
                     denominator += w;
                 }
-                if denominator > 0.0 {
-                    Ok(numerator / denominator)
-                } else {
-                    Err(all_weights_zero())
-                }
+                Ok((denominator > 0.0).then(|| numerator / denominator))
             }
             Estimator::Wpdis => weighted_per_decision(data, indices, false),
             Estimator::Wdr => weighted_per_decision(data, indices, true),
@@ -716,12 +737,13 @@ fn all_weights_zero() -> Error {
 }
 
 /// Σ_t γ^t Σ_j w_{j,t} X_{j,t} / Σ_j w_{j,t} with X = R (WPDIS) or X = δ plus the mean v̂(S_0)
-/// (WDR). Ended trajectories keep their last weight in the normaliser.
+/// (WDR). Ended trajectories keep their last weight in the normaliser. `None` when no
+/// trajectory has weight at the first step.
 fn weighted_per_decision(
     data: &OffPolicyData,
     indices: &[usize],
     doubly_robust: bool,
-) -> Result<f64> {
+) -> Result<Option<f64>> {
     let discount = data.discount();
     let max_len = indices
         .iter()
@@ -758,20 +780,23 @@ fn weighted_per_decision(
     } else {
         0.0
     };
+    if max_len > 0 && running_weight[0] + ended_weight[0] <= 0.0 {
+        // No trajectory has weight on its first action: nothing to normalise by.
+        return Ok(None);
+    }
     let mut ended = ended_weight[0];
     let mut factor = 1.0;
     for t in 0..max_len {
         let normaliser = running_weight[t] + ended;
+        // A nonzero numerator has a positive weight that is also in the normaliser; a step
+        // where every weight has fallen to zero contributes nothing.
         if numerator[t] != 0.0 {
-            if normaliser <= 0.0 {
-                return Err(all_weights_zero());
-            }
             total += factor * numerator[t] / normaliser;
         }
         ended += ended_weight[t + 1];
         factor *= discount;
     }
-    Ok(total)
+    Ok(Some(total))
 }
 
 /// The sample mean and, for at least two values, the standard error of the mean

@@ -140,6 +140,18 @@ pub trait Policy<O, A>: Send + Sync {
         Some(sum)
     }
 
+    /// The largest log-ratio log self(a | o) − log other(a | o) over *every* observation and
+    /// action that `self` can take, when the policy class can enumerate them (a table over
+    /// finite spaces); `None` otherwise. `+∞` when `other` gives probability zero to an action
+    /// `self` takes. A collector uses it to check that a behavior policy `other` still covers
+    /// the evaluation policy `self` everywhere, not only on the states a batch visited.
+    fn max_log_ratio(&self, _other: &Self) -> Option<f64>
+    where
+        Self: Sized,
+    {
+        None
+    }
+
     /// Whether `other` is known to give the same action distribution as `self` at every
     /// observation, so that every log-ratio between them is exactly 0 (for example a clone that
     /// has not been changed). The default, `false`, is always correct; a collector that gets

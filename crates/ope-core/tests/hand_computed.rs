@@ -260,3 +260,23 @@ fn bootstrap_is_seeded_and_agrees_with_the_normal_interval_on_many_trajectories(
     let wis = Estimator::Wis.bootstrap_ci(&data, 0.95, 500, 1).unwrap();
     assert!(wis[0] < 4.5 && 4.5 < wis[1]);
 }
+
+#[test]
+fn weighted_bootstrap_leaves_out_resamples_without_weight() {
+    // One trajectory of five carries weight (return 7); the other four have ratio 0. A resample
+    // misses it with probability (4/5)^5 = 0.33: it has no WIS estimate and is left out, and
+    // every resample that contains it estimates exactly 7, so the interval is [7, 7].
+    let mut data = OffPolicyData::new(1.0).unwrap();
+    data.push([step(7.0, 2.0, 0.0, 0.0)]).unwrap();
+    for _ in 0..4 {
+        data.push([step(1.0, 0.0, 0.0, 0.0)]).unwrap();
+    }
+    assert_eq!(
+        Estimator::Wis.bootstrap_ci(&data, 0.95, 400, 3).unwrap(),
+        [7.0, 7.0]
+    );
+    assert_eq!(
+        Estimator::Wpdis.bootstrap_ci(&data, 0.95, 400, 3).unwrap(),
+        [7.0, 7.0]
+    );
+}

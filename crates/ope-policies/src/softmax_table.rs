@@ -466,6 +466,24 @@ impl Policy<usize, usize> for SoftmaxTable {
     }
 
     /// The same shape, temperature and θ.
+    /// Over the whole table; `None` when the two tables have different shapes.
+    fn max_log_ratio(&self, other: &Self) -> Option<f64> {
+        if self.n_states != other.n_states || self.n_actions != other.n_actions {
+            return None;
+        }
+        let mut max = f64::NEG_INFINITY;
+        for (&mine, &theirs) in self.log_probabilities.iter().zip(&other.log_probabilities) {
+            if mine > f64::NEG_INFINITY {
+                let log_ratio = mine - theirs;
+                if log_ratio.is_nan() {
+                    return Some(f64::INFINITY);
+                }
+                max = max.max(log_ratio);
+            }
+        }
+        Some(max)
+    }
+
     fn same_distribution(&self, other: &Self) -> bool {
         self.n_states == other.n_states
             && self.n_actions == other.n_actions

@@ -302,3 +302,22 @@ fn gaussian_initialisation_follows_glorot() {
     assert_eq!(&theta[1248..], &[0.0, 0.0]);
     assert_eq!(a.log_std_offset(), 1249);
 }
+
+#[test]
+fn softmax_max_log_ratio_covers_the_whole_table() {
+    // πe uniform over 2 actions in 3 states. πb: state 0 (1/2, 1/2), state 1 (1/5, 4/5) from
+    // θ = (0, ln 4), state 2 (1/9, 8/9) from θ = (0, ln 8). The largest log πe − log πb is at
+    // state 2, action 0: ln(1/2) − ln(1/9) = ln 4.5.
+    let evaluation = SoftmaxTable::uniform(3, 2).unwrap();
+    let behavior =
+        SoftmaxTable::new(3, 2, 1.0, vec![0.0, 0.0, 0.0, 4f64.ln(), 0.0, 8f64.ln()]).unwrap();
+    let max = evaluation.max_log_ratio(&behavior).unwrap();
+    assert!((max - 4.5f64.ln()).abs() < 1e-14, "{max}");
+    // Identical tables: every log-ratio is 0.
+    assert_eq!(evaluation.max_log_ratio(&evaluation), Some(0.0));
+    // Tables of different shapes cannot be compared.
+    assert_eq!(
+        evaluation.max_log_ratio(&SoftmaxTable::uniform(4, 2).unwrap()),
+        None
+    );
+}
