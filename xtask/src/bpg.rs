@@ -27,7 +27,8 @@ pub(crate) struct Args {
     /// k, trajectories per iteration (default SPEC §4's: 100 on the gridworlds, 500 otherwise).
     #[arg(long)]
     batch: Option<usize>,
-    /// α (default: the step size the reproduce experiments use for this domain and policy).
+    /// α (default: the step size the reproduce experiments use for this domain, policy and
+    /// method).
     #[arg(long, allow_hyphen_values = true)]
     step_size: Option<f64>,
     /// The run's seed.
@@ -76,9 +77,10 @@ fn method_kind(method: &str, step_size: f64) -> Result<MethodKind> {
 
 pub(crate) fn run(args: &Args) -> Result<()> {
     let domain = Domain::from_name(&args.domain)?;
+    let per_decision = matches!(args.method.as_str(), "pdis-bpg" | "dr-bpg");
     let step_size = args
         .step_size
-        .unwrap_or_else(|| default_step_size(domain, &args.policy));
+        .unwrap_or_else(|| default_step_size(domain, &args.policy, per_decision));
     if !(step_size.is_finite() && step_size > 0.0) {
         bail!("--step-size must be finite and positive, got {step_size}");
     }

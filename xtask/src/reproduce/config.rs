@@ -145,17 +145,21 @@ pub(crate) fn step_sizes(domain: Domain) -> &'static [f64] {
 }
 
 /// BPG's step size α for an evaluation policy of a domain, in the comparison experiments and
-/// as `cargo xtask bpg`'s default. Chosen with the `step-size` sweep and the
-/// exact oracle (the exact MSE of the behavior policy after 100 iterations, 8 trials): on the
-/// 4x4 gridworld π1 is best at 1e-4 and diverges in some trials at 1e-3, while π2 (nearly
-/// deterministic, so its scores are small) is best at 1e-3; the stochastic gridworld's π1 at
-/// 1e-4. On cart-pole 1e-8 is the largest that does not collapse the behavior policy; on
-/// acrobot even 1e-9 collapses it within 100 iterations, so it runs at 1e-10.
-pub(crate) fn default_step_size(domain: Domain, policy: &str) -> f64 {
-    match (domain, policy) {
-        (Domain::Gridworld, "pi2") => 1e-3,
-        (Domain::CartPoleSwingUp, _) => 1e-8,
-        (Domain::Acrobot, _) => 1e-10,
+/// as `cargo xtask bpg`'s default; `per_decision` for PDIS-BPG and DR-BPG, whose coefficients
+/// are smaller than IS's. Chosen with the `step-size` sweep (IS-BPG, full profile: 100 trials ×
+/// 200 iterations) and the exact oracle: on the 4x4 gridworld π1 is best at 1e-4 and diverges in
+/// some trials at 1e-3, while π2 (nearly deterministic, so its scores are small) is best at
+/// 1e-3. On the stochastic gridworld IS-BPG at 1e-4 loses support in some trials and diverges
+/// in others within 300 iterations (a few large IS² coefficients), so it runs at 1e-5, the
+/// sweep's best; PDIS-BPG and DR-BPG are stable at 1e-4 there. On cart-pole 1e-8 is the largest
+/// that does not collapse the behavior policy; on acrobot even 1e-9 collapses it within 100
+/// iterations, so it runs at 1e-10.
+pub(crate) fn default_step_size(domain: Domain, policy: &str, per_decision: bool) -> f64 {
+    match (domain, policy, per_decision) {
+        (Domain::Gridworld, "pi2", _) => 1e-3,
+        (Domain::StochasticGridworld, _, false) => 1e-5,
+        (Domain::CartPoleSwingUp, _, _) => 1e-8,
+        (Domain::Acrobot, _, _) => 1e-10,
         _ => 1e-4,
     }
 }
@@ -188,7 +192,7 @@ pub(crate) fn experiments(profile: Profile, seed: u64) -> Vec<Experiment> {
         }
     };
     let bpg = |domain: Domain, policy: &str| MethodKind::Bpg {
-        step_size: default_step_size(domain, policy),
+        step_size: default_step_size(domain, policy, false),
     };
     let gridworld_methods = |policy: &str| {
         vec![
@@ -197,7 +201,7 @@ pub(crate) fn experiments(profile: Profile, seed: u64) -> Vec<Experiment> {
             Method::new("oracle-cem", MethodKind::OracleCem),
         ]
     };
-    let alpha = default_step_size(Domain::StochasticGridworld, "pi1");
+    let alpha = default_step_size(Domain::StochasticGridworld, "pi1", true);
     let mut list = vec![
         comparison(
             "gridworld-pi1",
