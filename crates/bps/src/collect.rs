@@ -10,6 +10,8 @@
 //! from its own generator, `rng_for(seed, &[stream..., j])`, and every reduction runs in chunk
 //! order, so a batch is bit-identical whatever the number of threads.
 
+use std::time::{Duration, Instant};
+
 use ope_core::estimators::MAX_LOG_WEIGHT;
 use ope_core::gradient::{Baseline, BatchCoefficients, batch_gradient_coefficients};
 use ope_core::seeding::{SeedRng, rng_for};
@@ -140,7 +142,17 @@ pub struct Collector<E: Environment, P: Policy<E::Observation, E::Action>> {
     monitored_actions: Vec<E::Action>,
     monitored_targets: Vec<f64>,
     monitored_log_probs: Vec<f64>,
+    /// How long the last batch took to collect: a batch that took less than
+    /// [`PARALLEL_MIN_DURATION`] runs its chunks on one thread.
+    last_batch_duration: Duration,
 }
+
+/// A batch whose previous batch took less than this to collect runs its chunks one after the
+/// other on the calling thread: waking another thread costs more than such work (a
+/// 4x4-gridworld batch of 100 trajectories takes about 0.3 ms, a cart-pole batch of 500 about
+/// 20 ms). Only the scheduling depends on it: the chunks and the order of every sum are the
+/// same either way, and so are the results.
+pub const PARALLEL_MIN_DURATION: Duration = Duration::from_millis(2);
 
 /// The number of chunks a batch is split into unless configured otherwise: enough to keep a few
 /// cores busy, few enough that each chunk's batched policy calls stay large.
@@ -160,6 +172,7 @@ where
             monitored_actions: Vec::new(),
             monitored_targets: Vec::new(),
             monitored_log_probs: Vec::new(),
+            last_batch_duration: Duration::MAX,
         }
     }
 
@@ -171,7 +184,8 @@ where
     /// seeded by `rng_for(seed, &[stream.., j])`, and fills `batch.data` with the log-ratios
     /// against `evaluation` and, when `model` is given, its v̂ and q̂.
     ///
-    /// Chunks run in parallel, each from roll-out to estimator inputs; a policy that
+    /// Chunks run in parallel (unless the last batch took less than [`PARALLEL_MIN_DURATION`]),
+    /// each from roll-out to estimator inputs; a policy that
     /// [prefers batches](Policy::prefers_batches) advances a chunk's trajectories in lock-step,
     /// and records its forward passes for [`Collector::accumulate_gradient`]. When `evaluation`
     /// has [the same distribution](Policy::same_distribution) as `behavior`, its
@@ -339,11 +353,10 @@ where
         path.extend_from_slice(stream);
         path.push(0);
         let same_distribution = evaluation.same_distribution(behavior);
-        self.chunks[..n_chunks]
-            .par_iter_mut()
-            .zip(batch.trajectories.par_chunks_mut(chunk_size))
-            .enumerate()
-            .for_each(|(c, (chunk, trajectories))| {
+        let collect_one =
+            |c: usize,
+             chunk: &mut Chunk<E, P::Workspace>,
+             trajectories: &mut [Trajectory<E::Observation, E::Action>]| {
                 let mut path = path.clone();
                 let first_index = c * chunk_size;
                 chunk.error = collect_chunk(
@@ -365,7 +378,22 @@ where
                         chunk_coefficients_and_gradient(behavior, request, first_index, chunk)
                             .err();
                 }
-            });
+            };
+        let start = Instant::now();
+        if self.last_batch_duration >= PARALLEL_MIN_DURATION {
+            self.chunks[..n_chunks]
+                .par_iter_mut()
+                .zip(batch.trajectories.par_chunks_mut(chunk_size))
+                .enumerate()
+                .for_each(|(c, (chunk, trajectories))| collect_one(c, chunk, trajectories));
+        } else {
+            self.chunks[..n_chunks]
+                .iter_mut()
+                .zip(batch.trajectories.chunks_mut(chunk_size))
+                .enumerate()
+                .for_each(|(c, (chunk, trajectories))| collect_one(c, chunk, trajectories));
+        }
+        self.last_batch_duration = start.elapsed();
         for chunk in &mut self.chunks[..n_chunks] {
             if let Some(error) = chunk.error.take() {
                 return Err(error);
