@@ -17,7 +17,7 @@ use ope_core::gradient::{Baseline, BatchCoefficients, batch_gradient_coefficient
 use ope_core::seeding::{SeedRng, rng_for};
 use ope_core::{
     DifferentiablePolicy, Environment, OffPolicyData, OffPolicyStep, Policy, Step, Trajectory,
-    UnbiasedEstimator, ValueModel,
+    UnbiasedEstimator, ValueModel, rollout_into,
 };
 use rayon::prelude::*;
 
@@ -766,31 +766,21 @@ where
 {
     let last = path.len() - 1;
     for (c, trajectory) in trajectories.iter_mut().enumerate() {
-        trajectory.clear();
         path[last] = (first_index + c) as u64;
         let mut rng = rng_for(seed, path);
-        let mut state = environment.reset(&mut rng);
-        for _ in 0..environment.horizon() {
-            let observation = environment.observe(&state);
-            let (action, behavior_log_prob) =
-                behavior.sample(&observation, &mut rng, &mut chunk.behavior_workspace);
-            let transition = environment.step(&mut state, &action, &mut rng)?;
-            chunk.row_observations.push(observation.clone());
-            chunk.row_actions.push(action.clone());
+        rollout_into(
+            environment,
+            behavior,
+            &mut rng,
+            &mut chunk.behavior_workspace,
+            trajectory,
+        )?;
+        for step in &trajectory.steps {
+            chunk.row_observations.push(step.observation.clone());
+            chunk.row_actions.push(step.action.clone());
             chunk.row_trajectories.push(c);
-            chunk.row_target_log_probs.push(behavior_log_prob);
-            trajectory.steps.push(Step {
-                observation,
-                action,
-                reward: transition.reward,
-                behavior_log_prob,
-            });
-            if transition.terminated {
-                trajectory.terminated = true;
-                break;
-            }
+            chunk.row_target_log_probs.push(step.behavior_log_prob);
         }
-        trajectory.final_observation = Some(environment.observe(&state));
     }
     Ok(())
 }

@@ -58,18 +58,8 @@ fn run_with_baseline(
     };
     match method {
         "mc" => Executor::new(problem, OnPolicy::monte_carlo(&evaluation), iterations).run(),
-        "bpg" => Executor::new(
-            problem,
-            Bpg::new(&evaluation, config(BpgEstimator::Is)).unwrap(),
-            iterations,
-        )
-        .run(),
-        "pdis-bpg" => Executor::new(
-            problem,
-            Bpg::new(&evaluation, config(BpgEstimator::Pdis)).unwrap(),
-            iterations,
-        )
-        .run(),
+        "bpg" => return run_bpg(config(BpgEstimator::Is), iterations, batch_size, seed),
+        "pdis-bpg" => return run_bpg(config(BpgEstimator::Pdis), iterations, batch_size, seed),
         "dr-bpg" => {
             let model = MaximumLikelihoodModel::with_policy(
                 MaximumLikelihoodConfig::for_mdp(gridworld.mdp()),
@@ -83,6 +73,21 @@ fn run_with_baseline(
         other => panic!("unknown method {other}"),
     }
     .unwrap()
+}
+
+/// BPG with `config` on the 4x4 gridworld from the uniform πe.
+fn run_bpg(config: BpgConfig, iterations: usize, batch_size: usize, seed: u64) -> RunReport {
+    let gridworld = Gridworld::deterministic();
+    let evaluation = uniform();
+    let problem = Problem {
+        environment: &gridworld,
+        evaluation_policy: &evaluation,
+        batch_size,
+        seed,
+    };
+    Executor::new(problem, Bpg::new(&evaluation, config).unwrap(), iterations)
+        .run()
+        .unwrap()
 }
 
 #[test]
@@ -263,22 +268,12 @@ fn a_step_that_drops_an_action_of_pi_e_is_refused() {
 fn lost_support_is_found_at_states_the_batch_did_not_monitor() {
     // With no monitored states, the sampled check sees nothing; a softmax table is checked over
     // its whole table instead, so the step of the test above is still refused.
-    let gridworld = Gridworld::deterministic();
-    let evaluation = uniform();
-    let problem = Problem {
-        environment: &gridworld,
-        evaluation_policy: &evaluation,
-        batch_size: 10,
-        seed: 1,
-    };
     let config = BpgConfig {
         step_size: 1e3,
         monitored_states: 0,
         ..BpgConfig::default()
     };
-    let report = Executor::new(problem, Bpg::new(&evaluation, config).unwrap(), 3)
-        .run()
-        .unwrap();
+    let report = run_bpg(config, 3, 10, 1);
     assert_eq!(
         report.termination,
         Termination::SupportLost { iteration: 0 }

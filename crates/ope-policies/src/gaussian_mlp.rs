@@ -883,6 +883,22 @@ impl GaussianMlp {
         if n == 0 {
             return 0.0;
         }
+        self.kl_divergence_total(other, observations, workspace) / n as f64
+    }
+
+    /// Σ_i KL(self(·|o_i) ‖ other(·|o_i)) in order: two batched forward passes, then the closed
+    /// form row by row (each row the same number as for that observation alone). 0 for no
+    /// observations.
+    fn kl_divergence_total<O: AsRef<[f64]>>(
+        &self,
+        other: &Self,
+        observations: &[O],
+        workspace: &mut MlpWorkspace,
+    ) -> f64 {
+        let n = observations.len();
+        if n == 0 {
+            return 0.0;
+        }
         let d = self.check_same_io(other);
         self.forward_means(observations, workspace, false);
         workspace.scratch[..n * d].copy_from_slice(&workspace.mean[..n * d]);
@@ -894,7 +910,7 @@ impl GaussianMlp {
         {
             total += self.kl_row(other, mean, other_mean);
         }
-        total / n as f64
+        total
     }
 
     fn check_same_io(&self, other: &Self) -> usize {
@@ -1198,23 +1214,7 @@ where
         observations: &[O],
         workspace: &mut MlpWorkspace,
     ) -> Option<f64> {
-        let n = observations.len();
-        if n == 0 {
-            return Some(0.0);
-        }
-        let d = self.check_same_io(other);
-        self.forward_means(observations, workspace, false);
-        workspace.scratch[..n * d].copy_from_slice(&workspace.mean[..n * d]);
-        other.forward_means(observations, workspace, false);
-        let mut total = 0.0;
-        for (mean, other_mean) in workspace.scratch[..n * d]
-            .chunks_exact(d)
-            .zip(workspace.mean[..n * d].chunks_exact(d))
-        {
-            // The same number as kl_divergence gives for this row alone.
-            total += self.kl_row(other, mean, other_mean);
-        }
-        Some(total)
+        Some(self.kl_divergence_total(other, observations, workspace))
     }
 
     /// The same architecture and the same θ.

@@ -108,6 +108,25 @@ fn legend_line(style: ShapeStyle) -> impl Fn((i32, i32)) -> PathElement<(i32, i3
     move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], style)
 }
 
+/// Draws a polyline through `points`, with a legend entry when `label` is given.
+fn draw_line<DB: DrawingBackend>(
+    chart: &mut LogChart<'_, DB>,
+    points: impl IntoIterator<Item = (f64, f64)>,
+    style: ShapeStyle,
+    label: Option<&str>,
+) -> Result<()>
+where
+    DB::ErrorType: 'static,
+{
+    let series = chart
+        .draw_series(LineSeries::new(points, style))
+        .map_err(|e| anyhow!("{e}"))?;
+    if let Some(label) = label {
+        series.label(label).legend(legend_line(style));
+    }
+    Ok(())
+}
+
 fn mse_chart<DB: DrawingBackend>(root: DrawingArea<DB, Shift>, results: &Results) -> Result<()>
 where
     DB::ErrorType: 'static,
@@ -156,19 +175,15 @@ where
         chart
             .draw_series(std::iter::once(Polygon::new(band, colour.mix(0.15))))
             .map_err(|e| anyhow!("{e}"))?;
-        chart
-            .draw_series(LineSeries::new(
-                m.n_trajectories
-                    .iter()
-                    .zip(&m.mse)
-                    .map(|(&n, &y)| (n as f64, y)),
-                colour.stroke_width(2),
-            ))
-            .map_err(|e| anyhow!("{e}"))?
-            .label(key.as_str())
-            .legend(move |(x, y)| {
-                PathElement::new(vec![(x, y), (x + 20, y)], colour.stroke_width(2))
-            });
+        draw_line(
+            &mut chart,
+            m.n_trajectories
+                .iter()
+                .zip(&m.mse)
+                .map(|(&n, &y)| (n as f64, y)),
+            colour.stroke_width(2),
+            Some(key.as_str()),
+        )?;
     }
     finish(chart, &root)
 }
@@ -212,27 +227,23 @@ where
         (x_range.clone(), "trajectories"),
         (y_range, "MSE / MSE of MC"),
     )?;
-    chart
-        .draw_series(LineSeries::new(
-            [(x_range.start, 1.0), (x_range.end, 1.0)],
-            BLACK.stroke_width(1),
-        ))
-        .map_err(|e| anyhow!("{e}"))?;
+    draw_line(
+        &mut chart,
+        [(x_range.start, 1.0), (x_range.end, 1.0)],
+        BLACK.stroke_width(1),
+        None,
+    )?;
     for (i, (key, m)) in methods.iter().enumerate() {
         let colour = colour(i + 1);
-        chart
-            .draw_series(LineSeries::new(
-                m.n_trajectories
-                    .iter()
-                    .zip(&m.relative_mse)
-                    .filter_map(|(&n, r)| r.map(|r| (n as f64, r))),
-                colour.stroke_width(2),
-            ))
-            .map_err(|e| anyhow!("{e}"))?
-            .label(key.as_str())
-            .legend(move |(x, y)| {
-                PathElement::new(vec![(x, y), (x + 20, y)], colour.stroke_width(2))
-            });
+        draw_line(
+            &mut chart,
+            m.n_trajectories
+                .iter()
+                .zip(&m.relative_mse)
+                .filter_map(|(&n, r)| r.map(|r| (n as f64, r))),
+            colour.stroke_width(2),
+            Some(key.as_str()),
+        )?;
     }
     finish(chart, &root)
 }
@@ -268,24 +279,20 @@ where
         (y_range, "final mean squared error"),
     )?;
     if let Some(mc) = mc {
-        chart
-            .draw_series(LineSeries::new(
-                [(x_range.start, mc), (x_range.end, mc)],
-                BLACK.stroke_width(1),
-            ))
-            .map_err(|e| anyhow!("{e}"))?
-            .label("MC")
-            .legend(legend_line(BLACK.stroke_width(1)));
+        draw_line(
+            &mut chart,
+            [(x_range.start, mc), (x_range.end, mc)],
+            BLACK.stroke_width(1),
+            Some("MC"),
+        )?;
     }
     let blue = colour(1);
-    chart
-        .draw_series(LineSeries::new(
-            points.iter().map(|p| (p.0, p.1)),
-            blue.stroke_width(2),
-        ))
-        .map_err(|e| anyhow!("{e}"))?
-        .label("BPG")
-        .legend(legend_line(blue.stroke_width(2)));
+    draw_line(
+        &mut chart,
+        points.iter().map(|p| (p.0, p.1)),
+        blue.stroke_width(2),
+        Some("BPG"),
+    )?;
     let floor = y_lower(&points.iter().map(|p| p.1).collect::<Vec<_>>());
     chart
         .draw_series(
