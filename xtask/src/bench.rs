@@ -212,11 +212,13 @@ fn run_bpg<E, P>(
 ) -> Result<usize>
 where
     E: Environment,
-    P: DifferentiablePolicy<E::Observation, E::Action> + Clone,
+    E::Observation: 'static,
+    E::Action: 'static,
+    P: DifferentiablePolicy<E::Observation, E::Action> + Clone + 'static,
 {
     let config = BpgConfig {
         estimator: BpgEstimator::Is,
-        step_size,
+        update: bps::UpdateConfig::sgd(step_size),
         ..BpgConfig::default()
     };
     let problem = Problem {

@@ -1,12 +1,14 @@
 //! `cargo xtask bpg --domain D --policy P --method M [--iterations N] [--batch K]
-//! [--step-size A] [--seed S] [--json]`: one behavior-policy-search run, with its final
-//! estimate and how the uncentered variance moved.
+//! [--update sgd|natural] [--step-size A] [--kl-radius D] [--kappa K] [--seed S] [--threads T]
+//! [--json]`: one behavior-policy-search run, with its final estimate, how the uncentered
+//! variance moved, and whether the run can be trusted.
 
-use anyhow::{Result, bail};
+use anyhow::{Context, Result, bail};
+use bps::{NaturalConfig, SgdConfig, TrustRadius, UpdateConfig};
 
 use crate::domains::{self, Domain, Loaded};
 use crate::progress::with_progress;
-use crate::reproduce::config::{MethodKind, batch_size, default_step_size};
+use crate::reproduce::config::{MethodKind, batch_size, default_update};
 use crate::reproduce::run::{RunSpec, run_search};
 
 /// Flags of `cargo xtask bpg`.
@@ -27,13 +29,29 @@ pub(crate) struct Args {
     /// k, trajectories per iteration (default SPEC §4's: 100 on the gridworlds, 500 otherwise).
     #[arg(long)]
     batch: Option<usize>,
-    /// α (default: the step size the reproduce experiments use for this domain, policy and
-    /// method).
+    /// The update rule: sgd (θ − αĝ) or natural (a natural-gradient trust-region step).
+    /// Default: the rule the reproduce experiments use for this domain (natural with κ = 0.01
+    /// on the continuous domains, sgd on the gridworlds); --step-size alone means sgd, and
+    /// --kl-radius or --kappa alone mean natural.
+    #[arg(long, value_parser = ["sgd", "natural"])]
+    update: Option<String>,
+    /// sgd's α (default: the step size the reproduce experiments use for this domain, policy
+    /// and method).
     #[arg(long, allow_hyphen_values = true)]
     step_size: Option<f64>,
+    /// natural's fixed trust-region radius δ (a mean per-state KL).
+    #[arg(long, allow_hyphen_values = true)]
+    kl_radius: Option<f64>,
+    /// natural's automatic radius δ = κ·Var̂(OPE)/(2·mean(OPE²)·T̄): the share κ of the
+    /// batch's variance one step may cost (default 0.01).
+    #[arg(long, allow_hyphen_values = true)]
+    kappa: Option<f64>,
     /// The run's seed.
     #[arg(long, default_value_t = 0)]
     seed: u64,
+    /// Worker threads (default: all cores). The output does not depend on it.
+    #[arg(long)]
+    threads: Option<usize>,
     /// Print one JSON object instead of a summary.
     #[arg(long)]
     json: bool,
@@ -45,7 +63,12 @@ struct JsonIteration {
     iteration: usize,
     n_trajectories: usize,
     estimate: f64,
+    batch_mean: f64,
     uncentered_variance: f64,
+    kl_step: Option<f64>,
+    trust_radius: Option<f64>,
+    effective_sample_size: f64,
+    update: bps::method::Update,
 }
 
 /// The `--json` output, fields in the documented order.
@@ -54,20 +77,103 @@ struct JsonOutput<'a> {
     method: &'a str,
     domain: &'a str,
     policy: &'a str,
+    update: Option<UpdateConfig>,
+    seed: u64,
+    batch_size: usize,
     estimate: f64,
     std_error: f64,
+    ci95: [f64; 2],
     n_trajectories: usize,
     n_steps: usize,
     termination: &'a str,
+    diagnostics: &'a bps::Diagnostics,
     iterations: Vec<JsonIteration>,
 }
 
-fn method_kind(method: &str, step_size: f64) -> Result<MethodKind> {
+/// The update rule the flags ask for, for a BPG method; `None` for a method without one (the
+/// flags are then refused).
+fn update_rule(
+    args: &Args,
+    domain: Domain,
+    per_decision: bool,
+    has_rule: bool,
+) -> Result<Option<UpdateConfig>> {
+    let given = |flag: &str, value: Option<f64>| value.map(|v| (flag.to_string(), v));
+    let flags: Vec<(String, f64)> = [
+        given("--step-size", args.step_size),
+        given("--kl-radius", args.kl_radius),
+        given("--kappa", args.kappa),
+    ]
+    .into_iter()
+    .flatten()
+    .collect();
+    if !has_rule {
+        if let Some(flag) = args.update.as_ref().map(|_| "--update".to_string()) {
+            bail!("{flag} has no effect on --method {}", args.method);
+        }
+        if let Some((flag, _)) = flags.first() {
+            bail!("{flag} has no effect on --method {}", args.method);
+        }
+        return Ok(None);
+    }
+    for (flag, value) in &flags {
+        if !(value.is_finite() && *value > 0.0) {
+            bail!("{flag} must be finite and positive, got {value}");
+        }
+    }
+    let rule = match (&args.update, args.step_size, args.kl_radius, args.kappa) {
+        (_, _, Some(_), Some(_)) => {
+            bail!("--kl-radius (a fixed radius) and --kappa (an automatic one) exclude each other")
+        }
+        (Some(rule), Some(_), _, _) if rule == "natural" => {
+            bail!("--step-size is sgd's; natural takes --kl-radius or --kappa")
+        }
+        (Some(rule), _, kl, kappa) if rule == "sgd" && (kl.is_some() || kappa.is_some()) => {
+            bail!("--kl-radius and --kappa are natural's; sgd takes --step-size")
+        }
+        (None, Some(alpha), None, None) | (Some(_), Some(alpha), None, None) => {
+            UpdateConfig::Sgd(SgdConfig {
+                step_size: alpha,
+                ..SgdConfig::default()
+            })
+        }
+        (_, None, Some(kl), None) => UpdateConfig::Natural(NaturalConfig {
+            radius: TrustRadius::Fixed { kl },
+            ..NaturalConfig::default()
+        }),
+        (_, None, None, Some(kappa)) => UpdateConfig::Natural(NaturalConfig {
+            radius: TrustRadius::Automatic { kappa },
+            ..NaturalConfig::default()
+        }),
+        (None, None, None, None) => default_update(domain, &args.policy, per_decision),
+        (Some(rule), None, None, None) => {
+            let default = default_update(domain, &args.policy, per_decision);
+            match (rule.as_str(), default) {
+                ("sgd", UpdateConfig::Sgd(_)) | ("natural", UpdateConfig::Natural(_)) => default,
+                ("sgd", _) => {
+                    // The continuous domains' sgd default is the step size the sweep found
+                    // largest without collapse.
+                    UpdateConfig::sgd(crate::reproduce::config::default_step_size(
+                        domain,
+                        &args.policy,
+                        per_decision,
+                    ))
+                }
+                _ => UpdateConfig::Natural(NaturalConfig::default()),
+            }
+        }
+        _ => unreachable!("every combination of the flags is covered above"),
+    };
+    Ok(Some(rule))
+}
+
+fn method_kind(method: &str, update: Option<UpdateConfig>) -> Result<MethodKind> {
+    let rule = || update.expect("BPG methods have an update rule");
     Ok(match method {
         "mc" => MethodKind::Mc,
-        "bpg" => MethodKind::Bpg { step_size },
-        "pdis-bpg" => MethodKind::PdisBpg { step_size },
-        "dr-bpg" => MethodKind::DrBpg { step_size },
+        "bpg" => MethodKind::Bpg { update: rule() },
+        "pdis-bpg" => MethodKind::PdisBpg { update: rule() },
+        "dr-bpg" => MethodKind::DrBpg { update: rule() },
         "oracle-cem" => MethodKind::OracleCem,
         other => {
             bail!("unknown method {other:?}; expected one of mc, bpg, pdis-bpg, dr-bpg, oracle-cem")
@@ -78,13 +184,9 @@ fn method_kind(method: &str, step_size: f64) -> Result<MethodKind> {
 pub(crate) fn run(args: &Args) -> Result<()> {
     let domain = Domain::from_name(&args.domain)?;
     let per_decision = matches!(args.method.as_str(), "pdis-bpg" | "dr-bpg");
-    let step_size = args
-        .step_size
-        .unwrap_or_else(|| default_step_size(domain, &args.policy, per_decision));
-    if !(step_size.is_finite() && step_size > 0.0) {
-        bail!("--step-size must be finite and positive, got {step_size}");
-    }
-    let kind = method_kind(&args.method, step_size)?;
+    let has_rule = matches!(args.method.as_str(), "bpg" | "pdis-bpg" | "dr-bpg");
+    let update = update_rule(args, domain, per_decision, has_rule)?;
+    let kind = method_kind(&args.method, update)?;
     if matches!(kind, MethodKind::DrBpg { .. }) && !domain.is_tabular() {
         bail!("dr-bpg needs a model of the MDP, which only the gridworlds have");
     }
@@ -100,6 +202,13 @@ pub(crate) fn run(args: &Args) -> Result<()> {
     if iterations == 0 {
         bail!("--iterations must be at least 1");
     }
+    let mut pool = rayon::ThreadPoolBuilder::new();
+    match args.threads {
+        Some(0) => bail!("--threads must be at least 1"),
+        Some(threads) => pool = pool.num_threads(threads),
+        None => {}
+    }
+    let pool = pool.build().context("cannot start the worker threads")?;
     let policy = domains::resolve_policy(domain, &args.policy, &domains::shipped_policies_dir())?;
     let loaded = Loaded::new(domain, policy)?;
     let spec = RunSpec {
@@ -109,22 +218,31 @@ pub(crate) fn run(args: &Args) -> Result<()> {
         seed: args.seed,
     };
     let label = format!("{} {} {}", args.method, domain.name(), args.policy);
-    let report = with_progress(&label, iterations as u64, 2, |progress| {
-        run_search(&loaded, &spec, &mut |_| {
-            progress.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+    let report = pool.install(|| {
+        with_progress(&label, iterations as u64, 2, |progress| {
+            run_search(&loaded, &spec, &mut |_| {
+                progress.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+            })
         })
     })?;
     let last = report.last();
+    let half = ope_core::estimators::Z_95 * last.std_error;
+    let ci95 = [last.estimate - half, last.estimate + half];
     if args.json {
         let output = JsonOutput {
             method: &args.method,
             domain: domain.name(),
             policy: &args.policy,
+            update,
+            seed: args.seed,
+            batch_size: batch,
             estimate: last.estimate,
             std_error: last.std_error,
+            ci95,
             n_trajectories: last.n_trajectories,
             n_steps: last.n_steps,
             termination: report.termination.name(),
+            diagnostics: &report.diagnostics,
             iterations: report
                 .records
                 .iter()
@@ -132,19 +250,33 @@ pub(crate) fn run(args: &Args) -> Result<()> {
                     iteration: r.iteration,
                     n_trajectories: r.n_trajectories,
                     estimate: r.estimate,
+                    batch_mean: r.batch_mean,
                     uncentered_variance: r.uncentered_variance,
+                    kl_step: r.kl_step,
+                    trust_radius: r.trust_radius,
+                    effective_sample_size: r.effective_sample_size,
+                    update: r.update,
                 })
                 .collect(),
         };
         println!("{}", serde_json::to_string(&output)?);
         return Ok(());
     }
-    let (lo, hi) = (
-        last.estimate - 1.959964 * last.std_error,
-        last.estimate + 1.959964 * last.std_error,
-    );
+    print_summary(args, domain, update, &report, ci95);
+    Ok(())
+}
+
+fn print_summary(
+    args: &Args,
+    domain: Domain,
+    update: Option<UpdateConfig>,
+    report: &bps::RunReport,
+    [lo, hi]: [f64; 2],
+) {
+    let last = report.last();
+    let rule = update.map(|u| format!(", update {u}")).unwrap_or_default();
     println!(
-        "{} on {} with πe = {}: estimate {:.6}, 95% interval [{lo:.6}, {hi:.6}] (naive: the terms are unbiased but not independent)",
+        "{} on {} with πe = {}{rule}: estimate {:.6}, 95% interval [{lo:.6}, {hi:.6}] (naive: the terms are unbiased but not independent)",
         args.method,
         domain.name(),
         args.policy,
@@ -176,5 +308,13 @@ pub(crate) fn run(args: &Args) -> Result<()> {
         mean(&report.records[..tenth]),
         mean(&report.records[n - tenth..])
     );
-    Ok(())
+    let diagnostics = &report.diagnostics;
+    if !diagnostics.reliable {
+        println!(
+            "WARNING: this run is not reliable; do not trust its estimate or its interval:"
+        );
+    }
+    for warning in &diagnostics.warnings {
+        println!("  - {warning}");
+    }
 }

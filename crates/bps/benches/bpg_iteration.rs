@@ -16,7 +16,7 @@
 use std::hint::black_box;
 
 use bps::collect::{Batch, Collector};
-use bps::{BehaviorSearch, Bpg, BpgConfig, BpgEstimator, Context};
+use bps::{BehaviorSearch, Bpg, BpgConfig, BpgEstimator, Context, UpdateConfig};
 use criterion::{BatchSize, Criterion, criterion_group, criterion_main};
 use ope_core::seeding::rng_for;
 use ope_core::{DifferentiablePolicy, Environment};
@@ -48,16 +48,18 @@ fn bench_domain<E, P>(
     environment: &E,
     evaluation: &P,
     batch_size: usize,
-    step_size: f64,
+    update: UpdateConfig,
     noise: f64,
 ) where
     E: Environment,
-    P: DifferentiablePolicy<E::Observation, E::Action> + Clone,
+    E::Observation: 'static,
+    E::Action: 'static,
+    P: DifferentiablePolicy<E::Observation, E::Action> + Clone + 'static,
 {
     let behavior = perturbed(evaluation, noise);
     let config = BpgConfig {
         estimator: BpgEstimator::Is,
-        step_size,
+        update,
         ..BpgConfig::default()
     };
     let mut context = Context {
@@ -99,7 +101,7 @@ fn bench_tabular(c: &mut Criterion) {
             &gridworld,
             &evaluation,
             100,
-            1e-6,
+            UpdateConfig::sgd(1e-6),
             0.1,
         );
     }
@@ -119,7 +121,7 @@ fn bench_continuous(c: &mut Criterion) {
         &CartPoleSwingUp::default(),
         &mlp(4),
         500,
-        1e-8,
+        UpdateConfig::natural_automatic(0.01),
         1e-3,
     );
     bench_domain(
@@ -128,7 +130,7 @@ fn bench_continuous(c: &mut Criterion) {
         &Acrobot::default(),
         &mlp(6),
         500,
-        1e-8,
+        UpdateConfig::natural_automatic(0.01),
         1e-3,
     );
 }

@@ -8,7 +8,7 @@
 //!
 //! Run with `cargo run --release -p bps --example custom_environment`.
 
-use bps::{Bpg, BpgConfig, Executor, OnPolicy, Problem};
+use bps::{Bpg, BpgConfig, Executor, OnPolicy, Problem, UpdateConfig};
 use ope_core::{DifferentiablePolicy, Environment, Error, Policy, Result, Transition};
 use rand::{Rng, RngExt};
 
@@ -140,7 +140,7 @@ fn main() -> bps::Result<()> {
                 }
                 _ => {
                     let config = BpgConfig {
-                        step_size: 2e-4,
+                        update: UpdateConfig::sgd(2e-4),
                         ..BpgConfig::default()
                     };
                     Executor::new(problem, Bpg::new(&evaluation, config)?, iterations).run()?

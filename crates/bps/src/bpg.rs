@@ -8,6 +8,9 @@ use ope_models::LearnedModel;
 
 use crate::collect::GradientRequest;
 use crate::method::{BehaviorSearch, Context, IterationOutcome, Update, stream};
+use crate::update::{
+    BatchSummary, NaturalConfig, Refusal, StepReport, UpdateConfig, UpdateInput, UpdateRule,
+};
 use crate::{Error, Result};
 
 /// The unbiased estimator whose MSE BPG descends.
@@ -55,8 +58,8 @@ pub enum BaselineRule {
 pub struct BpgConfig {
     /// Which estimator's MSE to descend.
     pub estimator: BpgEstimator,
-    /// α in θ_{i+1} = θ_i − α ĝ_i. The paper sweeps {1e-2, ..., 1e-6}.
-    pub step_size: f64,
+    /// How the gradient estimate becomes a step ([`crate::update`]).
+    pub update: UpdateConfig,
     /// The baseline β.
     pub baseline: BaselineRule,
     /// At most this many visited states are used per iteration for the reported KL divergence
@@ -66,10 +69,12 @@ pub struct BpgConfig {
 }
 
 impl Default for BpgConfig {
+    /// IS, the natural rule with the automatic radius (κ = 0.01), the previous batch's mean as
+    /// baseline, 256 monitored states.
     fn default() -> Self {
         Self {
             estimator: BpgEstimator::Is,
-            step_size: 1e-4,
+            update: UpdateConfig::Natural(NaturalConfig::default()),
             baseline: BaselineRule::PreviousBatchMean,
             monitored_states: 256,
         }
@@ -78,68 +83,240 @@ impl Default for BpgConfig {
 
 impl BpgConfig {
     /// Checks the settings once, before a run.
+    ///
+    /// # Errors
+    /// [`Error::InvalidConfig`] naming the bad setting.
     pub fn validate(&self) -> Result<()> {
-        if !(self.step_size.is_finite() && self.step_size > 0.0) {
-            return Err(Error::InvalidConfig {
-                name: "step_size",
-                reason: format!("must be finite and positive, got {}", self.step_size),
-            });
-        }
-        Ok(())
+        self.update.validate()
     }
 }
 
-/// BPG: gradient descent on the estimator's MSE with respect to the behavior policy,
-/// θ_{i+1} = θ_i − α (1/k) Σ_j Σ_t (c_{j,t} − β_i) ∇θ log πθ_i(A_{j,t}|S_{j,t}),
-/// starting from θ_0 = θe, with the coefficients c of [`ope_core::gradient`].
-pub struct Bpg<O, A, P> {
+/// BPG: descent on the estimator's MSE with respect to the behavior policy, starting from
+/// θ_0 = θe. Each iteration estimates the gradient
+///
+/// ĝ_i = (1/k) Σ_j Σ_t (c_{j,t} − β_i) ∇θ log πθ_i(A_{j,t}|S_{j,t})
+///
+/// with the coefficients c of [`ope_core::gradient`], and its [update rule](crate::update)
+/// turns ĝ_i into θ_{i+1}: θ_i − α ĝ_i for [`UpdateConfig::Sgd`], a natural-gradient
+/// trust-region step for [`UpdateConfig::Natural`]. A step the rule refuses, or one that would
+/// lose the evaluation policy's support, leaves θ unchanged; collection goes on.
+pub struct Bpg<O, A, P: DifferentiablePolicy<O, A>> {
     config: BpgConfig,
     behavior: P,
+    update: Box<dyn UpdateRule<O, A, P>>,
     model: Option<Box<dyn LearnedModel<O, A>>>,
     previous_mean_coefficient: Option<f64>,
     frozen: bool,
     coefficients: BatchCoefficients,
     gradient: Vec<f64>,
+    previous_parameters: Vec<f64>,
+    workspace: Option<P::Workspace>,
 }
 
-impl<O, A, P: Clone> Bpg<O, A, P> {
-    /// BPG for IS or PDIS, starting at the evaluation policy.
+impl<O: 'static, A: 'static, P> Bpg<O, A, P>
+where
+    P: DifferentiablePolicy<O, A> + Clone + 'static,
+{
+    /// BPG for IS or PDIS, starting at the evaluation policy, with the update rule of
+    /// `config.update`.
+    ///
+    /// # Errors
+    /// [`Error::InvalidConfig`] for bad settings, or DR without a model.
     pub fn new(evaluation_policy: &P, config: BpgConfig) -> Result<Self> {
-        config.validate()?;
         if config.estimator == BpgEstimator::Dr {
             return Err(Error::InvalidConfig {
                 name: "estimator",
                 reason: "DR-BPG needs a model: use Bpg::with_model".into(),
             });
         }
-        Ok(Self::build(evaluation_policy, config, None))
+        let update = config.update.build()?;
+        Ok(Self::build(evaluation_policy, config, update, None))
     }
 
     /// BPG with DR's v̂, q̂ from `model`, which is refitted after every iteration on that
     /// iteration's trajectories (so each batch is estimated with a model of earlier batches).
+    ///
+    /// # Errors
+    /// [`Error::InvalidConfig`] for bad settings.
     pub fn with_model(
         evaluation_policy: &P,
         config: BpgConfig,
         model: Box<dyn LearnedModel<O, A>>,
     ) -> Result<Self> {
-        config.validate()?;
-        Ok(Self::build(evaluation_policy, config, Some(model)))
+        let update = config.update.build()?;
+        Ok(Self::build(evaluation_policy, config, update, Some(model)))
+    }
+
+    /// BPG with a user-written update rule instead of `config.update` (which is then only a
+    /// record), and optionally a model for DR.
+    ///
+    /// # Errors
+    /// [`Error::InvalidConfig`] for DR without a model.
+    pub fn with_update_rule(
+        evaluation_policy: &P,
+        config: BpgConfig,
+        update: Box<dyn UpdateRule<O, A, P>>,
+        model: Option<Box<dyn LearnedModel<O, A>>>,
+    ) -> Result<Self> {
+        if config.estimator == BpgEstimator::Dr && model.is_none() {
+            return Err(Error::InvalidConfig {
+                name: "estimator",
+                reason: "DR-BPG needs a model".into(),
+            });
+        }
+        Ok(Self::build(evaluation_policy, config, update, model))
     }
 
     fn build(
         evaluation_policy: &P,
         config: BpgConfig,
+        update: Box<dyn UpdateRule<O, A, P>>,
         model: Option<Box<dyn LearnedModel<O, A>>>,
     ) -> Self {
         Self {
             config,
             behavior: evaluation_policy.clone(),
+            update,
             model,
             previous_mean_coefficient: None,
             frozen: false,
             coefficients: BatchCoefficients::default(),
             gradient: Vec::new(),
+            previous_parameters: Vec::new(),
+            workspace: None,
         }
+    }
+}
+
+impl<O, A, P: DifferentiablePolicy<O, A>> Bpg<O, A, P> {
+    /// The settings.
+    pub fn config(&self) -> &BpgConfig {
+        &self.config
+    }
+
+    /// The baseline of this iteration: the previous batch's mean coefficient, or at the first
+    /// iteration the leave-one-out mean (SPEC §3).
+    fn baseline(&self, batch_size: usize) -> Baseline {
+        match (self.config.baseline, self.previous_mean_coefficient) {
+            (BaselineRule::None, _) => Baseline::None,
+            (BaselineRule::PreviousBatchMean, Some(beta)) => Baseline::Constant(beta),
+            (BaselineRule::PreviousBatchMean, None) if batch_size >= 2 => Baseline::LeaveOneOut,
+            (BaselineRule::PreviousBatchMean, None) => Baseline::None,
+        }
+    }
+}
+
+impl<O, A, P> Bpg<O, A, P>
+where
+    P: DifferentiablePolicy<O, A> + Clone,
+{
+    /// Collects the batch and its coefficients; with a baseline known before the batch, each
+    /// chunk also computes its share of ĝ right after its roll-out (the same numbers as
+    /// [`Bpg::accumulate_gradient`]). Returns whether ĝ is done.
+    fn collect<E>(&mut self, context: &mut Context<'_, E, P>, iteration: usize) -> Result<bool>
+    where
+        E: Environment<Observation = O, Action = A>,
+    {
+        let baseline = self.baseline(context.batch_size);
+        let model = self.model.as_ref().map(|m| m.value_model());
+        let estimator = self.config.estimator.estimator();
+        self.gradient.resize(self.behavior.n_parameters(), 0.0);
+        let constant_baseline = match baseline {
+            Baseline::None => Some(0.0),
+            Baseline::Constant(beta) => Some(beta),
+            Baseline::LeaveOneOut => None,
+        };
+        match constant_baseline {
+            Some(beta) if !self.frozen => {
+                context.collector.collect_with_gradient(
+                    context.environment,
+                    &self.behavior,
+                    context.evaluation_policy,
+                    model,
+                    context.batch_size,
+                    context.seed,
+                    &[stream::BATCH, iteration as u64],
+                    &mut context.batch,
+                    GradientRequest {
+                        estimator,
+                        baseline: beta,
+                        divisor: context.batch_size as f64,
+                    },
+                    &mut self.coefficients,
+                    &mut self.gradient,
+                )?;
+                Ok(true)
+            }
+            _ => {
+                context.collect_batch(&self.behavior, model, iteration)?;
+                batch_gradient_coefficients(
+                    estimator,
+                    &context.batch.data,
+                    baseline,
+                    &mut self.coefficients,
+                )?;
+                Ok(false)
+            }
+        }
+    }
+
+    /// ĝ = (1/k) Σ (c − β) ∇ log πθ, by the policy's weighted backward pass.
+    fn accumulate_gradient<E>(&mut self, context: &mut Context<'_, E, P>)
+    where
+        E: Environment<Observation = O, Action = A>,
+    {
+        context.collector.accumulate_gradient(
+            &self.behavior,
+            context.batch_size,
+            &self.coefficients.coefficients,
+            context.batch_size as f64,
+            &mut self.gradient,
+        );
+    }
+
+    /// Hands ĝ to the update rule, then checks the new behavior policy still covers πe; a
+    /// refused or support-losing step leaves θ as it was.
+    fn apply_update<E>(
+        &mut self,
+        context: &mut Context<'_, E, P>,
+        n_steps: usize,
+    ) -> Result<(Update, StepReport)>
+    where
+        E: Environment<Observation = O, Action = A>,
+    {
+        let states = context
+            .collector
+            .sample_observations(context.batch_size, self.update.wanted_states());
+        let input = UpdateInput {
+            gradient: &self.gradient,
+            states,
+            batch: BatchSummary::new(&self.coefficients.values, n_steps),
+        };
+        let workspace = self.workspace.get_or_insert_with(|| self.behavior.workspace());
+        self.previous_parameters.clear();
+        self.previous_parameters
+            .extend_from_slice(self.behavior.parameters());
+        let report = self.update.step(&mut self.behavior, &input, workspace)?;
+        if let Some(reason) = report.refusal {
+            return Ok((Update::Refused { reason }, report));
+        }
+        if context.collector.support_lost(
+            context.evaluation_policy,
+            &self.behavior,
+            context.batch_size,
+            self.config.monitored_states,
+        ) {
+            self.behavior.set_parameters(&self.previous_parameters)?;
+            let reason = Refusal::SupportLost;
+            return Ok((
+                Update::Refused { reason },
+                StepReport {
+                    refusal: Some(reason),
+                    ..report
+                },
+            ));
+        }
+        Ok((Update::Applied, report))
     }
 }
 
@@ -161,56 +338,7 @@ where
         context: &mut Context<'_, E, P>,
         iteration: usize,
     ) -> Result<IterationOutcome> {
-        let baseline = match (self.config.baseline, self.previous_mean_coefficient) {
-            (BaselineRule::None, _) => Baseline::None,
-            (BaselineRule::PreviousBatchMean, Some(beta)) => Baseline::Constant(beta),
-            (BaselineRule::PreviousBatchMean, None) if context.batch_size >= 2 => {
-                Baseline::LeaveOneOut
-            }
-            (BaselineRule::PreviousBatchMean, None) => Baseline::None,
-        };
-        let model = self.model.as_ref().map(|m| m.value_model());
-        let k = context.batch_size as f64;
-        self.gradient.resize(self.behavior.n_parameters(), 0.0);
-        // With a baseline known before the batch, each chunk computes its coefficients and
-        // its share of the gradient right after its roll-out (the same numbers as below).
-        let constant_baseline = match baseline {
-            Baseline::None => Some(0.0),
-            Baseline::Constant(beta) => Some(beta),
-            Baseline::LeaveOneOut => None,
-        };
-        let gradient_done = match constant_baseline {
-            Some(beta) if !self.frozen => {
-                context.collector.collect_with_gradient(
-                    context.environment,
-                    &self.behavior,
-                    context.evaluation_policy,
-                    model,
-                    context.batch_size,
-                    context.seed,
-                    &[stream::BATCH, iteration as u64],
-                    &mut context.batch,
-                    GradientRequest {
-                        estimator: self.config.estimator.estimator(),
-                        baseline: beta,
-                        divisor: k,
-                    },
-                    &mut self.coefficients,
-                    &mut self.gradient,
-                )?;
-                true
-            }
-            _ => {
-                context.collect_batch(&self.behavior, model, iteration)?;
-                batch_gradient_coefficients(
-                    self.config.estimator.estimator(),
-                    &context.batch.data,
-                    baseline,
-                    &mut self.coefficients,
-                )?;
-                false
-            }
-        };
+        let gradient_done = self.collect(context, iteration)?;
         self.previous_mean_coefficient = Some(self.coefficients.mean_coefficient);
         let kl_divergence = context.collector.mean_kl_divergence(
             context.evaluation_policy,
@@ -223,56 +351,27 @@ where
             model.add_batch(&context.batch.trajectories)?;
             model.refit()?;
         }
+        let n_steps = context.batch.n_steps();
         let mut outcome = IterationOutcome {
             values: self.coefficients.values.clone(),
-            n_steps: context.batch.n_steps(),
+            n_steps,
             n_extra_trajectories: 0,
             n_extra_steps: 0,
             gradient_norm: None,
             kl_divergence,
             update: Update::Frozen,
+            step: None,
         };
         if self.frozen {
             return Ok(outcome);
         }
-
-        // ĝ = (1/k) Σ (c − β) ∇ log πθ, applied by the policy's weighted backward pass.
         if !gradient_done {
-            context.collector.accumulate_gradient(
-                &self.behavior,
-                context.batch_size,
-                &self.coefficients.coefficients,
-                k,
-                &mut self.gradient,
-            );
+            self.accumulate_gradient(context);
         }
-        let norm = self.gradient.iter().map(|g| g * g).sum::<f64>().sqrt();
-        outcome.gradient_norm = Some(norm);
-        let alpha = self.config.step_size;
-        let proposal: Vec<f64> = self
-            .behavior
-            .parameters()
-            .iter()
-            .zip(&self.gradient)
-            .map(|(theta, g)| theta - alpha * g)
-            .collect();
-        if !norm.is_finite() || proposal.iter().any(|p| !p.is_finite()) {
-            outcome.update = Update::RejectedNonFinite;
-            return Ok(outcome);
-        }
-        let previous = self.behavior.parameters().to_vec();
-        self.behavior.set_parameters(&proposal)?;
-        if context.collector.support_lost(
-            context.evaluation_policy,
-            &self.behavior,
-            context.batch_size,
-            self.config.monitored_states,
-        ) {
-            self.behavior.set_parameters(&previous)?;
-            outcome.update = Update::RejectedSupport;
-            return Ok(outcome);
-        }
-        outcome.update = Update::Applied;
+        outcome.gradient_norm = Some(self.gradient.iter().map(|g| g * g).sum::<f64>().sqrt());
+        let (update, step) = self.apply_update(context, n_steps)?;
+        outcome.update = update;
+        outcome.step = Some(step);
         Ok(outcome)
     }
 
@@ -288,9 +387,8 @@ where
 }
 
 /// Which estimator an on-policy method applies to the evaluation policy's own trajectories.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum OnPolicyEstimator {
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum OnPolicyEstimator {
     /// Monte Carlo: the mean return.
     Mc,
     /// DR with every ratio 1, a model learned from earlier batches as a control variate.
@@ -362,6 +460,7 @@ where
             gradient_norm: None,
             kl_divergence: Some(0.0),
             update: Update::Fixed,
+            step: None,
         })
     }
 

@@ -139,6 +139,7 @@ where
             gradient_norm: None,
             kl_divergence,
             update: Update::Frozen,
+            step: None,
         };
         if self.frozen {
             return Ok(outcome);

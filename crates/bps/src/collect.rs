@@ -482,6 +482,18 @@ where
         self.monitored_observations.len()
     }
 
+    /// Up to `max_states` observations of the last batch (`n_trajectories` trajectories),
+    /// evenly spaced through it in trajectory order: the states an update rule averages its
+    /// Fisher matrix and step KL over.
+    pub fn sample_observations(
+        &mut self,
+        n_trajectories: usize,
+        max_states: usize,
+    ) -> &[E::Observation] {
+        self.gather_monitored(n_trajectories, max_states);
+        &self.monitored_observations
+    }
+
     /// The mean of KL(πe(·|s) ‖ πb(·|s)) over up to `max_states` states of the last batch,
     /// evenly spaced through it (in trajectory order); `None` if the policy class has no
     /// closed-form KL.

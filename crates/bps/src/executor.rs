@@ -5,6 +5,7 @@ use ope_core::{DifferentiablePolicy, Environment};
 use serde::{Deserialize, Serialize};
 
 use crate::collect::{Batch, Collector, DEFAULT_N_CHUNKS};
+use crate::diagnostics::{CollapseCriteria, Diagnostics, WeightSummary};
 use crate::method::{BehaviorSearch, Context, Update};
 use crate::stopping::{Decision, StoppingRule};
 use crate::{Error, Result};
@@ -32,17 +33,6 @@ pub enum Termination {
     /// The smoothed uncentered variance stopped decreasing
     /// ([`crate::stopping::VarianceStalled`] with [`crate::stopping::StallAction::Stop`]).
     VarianceStalled,
-    /// A gradient step would have made a parameter non-finite; the step was refused.
-    NonFiniteStep {
-        /// The iteration whose update was refused.
-        iteration: usize,
-    },
-    /// A gradient step would have made the behavior policy give (numerically) zero probability
-    /// to an action the evaluation policy takes; the step was refused.
-    SupportLost {
-        /// The iteration whose update was refused.
-        iteration: usize,
-    },
     /// An iteration's data could not be represented (an importance weight or a gradient
     /// coefficient overflowed); that batch is not part of the estimate. Dropping a batch
     /// because of its own values selects against large estimates, so the run's estimate is no
@@ -63,8 +53,6 @@ impl Termination {
             Termination::MaxIterations => "max_iterations",
             Termination::TrajectoryBudget => "trajectory_budget",
             Termination::VarianceStalled => "variance_stalled",
-            Termination::NonFiniteStep { .. } => "non_finite_step",
-            Termination::SupportLost { .. } => "support_lost",
             Termination::NumericalOverflow { .. } => "numerical_overflow",
         }
     }
@@ -78,16 +66,6 @@ impl std::fmt::Display for Termination {
             Termination::VarianceStalled => {
                 write!(f, "the uncentered variance stopped decreasing")
             }
-            Termination::NonFiniteStep { iteration } => write!(
-                f,
-                "iteration {iteration}: the gradient step would make a parameter non-finite \
-                 (step size too large?); it was refused"
-            ),
-            Termination::SupportLost { iteration } => write!(
-                f,
-                "iteration {iteration}: the gradient step would give an action of the \
-                 evaluation policy (numerically) zero probability; it was refused"
-            ),
             Termination::NumericalOverflow { iteration, message } => {
                 write!(f, "iteration {iteration}: {message}; the batch was dropped")
             }
@@ -109,7 +87,7 @@ pub struct IterationRecord {
     /// Uncounted environment steps so far.
     pub n_extra_steps: usize,
     /// The mean of OPE over this iteration's batch.
-    pub batch_estimate: f64,
+    pub batch_mean: f64,
     /// The running estimate: the mean of OPE(H_j, θ_j) over every counted trajectory so far,
     /// each weighted by the policy that produced it (SPEC §3; unbiased).
     pub estimate: f64,
@@ -124,6 +102,15 @@ pub struct IterationRecord {
     pub kl_divergence: Option<f64>,
     /// What happened to the behavior policy.
     pub update: Update,
+    /// The sample KL(π_old ‖ π_new) of the update taken after this batch (of the last step
+    /// tried when it was refused), for update rules and policy classes that have it.
+    pub kl_step: Option<f64>,
+    /// The trust-region radius δ of that update (the natural rule).
+    pub trust_radius: Option<f64>,
+    /// The effective sample size (Σw)²/Σw² of this batch's importance weights.
+    pub effective_sample_size: f64,
+    /// The largest share of this batch's importance weight carried by one trajectory.
+    pub max_weight_share: f64,
 }
 
 /// Sees every iteration's record as it is made (for progress bars, logs, files).
@@ -151,6 +138,8 @@ pub struct RunReport {
     pub frozen_at: Option<usize>,
     /// The behavior policy's parameters at the end.
     pub behavior_parameters: Vec<f64>,
+    /// Whether to trust the estimate: collapse of the behavior policy, refused steps.
+    pub diagnostics: Diagnostics,
 }
 
 impl RunReport {
@@ -159,6 +148,28 @@ impl RunReport {
         self.records
             .last()
             .expect("a report has at least one iteration")
+    }
+
+    /// The per-trajectory squared error of the run against a known value ρ,
+    ///
+    /// (1/N) Σ_j Σ_{h ∈ batch j} (OPE_h − ρ)² = Σ_j k_j (U_j − 2ρ m_j + ρ²) / Σ_j k_j,
+    ///
+    /// from each batch's mean m_j and uncentered variance U_j. For an unbiased method each
+    /// batch's behavior policy depends only on earlier batches, so the expected squared error
+    /// of the final running mean is (1/N²) Σ_j E\[Σ_h (OPE_h − ρ)²\]: this average, divided by
+    /// N, estimates the final estimate's MSE with far less noise than its own squared error.
+    pub fn squared_error_per_trajectory(&self, truth: f64) -> f64 {
+        let mut previous = 0;
+        let (mut total, mut n) = (0.0, 0usize);
+        for record in &self.records {
+            let k = record.n_trajectories - previous;
+            previous = record.n_trajectories;
+            let batch = record.uncentered_variance - 2.0 * truth * record.batch_mean
+                + truth * truth;
+            total += k as f64 * batch;
+            n += k;
+        }
+        total / n.max(1) as f64
     }
 }
 
@@ -195,9 +206,18 @@ where
     problem: Problem<'a, E, P>,
     method: M,
     max_iterations: usize,
-    n_chunks: usize,
     rules: Vec<Box<dyn StoppingRule + 'a>>,
     observers: Vec<Box<dyn Observer + 'a>>,
+    criteria: CollapseCriteria,
+}
+
+/// The running totals of a run.
+#[derive(Default)]
+struct Totals {
+    running: RunningMean,
+    n_steps: usize,
+    n_extra_trajectories: usize,
+    n_extra_steps: usize,
 }
 
 impl<'a, E, P, M> Executor<'a, E, P, M>
@@ -212,9 +232,9 @@ where
             problem,
             method,
             max_iterations,
-            n_chunks: DEFAULT_N_CHUNKS,
             rules: Vec::new(),
             observers: Vec::new(),
+            criteria: CollapseCriteria::default(),
         }
     }
 
@@ -230,20 +250,13 @@ where
         self
     }
 
-    /// Splits each batch into `n_chunks` chunks for parallel collection (default
-    /// [`DEFAULT_N_CHUNKS`]). Results depend on this number only through floating-point
-    /// summation order, never on the number of threads.
-    pub fn with_chunks(mut self, n_chunks: usize) -> Self {
-        self.n_chunks = n_chunks.max(1);
+    /// Replaces the thresholds past which [`RunReport::diagnostics`] calls the run collapsed.
+    pub fn with_collapse_criteria(mut self, criteria: CollapseCriteria) -> Self {
+        self.criteria = criteria;
         self
     }
 
-    /// Runs the search.
-    ///
-    /// # Errors
-    /// A bad configuration (k < 2, no iterations), an environment or model error, or a
-    /// numerical overflow in the very first iteration (when there is no estimate to report).
-    pub fn run(mut self) -> Result<RunReport> {
+    fn validate(&self) -> Result<()> {
         if self.problem.batch_size < 2 {
             return Err(Error::InvalidConfig {
                 name: "batch_size",
@@ -259,117 +272,152 @@ where
                 reason: "need at least one iteration".into(),
             });
         }
+        Ok(())
+    }
+
+    /// Runs the search.
+    ///
+    /// A step the method's update rule refuses keeps the behavior policy and the run goes on
+    /// (see [`Update::Refused`]); [`RunReport::diagnostics`] counts them and says whether the
+    /// behavior policy collapsed.
+    ///
+    /// # Errors
+    /// A bad configuration (k < 2, no iterations), an environment or model error, or a
+    /// numerical overflow in the very first iteration (when there is no estimate to report).
+    pub fn run(mut self) -> Result<RunReport> {
+        self.validate()?;
         let mut context = Context {
             environment: self.problem.environment,
             evaluation_policy: self.problem.evaluation_policy,
             batch_size: self.problem.batch_size,
             seed: self.problem.seed,
-            collector: Collector::new(self.n_chunks),
+            collector: Collector::new(DEFAULT_N_CHUNKS),
             batch: Batch::new(),
         };
-        let mut running = RunningMean::default();
+        let mut totals = Totals::default();
         let mut records: Vec<IterationRecord> = Vec::with_capacity(self.max_iterations);
-        let (mut n_steps, mut n_extra_trajectories, mut n_extra_steps) = (0, 0, 0);
         let mut frozen_at = None;
         let mut termination = Termination::MaxIterations;
         for iteration in 0..self.max_iterations {
             let collecting_parameters = self.method.behavior_policy().parameters().to_vec();
-            let outcome = match self.method.iterate(&mut context, iteration) {
-                Ok(outcome) => outcome,
-                Err(Error::Core(
-                    error @ (ope_core::Error::WeightOverflow { .. }
-                    | ope_core::Error::NonFinite { .. }),
-                )) if !records.is_empty() => {
-                    termination = Termination::NumericalOverflow {
-                        iteration,
-                        message: error.to_string(),
-                    };
-                    break;
-                }
+            let record = match self.step(&mut context, iteration, &mut totals) {
+                Ok(record) => record,
+                Err(error) if !records.is_empty() => match overflow(error) {
+                    Ok(message) => {
+                        termination = Termination::NumericalOverflow { iteration, message };
+                        break;
+                    }
+                    Err(error) => return Err(error),
+                },
                 Err(error) => return Err(error),
-            };
-            let k = outcome.values.len();
-            let batch_sum: f64 = outcome.values.iter().sum();
-            let batch_sum_sq: f64 = outcome.values.iter().map(|v| v * v).sum();
-            if !(batch_sum.is_finite() && batch_sum_sq.is_finite()) {
-                let error = ope_core::Error::NonFinite {
-                    what: "sum of squared estimates of the batch",
-                    value: batch_sum_sq,
-                    trajectory: 0,
-                    step: 0,
-                };
-                if records.is_empty() {
-                    return Err(error.into());
-                }
-                termination = Termination::NumericalOverflow {
-                    iteration,
-                    message: error.to_string(),
-                };
-                break;
-            }
-            for &v in &outcome.values {
-                running.push(v);
-            }
-            n_steps += outcome.n_steps;
-            n_extra_trajectories += outcome.n_extra_trajectories;
-            n_extra_steps += outcome.n_extra_steps;
-            let record = IterationRecord {
-                iteration,
-                n_trajectories: running.n,
-                n_steps,
-                n_extra_trajectories,
-                n_extra_steps,
-                batch_estimate: batch_sum / k as f64,
-                estimate: running.mean,
-                std_error: running.std_error(),
-                uncentered_variance: batch_sum_sq / k as f64,
-                gradient_norm: outcome.gradient_norm,
-                kl_divergence: outcome.kl_divergence,
-                update: outcome.update,
             };
             for observer in &mut self.observers {
                 observer.observe(&record);
             }
             records.push(record);
             let record = records.last().expect("just pushed");
-            match outcome.update {
-                Update::RejectedNonFinite => {
-                    termination = Termination::NonFiniteStep { iteration };
-                    break;
-                }
-                Update::RejectedSupport => {
-                    termination = Termination::SupportLost { iteration };
-                    break;
-                }
-                _ => {}
-            }
-            let mut stop = None;
-            for rule in &mut self.rules {
-                match rule.check(record, &collecting_parameters) {
-                    Decision::Continue => {}
-                    Decision::Freeze(parameters) => {
-                        if frozen_at.is_none() {
-                            self.method.freeze(&parameters)?;
-                            frozen_at = Some(iteration);
-                        }
-                    }
-                    Decision::Stop(reason) => {
-                        stop = Some(reason);
-                        break;
-                    }
-                }
-            }
-            if let Some(reason) = stop {
+            if let Some(reason) =
+                self.consult_rules(record, &collecting_parameters, iteration, &mut frozen_at)?
+            {
                 termination = reason;
                 break;
             }
         }
+        let diagnostics = Diagnostics::assess(
+            &records,
+            &termination,
+            self.problem.batch_size,
+            &self.criteria,
+        );
         Ok(RunReport {
             method: self.method.name().to_string(),
             records,
             termination,
             frozen_at,
             behavior_parameters: self.method.behavior_policy().parameters().to_vec(),
+            diagnostics,
         })
+    }
+
+    /// Runs one iteration of the method and turns its outcome into a record.
+    fn step(
+        &mut self,
+        context: &mut Context<'a, E, P>,
+        iteration: usize,
+        totals: &mut Totals,
+    ) -> Result<IterationRecord> {
+        let outcome = self.method.iterate(context, iteration)?;
+        let k = outcome.values.len();
+        let batch_sum: f64 = outcome.values.iter().sum();
+        let batch_sum_sq: f64 = outcome.values.iter().map(|v| v * v).sum();
+        if !(batch_sum.is_finite() && batch_sum_sq.is_finite()) {
+            return Err(ope_core::Error::NonFinite {
+                what: "sum of squared estimates of the batch",
+                value: batch_sum_sq,
+                trajectory: 0,
+                step: 0,
+            }
+            .into());
+        }
+        for &v in &outcome.values {
+            totals.running.push(v);
+        }
+        totals.n_steps += outcome.n_steps;
+        totals.n_extra_trajectories += outcome.n_extra_trajectories;
+        totals.n_extra_steps += outcome.n_extra_steps;
+        let weights = WeightSummary::of(&context.batch.data);
+        Ok(IterationRecord {
+            iteration,
+            n_trajectories: totals.running.n,
+            n_steps: totals.n_steps,
+            n_extra_trajectories: totals.n_extra_trajectories,
+            n_extra_steps: totals.n_extra_steps,
+            batch_mean: batch_sum / k as f64,
+            estimate: totals.running.mean,
+            std_error: totals.running.std_error(),
+            uncentered_variance: batch_sum_sq / k as f64,
+            gradient_norm: outcome.gradient_norm,
+            kl_divergence: outcome.kl_divergence,
+            update: outcome.update,
+            kl_step: outcome.step.and_then(|s| s.kl),
+            trust_radius: outcome.step.and_then(|s| s.radius),
+            effective_sample_size: weights.effective_sample_size,
+            max_weight_share: weights.max_weight_share,
+        })
+    }
+
+    /// Consults the stopping rules after an iteration; returns the termination if one ends
+    /// the run.
+    fn consult_rules(
+        &mut self,
+        record: &IterationRecord,
+        collecting_parameters: &[f64],
+        iteration: usize,
+        frozen_at: &mut Option<usize>,
+    ) -> Result<Option<Termination>> {
+        for rule in &mut self.rules {
+            match rule.check(record, collecting_parameters) {
+                Decision::Continue => {}
+                Decision::Freeze(parameters) => {
+                    if frozen_at.is_none() {
+                        self.method.freeze(&parameters)?;
+                        *frozen_at = Some(iteration);
+                    }
+                }
+                Decision::Stop(reason) => return Ok(Some(reason)),
+            }
+        }
+        Ok(None)
+    }
+}
+
+/// The message of an error that means an iteration's data could not be represented (the run
+/// then ends, keeping the earlier batches); any other error is passed on.
+fn overflow(error: Error) -> Result<String> {
+    match error {
+        Error::Core(
+            error @ (ope_core::Error::WeightOverflow { .. } | ope_core::Error::NonFinite { .. }),
+        ) => Ok(error.to_string()),
+        error => Err(error),
     }
 }

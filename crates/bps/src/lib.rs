@@ -26,31 +26,39 @@
 //! let evaluation = SoftmaxTable::uniform(16, 4)?; // πe: uniform random
 //! let problem = || Problem { environment: &gridworld, evaluation_policy: &evaluation, batch_size: 100, seed: 1 };
 //!
-//! let config = BpgConfig { step_size: 2e-5, ..BpgConfig::default() };
-//! let bpg = Executor::new(problem(), Bpg::new(&evaluation, config)?, 20).run()?;
+//! // The default update rule: a natural-gradient step whose KL adapts to the batch.
+//! let bpg = Executor::new(problem(), Bpg::new(&evaluation, BpgConfig::default())?, 20).run()?;
 //! let mc = Executor::new(problem(), OnPolicy::monte_carlo(&evaluation), 20).run()?;
 //!
 //! let (b, m) = (bpg.last(), mc.last());
 //! println!("BPG {:.2} ± {:.2}, MC {:.2} ± {:.2}", b.estimate, b.std_error, m.estimate, m.std_error);
 //! assert_eq!(b.n_trajectories, 2000);
-//! // The behavior policy has moved away from πe, lowering E[IS²] (the uncentered variance).
+//! // The behavior policy has moved away from πe, lowering E[IS²] (the uncentered variance),
+//! // and nothing suggests it collapsed.
 //! assert!(b.kl_divergence.unwrap() > 0.0);
+//! assert!(bpg.diagnostics.reliable);
 //! # Ok::<(), Box<dyn std::error::Error>>(())
 //! ```
 
 pub mod bpg;
 pub mod cem;
 pub mod collect;
+pub mod diagnostics;
 mod error;
 pub mod exact;
 pub mod executor;
 pub mod method;
 pub mod stopping;
 pub mod unbiasedness;
+pub mod update;
 
-pub use bpg::{BaselineRule, Bpg, BpgConfig, BpgEstimator, OnPolicy, OnPolicyEstimator};
+pub use bpg::{BaselineRule, Bpg, BpgConfig, BpgEstimator, OnPolicy};
+pub use diagnostics::{CollapseCriteria, Diagnostics, Warning, WarningKind};
 pub use cem::{OracleCem, OracleCemConfig};
 pub use error::{Error, Result};
 pub use executor::{Executor, IterationRecord, Observer, Problem, RunReport, Termination};
 pub use method::{BehaviorSearch, Context, IterationOutcome, Update};
 pub use unbiasedness::{UnbiasednessCheck, check_estimates, check_unbiasedness};
+pub use update::{
+    NaturalConfig, Refusal, SgdConfig, StepReport, TrustRadius, UpdateConfig, UpdateRule,
+};

@@ -7,6 +7,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::Result;
 use crate::collect::{Batch, Collector};
+use crate::update::{Refusal, StepReport};
 
 /// What a method needs to run an iteration: the problem and the shared collection buffers.
 pub struct Context<'a, E: Environment, P: DifferentiablePolicy<E::Observation, E::Action>> {
@@ -71,11 +72,12 @@ pub enum Update {
     Applied,
     /// A stopping rule froze it; the iteration only collected data.
     Frozen,
-    /// The step was refused because it made a parameter non-finite; the run ends.
-    RejectedNonFinite,
-    /// The step was refused because the new behavior policy gives (numerically) zero
-    /// probability to an action the evaluation policy takes; the run ends.
-    RejectedSupport,
+    /// The update rule refused the step: the behavior policy was kept, and the run goes on
+    /// collecting with it (ending the run here would make its length depend on the data).
+    Refused {
+        /// Why.
+        reason: Refusal,
+    },
 }
 
 /// What one iteration produced, for the executor to record.
@@ -95,6 +97,8 @@ pub struct IterationOutcome {
     pub kl_divergence: Option<f64>,
     /// What happened to the behavior policy.
     pub update: Update,
+    /// What the update rule did, for methods that have one.
+    pub step: Option<StepReport>,
 }
 
 /// A behavior-search method: each iteration collects k trajectories with the current behavior

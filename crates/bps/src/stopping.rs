@@ -44,24 +44,6 @@ impl StoppingRule for TrajectoryBudget {
     }
 }
 
-/// Ends the run after a fixed number of iterations (the executor's own limit does the same;
-/// this rule lets a limit be combined with others).
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct MaxIterations {
-    /// The number of iterations.
-    pub iterations: usize,
-}
-
-impl StoppingRule for MaxIterations {
-    fn check(&mut self, record: &IterationRecord, _: &[f64]) -> Decision {
-        if record.iteration + 1 >= self.iterations {
-            Decision::Stop(Termination::MaxIterations)
-        } else {
-            Decision::Continue
-        }
-    }
-}
-
 /// What [`VarianceStalled`] does when it fires.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum StallAction {

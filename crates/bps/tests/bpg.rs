@@ -7,7 +7,8 @@ use bps::exact::ExactOracle;
 use bps::stopping::{StallAction, VarianceStalled};
 use bps::{
     BaselineRule, Bpg, BpgConfig, BpgEstimator, Executor, OnPolicy, OracleCem, OracleCemConfig,
-    Problem, RunReport, Termination, check_unbiasedness,
+    Problem, Refusal, RunReport, SgdConfig, Termination, Update, UpdateConfig, WarningKind,
+    check_unbiasedness,
 };
 use ope_core::seeding::rng_for;
 use ope_core::{DifferentiablePolicy, Estimator, Trajectory, rollout_into};
@@ -52,7 +53,7 @@ fn run_with_baseline(
     };
     let config = |estimator| BpgConfig {
         estimator,
-        step_size,
+        update: UpdateConfig::sgd(step_size),
         baseline,
         ..BpgConfig::default()
     };
@@ -176,7 +177,7 @@ fn mc_running_estimate_is_the_plain_mean_of_returns() {
             batch_total += trajectory.discounted_return(1.0);
         }
         total += batch_total;
-        assert!((record.batch_estimate - batch_total / 10.0).abs() < 1e-12);
+        assert!((record.batch_mean - batch_total / 10.0).abs() < 1e-12);
         assert!((record.estimate - total / (10.0 * (i + 1) as f64)).abs() < 1e-12);
     }
 }
@@ -236,32 +237,62 @@ fn results_do_not_depend_on_the_number_of_threads() {
     assert_eq!(in_pool(1), in_pool(3));
 }
 
-#[test]
-fn a_step_that_makes_a_parameter_non_finite_is_refused() {
-    let report = run("bpg", f64::MAX, 3, 10, 1);
-    assert_eq!(
-        report.termination,
-        Termination::NonFiniteStep { iteration: 0 }
+/// Plain descent at α without a bound on the step's KL (today's paper rule).
+fn unbounded_sgd(step_size: f64) -> UpdateConfig {
+    UpdateConfig::Sgd(SgdConfig {
+        step_size,
+        max_step_kl: None,
+        ..SgdConfig::default()
+    })
+}
+
+/// Every update of a run was refused for `reason`; θ stayed θe and collection went on to the
+/// iteration limit (ending on a refusal would make the run's length depend on its data).
+fn assert_every_step_refused(report: &RunReport, iterations: usize, reason: Refusal) {
+    assert_eq!(report.termination, Termination::MaxIterations);
+    assert_eq!(report.records.len(), iterations, "collection goes on");
+    assert!(
+        report
+            .records
+            .iter()
+            .all(|r| r.update == Update::Refused { reason }),
+        "{:?}",
+        report.records.iter().map(|r| r.update).collect::<Vec<_>>()
     );
-    assert_eq!(report.records.len(), 1, "the first batch still counts");
     assert_eq!(
         report.behavior_parameters,
         uniform().parameters(),
         "θ is unchanged"
     );
+    assert_eq!(report.diagnostics.refused_steps, iterations);
+    assert!(
+        report
+            .diagnostics
+            .warnings
+            .iter()
+            .any(|w| w.kind == WarningKind::RefusedSteps && w.iteration == Some(0)),
+        "{:?}",
+        report.diagnostics.warnings
+    );
     assert!(report.last().estimate.is_finite());
+}
+
+#[test]
+fn a_step_that_makes_a_parameter_non_finite_is_refused() {
+    let report = run("bpg", f64::MAX, 3, 10, 1);
+    assert_every_step_refused(&report, 3, Refusal::NonFinite);
 }
 
 #[test]
 fn a_step_that_drops_an_action_of_pi_e_is_refused() {
     // A huge but finite step pushes some logits so far that an action the batch took has
     // log-probability ~ −10^4 under the new behavior policy: its ratio would overflow.
-    let report = run("bpg", 1e3, 3, 10, 1);
-    assert_eq!(
-        report.termination,
-        Termination::SupportLost { iteration: 0 }
-    );
-    assert_eq!(report.behavior_parameters, uniform().parameters());
+    let config = BpgConfig {
+        update: unbounded_sgd(1e3),
+        ..BpgConfig::default()
+    };
+    let report = run_bpg(config, 3, 10, 1);
+    assert_every_step_refused(&report, 3, Refusal::SupportLost);
 }
 
 #[test]
@@ -269,16 +300,28 @@ fn lost_support_is_found_at_states_the_batch_did_not_monitor() {
     // With no monitored states, the sampled check sees nothing; a softmax table is checked over
     // its whole table instead, so the step of the test above is still refused.
     let config = BpgConfig {
-        step_size: 1e3,
+        update: unbounded_sgd(1e3),
         monitored_states: 0,
         ..BpgConfig::default()
     };
     let report = run_bpg(config, 3, 10, 1);
-    assert_eq!(
-        report.termination,
-        Termination::SupportLost { iteration: 0 }
-    );
-    assert_eq!(report.behavior_parameters, uniform().parameters());
+    assert_every_step_refused(&report, 3, Refusal::SupportLost);
+}
+
+#[test]
+fn a_bounded_sgd_step_is_halved_until_its_kl_fits() {
+    // The same huge step with the default bound of 0.1 nats per state is halved until it fits:
+    // every update is applied, and none moves the behavior policy by more than the bound.
+    let config = BpgConfig {
+        update: UpdateConfig::sgd(1e3),
+        ..BpgConfig::default()
+    };
+    let report = run_bpg(config, 3, 10, 1);
+    for record in &report.records {
+        assert_eq!(record.update, Update::Applied);
+        let kl = record.kl_step.unwrap();
+        assert!(kl > 0.0 && kl <= 0.1, "{kl}");
+    }
 }
 
 #[test]
@@ -294,7 +337,7 @@ fn freezing_keeps_collecting_with_the_best_policy() {
     let bpg = Bpg::new(
         &evaluation,
         BpgConfig {
-            step_size: 2e-5,
+            update: UpdateConfig::sgd(2e-5),
             ..BpgConfig::default()
         },
     )
@@ -310,7 +353,7 @@ fn freezing_keeps_collecting_with_the_best_policy() {
     assert!(
         report.records[frozen_at + 1..]
             .iter()
-            .all(|r| r.update == bps::Update::Frozen)
+            .all(|r| r.update == Update::Frozen)
     );
     assert_eq!(report.termination, Termination::MaxIterations);
 }
@@ -344,7 +387,7 @@ fn bad_configurations_are_errors() {
     let evaluation = uniform();
     for alpha in [0.0, -1.0, f64::NAN, f64::INFINITY] {
         let config = BpgConfig {
-            step_size: alpha,
+            update: UpdateConfig::sgd(alpha),
             ..BpgConfig::default()
         };
         assert!(
@@ -432,7 +475,7 @@ fn an_overflowing_batch_ends_the_run_and_is_not_averaged() {
         let bpg = Bpg::new(
             &evaluation,
             BpgConfig {
-                step_size: 1e-3,
+                update: UpdateConfig::sgd(1e-3),
                 ..BpgConfig::default()
             },
         )

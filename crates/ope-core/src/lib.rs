@@ -38,6 +38,7 @@ mod environment;
 mod error;
 pub mod estimators;
 pub mod gradient;
+pub mod linalg;
 mod policy;
 pub mod seeding;
 

@@ -209,6 +209,30 @@ pub trait DifferentiablePolicy<O, A>: Policy<O, A> {
     /// keeping what was recorded.
     fn stop_recording(&self, _workspace: &mut Self::Workspace) {}
 
+    /// out = F·v, the product of the policy's mean Fisher information over `observations`,
+    ///
+    /// F = (1/n) Σ_i E_{a∼πθ(·|o_i)} \[∇θ log πθ(a|o_i) ∇θ log πθ(a|o_i)ᵀ\],
+    ///
+    /// with a vector v of length [`n_parameters`](DifferentiablePolicy::n_parameters). F is the
+    /// Hessian at θ' = θ of the mean KL(πθ(·|o_i) ‖ πθ'(·|o_i)) over the observations, so a step
+    /// Δ changes that KL by ½ ΔᵀFΔ to second order: a natural-gradient step solves F x = g with
+    /// these products (conjugate gradient). `out` is overwritten; all zeros for no observations.
+    ///
+    /// Returns `None` when the policy class does not provide the product (the default); `out`
+    /// is then unspecified.
+    ///
+    /// # Panics
+    /// If `vector` or `out` is not of length `n_parameters`.
+    fn fisher_vector_product(
+        &self,
+        _observations: &[O],
+        _vector: &[f64],
+        _out: &mut [f64],
+        _workspace: &mut Self::Workspace,
+    ) -> Option<()> {
+        None
+    }
+
     /// grad += Σ_i weights\[i\] · ∇θ log πθ(actions\[i\] | observations\[i\]), in one pass.
     ///
     /// This is how a behavior-policy search applies the per-step coefficients of

@@ -1254,6 +1254,18 @@ where
         workspace.tape.recording = false;
     }
 
+    /// [`GaussianMlp::fisher_vector_product`]: exact, by one forward-mode and one backward pass.
+    fn fisher_vector_product(
+        &self,
+        observations: &[O],
+        vector: &[f64],
+        out: &mut [f64],
+        workspace: &mut MlpWorkspace,
+    ) -> Option<()> {
+        GaussianMlp::fisher_vector_product(self, observations, vector, out, workspace);
+        Some(())
+    }
+
     fn add_grad_log_prob(
         &self,
         observation: &O,

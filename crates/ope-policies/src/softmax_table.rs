@@ -571,6 +571,40 @@ impl DifferentiablePolicy<usize, usize> for SoftmaxTable {
             self.add_score(s, a, weight, grad);
         }
     }
+
+    /// The Fisher information of row s is (diag(π_s) − π_s π_sᵀ) / τ², so
+    /// (F v)\[s·A + a\] = (1/n) Σ_{i: o_i = s} π(a|s) (v_{s,a} − Σ_b π(b|s) v_{s,b}) / τ²:
+    /// states that no observation visits get 0.
+    ///
+    /// # Panics
+    /// If a state is out of range, or `vector` or `out` is not of length S·A.
+    fn fisher_vector_product(
+        &self,
+        observations: &[usize],
+        vector: &[f64],
+        out: &mut [f64],
+        _workspace: &mut (),
+    ) -> Option<()> {
+        assert_eq!(vector.len(), self.theta.len(), "vector length");
+        assert_eq!(out.len(), self.theta.len(), "output length");
+        out.fill(0.0);
+        if observations.is_empty() {
+            return Some(());
+        }
+        let scale = 1.0 / (observations.len() as f64 * self.temperature * self.temperature);
+        let n_actions = self.n_actions;
+        for &s in observations {
+            self.check_state(s);
+            let start = s * n_actions;
+            let probs = &self.probabilities[start..start + n_actions];
+            let v = &vector[start..start + n_actions];
+            let mean: f64 = probs.iter().zip(v).map(|(p, x)| p * x).sum();
+            for ((o, &p), &x) in out[start..start + n_actions].iter_mut().zip(probs).zip(v) {
+                *o += scale * p * (x - mean);
+            }
+        }
+        Some(())
+    }
 }
 
 impl SoftmaxTable {

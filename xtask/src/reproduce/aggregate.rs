@@ -256,7 +256,9 @@ mod tests {
                 },
                 Method {
                     key: "bpg".into(),
-                    kind: MethodKind::Bpg { step_size: 1e-4 },
+                    kind: MethodKind::Bpg {
+                        update: bps::UpdateConfig::sgd(1e-4),
+                    },
                 },
             ],
             trials: 3,

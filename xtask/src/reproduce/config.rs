@@ -1,6 +1,7 @@
 //! The experiments of SPEC §7 as configurations: one documented struct per experiment, the two
 //! profiles, and seeding in one place ([`trial_seed`]).
 
+use bps::UpdateConfig;
 use serde::{Deserialize, Serialize};
 
 use crate::domains::Domain;
@@ -24,12 +25,12 @@ pub(crate) enum MethodKind {
     Mc,
     /// On-policy DR with the maximum-likelihood model of earlier batches.
     Dr,
-    /// BPG with IS at step size α.
-    Bpg { step_size: f64 },
+    /// BPG with IS and an update rule.
+    Bpg { update: UpdateConfig },
     /// BPG with PDIS.
-    PdisBpg { step_size: f64 },
+    PdisBpg { update: UpdateConfig },
     /// BPG with DR and the maximum-likelihood model of earlier batches.
-    DrBpg { step_size: f64 },
+    DrBpg { update: UpdateConfig },
     /// Oracle-CEM with the default settings of `bps::OracleCemConfig`.
     OracleCem,
 }
@@ -164,6 +165,18 @@ pub(crate) fn default_step_size(domain: Domain, policy: &str, per_decision: bool
     }
 }
 
+/// BPG's update rule for an evaluation policy of a domain, in the comparison experiments and
+/// as `cargo xtask bpg`'s default: the natural rule with the automatic radius on the neural
+/// policies of the continuous domains, where every step size of plain descent either collapses
+/// the behavior policy or barely moves it; `sgd` at [`default_step_size`] on the gridworlds.
+pub(crate) fn default_update(domain: Domain, policy: &str, per_decision: bool) -> UpdateConfig {
+    if domain.is_tabular() {
+        UpdateConfig::sgd(default_step_size(domain, policy, per_decision))
+    } else {
+        UpdateConfig::natural_automatic(0.01)
+    }
+}
+
 /// The experiment groups `--only` accepts; each expands to one or more experiments.
 pub(crate) const GROUPS: [&str; 7] = [
     "gridworld-pi1",
@@ -192,7 +205,7 @@ pub(crate) fn experiments(profile: Profile, seed: u64) -> Vec<Experiment> {
         }
     };
     let bpg = |domain: Domain, policy: &str| MethodKind::Bpg {
-        step_size: default_step_size(domain, policy, false),
+        update: default_update(domain, policy, false),
     };
     let gridworld_methods = |policy: &str| {
         vec![
@@ -201,7 +214,7 @@ pub(crate) fn experiments(profile: Profile, seed: u64) -> Vec<Experiment> {
             Method::new("oracle-cem", MethodKind::OracleCem),
         ]
     };
-    let alpha = default_step_size(Domain::StochasticGridworld, "pi1", true);
+    let per_decision = default_update(Domain::StochasticGridworld, "pi1", true);
     let mut list = vec![
         comparison(
             "gridworld-pi1",
@@ -223,8 +236,18 @@ pub(crate) fn experiments(profile: Profile, seed: u64) -> Vec<Experiment> {
                 Method::new("mc", MethodKind::Mc),
                 Method::new("bpg", bpg(Domain::StochasticGridworld, "pi1")),
                 Method::new("dr", MethodKind::Dr),
-                Method::new("dr-bpg", MethodKind::DrBpg { step_size: alpha }),
-                Method::new("pdis-bpg", MethodKind::PdisBpg { step_size: alpha }),
+                Method::new(
+                    "dr-bpg",
+                    MethodKind::DrBpg {
+                        update: per_decision,
+                    },
+                ),
+                Method::new(
+                    "pdis-bpg",
+                    MethodKind::PdisBpg {
+                        update: per_decision,
+                    },
+                ),
             ],
         ),
     ];
@@ -243,7 +266,12 @@ pub(crate) fn experiments(profile: Profile, seed: u64) -> Vec<Experiment> {
         let (trials, iterations) = profile.step_size_budget(domain);
         let mut methods = vec![Method::new("mc", MethodKind::Mc)];
         methods.extend(step_sizes(domain).iter().map(|&step_size| {
-            Method::new(format!("bpg@{step_size:e}"), MethodKind::Bpg { step_size })
+            Method::new(
+                format!("bpg@{step_size:e}"),
+                MethodKind::Bpg {
+                    update: UpdateConfig::sgd(step_size),
+                },
+            )
         }));
         list.push(Experiment {
             name: format!("step-size-{}", domain.name()),

@@ -231,23 +231,21 @@ where
     E::Action: 'static,
     P: DifferentiablePolicy<E::Observation, E::Action> + Clone + 'static,
 {
-    let bpg = |estimator, step_size| BpgConfig {
+    let bpg = |estimator, update| BpgConfig {
         estimator,
-        step_size,
+        update,
         ..BpgConfig::default()
     };
     let search: Box<dyn BehaviorSearch<E, P>> = match spec.kind {
         MethodKind::Mc => Box::new(OnPolicy::monte_carlo(policy)),
         MethodKind::Dr => Box::new(OnPolicy::doubly_robust(policy, model()?)),
-        MethodKind::Bpg { step_size } => {
-            Box::new(Bpg::new(policy, bpg(BpgEstimator::Is, step_size))?)
+        MethodKind::Bpg { update } => Box::new(Bpg::new(policy, bpg(BpgEstimator::Is, update))?),
+        MethodKind::PdisBpg { update } => {
+            Box::new(Bpg::new(policy, bpg(BpgEstimator::Pdis, update))?)
         }
-        MethodKind::PdisBpg { step_size } => {
-            Box::new(Bpg::new(policy, bpg(BpgEstimator::Pdis, step_size))?)
-        }
-        MethodKind::DrBpg { step_size } => Box::new(Bpg::with_model(
+        MethodKind::DrBpg { update } => Box::new(Bpg::with_model(
             policy,
-            bpg(BpgEstimator::Dr, step_size),
+            bpg(BpgEstimator::Dr, update),
             model()?,
         )?),
         MethodKind::OracleCem => Box::new(OracleCem::new(policy, OracleCemConfig::default())?),
