@@ -310,10 +310,11 @@ fn lost_support_is_found_at_states_the_batch_did_not_monitor() {
 
 #[test]
 fn a_bounded_sgd_step_is_halved_until_its_kl_fits() {
-    // The same huge step with the default bound of 0.1 nats per state is halved until it fits:
-    // every update is applied, and none moves the behavior policy by more than the bound.
+    // A step far too large (α = 10: logits move by hundreds) with the default bound of 0.1
+    // nats per state is halved until it fits: every update is applied, and none moves the
+    // behavior policy by more than the bound.
     let config = BpgConfig {
-        update: UpdateConfig::sgd(1e3),
+        update: UpdateConfig::sgd(10.0),
         ..BpgConfig::default()
     };
     let report = run_bpg(config, 3, 10, 1);

@@ -110,8 +110,22 @@ fn the_mlp_fisher_product_is_the_hessian_of_the_kl() {
     check_fisher::<Vec<f64>, Vec<f64>, _>(&mlp(), &observations, 3);
 }
 
-/// One natural step with a fixed radius δ on `policy` along a random gradient; returns the
-/// step's sample KL.
+/// A gradient in the range of the Fisher matrix on `observations` (F u for a random u), as a
+/// batch's score-weighted gradient is: the undamped solve F x = ĝ then has a solution.
+fn gradient_in_range<O, A, P>(policy: &P, observations: &[O]) -> Vec<f64>
+where
+    P: DifferentiablePolicy<O, A>,
+{
+    let u = random_vector(policy.n_parameters(), 4);
+    let mut gradient = vec![0.0; u.len()];
+    policy
+        .fisher_vector_product(observations, &u, &mut gradient, &mut policy.workspace())
+        .unwrap();
+    gradient
+}
+
+/// One natural step with a fixed radius δ on `policy` along [`gradient_in_range`]; returns the
+/// step's sample KL and the new policy.
 fn natural_step<O, A, P>(policy: &P, observations: &[O], radius: f64) -> (f64, P)
 where
     P: DifferentiablePolicy<O, A> + Clone,
@@ -123,7 +137,7 @@ where
         ..NaturalConfig::default()
     })
     .unwrap();
-    let gradient = random_vector(policy.n_parameters(), 4);
+    let gradient = gradient_in_range(policy, observations);
     let input = UpdateInput {
         gradient: &gradient,
         states: observations,
@@ -162,8 +176,9 @@ fn a_natural_step_moves_the_policy_by_its_radius_in_kl() {
 fn a_natural_step_goes_down_the_gradient() {
     // Δ = −s (F + λI)⁻¹ ĝ with F positive semi-definite: ĝ·Δ < 0.
     let policy = table();
-    let (_, moved) = natural_step::<usize, usize, _>(&policy, &[0usize, 1, 2], 1e-4);
-    let gradient = random_vector(12, 4);
+    let states = [0usize, 1, 2];
+    let (_, moved) = natural_step::<usize, usize, _>(&policy, &states, 1e-4);
+    let gradient = gradient_in_range(&policy, &states);
     let descent: f64 = gradient
         .iter()
         .zip(moved.parameters().iter().zip(policy.parameters()))

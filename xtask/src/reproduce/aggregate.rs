@@ -40,6 +40,28 @@ pub(crate) struct MethodResults {
     pub(crate) final_behavior_exact_mse: Option<[f64; 2]>,
     /// The number of trials whose final behavior policy has an exact MSE beyond f64.
     pub(crate) final_behavior_exact_mse_overflows: usize,
+    /// The per-trajectory (martingale) MSE: the mean over trials, and over every counted
+    /// trajectory of a trial, of (OPE − ρ)², less the truth's own variance (see
+    /// [`per_trajectory_errors`]). For an unbiased method it is N times the MSE of the final
+    /// estimate after N trajectories, measured with far less noise.
+    pub(crate) per_trajectory_mse: f64,
+    /// Its 95% normal interval over trials.
+    pub(crate) per_trajectory_mse_ci95: [f64; 2],
+    /// `per_trajectory_mse` / MC's on paired trials, with a 95% interval (delta method on the
+    /// log-ratio); `null` without MC.
+    pub(crate) relative_per_trajectory_mse: Option<f64>,
+    /// Its 95% interval.
+    pub(crate) relative_per_trajectory_mse_ci95: Option<[f64; 2]>,
+    /// Per iteration: Σ_trials of the batch's mean (OPE − ρ)² over the same for MC (paired
+    /// trials), how the behavior policy's MSE per trajectory moved; `null` without MC.
+    pub(crate) relative_batch_mse: Vec<Option<f64>>,
+    /// Trials whose diagnostics flag a collapsed behavior policy (not reliable).
+    pub(crate) unreliable_trials: usize,
+    /// Updates refused over all trials (the behavior policy was kept).
+    pub(crate) refused_steps: usize,
+    /// Per iteration: the mean over trials of KL(πe ‖ πb) over visited states, when the policy
+    /// class has it.
+    pub(crate) mean_kl_divergence: Vec<Option<f64>>,
 }
 
 /// The aggregated results of one experiment: the content of `results.json`.
@@ -68,6 +90,35 @@ fn mean_and_variance(values: &[f64]) -> (f64, f64) {
     (mean, variance)
 }
 
+/// Each batch's mean of (OPE − ρ̂)², from its mean m and uncentered variance U:
+/// U − 2ρ̂m + ρ̂², less se² (the truth's variance).
+///
+/// With ρ̂ a Monte Carlo estimate of ρ with standard error se, independent of the trials,
+/// E\[(x − ρ̂)²\] = E\[(x − ρ)²\] + se² for any x: subtracting se² removes the truth's own error in
+/// expectation, for this and for the final-estimate measure alike.
+fn batch_errors(record: &TrialRecord, truth: Truth) -> impl Iterator<Item = f64> + '_ {
+    let (rho, se2) = (truth.value, truth.std_error * truth.std_error);
+    record
+        .uncentered_variance
+        .iter()
+        .zip(&record.batch_means)
+        .map(move |(u, m)| u - 2.0 * rho * m + rho * rho - se2)
+}
+
+/// The per-trajectory squared error of each trial: the mean of its batches'
+/// [`batch_errors`] (all batches have k trajectories). For an unbiased method each batch's
+/// behavior policy depends only on earlier ones, so E\[(estimate_N − ρ)²\] =
+/// (1/N²) Σ_j E\[Σ_{h ∈ batch j} (OPE_h − ρ)²\]: this is N times the final estimate's MSE.
+fn per_trajectory_errors(records: &[TrialRecord], truth: Truth) -> Vec<f64> {
+    records
+        .iter()
+        .map(|r| {
+            let n = r.batch_means.len().max(1) as f64;
+            batch_errors(r, truth).sum::<f64>() / n
+        })
+        .collect()
+}
+
 /// The running estimate of a trial at iteration i; a trial that ended early keeps its last
 /// estimate (its data stops there).
 fn estimate_at(record: &TrialRecord, i: usize) -> f64 {
@@ -85,10 +136,12 @@ pub(crate) fn aggregate(
     let n_trajectories: Vec<usize> = (1..=iterations)
         .map(|i| i * experiment.batch_size)
         .collect();
+    // Less the truth's variance: see `batch_errors`.
+    let se2 = truth.std_error * truth.std_error;
     let squared_errors = |records: &[TrialRecord], i: usize| -> Vec<f64> {
         records
             .iter()
-            .map(|r| (estimate_at(r, i) - truth.value).powi(2))
+            .map(|r| (estimate_at(r, i) - truth.value).powi(2) - se2)
             .collect()
     };
     let mc = trials.get("mc");
@@ -119,7 +172,17 @@ pub(crate) fn aggregate(
                 .iter()
                 .filter(|r| r.final_behavior_exact_mse_overflows)
                 .count(),
+            per_trajectory_mse: 0.0,
+            per_trajectory_mse_ci95: [0.0, 0.0],
+            relative_per_trajectory_mse: None,
+            relative_per_trajectory_mse_ci95: None,
+            relative_batch_mse: Vec::with_capacity(iterations),
+            unreliable_trials: records.iter().filter(|r| !r.reliable).count(),
+            refused_steps: records.iter().map(|r| r.refused_steps).sum(),
+            mean_kl_divergence: Vec::with_capacity(iterations),
         };
+        let paired_mc = mc.filter(|mc| mc.len() == records.len());
+        per_trajectory(&mut results, records, paired_mc, truth, iterations);
         for i in 0..iterations {
             let estimates: Vec<f64> = records.iter().map(|r| estimate_at(r, i)).collect();
             results
@@ -187,6 +250,46 @@ pub(crate) fn aggregate(
     })
 }
 
+/// Fills the per-trajectory (martingale) measures of `results` and the mean KL per iteration.
+fn per_trajectory(
+    results: &mut MethodResults,
+    records: &[TrialRecord],
+    mc: Option<&Vec<TrialRecord>>,
+    truth: Truth,
+    iterations: usize,
+) {
+    let errors = per_trajectory_errors(records, truth);
+    let (mean, variance) = mean_and_variance(&errors);
+    let half = Z_95 * (variance / errors.len() as f64).sqrt();
+    results.per_trajectory_mse = mean;
+    results.per_trajectory_mse_ci95 = [(mean - half).max(0.0), mean + half];
+    if let Some(mc) = mc {
+        let (ratio, interval) = paired_ratio(&errors, &per_trajectory_errors(mc, truth));
+        results.relative_per_trajectory_mse = ratio;
+        results.relative_per_trajectory_mse_ci95 = interval;
+    }
+    let at = |records: &[TrialRecord], i: usize| -> Option<f64> {
+        let mut total = 0.0;
+        for r in records {
+            total += batch_errors(r, truth).nth(i)?;
+        }
+        Some(total)
+    };
+    for i in 0..iterations {
+        let ratio = mc.and_then(|mc| Some(at(records, i)? / at(mc, i)?));
+        results
+            .relative_batch_mse
+            .push(ratio.filter(|r| r.is_finite()));
+        let kls: Vec<f64> = records
+            .iter()
+            .filter_map(|r| r.kl_divergence.get(i).copied().flatten())
+            .collect();
+        results
+            .mean_kl_divergence
+            .push((kls.len() == records.len()).then(|| kls.iter().sum::<f64>() / kls.len() as f64));
+    }
+}
+
 /// Ā/B̄ for paired samples a_t, b_t with a 95% interval from the delta method on log(Ā/B̄):
 /// Var ≈ (s_a²/Ā² + s_b²/B̄² − 2 s_ab/(ĀB̄)) / T.
 fn paired_ratio(a: &[f64], b: &[f64]) -> (Option<f64>, Option<[f64; 2]>) {
@@ -239,6 +342,11 @@ mod tests {
             n_extra_trajectories: 0,
             final_behavior_exact_mse: None,
             final_behavior_exact_mse_overflows: false,
+            batch_means: vec![1.0; estimates.len()],
+            kl_divergence: vec![None; estimates.len()],
+            reliable: true,
+            refused_steps: 0,
+            warnings: Vec::new(),
         }
     }
 
@@ -310,6 +418,80 @@ mod tests {
         assert_eq!(bpg.terminations["support_lost"], 1);
         assert_eq!(bpg.terminations["max_iterations"], 2);
         assert_eq!(mc.relative_mse[1], Some(1.0));
+    }
+
+    #[test]
+    fn per_trajectory_mse_matches_the_hand_computation() {
+        // ρ̂ = 2 with standard error 0.5 (se² = 0.25). A batch's mean of (OPE − ρ̂)² less se² is
+        // U − 2ρ̂m + ρ̂² − se² = U − 4m + 3.75:
+        //   MC  trial 0: (m, U) = (1, 2), (3, 10) → 1.75, 1.75 → 1.75
+        //   MC  trial 1: (2, 5), (2, 6)           → 0.75, 1.75 → 1.25
+        //   BPG trial 0: (1, 2), (2, 4.5)         → 1.75, 0.25 → 1.0
+        //   BPG trial 1: (2, 5), (2, 4.25)        → 0.75, 0.25 → 0.5
+        let experiment = Experiment {
+            name: "test".into(),
+            purpose: Purpose::Comparison,
+            domain: Domain::CartPoleSwingUp,
+            policy: "pie".into(),
+            methods: vec![
+                Method {
+                    key: "mc".into(),
+                    kind: MethodKind::Mc,
+                },
+                Method {
+                    key: "bpg".into(),
+                    kind: MethodKind::Bpg {
+                        update: bps::UpdateConfig::natural_automatic(0.01),
+                    },
+                },
+            ],
+            trials: 2,
+            iterations: 2,
+            batch_size: 10,
+            seed: 0,
+        };
+        let with = |method: &str, trial, means: [f64; 2], u: [f64; 2]| TrialRecord {
+            batch_means: means.to_vec(),
+            uncentered_variance: u.to_vec(),
+            ..record(method, trial, &means, "max_iterations")
+        };
+        let mut trials = BTreeMap::new();
+        trials.insert(
+            "mc".to_string(),
+            vec![
+                with("mc", 0, [1.0, 3.0], [2.0, 10.0]),
+                with("mc", 1, [2.0, 2.0], [5.0, 6.0]),
+            ],
+        );
+        trials.insert(
+            "bpg".to_string(),
+            vec![
+                with("bpg", 0, [1.0, 2.0], [2.0, 4.5]),
+                with("bpg", 1, [2.0, 2.0], [5.0, 4.25]),
+            ],
+        );
+        let truth = Truth {
+            value: 2.0,
+            std_error: 0.5,
+        };
+        let results = aggregate(&experiment, truth, None, &trials).unwrap();
+        let close = |a: f64, b: f64| (a - b).abs() < 1e-12;
+        let (mc, bpg) = (&results.methods["mc"], &results.methods["bpg"]);
+        assert!(close(mc.per_trajectory_mse, 1.5));
+        assert!(close(bpg.per_trajectory_mse, 0.75));
+        // Over trials: 1.0 and 0.5 have sample variance 0.125, standard error 0.25.
+        assert!(close(bpg.per_trajectory_mse_ci95[0], 0.75 - Z_95 * 0.25));
+        assert!(close(bpg.per_trajectory_mse_ci95[1], 0.75 + Z_95 * 0.25));
+        // Ratio 0.75/1.5; log-variance (0.125/0.75² + 0.125/1.5² − 2·0.125/(0.75·1.5))/2 = 1/36.
+        assert!(close(bpg.relative_per_trajectory_mse.unwrap(), 0.5));
+        let [lo, hi] = bpg.relative_per_trajectory_mse_ci95.unwrap();
+        assert!(close(lo, 0.5 * (-Z_95 / 6.0).exp()) && close(hi, 0.5 * (Z_95 / 6.0).exp()));
+        // Per batch, summed over trials: (1.75 + 0.75)/(1.75 + 0.75) and (0.25 + 0.25)/3.5.
+        assert!(close(bpg.relative_batch_mse[0].unwrap(), 1.0));
+        assert!(close(bpg.relative_batch_mse[1].unwrap(), 1.0 / 7.0));
+        // The final-estimate MSE less se² too: MC's estimates at iteration 1 are 3 and 2, so
+        // ((3 − 2)² + 0 − 2·0.25)/2 = 0.25.
+        assert!(close(mc.mse[1], 0.25));
     }
 
     #[test]

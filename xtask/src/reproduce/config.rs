@@ -118,7 +118,7 @@ impl Profile {
             (Profile::Quick, true) => (20, 50),
             (Profile::Quick, false) => (4, 15),
             (Profile::Full, true) => (100, 200),
-            (Profile::Full, false) => (20, 100),
+            (Profile::Full, false) => (10, 100),
         }
     }
 
@@ -188,116 +188,134 @@ pub(crate) const GROUPS: [&str; 7] = [
     "unbiasedness",
 ];
 
+/// The fixed trust-region radii δ of the natural rule's sweep on a domain.
+pub(crate) fn kl_radii(domain: Domain) -> &'static [f64] {
+    if domain.is_tabular() {
+        &[1e-2, 1e-3, 1e-4, 1e-5]
+    } else {
+        &[1e-3, 1e-4, 1e-5, 1e-6, 1e-7]
+    }
+}
+
+/// The κ of the natural rule's automatic radius swept on every domain.
+pub(crate) const KAPPAS: [f64; 5] = [0.001, 0.003, 0.01, 0.03, 0.1];
+
+/// The methods of a step-size experiment: MC, then sgd at every α of [`step_sizes`], the
+/// natural rule at every δ of [`kl_radii`] and at every κ of [`KAPPAS`].
+fn sweep_methods(domain: Domain) -> Vec<Method> {
+    let bpg = |key: String, update| Method::new(key, MethodKind::Bpg { update });
+    let mut methods = vec![Method::new("mc", MethodKind::Mc)];
+    methods.extend(
+        step_sizes(domain)
+            .iter()
+            .map(|&alpha| bpg(format!("sgd@{alpha:e}"), UpdateConfig::sgd(alpha))),
+    );
+    methods.extend(
+        kl_radii(domain)
+            .iter()
+            .map(|&kl| bpg(format!("natural-delta@{kl:e}"), UpdateConfig::natural_fixed(kl))),
+    );
+    methods.extend(KAPPAS.iter().map(|&kappa| {
+        bpg(
+            format!("natural-kappa@{kappa}"),
+            UpdateConfig::natural_automatic(kappa),
+        )
+    }));
+    methods
+}
+
+/// The methods of a comparison experiment on `domain` with `policy`: MC, BPG with the default
+/// rule, BPG with plain descent at its tuned step size (today's rule, for comparison), and the
+/// domain's other methods (Oracle-CEM on the 4x4 gridworld; on-policy DR, DR-BPG and PDIS-BPG
+/// on the stochastic gridworld).
+fn comparison_methods(domain: Domain, policy: &str) -> Vec<Method> {
+    let mut methods = vec![
+        Method::new("mc", MethodKind::Mc),
+        Method::new(
+            "bpg",
+            MethodKind::Bpg {
+                update: default_update(domain, policy, false),
+            },
+        ),
+    ];
+    if !matches!(default_update(domain, policy, false), UpdateConfig::Sgd(_)) {
+        methods.push(Method::new(
+            "bpg-sgd",
+            MethodKind::Bpg {
+                update: UpdateConfig::sgd(default_step_size(domain, policy, false)),
+            },
+        ));
+    }
+    match domain {
+        Domain::Gridworld => methods.push(Method::new("oracle-cem", MethodKind::OracleCem)),
+        Domain::StochasticGridworld => {
+            let update = default_update(domain, policy, true);
+            methods.extend([
+                Method::new("dr", MethodKind::Dr),
+                Method::new("dr-bpg", MethodKind::DrBpg { update }),
+                Method::new("pdis-bpg", MethodKind::PdisBpg { update }),
+            ]);
+        }
+        Domain::CartPoleSwingUp | Domain::Acrobot => {}
+    }
+    methods
+}
+
 /// Every experiment of `profile`, in report order.
 pub(crate) fn experiments(profile: Profile, seed: u64) -> Vec<Experiment> {
-    let comparison = |name: &str, domain: Domain, policy: &str, methods: Vec<Method>| {
-        let (trials, iterations) = profile.comparison_budget(domain);
+    let experiment = |name: String, purpose, domain: Domain, methods, budget: (usize, usize)| {
         Experiment {
-            name: name.into(),
-            purpose: Purpose::Comparison,
+            name,
+            purpose,
             domain,
-            policy: policy.into(),
+            policy: default_policy(domain).into(),
             methods,
-            trials,
-            iterations,
+            trials: budget.0,
+            iterations: budget.1,
             batch_size: batch_size(domain),
             seed,
         }
     };
-    let bpg = |domain: Domain, policy: &str| MethodKind::Bpg {
-        update: default_update(domain, policy, false),
+    let comparison = |name: &str, domain: Domain, policy: &str| Experiment {
+        policy: policy.into(),
+        ..experiment(
+            name.into(),
+            Purpose::Comparison,
+            domain,
+            comparison_methods(domain, policy),
+            profile.comparison_budget(domain),
+        )
     };
-    let gridworld_methods = |policy: &str| {
-        vec![
-            Method::new("mc", MethodKind::Mc),
-            Method::new("bpg", bpg(Domain::Gridworld, policy)),
-            Method::new("oracle-cem", MethodKind::OracleCem),
-        ]
-    };
-    let per_decision = default_update(Domain::StochasticGridworld, "pi1", true);
     let mut list = vec![
-        comparison(
-            "gridworld-pi1",
-            Domain::Gridworld,
-            "pi1",
-            gridworld_methods("pi1"),
-        ),
-        comparison(
-            "gridworld-pi2",
-            Domain::Gridworld,
-            "pi2",
-            gridworld_methods("pi2"),
-        ),
+        comparison("gridworld-pi1", Domain::Gridworld, "pi1"),
+        comparison("gridworld-pi2", Domain::Gridworld, "pi2"),
         comparison(
             "stochastic-gridworld",
             Domain::StochasticGridworld,
             default_policy(Domain::StochasticGridworld),
-            vec![
-                Method::new("mc", MethodKind::Mc),
-                Method::new("bpg", bpg(Domain::StochasticGridworld, "pi1")),
-                Method::new("dr", MethodKind::Dr),
-                Method::new(
-                    "dr-bpg",
-                    MethodKind::DrBpg {
-                        update: per_decision,
-                    },
-                ),
-                Method::new(
-                    "pdis-bpg",
-                    MethodKind::PdisBpg {
-                        update: per_decision,
-                    },
-                ),
-            ],
         ),
     ];
     for domain in [Domain::CartPoleSwingUp, Domain::Acrobot] {
-        list.push(comparison(
-            domain.name(),
+        list.push(comparison(domain.name(), domain, default_policy(domain)));
+    }
+    for domain in Domain::ALL {
+        list.push(experiment(
+            format!("step-size-{}", domain.name()),
+            Purpose::StepSize,
             domain,
-            default_policy(domain),
-            vec![
-                Method::new("mc", MethodKind::Mc),
-                Method::new("bpg", bpg(domain, "pie")),
-            ],
+            sweep_methods(domain),
+            profile.step_size_budget(domain),
         ));
     }
     for domain in Domain::ALL {
-        let (trials, iterations) = profile.step_size_budget(domain);
-        let mut methods = vec![Method::new("mc", MethodKind::Mc)];
-        methods.extend(step_sizes(domain).iter().map(|&step_size| {
-            Method::new(
-                format!("bpg@{step_size:e}"),
-                MethodKind::Bpg {
-                    update: UpdateConfig::sgd(step_size),
-                },
-            )
-        }));
-        list.push(Experiment {
-            name: format!("step-size-{}", domain.name()),
-            purpose: Purpose::StepSize,
+        let update = default_update(domain, default_policy(domain), false);
+        list.push(experiment(
+            format!("unbiasedness-{}", domain.name()),
+            Purpose::Unbiasedness,
             domain,
-            policy: default_policy(domain).into(),
-            methods,
-            trials,
-            iterations,
-            batch_size: batch_size(domain),
-            seed,
-        });
-    }
-    for domain in Domain::ALL {
-        let (trials, iterations) = profile.unbiasedness_budget(domain);
-        list.push(Experiment {
-            name: format!("unbiasedness-{}", domain.name()),
-            purpose: Purpose::Unbiasedness,
-            domain,
-            policy: default_policy(domain).into(),
-            methods: vec![Method::new("bpg", bpg(domain, default_policy(domain)))],
-            trials,
-            iterations,
-            batch_size: batch_size(domain),
-            seed,
-        });
+            vec![Method::new("bpg", MethodKind::Bpg { update })],
+            profile.unbiasedness_budget(domain),
+        ));
     }
     list
 }

@@ -1,6 +1,7 @@
 //! Figures of an experiment, as SVG and PNG: MSE against trajectories on log axes with 95%
-//! bands, relative MSE to MC, and the step-size sweep, with the font and palette of
-//! [`crate::plot`].
+//! bands, relative MSE to MC (final estimates, and each batch's per-trajectory MSE), the sweeps
+//! of the update rules' settings, and the mean estimate against the truth of the unbiasedness
+//! checks, with the font and palette of [`crate::plot`].
 
 use std::path::Path;
 
@@ -9,7 +10,10 @@ use plotters::coord::Shift;
 use plotters::coord::combinators::LogCoord;
 use plotters::prelude::*;
 
+use bps::{TrustRadius, UpdateConfig};
+
 use super::aggregate::Results;
+use super::config::MethodKind;
 
 const WIDTH: u32 = 900;
 const HEIGHT: u32 = 600;
@@ -248,60 +252,266 @@ where
     finish(chart, &root)
 }
 
-fn step_size_chart<DB: DrawingBackend>(
+/// Which rule family a sweep figure shows, and how to read its parameter off a method.
+#[derive(Clone, Copy)]
+enum Sweep {
+    /// sgd: α.
+    StepSize,
+    /// natural with a fixed radius: δ.
+    KlRadius,
+    /// natural with the automatic radius: κ.
+    Kappa,
+}
+
+impl Sweep {
+    /// The swept parameter of `kind`, if it belongs to this family.
+    fn parameter(self, kind: &MethodKind) -> Option<f64> {
+        let MethodKind::Bpg { update } = kind else {
+            return None;
+        };
+        match (self, update) {
+            (Sweep::StepSize, UpdateConfig::Sgd(sgd)) => Some(sgd.step_size),
+            (Sweep::KlRadius, UpdateConfig::Natural(n)) => match n.radius {
+                TrustRadius::Fixed { kl } => Some(kl),
+                TrustRadius::Automatic { .. } => None,
+            },
+            (Sweep::Kappa, UpdateConfig::Natural(n)) => match n.radius {
+                TrustRadius::Automatic { kappa } => Some(kappa),
+                TrustRadius::Fixed { .. } => None,
+            },
+            _ => None,
+        }
+    }
+
+    fn describe(self) -> (&'static str, &'static str) {
+        match self {
+            Sweep::StepSize => ("sgd", "step size α"),
+            Sweep::KlRadius => ("natural, fixed radius", "trust-region radius δ (KL per state)"),
+            Sweep::Kappa => ("natural, automatic radius", "κ (share of the variance per step)"),
+        }
+    }
+}
+
+/// The per-trajectory MSE relative to MC of one rule family against its parameter, with 95%
+/// intervals; collapsed settings (flagged by the diagnostics) drawn apart.
+fn sweep_chart<DB: DrawingBackend>(
+    root: DrawingArea<DB, Shift>,
+    (results, sweep): (&Results, Sweep),
+) -> Result<()>
+where
+    DB::ErrorType: 'static,
+{
+    let points: Vec<(f64, f64, [f64; 2], bool)> = results
+        .config
+        .methods
+        .iter()
+        .filter_map(|method| {
+            let x = sweep.parameter(&method.kind)?;
+            let m = &results.methods[&method.key];
+            let ratio = m.relative_per_trajectory_mse?;
+            let ci = m.relative_per_trajectory_mse_ci95.unwrap_or([ratio, ratio]);
+            Some((x, ratio, ci, m.unreliable_trials == 0))
+        })
+        .collect();
+    let (name, x_label) = sweep.describe();
+    let x_range = log_range(points.iter().map(|p| p.0)).unwrap_or(1e-3..1.0);
+    let y_range = log_range(
+        points
+            .iter()
+            .flat_map(|p| [p.1, p.2[0], p.2[1]])
+            .chain([0.5, 1.5]),
+    )
+    .unwrap_or(0.1..10.0);
+    let caption = format!("{}: {name}", results.experiment);
+    let mut chart = log_chart(
+        &root,
+        caption,
+        (x_range.clone(), x_label),
+        (y_range.clone(), "per-trajectory MSE / MC"),
+    )?;
+    draw_line(
+        &mut chart,
+        [(x_range.start, 1.0), (x_range.end, 1.0)],
+        BLACK.stroke_width(1),
+        Some("MC"),
+    )?;
+    let blue = colour(1);
+    draw_line(
+        &mut chart,
+        points.iter().filter(|p| p.3).map(|p| (p.0, p.1)),
+        blue.stroke_width(2),
+        Some("BPG"),
+    )?;
+    chart
+        .draw_series(points.iter().map(|p| {
+            ErrorBar::new_vertical(
+                p.0,
+                p.2[0].max(y_range.start),
+                p.1,
+                p.2[1].min(y_range.end),
+                blue.filled(),
+                8,
+            )
+        }))
+        .map_err(|e| anyhow!("{e}"))?;
+    let red = colour(2);
+    chart
+        .draw_series(
+            points
+                .iter()
+                .filter(|p| !p.3)
+                .map(|p| Cross::new((p.0, p.1.min(y_range.end)), 8, red.stroke_width(2))),
+        )
+        .map_err(|e| anyhow!("{e}"))?
+        .label("collapsed")
+        .legend(move |(x, y)| Cross::new((x + 10, y), 6, red.stroke_width(2)));
+    finish(chart, &root)
+}
+
+/// Per iteration, each method's batch MSE per trajectory relative to MC's (paired trials).
+fn batch_mse_chart<DB: DrawingBackend>(
     root: DrawingArea<DB, Shift>,
     results: &Results,
 ) -> Result<()>
 where
     DB::ErrorType: 'static,
 {
-    let points: Vec<(f64, f64, [f64; 2])> = results
+    let methods: Vec<_> = results
         .method_order
         .iter()
-        .filter_map(|k| {
-            let alpha: f64 = k.strip_prefix("bpg@")?.parse().ok()?;
-            let m = &results.methods[k];
-            Some((alpha, *m.mse.last()?, *m.mse_ci95.last()?))
-        })
+        .filter(|k| *k != "mc")
+        .map(|k| (k, &results.methods[k]))
         .collect();
-    let mc = results
-        .methods
-        .get("mc")
-        .and_then(|m| m.mse.last().copied());
-    let x_range = log_range(points.iter().map(|p| p.0)).ok_or_else(|| anyhow!("no step sizes"))?;
-    let y_range =
-        log_range(points.iter().flat_map(|p| [p.1, p.2[0], p.2[1]]).chain(mc)).unwrap_or(1e-3..1.0);
-    let caption = format!("{}: final MSE of BPG against α", results.experiment);
+    let x_range = log_range(
+        methods
+            .iter()
+            .flat_map(|(_, m)| m.n_trajectories.iter().map(|&n| n as f64)),
+    )
+    .ok_or_else(|| anyhow!("no trajectories"))?;
+    let y_range = log_range(
+        methods
+            .iter()
+            .flat_map(|(_, m)| m.relative_batch_mse.iter().flatten().copied())
+            .chain([0.5, 1.5]),
+    )
+    .unwrap_or(0.1..10.0);
+    let caption = format!("{}: each batch's MSE per trajectory / MC's", results.experiment);
     let mut chart = log_chart(
         &root,
         caption,
-        (x_range.clone(), "step size α"),
-        (y_range, "final mean squared error"),
+        (x_range.clone(), "trajectories"),
+        (y_range, "batch MSE / MC"),
     )?;
-    if let Some(mc) = mc {
-        draw_line(
-            &mut chart,
-            [(x_range.start, mc), (x_range.end, mc)],
-            BLACK.stroke_width(1),
-            Some("MC"),
-        )?;
-    }
-    let blue = colour(1);
     draw_line(
         &mut chart,
-        points.iter().map(|p| (p.0, p.1)),
-        blue.stroke_width(2),
-        Some("BPG"),
+        [(x_range.start, 1.0), (x_range.end, 1.0)],
+        BLACK.stroke_width(1),
+        None,
     )?;
-    let floor = y_lower(&points.iter().map(|p| p.1).collect::<Vec<_>>());
-    chart
-        .draw_series(
-            points.iter().map(|p| {
-                ErrorBar::new_vertical(p.0, p.2[0].max(floor), p.1, p.2[1], blue.filled(), 8)
-            }),
+    for (i, (key, m)) in methods.iter().enumerate() {
+        draw_line(
+            &mut chart,
+            m.n_trajectories
+                .iter()
+                .zip(&m.relative_batch_mse)
+                .filter_map(|(&n, r)| r.map(|r| (n as f64, r))),
+            colour(i + 1).stroke_width(2),
+            Some(key.as_str()),
+        )?;
+    }
+    finish(chart, &root)
+}
+
+/// The p-quantile of Student's t with `degrees_of_freedom` (the normal's for infinite ones).
+fn student_t_quantile(p: f64, degrees_of_freedom: f64) -> f64 {
+    use statrs::distribution::{ContinuousCDF, Normal, StudentsT};
+    match StudentsT::new(0.0, 1.0, degrees_of_freedom) {
+        Ok(t) if degrees_of_freedom.is_finite() => t.inverse_cdf(p),
+        _ => Normal::standard().inverse_cdf(p),
+    }
+}
+
+/// The mean estimate over trials at every iteration with its 95% interval (Student's t, the
+/// check's own), against the truth.
+fn unbiasedness_chart<DB: DrawingBackend>(
+    root: DrawingArea<DB, Shift>,
+    results: &Results,
+) -> Result<()>
+where
+    DB::ErrorType: 'static,
+{
+    let check = results
+        .unbiasedness
+        .as_ref()
+        .ok_or_else(|| anyhow!("no unbiasedness check"))?;
+    let truth = results.truth.value;
+    // Half-widths of the 95% interval: t quantiles for each iteration's degrees of freedom.
+    let bars: Vec<(f64, f64, f64)> = check
+        .iterations
+        .iter()
+        .map(|t| {
+            let quantile = student_t_quantile(0.975, t.degrees_of_freedom);
+            (
+                t.n_trajectories as f64,
+                t.mean_estimate,
+                quantile * t.std_error,
+            )
+        })
+        .collect();
+    let (x_lo, x_hi) = bars
+        .iter()
+        .fold((f64::INFINITY, 0.0f64), |(lo, hi), b| (lo.min(b.0), hi.max(b.0)));
+    let (y_lo, y_hi) = bars.iter().fold((truth, truth), |(lo, hi), b| {
+        (lo.min(b.1 - b.2), hi.max(b.1 + b.2))
+    });
+    let pad = 0.1 * (y_hi - y_lo).max(1e-9);
+    root.fill(&WHITE).map_err(|e| anyhow!("{e}"))?;
+    let mut chart = ChartBuilder::on(&root)
+        .caption(
+            format!("{}: mean estimate over trials", results.experiment),
+            ("sans-serif", 24),
+        )
+        .margin(15)
+        .x_label_area_size(45)
+        .y_label_area_size(75)
+        .build_cartesian_2d(
+            (x_lo * 0.8)..(x_hi * 1.05 + 1.0),
+            (y_lo - pad)..(y_hi + pad),
         )
         .map_err(|e| anyhow!("{e}"))?;
-    finish(chart, &root)
+    chart
+        .configure_mesh()
+        .x_desc("trajectories")
+        .y_desc("estimate")
+        .label_style(("sans-serif", 14))
+        .draw()
+        .map_err(|e| anyhow!("{e}"))?;
+    chart
+        .draw_series(LineSeries::new(
+            [(x_lo * 0.8, truth), (x_hi * 1.05 + 1.0, truth)],
+            BLACK.stroke_width(1),
+        ))
+        .map_err(|e| anyhow!("{e}"))?
+        .label("ρ(πe)")
+        .legend(legend_line(BLACK.stroke_width(1)));
+    let blue = colour(1);
+    chart
+        .draw_series(
+            bars.iter()
+                .map(|&(x, y, h)| ErrorBar::new_vertical(x, y - h, y, y + h, blue.filled(), 8)),
+        )
+        .map_err(|e| anyhow!("{e}"))?
+        .label("mean estimate, 95% interval")
+        .legend(legend_line(blue.stroke_width(2)));
+    chart
+        .configure_series_labels()
+        .background_style(WHITE.mix(0.8))
+        .border_style(BLACK)
+        .label_font(("sans-serif", 14))
+        .draw()
+        .map_err(|e| anyhow!("{e}"))?;
+    root.present().map_err(|e| anyhow!("{e}"))?;
+    Ok(())
 }
 
 /// Draws the figures of one experiment into `dir`.
@@ -312,10 +522,15 @@ pub(crate) fn draw(dir: &Path, results: &Results) -> Result<()> {
             both!(dir, "mse", mse_chart, results);
             if results.methods.contains_key("mc") {
                 both!(dir, "relative_mse", relative_chart, results);
+                both!(dir, "batch_mse", batch_mse_chart, results);
             }
         }
-        Purpose::StepSize => both!(dir, "step_size", step_size_chart, results),
-        Purpose::Unbiasedness => {}
+        Purpose::StepSize => {
+            both!(dir, "step_size", sweep_chart, (results, Sweep::StepSize));
+            both!(dir, "kl_radius", sweep_chart, (results, Sweep::KlRadius));
+            both!(dir, "kappa", sweep_chart, (results, Sweep::Kappa));
+        }
+        Purpose::Unbiasedness => both!(dir, "unbiasedness", unbiasedness_chart, results),
     }
     Ok(())
 }

@@ -7,7 +7,7 @@ use std::path::Path;
 use anyhow::Result;
 
 use super::aggregate::{MethodResults, Results};
-use super::config::Purpose;
+use super::config::{MethodKind, Purpose};
 use super::store::write_atomically;
 
 /// Writes `results.json` and `mse.csv` into `dir`.
@@ -17,26 +17,28 @@ pub(crate) fn write_tables(dir: &Path, results: &Results) -> Result<()> {
         serde_json::to_string_pretty(results)?.as_bytes(),
     )?;
     let mut csv = String::from(
-        "method,iteration,n_trajectories,mean_estimate,mse,mse_ci95_low,mse_ci95_high,relative_mse,relative_mse_ci95_low,relative_mse_ci95_high,mean_uncentered_variance\n",
+        "method,iteration,n_trajectories,mean_estimate,mse,mse_ci95_low,mse_ci95_high,relative_mse,relative_mse_ci95_low,relative_mse_ci95_high,mean_uncentered_variance,relative_batch_mse,mean_kl_divergence\n",
     );
+    let optional = |x: Option<f64>| x.map_or(String::new(), |x| format!("{x}"));
     for key in &results.method_order {
         let m = &results.methods[key];
         for i in 0..m.mse.len() {
-            let (r, [rlo, rhi]) = (
-                m.relative_mse[i].map_or(String::new(), |x| format!("{x}")),
-                m.relative_mse_ci95[i].map_or([String::new(), String::new()], |[lo, hi]| {
+            let [rlo, rhi] = m.relative_mse_ci95[i]
+                .map_or([String::new(), String::new()], |[lo, hi]| {
                     [format!("{lo}"), format!("{hi}")]
-                }),
-            );
+                });
             writeln!(
                 csv,
-                "{key},{i},{},{},{},{},{},{r},{rlo},{rhi},{}",
+                "{key},{i},{},{},{},{},{},{},{rlo},{rhi},{},{},{}",
                 m.n_trajectories[i],
                 m.mean_estimate[i],
                 m.mse[i],
                 m.mse_ci95[i][0],
                 m.mse_ci95[i][1],
-                m.mean_uncentered_variance[i]
+                optional(m.relative_mse[i]),
+                m.mean_uncentered_variance[i],
+                optional(m.relative_batch_mse[i]),
+                optional(m.mean_kl_divergence[i]),
             )?;
         }
     }
@@ -61,6 +63,15 @@ fn interval(ci: [f64; 2]) -> String {
     format!("[{}, {}]", sig(ci[0]), sig(ci[1]))
 }
 
+/// A ratio with its interval, or "—".
+fn ratio_cell(ratio: Option<f64>, ci: Option<[f64; 2]>) -> String {
+    match (ratio, ci) {
+        (Some(r), Some(ci)) => format!("{} {}", sig(r), interval(ci)),
+        (Some(r), None) => sig(r),
+        _ => "—".into(),
+    }
+}
+
 fn terminations(m: &MethodResults) -> String {
     m.terminations
         .iter()
@@ -69,42 +80,108 @@ fn terminations(m: &MethodResults) -> String {
         .join(", ")
 }
 
-/// Whether a method beat MC: the 95% interval of its final MSE ratio lies below 1 (better),
-/// above 1 (worse), or contains 1.
-fn verdict(m: &MethodResults) -> Option<(f64, [f64; 2], &'static str)> {
-    let last = m.mse.len() - 1;
-    let ratio = m.relative_mse[last]?;
-    let ci = m.relative_mse_ci95[last]?;
-    let word = if ci[1] < 1.0 {
+/// The update rule of a method, as in `cargo xtask bpg` (`sgd(α=1e-4)`, `natural(κ=0.01)`), or
+/// "—" for a method without one.
+fn rule(kind: &MethodKind) -> String {
+    match kind {
+        MethodKind::Bpg { update }
+        | MethodKind::PdisBpg { update }
+        | MethodKind::DrBpg { update } => update.to_string(),
+        _ => "—".into(),
+    }
+}
+
+/// Whether a method's per-trajectory MSE was measured on healthy runs only: the measure is
+/// refused for a method some of whose trials collapsed (their samples miss the weight that
+/// carries E[OPE²]).
+fn measured(m: &MethodResults) -> bool {
+    m.unreliable_trials == 0
+}
+
+/// How an interval of a ratio to MC sits against 1.
+fn comparison_word(ci: [f64; 2]) -> &'static str {
+    if ci[1] < 1.0 {
         "significantly lower than"
     } else if ci[0] > 1.0 {
         "significantly higher than"
     } else {
         "not significantly different from"
-    };
-    Some((ratio, ci, word))
+    }
+}
+
+/// The sentence saying whether a method beat MC: by the per-trajectory measure where it is
+/// valid, with the final estimate's squared error beside it.
+fn verdict(key: &str, m: &MethodResults) -> Option<String> {
+    let last = m.mse.len() - 1;
+    let final_ratio = m.relative_mse[last].zip(m.relative_mse_ci95[last]);
+    if !measured(m) {
+        return Some(format!(
+            "- **{key}: no valid MSE**: its behavior policy collapsed in {} of {} trials (the \
+             run's diagnostics flag it), so neither measure can be believed{}.",
+            m.unreliable_trials,
+            m.n_trials,
+            final_ratio.map_or(String::new(), |(r, ci)| format!(
+                " (the final estimates' squared error reads {} {} of MC's)",
+                sig(r),
+                interval(ci)
+            ))
+        ));
+    }
+    let (ratio, ci) = m
+        .relative_per_trajectory_mse
+        .zip(m.relative_per_trajectory_mse_ci95)?;
+    let beat = if ci[1] < 1.0 { "beat" } else { "did not beat" };
+    let mut sentence = format!(
+        "- **{key} {beat} MC**: its per-trajectory MSE is {} MC's, ratio {} {} (95%)",
+        comparison_word(ci),
+        sig(ratio),
+        interval(ci)
+    );
+    if let Some((r, ci)) = final_ratio {
+        let _ = write!(
+            sentence,
+            "; the final estimates' squared error gives {} {}",
+            sig(r),
+            interval(ci)
+        );
+    }
+    sentence.push('.');
+    Some(sentence)
 }
 
 /// The table of final results, one row per method.
 pub(crate) fn final_table(results: &Results) -> String {
     let mut table = String::from(
-        "| method | trials | trajectories | final MSE [95% CI] | MSE / MC [95% CI] | ended |\n|---|---|---|---|---|---|\n",
+        "| method | update rule | trials | trajectories | per-trajectory MSE / MC [95% CI] | final MSE [95% CI] | final MSE / MC [95% CI] | collapsed | ended |\n|---|---|---|---|---|---|---|---|---|\n",
     );
-    for key in &results.method_order {
+    for (key, kind) in results
+        .config
+        .methods
+        .iter()
+        .map(|m| (&m.key, &m.kind))
+    {
         let m = &results.methods[key];
         let last = m.mse.len() - 1;
-        let ratio = match (m.relative_mse[last], m.relative_mse_ci95[last]) {
-            (Some(r), Some(ci)) => format!("{} {}", sig(r), interval(ci)),
-            (Some(r), None) => sig(r),
-            _ => "—".into(),
+        let per_trajectory = ratio_cell(
+            m.relative_per_trajectory_mse,
+            m.relative_per_trajectory_mse_ci95,
+        );
+        let per_trajectory = if measured(m) {
+            per_trajectory
+        } else {
+            format!("~~{per_trajectory}~~ (collapsed)")
         };
         let _ = writeln!(
             table,
-            "| {key} | {} | {} | {} {} | {ratio} | {} |",
+            "| {key} | {} | {} | {} | {per_trajectory} | {} {} | {} | {}/{} | {} |",
+            rule(kind),
             m.n_trials,
             m.n_trajectories[last],
             sig(m.mse[last]),
             interval(m.mse_ci95[last]),
+            ratio_cell(m.relative_mse[last], m.relative_mse_ci95[last]),
+            m.unreliable_trials,
+            m.n_trials,
             terminations(m)
         );
     }
@@ -113,6 +190,18 @@ pub(crate) fn final_table(results: &Results) -> String {
 
 /// The section of `REPORT.md` for one experiment; figures are linked relative to the report.
 pub(crate) fn section(results: &Results) -> String {
+    let mut text = section_header(results);
+    match results.config.purpose {
+        Purpose::Comparison => comparison_section(results, &mut text),
+        Purpose::StepSize => step_size_section(results, &mut text),
+        Purpose::Unbiasedness => unbiasedness_section(results, &mut text),
+    }
+    text.push('\n');
+    text
+}
+
+/// The title, the truth and the budget.
+fn section_header(results: &Results) -> String {
     let config = &results.config;
     let mut text = format!("## {}\n\n", results.experiment);
     let truth = if results.truth.std_error == 0.0 {
@@ -137,151 +226,202 @@ pub(crate) fn section(results: &Results) -> String {
         config.iterations,
         config.batch_size
     );
-    match config.purpose {
-        Purpose::Comparison => {
-            let _ = writeln!(
-                text,
-                "![MSE against trajectories]({0}/mse.png)\n",
-                results.experiment
-            );
-            text.push_str(&final_table(results));
+    text
+}
+
+fn comparison_section(results: &Results, text: &mut String) {
+    let _ = writeln!(
+        text,
+        "![MSE against trajectories]({0}/mse.png)\n\n![Per-batch MSE relative to MC]({0}/batch_mse.png)\n",
+        results.experiment
+    );
+    text.push_str(&final_table(results));
+    text.push('\n');
+    for key in results.method_order.iter().filter(|k| *k != "mc") {
+        if let Some(sentence) = verdict(key, &results.methods[key]) {
+            text.push_str(&sentence);
             text.push('\n');
-            for key in results.method_order.iter().filter(|k| *k != "mc") {
-                if let Some((ratio, ci, word)) = verdict(&results.methods[key]) {
-                    let beat = if ci[1] < 1.0 { "beat" } else { "did not beat" };
-                    let _ = writeln!(
-                        text,
-                        "- **{key} {beat} MC**: its final MSE is {} MC's, ratio {} {} (95%).",
-                        word,
-                        sig(ratio),
-                        interval(ci)
-                    );
-                }
-            }
-            for key in &results.method_order {
-                let m = &results.methods[key];
-                if m.mean_extra_trajectories > 0.0 {
-                    let counted = *m.n_trajectories.last().unwrap() as f64;
-                    let _ = writeln!(
-                        text,
-                        "- {key} also ran {} uncounted scoring trajectories per trial on average ({}× its counted budget): the \"oracle\".",
-                        sig(m.mean_extra_trajectories),
-                        sig(m.mean_extra_trajectories / counted)
-                    );
-                }
-            }
-            if results.truth.std_error > 0.0 {
-                if let Some(mc) = results.methods.get("mc") {
-                    let se2 = results.truth.std_error * results.truth.std_error;
-                    let _ = writeln!(
-                        text,
-                        "- The truth is itself a Monte Carlo estimate: every MSE above includes its variance, se² = {} ({:.1}% of MC's final MSE).",
-                        sig(se2),
-                        100.0 * se2 / mc.mse.last().unwrap()
-                    );
-                }
-            }
-            if let Some(exact) = &results.exact {
-                text.push('\n');
-                text.push_str(&exact_paragraph(results, exact));
-            }
-        }
-        Purpose::StepSize => {
-            let _ = writeln!(
-                text,
-                "![Final MSE against step size]({0}/step_size.png)\n",
-                results.experiment
-            );
-            text.push_str(&final_table(results));
-            text.push('\n');
-            let best = results
-                .method_order
-                .iter()
-                .filter(|k| k.starts_with("bpg@"))
-                .min_by(|a, b| {
-                    let last = |k: &String| *results.methods[k].mse.last().unwrap();
-                    last(a).total_cmp(&last(b))
-                });
-            if !config.domain.is_tabular() {
-                let _ = writeln!(
-                    text,
-                    "- The sweep extends below the paper's range (1e-2 … 1e-6) down to 1e-10: on this domain every step size of the paper's range collapses the behavior policy."
-                );
-            }
-            if let Some(best) = best {
-                let _ = writeln!(text, "- The lowest final MSE is at **{best}**.");
-                let order = &results.method_order;
-                let bpg: Vec<&String> = order.iter().filter(|k| k.starts_with("bpg@")).collect();
-                if bpg.first() == Some(&best) || bpg.last() == Some(&best) {
-                    let _ = writeln!(
-                        text,
-                        "- The best step size sits at an end of the swept range; the optimum may lie beyond it."
-                    );
-                }
-            }
-            for key in results
-                .method_order
-                .iter()
-                .filter(|k| k.starts_with("bpg@"))
-            {
-                let m = &results.methods[key];
-                let ended: usize = m
-                    .terminations
-                    .iter()
-                    .filter(|(reason, _)| reason.as_str() != "max_iterations")
-                    .map(|(_, n)| n)
-                    .sum();
-                if ended > 0 {
-                    let _ = writeln!(
-                        text,
-                        "- {key}: {ended} of {} trials stopped early ({}): the step size diverges.",
-                        m.n_trials,
-                        terminations(m)
-                    );
-                }
-            }
-        }
-        Purpose::Unbiasedness => {
-            if let Some(check) = &results.unbiasedness {
-                text.push_str("| iteration | trajectories | mean estimate | standard error | t | d.f. | p |\n|---|---|---|---|---|---|---|\n");
-                let n = check.iterations.len();
-                let shown: Vec<usize> = if n <= 6 {
-                    (0..n).collect()
-                } else {
-                    vec![0, 1, n / 2, n - 2, n - 1]
-                };
-                for i in shown {
-                    let t = &check.iterations[i];
-                    let _ = writeln!(
-                        text,
-                        "| {} | {} | {} | {} | {:.2} | {:.0} | {:.3} |",
-                        t.iteration,
-                        t.n_trajectories,
-                        sig(t.mean_estimate),
-                        sig(t.std_error),
-                        t.statistic,
-                        t.degrees_of_freedom,
-                        t.p_value
-                    );
-                }
-                let _ = writeln!(
-                    text,
-                    "\n- {}: the smallest p-value over {} iterations is {:.3}; the test at family-wise level {} (Bonferroni) {}.",
-                    if check.passed {
-                        "**Unbiased**"
-                    } else {
-                        "**Bias detected**"
-                    },
-                    n,
-                    check.min_p_value,
-                    check.confidence_level,
-                    if check.passed { "passes" } else { "fails" }
-                );
-            }
         }
     }
+    for key in &results.method_order {
+        let m = &results.methods[key];
+        if m.mean_extra_trajectories > 0.0 {
+            let counted = *m.n_trajectories.last().unwrap() as f64;
+            let _ = writeln!(
+                text,
+                "- {key} also ran {} uncounted scoring trajectories per trial on average ({}× its counted budget): the \"oracle\".",
+                sig(m.mean_extra_trajectories),
+                sig(m.mean_extra_trajectories / counted)
+            );
+        }
+        if m.refused_steps > 0 {
+            let _ = writeln!(
+                text,
+                "- {key}: {} updates were refused over its trials (the behavior policy was kept and collection went on).",
+                m.refused_steps
+            );
+        }
+    }
+    truth_error_note(results, text);
+    if let Some(exact) = &results.exact {
+        text.push('\n');
+        text.push_str(&exact_paragraph(results, exact));
+    }
+}
+
+/// How the truth's own Monte Carlo error enters the measures (continuous domains).
+fn truth_error_note(results: &Results, text: &mut String) {
+    if results.truth.std_error == 0.0 {
+        return;
+    }
+    let Some(mc) = results.methods.get("mc") else {
+        return;
+    };
+    let se2 = results.truth.std_error * results.truth.std_error;
+    let _ = writeln!(
+        text,
+        "- The truth is itself a Monte Carlo estimate, with variance se² = {}: every squared error against it is larger by se² in expectation, and both measures above subtract it. It is {} of MC's per-trajectory MSE and {:.1}% of MC's final MSE.",
+        sig(se2),
+        sig(se2 / mc.per_trajectory_mse),
+        100.0 * se2 / mc.mse.last().unwrap()
+    );
+}
+
+/// The step-size experiments: one row per rule and setting.
+fn step_size_section(results: &Results, text: &mut String) {
+    let config = &results.config;
+    for (stem, what) in [
+        ("step_size", "sgd's per-trajectory MSE against α"),
+        ("kl_radius", "natural's per-trajectory MSE against a fixed radius δ"),
+        ("kappa", "natural's per-trajectory MSE against κ"),
+    ] {
+        let _ = writeln!(text, "![{what}]({}/{stem}.png)\n", results.experiment);
+    }
+    text.push_str(&final_table(results));
     text.push('\n');
-    text
+    if !config.domain.is_tabular() {
+        let _ = writeln!(
+            text,
+            "- sgd's sweep extends below the paper's range (1e-2 … 1e-6) down to 1e-10: on this domain every step size of the paper's range collapses the behavior policy."
+        );
+    }
+    let best = results
+        .method_order
+        .iter()
+        .filter(|k| *k != "mc" && measured(&results.methods[*k]))
+        .filter_map(|k| Some((k, results.methods[k].relative_per_trajectory_mse?)))
+        .min_by(|a, b| a.1.total_cmp(&b.1));
+    if let Some((best, ratio)) = best {
+        let _ = writeln!(
+            text,
+            "- The lowest per-trajectory MSE among runs that did not collapse is **{best}**, {} of MC's.",
+            sig(ratio)
+        );
+    }
+    for family in ["sgd@", "natural-delta@", "natural-kappa@"] {
+        let keys: Vec<&String> = results
+            .method_order
+            .iter()
+            .filter(|k| k.starts_with(family))
+            .collect();
+        let family_best = keys
+            .iter()
+            .filter(|k| measured(&results.methods[**k]))
+            .filter_map(|k| Some((*k, results.methods[*k].relative_per_trajectory_mse?)))
+            .min_by(|a, b| a.1.total_cmp(&b.1));
+        let at_an_end = |k: &&String| keys.first() == Some(k) || keys.last() == Some(k);
+        if let Some((k, _)) = family_best.filter(|(k, _)| at_an_end(k)) {
+            let _ = writeln!(
+                text,
+                "- {k} is the best of its rule and sits at an end of the swept range; the optimum may lie beyond it."
+            );
+        }
+    }
+    for key in results.method_order.iter().filter(|k| *k != "mc") {
+        let m = &results.methods[key];
+        if m.unreliable_trials > 0 {
+            let _ = writeln!(
+                text,
+                "- {key}: the behavior policy collapsed in {} of {} trials ({}).",
+                m.unreliable_trials,
+                m.n_trials,
+                terminations(m)
+            );
+        }
+    }
+}
+
+fn unbiasedness_section(results: &Results, text: &mut String) {
+    let Some(check) = &results.unbiasedness else {
+        return;
+    };
+    let method = &results.config.methods[0];
+    let m = &results.methods[&method.key];
+    let _ = writeln!(
+        text,
+        "![Mean estimate against the truth]({}/unbiasedness.png)\n",
+        results.experiment
+    );
+    let _ = writeln!(
+        text,
+        "Method `{}` with update rule {}, as in the comparison experiments.\n",
+        method.key,
+        rule(&method.kind)
+    );
+    text.push_str("| iteration | trajectories | mean estimate | standard error | t | d.f. | p | mean KL(πe ‖ πb) |\n|---|---|---|---|---|---|---|---|\n");
+    let n = check.iterations.len();
+    let shown: Vec<usize> = if n <= 6 {
+        (0..n).collect()
+    } else {
+        vec![0, 1, n / 2, n - 2, n - 1]
+    };
+    for i in shown {
+        let t = &check.iterations[i];
+        let kl = m
+            .mean_kl_divergence
+            .get(t.iteration)
+            .copied()
+            .flatten()
+            .map_or("—".into(), sig);
+        let _ = writeln!(
+            text,
+            "| {} | {} | {} | {} | {:.2} | {:.0} | {:.3} | {kl} |",
+            t.iteration,
+            t.n_trajectories,
+            sig(t.mean_estimate),
+            sig(t.std_error),
+            t.statistic,
+            t.degrees_of_freedom,
+            t.p_value
+        );
+    }
+    let _ = writeln!(
+        text,
+        "\n- {}: the smallest p-value over {} iterations is {:.3}; the test at family-wise level {} (Bonferroni) {}.",
+        if check.passed {
+            "**Unbiased**"
+        } else {
+            "**Bias detected**"
+        },
+        n,
+        check.min_p_value,
+        check.confidence_level,
+        if check.passed { "passes" } else { "fails" }
+    );
+    if let Some(kl) = m.mean_kl_divergence.last().copied().flatten() {
+        let _ = writeln!(
+            text,
+            "- The data is off-policy: the behavior policies reached a mean KL(πe ‖ πb) of {} per visited state by the last iteration.",
+            sig(kl)
+        );
+    }
+    if m.unreliable_trials > 0 {
+        let _ = writeln!(
+            text,
+            "- {} of {} trials were flagged as collapsed.",
+            m.unreliable_trials, m.n_trials
+        );
+    }
 }
 
 fn exact_paragraph(results: &Results, exact: &super::run::ExactBaselines) -> String {

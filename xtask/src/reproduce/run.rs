@@ -46,6 +46,17 @@ pub(crate) struct TrialRecord {
     /// Whether that exact MSE is infinite or exceeds the range of f64 (the behavior policy
     /// gives some actions of πe zero or vanishing probability).
     pub(crate) final_behavior_exact_mse_overflows: bool,
+    /// The mean of OPE over each iteration's batch: with the uncentered variance, each batch's
+    /// mean of (OPE − ρ)², the per-trajectory (martingale) measure of the MSE.
+    pub(crate) batch_means: Vec<f64>,
+    /// Mean KL(πe ‖ πb) over visited states at each iteration, when the policy class has it.
+    pub(crate) kl_divergence: Vec<Option<f64>>,
+    /// `bps::Diagnostics::reliable`: false when the behavior policy collapsed.
+    pub(crate) reliable: bool,
+    /// Updates refused (the behavior policy was kept).
+    pub(crate) refused_steps: usize,
+    /// The diagnostics' warnings, in words.
+    pub(crate) warnings: Vec<String>,
 }
 
 /// The ground truth ρ(πe) with its standard error (0 when exact).
@@ -209,6 +220,16 @@ pub(crate) fn run_trial(
         n_extra_trajectories: report.last().n_extra_trajectories,
         final_behavior_exact_mse,
         final_behavior_exact_mse_overflows,
+        batch_means: report.records.iter().map(|r| r.batch_mean).collect(),
+        kl_divergence: report.records.iter().map(|r| r.kl_divergence).collect(),
+        reliable: report.diagnostics.reliable,
+        refused_steps: report.diagnostics.refused_steps,
+        warnings: report
+            .diagnostics
+            .warnings
+            .iter()
+            .map(|w| w.message.clone())
+            .collect(),
     })
 }
 
