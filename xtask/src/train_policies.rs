@@ -1,6 +1,7 @@
-//! `cargo xtask train-policies [--check] [--data DIR] [--out DIR] [--only DOMAIN]...`: trains
-//! the shipped evaluation policies from fixed seeds and writes them, with a metadata file each,
-//! into `data/policies/` (SPEC §6), and their learning curves (CSV and SVG) into `--out`.
+//! `cargo xtask train-policies [--check] [--force] [--data DIR] [--out DIR] [--only DOMAIN]...`:
+//! trains the shipped evaluation policies from fixed seeds and writes them, with a metadata file
+//! each, into `data/policies/` (SPEC §6), and their learning curves (CSV and SVG) into `--out`.
+//! It replaces no existing file unless given `--force`, and checks that before training.
 //!
 //! - gridworld, stochastic-gridworld: REINFORCE from θ = 0 ([`ReinforceConfig`]'s defaults),
 //!   π1 = the first iterate whose exact value exceeds the midpoint between the uniform policy's
@@ -11,7 +12,8 @@
 //! Everything is bit-identical for any number of threads and on any CPU the environments give
 //! the same bits on (see docs/ARCHITECTURE.md, "Reproducible training"). `--check` regenerates
 //! everything, including the full Monte Carlo values, into a temporary folder and fails, naming
-//! each file that differs, if a file in `--data` is not identical to its regeneration.
+//! each file that differs, if a file in `--data` is not identical to its regeneration; it writes
+//! nowhere else.
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -35,9 +37,14 @@ pub(crate) const COMMAND: &str = "cargo xtask train-policies";
 /// Flags of `cargo xtask train-policies`.
 #[derive(clap::Args)]
 pub(crate) struct Args {
-    /// Regenerate into a temporary folder and fail if any file in --data differs.
+    /// Regenerate into a temporary folder and fail if any file in --data differs; writes
+    /// nothing else.
     #[arg(long)]
     check: bool,
+    /// Replace existing files in --data and --out (without it, the command refuses before
+    /// training if any file it would write exists).
+    #[arg(long)]
+    force: bool,
     /// Where the policies and their metadata go (default: the repository's data/policies).
     #[arg(long)]
     data: Option<PathBuf>,
@@ -92,10 +99,14 @@ pub(crate) fn run(args: &Args) -> Result<()> {
         .clone()
         .unwrap_or_else(domains::shipped_policies_dir);
     if args.check {
-        let scratch = ScratchDir::new()?;
-        let produced = generate(&domains, &scratch.path, &scratch.path.join("curves"))?;
-        compare(&produced, &scratch.path, &data_dir, &domains)
+        let scratch = tempfile::Builder::new()
+            .prefix("bps-train-policies-check-")
+            .tempdir()
+            .context("cannot create a temporary folder")?;
+        let produced = generate(&domains, scratch.path(), &scratch.path().join("curves"))?;
+        compare(&produced, scratch.path(), &data_dir, &domains)
     } else {
+        refuse_to_replace(&domains, &data_dir, &args.out, args.force)?;
         generate(&domains, &data_dir, &args.out)?;
         eprintln!(
             "wrote the policies to {} and the learning curves to {}",
@@ -104,6 +115,77 @@ pub(crate) fn run(args: &Args) -> Result<()> {
         );
         Ok(())
     }
+}
+
+/// The policy of `domain` named `name` (`pi1`, `pi2`, `pie`) and its metadata file, as written
+/// into the data folder.
+fn policy_files(domain: Domain, name: &str) -> [String; 2] {
+    [
+        domain.shipped_file(name),
+        format!("{}-{name}.meta.json", domain.name()),
+    ]
+}
+
+/// The policies a domain's training ships: π1 and π2 on the gridworlds, πe otherwise.
+fn policy_names(domain: Domain) -> &'static [&'static str] {
+    if domain.is_tabular() {
+        &["pi1", "pi2"]
+    } else {
+        &["pie"]
+    }
+}
+
+/// The stem of a domain's learning-curve files (`.csv`, `.svg`).
+fn curve_stem(domain: Domain) -> String {
+    let algorithm = if domain.is_tabular() {
+        "reinforce"
+    } else {
+        "trpo"
+    };
+    format!("{}-{algorithm}", domain.name())
+}
+
+/// The timings of the training runs, beside the learning curves.
+const TIMINGS_FILE: &str = "timings.csv";
+
+/// Refuses, before anything is trained, to replace any file the run would write, unless
+/// `force`.
+fn refuse_to_replace(
+    domains: &[Domain],
+    data_dir: &Path,
+    out_dir: &Path,
+    force: bool,
+) -> Result<()> {
+    let mut planned = vec![out_dir.join(TIMINGS_FILE)];
+    for &domain in domains {
+        for name in policy_names(domain) {
+            planned.extend(policy_files(domain, name).iter().map(|f| data_dir.join(f)));
+        }
+        let stem = curve_stem(domain);
+        planned.extend(["csv", "svg"].map(|e| out_dir.join(format!("{stem}.{e}"))));
+    }
+    let existing: Vec<String> = planned
+        .iter()
+        .filter(|path| path.exists())
+        .map(|path| path.display().to_string())
+        .collect();
+    if existing.is_empty() || force {
+        return Ok(());
+    }
+    let mut message = format!(
+        "train-policies would replace {} existing file{}, and has trained nothing:",
+        existing.len(),
+        if existing.len() == 1 { "" } else { "s" }
+    );
+    for path in &existing {
+        message.push_str(&format!("\n  {path}"));
+    }
+    message.push_str(
+        "\npass --force to replace them (for data/policies, `git diff data/policies` then shows \
+         what changed), or choose other folders with --data and --out; \
+         `cargo xtask train-policies --check` compares without writing",
+    );
+    bail!(message)
 }
 
 /// Trains every domain's policies into `data_dir` and their curves into `out_dir`; returns the
@@ -123,7 +205,7 @@ fn generate(domains: &[Domain], data_dir: &Path, out_dir: &Path) -> Result<Vec<S
         files.extend(written);
         timings.push_str(&timing);
     }
-    write(&out_dir.join("timings.csv"), timings.as_bytes())?;
+    write(&out_dir.join(TIMINGS_FILE), timings.as_bytes())?;
     Ok(files)
 }
 
@@ -222,7 +304,7 @@ fn train_tabular(domain: Domain, data_dir: &Path, out_dir: &Path) -> Result<(Vec
     );
     let mut files = Vec::new();
     for (name, iteration) in [("pi1", pi1), ("pi2", pi2)] {
-        let file = domain.shipped_file(name);
+        let [file, meta_file] = policy_files(domain, name);
         let mut json = run.policy(iteration).to_json();
         json.push('\n');
         write(&data_dir.join(&file), json.as_bytes())?;
@@ -250,7 +332,6 @@ fn train_tabular(domain: Domain, data_dir: &Path, out_dir: &Path) -> Result<(Vec
                 midpoint: 0.5 * (uniform_value + converged_value),
             },
         };
-        let meta_file = format!("{}-{name}.meta.json", domain.name());
         write(&data_dir.join(&meta_file), &metadata_json(&metadata)?)?;
         files.push(file);
         files.push(meta_file);
@@ -260,7 +341,7 @@ fn train_tabular(domain: Domain, data_dir: &Path, out_dir: &Path) -> Result<(Vec
 }
 
 fn write_reinforce_curve(domain: Domain, run: &ReinforceRun, out_dir: &Path) -> Result<()> {
-    let stem = format!("{}-reinforce", domain.name());
+    let stem = curve_stem(domain);
     let mut csv = String::from("iteration,mean_return,exact_value\n");
     for r in &run.records {
         csv.push_str(&format!("{},{},{}\n", r.iteration, r.mean_return, r.value));
@@ -329,7 +410,7 @@ fn train_continuous(
         _ => unreachable!("a continuous domain"),
     };
     let training_seconds = start.elapsed().as_secs_f64();
-    let file = domain.shipped_file("pie");
+    let [file, meta_file] = policy_files(domain, "pie");
     let bytes = checkpoint::to_bytes(&policy)?;
     write(&data_dir.join(&file), &bytes)?;
 
@@ -369,7 +450,6 @@ fn train_continuous(
             final_mean_return: curve.last().map_or(f64::NAN, |it| it.mean_return),
         },
     };
-    let meta_file = format!("{}-pie.meta.json", domain.name());
     write(&data_dir.join(&meta_file), &metadata_json(&metadata)?)?;
     write_trpo_curve(domain, &curve, out_dir)?;
     Ok((
@@ -401,7 +481,7 @@ fn monte_carlo_ground_truth(
 }
 
 fn write_trpo_curve(domain: Domain, curve: &[TrpoIteration], out_dir: &Path) -> Result<()> {
-    let stem = format!("{}-trpo", domain.name());
+    let stem = curve_stem(domain);
     let mut csv = String::from(
         "iteration,mean_return,n_steps,accepted,step_fraction,kl,surrogate_improvement\n",
     );
@@ -478,30 +558,4 @@ fn compare(produced: &[String], scratch: &Path, data_dir: &Path, domains: &[Doma
          training is intended)",
         problems.join("\n")
     )
-}
-
-/// A temporary folder, removed when dropped.
-struct ScratchDir {
-    path: PathBuf,
-}
-
-impl ScratchDir {
-    fn new() -> Result<Self> {
-        let nanos = std::time::SystemTime::now()
-            .duration_since(std::time::UNIX_EPOCH)
-            .map_or(0, |d| d.subsec_nanos());
-        let path = std::env::temp_dir().join(format!(
-            "bps-train-policies-check-{}-{nanos}",
-            std::process::id()
-        ));
-        std::fs::create_dir_all(&path)
-            .with_context(|| format!("cannot create {}", path.display()))?;
-        Ok(Self { path })
-    }
-}
-
-impl Drop for ScratchDir {
-    fn drop(&mut self) {
-        let _ = std::fs::remove_dir_all(&self.path);
-    }
 }

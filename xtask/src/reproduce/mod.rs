@@ -5,28 +5,35 @@
 //! written to its own file as soon as it finishes; aggregation reads the files in trial order.
 //! So a resumed run, a sharded-then-merged run and an uninterrupted run give identical
 //! `results.json`.
+//!
+//! Finished work is never replaced unasked. Everything a run needs (the policies, the ground
+//! truths, the stored configurations and every trial file already in `--out`) is checked before
+//! the first trial starts: trials of another configuration or another version of the code, and
+//! trial files that do not match their place, stop the run with their paths unless `--force`
+//! is given. `REPORT.md` covers every complete experiment in the folder.
 
 mod aggregate;
 pub(crate) mod config;
 mod figures;
+mod merge;
 mod report;
 pub(crate) mod run;
 mod store;
 
-use std::collections::BTreeMap;
-use std::io::IsTerminal;
+use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
-use std::sync::Mutex;
-use std::sync::atomic::{AtomicUsize, Ordering};
 use std::time::Instant;
 
 use anyhow::{Context, Result, bail};
 use rayon::prelude::*;
 
 use crate::domains::Loaded;
+use crate::progress::{Progress, Task};
 use config::{Experiment, GROUPS, Profile};
-use run::TrialRecord;
-use store::Shard;
+use run::{ExactBaselines, TrialRecord, Truth};
+use store::{ExpectedTrial, Shard, StoredConfig, StoredTrial};
+
+pub(crate) use merge::{MergeArgs, merge};
 
 /// Flags of `cargo xtask reproduce`.
 #[derive(clap::Args)]
@@ -47,11 +54,13 @@ pub(crate) struct Args {
     /// Override the trajectories per iteration (for smoke tests; the paper's are 100 and 500).
     #[arg(long, hide = true)]
     batch_size: Option<usize>,
-    /// Where results, figures and REPORT.md go.
+    /// Where results, figures and REPORT.md go. One folder holds one configuration of each
+    /// experiment; REPORT.md covers every experiment in it.
     #[arg(long, default_value = "results")]
     out: PathBuf,
-    /// Worker threads (default: all cores). Results do not depend on it.
-    #[arg(long)]
+    /// Worker threads, at least 1 (default and at most: the machine's CPUs). Results do not
+    /// depend on it.
+    #[arg(long, value_name = "N", value_parser = parse_threads)]
     threads: Option<usize>,
     /// The seed every trial seed derives from.
     #[arg(long, default_value_t = 0)]
@@ -60,15 +69,46 @@ pub(crate) struct Args {
     /// `cargo xtask merge`.
     #[arg(long, value_name = "I/N")]
     shard: Option<Shard>,
+    /// Replace what is in the way in --out: delete an experiment's folder whose trials were run
+    /// with another configuration or version of the code, and rerun trial files that do not
+    /// match their configuration.
+    #[arg(long)]
+    force: bool,
 }
 
-/// Flags of `cargo xtask merge`.
-#[derive(clap::Args)]
-pub(crate) struct MergeArgs {
-    /// Output folders of `cargo xtask reproduce --shard I/N` runs; the first receives the
-    /// merged results.
-    #[arg(required = true)]
-    dirs: Vec<PathBuf>,
+fn parse_threads(text: &str) -> Result<usize, String> {
+    match text.parse::<usize>() {
+        Ok(0) => Err("must be at least 1 (leave --threads out to use every CPU)".into()),
+        Ok(n) => Ok(n),
+        Err(_) => Err(format!("expected a number of worker threads, got {text:?}")),
+    }
+}
+
+/// "1 experiment", "2 experiments".
+pub(crate) fn count(n: usize, noun: &str) -> String {
+    if n == 1 {
+        format!("1 {noun}")
+    } else {
+        format!("{n} {noun}s")
+    }
+}
+
+/// The worker threads: `requested`, at most one per CPU (more never runs faster, and the
+/// results are the same for any number).
+fn thread_pool(requested: Option<usize>) -> Result<rayon::ThreadPool> {
+    let cpus = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let mut pool = rayon::ThreadPoolBuilder::new();
+    if let Some(threads) = requested {
+        if threads > cpus {
+            eprintln!(
+                "note: --threads {threads} is more than the {} of this machine; using {cpus} \
+                 (the results are the same for any number)",
+                count(cpus, "CPU")
+            );
+        }
+        pool = pool.num_threads(threads.min(cpus));
+    }
+    pool.build().context("cannot start the worker threads")
 }
 
 /// The experiments selected by the flags, with their overrides applied.
@@ -105,141 +145,394 @@ fn select(args: &Args) -> Result<Vec<Experiment>> {
     Ok(selected)
 }
 
-/// An experiment ready to run: its configuration, environment and policy, and per method the
-/// hash stored trials must carry.
+/// An experiment ready to run or report: its configuration, environment and policy, what its
+/// trials must carry (per method, the hash), and what the report needs (truth, exact MSEs).
 struct Prepared {
     experiment: Experiment,
     setup: Loaded,
+    /// The configuration its trials carry (this code's, or a stored one's).
+    stored: StoredConfig,
     hashes: Vec<u64>,
+    truth: Truth,
+    exact: Option<ExactBaselines>,
 }
 
-fn prepare(experiment: Experiment) -> Result<Prepared> {
-    let (setup, bytes) = run::load(&experiment)?;
+/// Loads `experiment`'s policy and ground truth (and, with `with_exact`, the exact MSEs of the
+/// tabular comparisons), for trials of `code_version`.
+fn prepare(
+    experiment: Experiment,
+    code_version: &str,
+    commit: &str,
+    with_exact: bool,
+) -> Result<Prepared> {
+    let name = experiment.name.clone();
+    let (setup, bytes) = run::load(&experiment).with_context(|| format!("{name}: the policy"))?;
+    let policy_hash = config::fnv1a(&bytes);
     let hashes = experiment
         .methods
         .iter()
-        .map(|m| store::config_hash(&experiment, m, &bytes))
+        .map(|m| store::config_hash(&experiment, m, policy_hash, code_version))
         .collect();
+    let truth = run::truth(&setup, &experiment)
+        .with_context(|| format!("{name}: the ground truth the report needs"))?;
+    let exact = if with_exact && experiment.purpose == config::Purpose::Comparison {
+        run::exact_baselines(&setup).with_context(|| format!("{name}: the exact MSEs"))?
+    } else {
+        None
+    };
     Ok(Prepared {
+        stored: StoredConfig {
+            experiment: experiment.clone(),
+            code_version: code_version.to_owned(),
+            commit: commit.to_owned(),
+            policy_hash: format!("{policy_hash:016x}"),
+            shards: Vec::new(),
+        },
         experiment,
         setup,
         hashes,
+        truth,
+        exact,
     })
 }
 
-/// Reports progress: a bar per experiment on a terminal, plain lines otherwise.
-struct Progress {
-    bars: Option<(indicatif::MultiProgress, Vec<indicatif::ProgressBar>)>,
-    done: Vec<AtomicUsize>,
-    totals: Vec<usize>,
-    names: Vec<String>,
-    started: Instant,
-    last_line: Mutex<Instant>,
-}
-
-impl Progress {
-    fn new(names: Vec<String>, totals: Vec<usize>) -> Self {
-        let bars = std::io::stderr().is_terminal().then(|| {
-            let multi = indicatif::MultiProgress::new();
-            let style = indicatif::ProgressStyle::with_template(
-                "{prefix:>28} [{bar:30}] {pos}/{len} trials, {eta} left",
-            )
-            .expect("a valid template")
-            .progress_chars("=> ");
-            let bars = names
-                .iter()
-                .zip(&totals)
-                .map(|(name, &total)| {
-                    let bar = multi.add(indicatif::ProgressBar::new(total as u64));
-                    bar.set_style(style.clone());
-                    bar.set_prefix(name.clone());
-                    bar
-                })
-                .collect();
-            (multi, bars)
-        });
-        Self {
-            bars,
-            done: totals.iter().map(|_| AtomicUsize::new(0)).collect(),
-            totals,
-            names,
-            started: Instant::now(),
-            last_line: Mutex::new(Instant::now()),
-        }
+impl Prepared {
+    /// The path of trial `trial` of method `m` in `out`, and what it holds.
+    fn check(&self, out: &Path, m: usize, trial: usize) -> (PathBuf, StoredTrial) {
+        let method = &self.experiment.methods[m];
+        let path = store::trial_path(out, &self.experiment.name, &method.key, trial);
+        let expected = ExpectedTrial {
+            experiment: &self.experiment,
+            method,
+            trial,
+            config_hash: self.hashes[m],
+        };
+        let state = store::check_trial(&path, &expected);
+        (path, state)
     }
 
-    fn finish_one(&self, experiment: usize) {
-        let done = self.done[experiment].fetch_add(1, Ordering::Relaxed) + 1;
-        match &self.bars {
-            Some((_, bars)) => bars[experiment].inc(1),
-            None => {
-                let mut last = self.last_line.lock().expect("no panics while printing");
-                if done == self.totals[experiment] || last.elapsed().as_secs_f64() > 5.0 {
-                    *last = Instant::now();
-                    eprintln!(
-                        "[{:>6.1}s] {}: {done}/{} trials",
-                        self.started.elapsed().as_secs_f64(),
-                        self.names[experiment],
-                        self.totals[experiment]
-                    );
+    /// Every trial of every method, in order.
+    fn units(&self) -> impl Iterator<Item = (usize, usize)> + '_ {
+        (0..self.experiment.methods.len())
+            .flat_map(move |m| (0..self.experiment.trials).map(move |t| (m, t)))
+    }
+}
+
+/// The first line of every `REPORT.md` this command writes; a file that starts otherwise is
+/// the user's and is not replaced.
+const REPORT_TITLE: &str = "# Behavior policy search: reproduction report";
+
+fn check_report_is_ours(out: &Path) -> Result<()> {
+    let path = out.join("REPORT.md");
+    match std::fs::read_to_string(&path) {
+        Ok(text) if !text.starts_with(REPORT_TITLE) => bail!(
+            "{} was not written by cargo xtask reproduce; it is left as it is and nothing was \
+             run: choose another --out",
+            path.display()
+        ),
+        _ => Ok(()),
+    }
+}
+
+/// What the output folder holds besides this run's trials: the experiments whose trials
+/// `--force` replaces, and (for a report) the other complete experiments and notes on the rest.
+#[derive(Default)]
+struct Survey {
+    replace: Vec<String>,
+    others: Vec<Prepared>,
+    notes: Vec<String>,
+}
+
+/// Compares the folder's stored configurations with the selected ones, before anything runs.
+fn survey(out: &Path, selected: &[Prepared], force: bool, with_report: bool) -> Result<Survey> {
+    if with_report {
+        check_report_is_ours(out)?;
+    }
+    let present = store::experiments_in(out)?;
+    let mut survey = Survey::default();
+    let mut conflicts = Vec::new();
+    for p in selected {
+        let name = &p.experiment.name;
+        let dir = store::experiment_dir(out, name);
+        let differences = match present.get(name) {
+            Some(Ok(stored)) => {
+                store::differences(stored, &p.stored, "in the folder", "in this run")
+            }
+            Some(Err(error)) => vec![format!("{error:#}")],
+            None if std::fs::read_dir(&dir).is_ok_and(|mut d| d.next().is_some()) => bail!(
+                "{} exists but is not an experiment folder of cargo xtask reproduce (it has no \
+                 config.json); it is left as it is and nothing was run: choose another --out",
+                dir.display()
+            ),
+            None => Vec::new(),
+        };
+        let files = store::count_trial_files(out, name);
+        if differences.is_empty() || files == 0 {
+            continue;
+        }
+        if force {
+            survey.replace.push(name.clone());
+        } else {
+            conflicts.push(store::list(
+                &format!(
+                    "{} holds {} of another configuration:",
+                    dir.display(),
+                    count(files, "trial file")
+                ),
+                &differences,
+                usize::MAX,
+            ));
+        }
+    }
+    if !conflicts.is_empty() {
+        bail!(
+            "finished results are never replaced unasked, and nothing was run.\n{}\nRun this \
+             configuration with another --out, or pass --force to delete those experiments' \
+             folders and run them anew.",
+            conflicts.join("\n")
+        );
+    }
+    if with_report {
+        for (name, stored) in present {
+            if !selected.iter().any(|p| p.experiment.name == name) {
+                match reportable(out, &name, stored) {
+                    Ok((prepared, note)) => {
+                        survey.others.push(prepared);
+                        survey.notes.extend(note);
+                    }
+                    Err(reason) => survey
+                        .notes
+                        .push(format!("{name} is not in this report: {reason:#}")),
                 }
             }
         }
     }
+    Ok(survey)
+}
+
+/// An experiment of the folder that this run does not select, ready to report if all its
+/// trials are there, with a note when they were run by another version of the code.
+fn reportable(
+    out: &Path,
+    name: &str,
+    stored: Result<StoredConfig>,
+) -> Result<(Prepared, Option<String>)> {
+    let stored = stored?;
+    let mut prepared = prepare(
+        stored.experiment.clone(),
+        &stored.code_version,
+        &stored.commit,
+        true,
+    )?;
+    if prepared.stored.policy_hash != stored.policy_hash {
+        bail!("its evaluation policy's file has changed since its trials ran");
+    }
+    let mut missing = 0;
+    for (m, t) in prepared.units() {
+        match prepared.check(out, m, t) {
+            (_, StoredTrial::Finished(_)) => {}
+            (_, StoredTrial::Missing) => missing += 1,
+            (path, StoredTrial::Unusable(reason)) => bail!("{} {reason}", path.display()),
+        }
+    }
+    if missing > 0 {
+        bail!(
+            "{} of its {} are missing; finish them by running again the command that \
+             started it (it resumes), or by merging its shards",
+            count(missing, "run"),
+            count(prepared.units().count(), "run")
+        );
+    }
+    let note = (stored.code_version != store::code_version()?).then(|| {
+        format!(
+            "{name}: its trials were run by another version of the code (code version {} at \
+             commit {})",
+            stored.code_version, stored.commit
+        )
+    });
+    prepared.stored = stored;
+    Ok((prepared, note))
+}
+
+/// What a run will do: the (experiment, method, trial) runs it needs, and per experiment a
+/// progress task counting the runs of this shard and those already finished.
+struct Plan {
+    pending: Vec<(usize, usize, usize)>,
+    tasks: Vec<Task>,
+}
+
+/// The trial runs this shard needs, with those already finished counted per experiment;
+/// refuses, naming them, trial files that do not match their configuration (unless `--force`).
+fn plan(
+    out: &Path,
+    selected: &[Prepared],
+    survey: &Survey,
+    shard: Option<Shard>,
+    force: bool,
+) -> Result<Plan> {
+    let mut pending = Vec::new();
+    let mut problems = Vec::new();
+    let mut tasks = Vec::new();
+    for (e, p) in selected.iter().enumerate() {
+        let replaced = survey.replace.contains(&p.experiment.name);
+        let mut task = Task {
+            name: p.experiment.name.clone(),
+            total: 0,
+            done: 0,
+            detail: String::new(),
+        };
+        let mut shard_trials = 0;
+        for (m, trial) in p
+            .units()
+            .filter(|&(_, t)| shard.is_none_or(|s| s.contains(t)))
+        {
+            shard_trials += usize::from(m == 0);
+            task.total += 1;
+            let (path, state) = if replaced {
+                (PathBuf::new(), StoredTrial::Missing)
+            } else {
+                p.check(out, m, trial)
+            };
+            match state {
+                StoredTrial::Finished(_) => task.done += 1,
+                StoredTrial::Missing => pending.push((e, m, trial)),
+                StoredTrial::Unusable(_) if force => pending.push((e, m, trial)),
+                StoredTrial::Unusable(reason) => {
+                    problems.push(format!("{} {reason}", path.display()));
+                }
+            }
+        }
+        task.detail = format!(
+            "{} × {}",
+            count(p.experiment.methods.len(), "method"),
+            count(shard_trials, "trial")
+        );
+        tasks.push(task);
+    }
+    if !problems.is_empty() {
+        bail!(
+            "{}\nThey are left as they are, and nothing was run. Move them away, or pass --force \
+             to run those trials again and replace the files.",
+            store::list(
+                &format!(
+                    "{} {} not finished trials of this configuration:",
+                    count(problems.len(), "trial file"),
+                    if problems.len() == 1 { "is" } else { "are" }
+                ),
+                &problems,
+                10
+            )
+        );
+    }
+    Ok(Plan { pending, tasks })
+}
+
+/// Refuses a shard that holds no trial of any selected experiment; names the experiments it
+/// holds none of.
+fn check_shard(shard: Shard, selected: &[Prepared]) -> Result<()> {
+    let most = selected
+        .iter()
+        .map(|p| p.experiment.trials)
+        .max()
+        .unwrap_or(0);
+    if shard.index >= most {
+        bail!(
+            "--shard {shard} selects no trial: trial t belongs to shard t mod {}, and the \
+             selected experiments have at most {}, so shards {most}/{} and above are empty; \
+             split them into at most {most} shards",
+            shard.count,
+            count(most, "trial"),
+            shard.count
+        );
+    }
+    for p in selected
+        .iter()
+        .filter(|p| p.experiment.trials <= shard.index)
+    {
+        eprintln!(
+            "note: shard {shard} holds no trial of {} ({})",
+            p.experiment.name,
+            count(p.experiment.trials, "trial")
+        );
+    }
+    Ok(())
+}
+
+/// Deletes the folders `--force` replaces, and records each selected experiment's
+/// configuration (with the shards run into it).
+fn write_configs(
+    out: &Path,
+    selected: &[Prepared],
+    survey: &Survey,
+    shard: Option<Shard>,
+) -> Result<()> {
+    for name in &survey.replace {
+        let dir = store::experiment_dir(out, name);
+        std::fs::remove_dir_all(&dir)
+            .with_context(|| format!("cannot delete {}", dir.display()))?;
+        eprintln!(
+            "--force: deleted {} (trials of another configuration)",
+            dir.display()
+        );
+    }
+    for p in selected {
+        let mut config = p.stored.clone();
+        if let Some(shard) = shard {
+            let earlier = store::load_config(&store::experiment_dir(out, &p.experiment.name))
+                .ok()
+                .flatten()
+                .filter(|stored| store::differences(stored, &config, "", "").is_empty());
+            let mut shards: BTreeSet<Shard> = earlier
+                .map(|s| s.shards)
+                .unwrap_or_default()
+                .into_iter()
+                .collect();
+            shards.insert(shard);
+            config.shards = shards.into_iter().collect();
+        }
+        store::save_config(out, &config)?;
+    }
+    Ok(())
 }
 
 pub(crate) fn run(args: &Args) -> Result<()> {
     let started = Instant::now();
     let experiments = select(args)?;
-    let mut pool = rayon::ThreadPoolBuilder::new();
-    if let Some(threads) = args.threads {
-        pool = pool.num_threads(threads);
-    }
-    let pool = pool.build().context("cannot start the worker threads")?;
-    let loaded: Vec<Prepared> = experiments
+    let pool = thread_pool(args.threads)?;
+    let code_version = store::code_version()?;
+    let commit = git_commit();
+    let with_report = args.shard.is_none();
+    let selected: Vec<Prepared> = experiments
         .into_iter()
-        .map(prepare)
+        .map(|e| prepare(e, code_version, &commit, with_report))
         .collect::<Result<_>>()?;
-    for l in &loaded {
-        store::save_config(&args.out, &l.experiment)?;
+    if let Some(shard) = args.shard {
+        check_shard(shard, &selected)?;
     }
-
-    // Every (experiment, method, trial) of this shard that is not already stored.
-    let mut pending = Vec::new();
-    let mut totals = vec![0; loaded.len()];
-    let mut reused = 0;
-    for (e, l) in loaded.iter().enumerate() {
-        for (m, method) in l.experiment.methods.iter().enumerate() {
-            for trial in
-                (0..l.experiment.trials).filter(|&t| args.shard.is_none_or(|s| s.contains(t)))
-            {
-                let path = store::trial_path(&args.out, &l.experiment.name, &method.key, trial);
-                if store::load_trial(&path, l.hashes[m])?.is_some() {
-                    reused += 1;
-                } else {
-                    pending.push((e, m, trial));
-                    totals[e] += 1;
-                }
-            }
-        }
-    }
-    if reused > 0 {
+    let survey = survey(&args.out, &selected, args.force, with_report)?;
+    let Plan { pending, tasks } = plan(&args.out, &selected, &survey, args.shard, args.force)?;
+    write_configs(&args.out, &selected, &survey, args.shard)?;
+    let finished: u64 = tasks.iter().map(|t| t.done).sum();
+    let runs = count(tasks.iter().map(|t| t.total as usize).sum(), "run");
+    if pending.is_empty() {
         eprintln!(
-            "resuming: {reused} finished trials found in {}",
+            "all {runs} (method × trial) already finished in {}",
+            args.out.display()
+        );
+    } else if finished > 0 {
+        eprintln!(
+            "resuming: {finished} of {runs} (method × trial) already finished in {}",
             args.out.display()
         );
     }
-    let progress = Progress::new(
-        loaded.iter().map(|l| l.experiment.name.clone()).collect(),
-        totals,
-    );
+    let progress = Progress::new("runs", tasks);
     pool.install(|| {
         pending.par_iter().try_for_each(|&(e, m, trial)| {
-            let l = &loaded[e];
-            let method = &l.experiment.methods[m];
-            let record = run::run_trial(&l.setup, &l.experiment, method, trial, l.hashes[m])
+            let p = &selected[e];
+            let method = &p.experiment.methods[m];
+            let record = run::run_trial(&p.setup, &p.experiment, method, trial, p.hashes[m])
                 .with_context(|| {
-                    format!("{} / {} / trial {trial}", l.experiment.name, method.key)
+                    format!("{} / {} / trial {trial}", p.experiment.name, method.key)
                 })?;
             store::save_trial(&args.out, &record)?;
             progress.finish_one(e);
@@ -248,106 +541,112 @@ pub(crate) fn run(args: &Args) -> Result<()> {
     })?;
     if let Some(shard) = args.shard {
         eprintln!(
-            "shard {}/{} done in {:.1}s; combine the shard folders with `cargo xtask merge DIR...`",
-            shard.index,
-            shard.count,
-            started.elapsed().as_secs_f64()
+            "shard {shard} done in {:.1}s ({} this time); combine the shard folders with \
+             `cargo xtask merge DIR...`",
+            started.elapsed().as_secs_f64(),
+            count(pending.len(), "run"),
         );
         return Ok(());
     }
-    let report = finish(&args.out, &loaded, &command_line())?;
+    let ran = selected.len();
+    let reported: Vec<Prepared> = selected.into_iter().chain(survey.others).collect();
+    let report = finish(&args.out, reported, &survey.notes, &command_line())?;
     println!(
-        "{} experiments in {:.1}s; report: {}",
-        loaded.len(),
+        "{} in {:.1}s; report{}: {}",
+        count(ran, "experiment"),
         started.elapsed().as_secs_f64(),
-        report.display()
+        if report.experiments > ran {
+            format!(
+                " (all {} in the folder)",
+                count(report.experiments, "experiment")
+            )
+        } else {
+            String::new()
+        },
+        report.path.display()
     );
     Ok(())
 }
 
-pub(crate) fn merge(args: &MergeArgs) -> Result<()> {
-    let target = &args.dirs[0];
-    let mut copied = 0;
-    for source in &args.dirs[1..] {
-        copied += store::merge_into(target, source)?;
-    }
-    // The experiments present in the target, in the order of the full list.
-    let mut present = Vec::new();
-    for entry in
-        std::fs::read_dir(target).with_context(|| format!("cannot read {}", target.display()))?
-    {
-        let dir = entry?.path();
-        if dir.join("config.json").is_file() {
-            present.push(store::load_config(&dir)?);
-        }
-    }
-    let order: Vec<String> = config::experiments(Profile::Quick, 0)
-        .into_iter()
-        .map(|e| e.name)
-        .collect();
-    present.sort_by_key(|e| {
-        order
-            .iter()
-            .position(|n| *n == e.name)
-            .unwrap_or(usize::MAX)
-    });
-    let loaded: Vec<Prepared> = present.into_iter().map(prepare).collect::<Result<_>>()?;
-    let report = finish(target, &loaded, &command_line())?;
-    println!("merged {copied} trial files; report: {}", report.display());
-    Ok(())
+/// Where `finish` wrote the report, and how many experiments it covers.
+struct Written {
+    path: PathBuf,
+    experiments: usize,
+}
+
+/// The position of an experiment in the report: the order of the full list, then by name.
+fn report_order(name: &str) -> (usize, String) {
+    let order = config::experiments(Profile::Quick, 0);
+    let position = order.iter().position(|e| e.name == name);
+    (position.unwrap_or(usize::MAX), name.to_owned())
 }
 
 /// Aggregates every experiment from its trial files, writes results, tables and figures, and
-/// the report.
-fn finish(out: &Path, loaded: &[Prepared], command: &str) -> Result<PathBuf> {
+/// the report, which lists `notes` (experiments left out, trials of other code) first.
+fn finish(
+    out: &Path,
+    mut reported: Vec<Prepared>,
+    notes: &[String],
+    command: &str,
+) -> Result<Written> {
+    reported.sort_by_key(|p| report_order(&p.experiment.name));
+    for note in notes {
+        eprintln!("note: {note}");
+    }
     let mut sections = Vec::new();
-    for l in loaded {
-        let experiment = &l.experiment;
+    let mut commits = BTreeSet::new();
+    for p in &reported {
+        let experiment = &p.experiment;
         let mut trials: BTreeMap<String, Vec<TrialRecord>> = BTreeMap::new();
-        for (m, method) in experiment.methods.iter().enumerate() {
-            let mut records = Vec::with_capacity(experiment.trials);
-            for trial in 0..experiment.trials {
-                let path = store::trial_path(out, &experiment.name, &method.key, trial);
-                let record = store::load_trial(&path, l.hashes[m])?.with_context(|| {
-                    format!(
-                        "{}: trial {trial} of {} is missing, or was run by another version of \
-                         the code or configuration; run the remaining shards, or rerun \
-                         `cargo xtask reproduce` with the same flags, at commit {}",
-                        experiment.name,
-                        method.key,
-                        git_commit()
-                    )
-                })?;
-                records.push(record);
-            }
-            trials.insert(method.key.clone(), records);
+        for (m, trial) in p.units() {
+            let record = match p.check(out, m, trial) {
+                (_, StoredTrial::Finished(record)) => *record,
+                (path, StoredTrial::Missing) => bail!("{} is missing", path.display()),
+                (path, StoredTrial::Unusable(reason)) => bail!("{} {reason}", path.display()),
+            };
+            commits.insert(record.commit.clone());
+            let key = &experiment.methods[m].key;
+            trials.entry(key.clone()).or_default().push(record);
         }
-        let truth = run::truth(&l.setup, experiment)?;
-        let exact = if experiment.purpose == config::Purpose::Comparison {
-            run::exact_baselines(&l.setup)?
-        } else {
-            None
-        };
-        let results = aggregate::aggregate(experiment, truth, exact, &trials)?;
-        let dir = out.join(&experiment.name);
+        let results = aggregate::aggregate(experiment, p.truth, p.exact, &trials)?;
+        let dir = store::experiment_dir(out, &experiment.name);
         report::write_tables(&dir, &results)?;
         figures::draw(&dir, &results)?;
         sections.push(report::section(&results));
     }
     let path = out.join("REPORT.md");
-    let header = format!(
-        "# Behavior policy search: reproduction report\n\n\
-         Produced by `{command}` at commit `{}`.\n\n\
-         MSE is the mean over trials of (estimate − ρ(πe))², with a 95% normal interval; \
+    let commits: Vec<String> = commits.into_iter().collect();
+    let mut header = format!(
+        "{REPORT_TITLE}\n\n\
+         Produced by `{command}` at commit `{}` (code version `{}`), from trials run at \
+         commit{} `{}`. It covers {} of `{}`.\n\n",
+        git_commit(),
+        store::code_version()?,
+        if commits.len() == 1 { "" } else { "s" },
+        commits.join("`, `"),
+        count(reported.len(), "experiment"),
+        out.display()
+    );
+    if !notes.is_empty() {
+        header.push_str("Notes on the folder:\n\n");
+        for note in notes {
+            header.push_str(&format!("- {note}\n"));
+        }
+        header.push('\n');
+    }
+    header.push_str(
+        "MSE is the mean over trials of (estimate − ρ(πe))², with a 95% normal interval; \
          \"MSE / MC\" compares each method with on-policy Monte Carlo on paired trials (the same \
          seeds, so every method starts from the same first batch), with a 95% interval from the \
          delta method on the log-ratio. A method beat MC significantly when that interval lies \
          below 1. A trial that stopped early (see \"ended\") keeps its last estimate at the \
          later iterations.\n\n",
-        git_commit()
     );
     store::write_atomically(&path, (header + &sections.concat()).as_bytes())?;
-    Ok(path)
+    Ok(Written {
+        path,
+        experiments: reported.len(),
+    })
 }
 
 /// The command that is running, as a user would type it.
