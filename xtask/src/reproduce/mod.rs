@@ -300,9 +300,13 @@ fn survey(out: &Path, selected: &[Prepared], force: bool, with_report: bool) -> 
                         survey.others.push(prepared);
                         survey.notes.extend(note);
                     }
-                    Err(reason) => survey
-                        .notes
-                        .push(format!("{name} is not in this report: {reason:#}")),
+                    Err(reason) => {
+                        let reason = format!("{reason:#}");
+                        let reason = reason.strip_prefix(&format!("{name}: ")).unwrap_or(&reason);
+                        survey
+                            .notes
+                            .push(format!("{name} is not in this report: {reason}"));
+                    }
                 }
             }
         }
@@ -337,10 +341,10 @@ fn reportable(
     }
     if missing > 0 {
         bail!(
-            "{} of its {} are missing; finish them by running again the command that \
-             started it (it resumes), or by merging its shards",
-            count(missing, "run"),
-            count(prepared.units().count(), "run")
+            "{missing} of its {} {} missing; finish them by running again the command \
+             that started it (it resumes), or by merging its shards",
+            count(prepared.units().count(), "run"),
+            if missing == 1 { "is" } else { "are" }
         );
     }
     let note = (stored.code_version != store::code_version()?).then(|| {
@@ -414,11 +418,14 @@ fn plan(
             "{}\nThey are left as they are, and nothing was run. Move them away, or pass --force \
              to run those trials again and replace the files.",
             store::list(
-                &format!(
-                    "{} {} not finished trials of this configuration:",
-                    count(problems.len(), "trial file"),
-                    if problems.len() == 1 { "is" } else { "are" }
-                ),
+                &if problems.len() == 1 {
+                    "1 trial file is not a finished trial of this configuration:".to_owned()
+                } else {
+                    format!(
+                        "{} trial files are not finished trials of this configuration:",
+                        problems.len()
+                    )
+                },
                 &problems,
                 10
             )
