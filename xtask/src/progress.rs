@@ -139,8 +139,9 @@ fn report(label: &str, total: u64, counter: &AtomicU64, done: &AtomicBool) {
             let finished = counter.load(Ordering::Relaxed).min(total);
             let tenth = finished * 10 / total.max(1);
             if tenth > last_tenth && start.elapsed() > Duration::from_secs(2) {
+                // The label says what is counted (roll-outs, iterations).
                 eprintln!(
-                    "{label}: {finished}/{total} roll-outs ({}%)",
+                    "{label}: {finished}/{total} ({}%)",
                     finished * 100 / total.max(1)
                 );
                 last_tenth = tenth;

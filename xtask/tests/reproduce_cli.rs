@@ -316,6 +316,15 @@ fn finished_pi1(scratch: &TempDir) -> PathBuf {
     out
 }
 
+/// An edit of a stored `config.json`.
+type EditConfig = fn(&mut Value);
+
+/// Environment variables of a run.
+type Environment = &'static [(&'static str, &'static str)];
+
+/// A change to the files of a finished run.
+type Damage = fn(&Path);
+
 /// Sets the commit recorded in every configuration and trial file below `dir`.
 fn set_commit(dir: &Path, commit: &str) {
     for path in snapshot(dir).into_keys() {
@@ -343,7 +352,7 @@ fn another_configuration_in_the_same_folder_is_refused_and_left_as_it_is() {
     };
     // (what differs, the second run's flags, an edit of the stored configuration, the line
     // the refusal must show)
-    let cases: [(&str, Vec<&str>, fn(&mut Value), &str); 5] = [
+    let cases: [(&str, Vec<&str>, EditConfig, &str); 5] = [
         (
             "iterations",
             with("3", "4", "0"),
@@ -417,7 +426,7 @@ fn an_unreadable_or_another_commit_keeps_the_finished_trials() {
     let other_commit = scratch.path().join("other-commit");
     copy_dir(&finished, &other_commit);
     set_commit(&other_commit, "0000000000ab");
-    let cases: [(&str, &[(&str, &str)], &Path, &str); 3] = [
+    let cases: [(&str, Environment, &Path, &str); 3] = [
         (
             "git cannot read the repository",
             &[("GIT_DIR", "/nonexistent")],
@@ -477,7 +486,7 @@ fn trial_files_that_do_not_match_their_configuration_are_named_and_kept() {
     let scratch = scratch();
     let finished = finished_pi1(&scratch);
     // (what is wrong, how the file of trial 1 of MC is damaged, what the refusal says of it)
-    let cases: [(&str, fn(&Path), &str); 10] = [
+    let cases: [(&str, Damage, &str); 10] = [
         (
             "cut short",
             |out| edit_mc1(out, |t| truncate_iterations(t, 1)),

@@ -10,7 +10,9 @@ use std::path::{Path, PathBuf};
 use anyhow::{Context, Result, bail};
 
 use super::store::{self, Shard, StoredConfig, StoredTrial};
-use super::{Prepared, check_report_is_ours, command_line, count, finish, prepare};
+use super::{
+    Prepared, check_report_is_ours, command_line, count, finish, other_code_note, prepare_stored,
+};
 
 /// Flags of `cargo xtask merge`.
 #[derive(clap::Args)]
@@ -32,23 +34,17 @@ pub(crate) fn merge(args: &MergeArgs) -> Result<()> {
     check_same_experiments(&dirs, &folders)?;
     check_same_configurations(&dirs, &folders)?;
     let shard_count = check_shard_counts(&dirs, &folders)?;
-    let mut prepared = Vec::new();
-    for config in folders[0].values() {
-        let p = prepare(
-            config.experiment.clone(),
-            &config.code_version,
-            &config.commit,
-            true,
-        )?;
-        if p.stored.policy_hash != config.policy_hash {
-            bail!(
-                "cannot merge {}: its evaluation policy's file has changed since its trials \
-                 ran; nothing was copied",
-                config.experiment.name
-            );
-        }
-        prepared.push(p);
-    }
+    let prepared = folders[0]
+        .values()
+        .map(|config| {
+            prepare_stored(config).with_context(|| {
+                format!(
+                    "cannot merge {}, and nothing was copied",
+                    config.experiment.name
+                )
+            })
+        })
+        .collect::<Result<Vec<_>>>()?;
     let copies = plan_copies(&dirs, &prepared, shard_count)?;
     for (from, to) in &copies {
         let bytes =
@@ -64,13 +60,7 @@ pub(crate) fn merge(args: &MergeArgs) -> Result<()> {
                 ..config.clone()
             },
         )?;
-        if config.code_version != store::code_version()? {
-            notes.push(format!(
-                "{}: its trials were run by another version of the code (code version {} at \
-                 commit {})",
-                config.experiment.name, config.code_version, config.commit
-            ));
-        }
+        notes.extend(other_code_note(config)?);
     }
     let report = finish(target, prepared, &notes, &command_line())?;
     println!(
@@ -278,42 +268,48 @@ fn plan_copies(
         );
     }
     if !missing.is_empty() {
-        let lines: Vec<String> = missing
-            .iter()
-            .map(|(key, trials)| {
-                let shards: BTreeSet<String> = shard_count
-                    .map(|n| trials.iter().map(|t| format!("{}/{n}", t % n)).collect())
-                    .unwrap_or_default();
-                let shown: Vec<String> = trials.iter().take(8).map(|t| t.to_string()).collect();
-                format!(
-                    "{key}: trial{} {}{}{}",
-                    if trials.len() == 1 { "" } else { "s" },
-                    shown.join(", "),
-                    if trials.len() > 8 {
-                        format!(" and {} more", trials.len() - 8)
-                    } else {
-                        String::new()
-                    },
-                    if shards.is_empty() {
-                        String::new()
-                    } else {
-                        format!(
-                            " (shard {})",
-                            shards.into_iter().collect::<Vec<_>>().join(", ")
-                        )
-                    }
-                )
-            })
-            .collect();
-        bail!(
-            "{}\nEvery shard must have finished: rerun an interrupted shard with its command (it \
-             resumes), then merge again.",
-            store::list(
-                "cannot merge, and nothing was copied: these trials are in none of the folders:",
-                &lines,
-                10
-            )
-        );
+        bail!(missing_message(&missing, shard_count));
     }
     Ok(copies)
+}
+
+/// The refusal for trials in no folder: per experiment and method, the trials and their
+/// shards.
+fn missing_message(missing: &BTreeMap<String, Vec<usize>>, shard_count: Option<usize>) -> String {
+    let lines: Vec<String> = missing
+        .iter()
+        .map(|(key, trials)| {
+            let shards: BTreeSet<String> = shard_count
+                .map(|n| trials.iter().map(|t| format!("{}/{n}", t % n)).collect())
+                .unwrap_or_default();
+            let shown: Vec<String> = trials.iter().take(8).map(|t| t.to_string()).collect();
+            format!(
+                "{key}: trial{} {}{}{}",
+                if trials.len() == 1 { "" } else { "s" },
+                shown.join(", "),
+                if trials.len() > 8 {
+                    format!(" and {} more", trials.len() - 8)
+                } else {
+                    String::new()
+                },
+                if shards.is_empty() {
+                    String::new()
+                } else {
+                    format!(
+                        " (shard {})",
+                        shards.into_iter().collect::<Vec<_>>().join(", ")
+                    )
+                }
+            )
+        })
+        .collect();
+    format!(
+        "{}\nEvery shard must have finished: rerun an interrupted shard with its command (it \
+         resumes), then merge again.",
+        store::list(
+            "cannot merge, and nothing was copied: these trials are in none of the folders:",
+            &lines,
+            10
+        )
+    )
 }

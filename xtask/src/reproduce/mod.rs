@@ -250,6 +250,47 @@ fn survey(out: &Path, selected: &[Prepared], force: bool, with_report: bool) -> 
     }
     let present = store::experiments_in(out)?;
     let mut survey = Survey::default();
+    let conflicts = conflicts(out, selected, &present, force, &mut survey.replace)?;
+    if !conflicts.is_empty() {
+        bail!(
+            "finished results are never replaced unasked, and nothing was run.\n{}\nRun this \
+             configuration with another --out, or pass --force to delete those experiments' \
+             folders and run them anew.",
+            conflicts.join("\n")
+        );
+    }
+    if with_report {
+        let others = present
+            .into_iter()
+            .filter(|(name, _)| !selected.iter().any(|p| p.experiment.name == *name));
+        for (name, stored) in others {
+            match reportable(out, stored) {
+                Ok((prepared, note)) => {
+                    survey.others.push(prepared);
+                    survey.notes.extend(note);
+                }
+                Err(reason) => {
+                    let reason = format!("{reason:#}");
+                    let reason = reason.strip_prefix(&format!("{name}: ")).unwrap_or(&reason);
+                    survey
+                        .notes
+                        .push(format!("{name} is not in this report: {reason}"));
+                }
+            }
+        }
+    }
+    Ok(survey)
+}
+
+/// The selected experiments whose folder holds trials of another configuration: each as a
+/// message naming the folder and the differences, or (with `force`) in `replace`.
+fn conflicts(
+    out: &Path,
+    selected: &[Prepared],
+    present: &BTreeMap<String, Result<StoredConfig>>,
+    force: bool,
+    replace: &mut Vec<String>,
+) -> Result<Vec<String>> {
     let mut conflicts = Vec::new();
     for p in selected {
         let name = &p.experiment.name;
@@ -271,7 +312,7 @@ fn survey(out: &Path, selected: &[Prepared], force: bool, with_report: bool) -> 
             continue;
         }
         if force {
-            survey.replace.push(name.clone());
+            replace.push(name.clone());
         } else {
             conflicts.push(store::list(
                 &format!(
@@ -284,53 +325,14 @@ fn survey(out: &Path, selected: &[Prepared], force: bool, with_report: bool) -> 
             ));
         }
     }
-    if !conflicts.is_empty() {
-        bail!(
-            "finished results are never replaced unasked, and nothing was run.\n{}\nRun this \
-             configuration with another --out, or pass --force to delete those experiments' \
-             folders and run them anew.",
-            conflicts.join("\n")
-        );
-    }
-    if with_report {
-        for (name, stored) in present {
-            if !selected.iter().any(|p| p.experiment.name == name) {
-                match reportable(out, &name, stored) {
-                    Ok((prepared, note)) => {
-                        survey.others.push(prepared);
-                        survey.notes.extend(note);
-                    }
-                    Err(reason) => {
-                        let reason = format!("{reason:#}");
-                        let reason = reason.strip_prefix(&format!("{name}: ")).unwrap_or(&reason);
-                        survey
-                            .notes
-                            .push(format!("{name} is not in this report: {reason}"));
-                    }
-                }
-            }
-        }
-    }
-    Ok(survey)
+    Ok(conflicts)
 }
 
 /// An experiment of the folder that this run does not select, ready to report if all its
 /// trials are there, with a note when they were run by another version of the code.
-fn reportable(
-    out: &Path,
-    name: &str,
-    stored: Result<StoredConfig>,
-) -> Result<(Prepared, Option<String>)> {
+fn reportable(out: &Path, stored: Result<StoredConfig>) -> Result<(Prepared, Option<String>)> {
     let stored = stored?;
-    let mut prepared = prepare(
-        stored.experiment.clone(),
-        &stored.code_version,
-        &stored.commit,
-        true,
-    )?;
-    if prepared.stored.policy_hash != stored.policy_hash {
-        bail!("its evaluation policy's file has changed since its trials ran");
-    }
+    let mut prepared = prepare_stored(&stored)?;
     let mut missing = 0;
     for (m, t) in prepared.units() {
         match prepared.check(out, m, t) {
@@ -347,15 +349,36 @@ fn reportable(
             if missing == 1 { "is" } else { "are" }
         );
     }
-    let note = (stored.code_version != store::code_version()?).then(|| {
-        format!(
-            "{name}: its trials were run by another version of the code (code version {} at \
-             commit {})",
-            stored.code_version, stored.commit
-        )
-    });
+    let note = other_code_note(&stored)?;
     prepared.stored = stored;
     Ok((prepared, note))
+}
+
+/// Prepares a stored experiment for its report, refusing one whose evaluation policy's file
+/// has changed since its trials ran (the truth would not be theirs).
+fn prepare_stored(stored: &StoredConfig) -> Result<Prepared> {
+    let prepared = prepare(
+        stored.experiment.clone(),
+        &stored.code_version,
+        &stored.commit,
+        true,
+    )?;
+    if prepared.stored.policy_hash != stored.policy_hash {
+        bail!("its evaluation policy's file has changed since its trials ran");
+    }
+    Ok(prepared)
+}
+
+/// A note for the report when a stored experiment's trials were run by another version of
+/// the code.
+fn other_code_note(stored: &StoredConfig) -> Result<Option<String>> {
+    Ok((stored.code_version != store::code_version()?).then(|| {
+        format!(
+            "{}: its trials were run by another version of the code (code version {} at \
+             commit {})",
+            stored.experiment.name, stored.code_version, stored.commit
+        )
+    }))
 }
 
 /// What a run will do: the (experiment, method, trial) runs it needs, and per experiment a

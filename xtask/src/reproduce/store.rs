@@ -83,7 +83,14 @@ fn hash_sources(root: &Path) -> Result<String> {
         PathBuf::from("Cargo.toml"),
         PathBuf::from("xtask/Cargo.toml"),
     ];
-    files.extend(TRIAL_SOURCES.iter().map(|f| Path::new("xtask").join(f)));
+    // A listed file that has moved is skipped: below crates/ it is hashed there, and the test
+    // `every_xtask_source_is_classified` fails until the lists are updated.
+    files.extend(
+        TRIAL_SOURCES
+            .iter()
+            .map(|f| Path::new("xtask").join(f))
+            .filter(|f| root.join(f).is_file()),
+    );
     let crates = root.join("crates");
     for entry in read_dir_sorted(&crates)? {
         if entry.join("Cargo.toml").is_file() {
@@ -532,7 +539,7 @@ mod tests {
     }
 
     #[test]
-    fn the_code_version_follows_the_sources_not_the_commit() {
+    fn the_code_version_follows_the_trial_sources_only() {
         let tree = tempfile::tempdir().unwrap();
         let root = tree.path();
         let write = |file: &str, text: &str| {
