@@ -45,6 +45,25 @@ fn every_method_prints_the_documented_json() {
         assert_eq!(iterations.len(), 4);
         assert_eq!(iterations[3]["n_trajectories"], 80);
         assert_eq!(iterations[3]["estimate"], json["estimate"]);
+        // What was run, and whether to trust it.
+        assert_eq!(json["seed"], 0);
+        assert_eq!(json["batch_size"], 20);
+        let (estimate, se) = (
+            json["estimate"].as_f64().unwrap(),
+            json["std_error"].as_f64().unwrap(),
+        );
+        let ci = json["ci95"].as_array().unwrap();
+        assert!((ci[0].as_f64().unwrap() - (estimate - 1.959963984540054 * se)).abs() < 1e-9);
+        assert!((ci[1].as_f64().unwrap() - (estimate + 1.959963984540054 * se)).abs() < 1e-9);
+        assert!(json["diagnostics"]["reliable"].is_boolean(), "{method}");
+        assert!(json["diagnostics"]["warnings"].is_array());
+        let has_rule = matches!(method, "bpg" | "pdis-bpg" | "dr-bpg");
+        assert_eq!(json["update"].is_object(), has_rule, "{method}");
+        for record in iterations {
+            assert!(record["batch_mean"].as_f64().unwrap().is_finite());
+            assert!(record["effective_sample_size"].as_f64().unwrap() >= 1.0);
+            assert_eq!(record["kl_step"].is_number(), has_rule, "{method}");
+        }
         firsts.push(iterations[0]["estimate"].as_f64().unwrap());
     }
     // Every method starts on-policy with the same seed: the first batch, and so its estimate,
@@ -89,6 +108,88 @@ fn assert_rejected(args: &[&str], message: &str) {
     );
 }
 
+fn json_of(args: &[&str]) -> serde_json::Value {
+    let output = bpg(args, "2");
+    assert!(
+        output.status.success(),
+        "{args:?}: {}",
+        String::from_utf8_lossy(&output.stderr)
+    );
+    serde_json::from_slice(&output.stdout).unwrap()
+}
+
+#[test]
+fn the_update_flags_choose_the_rule_and_the_json_records_it() {
+    let run = |extra: &[&str]| json_of(&[&SMALL[..], &["--json"], extra].concat());
+    // The gridworlds' default, and --step-size alone, are sgd.
+    let default = run(&[]);
+    assert_eq!(default["update"]["rule"], "sgd");
+    let sgd = run(&["--step-size", "2e-5"]);
+    assert_eq!(sgd["update"]["rule"], "sgd");
+    assert_eq!(sgd["update"]["step_size"], 2e-5);
+    // --kappa or --kl-radius alone, or --update natural, are the natural rule.
+    let kappa = run(&["--kappa", "0.02"]);
+    assert_eq!(kappa["update"]["rule"], "natural");
+    assert_eq!(kappa["update"]["radius"]["kind"], "automatic");
+    assert_eq!(kappa["update"]["radius"]["kappa"], 0.02);
+    let fixed = run(&["--update", "natural", "--kl-radius", "1e-4"]);
+    assert_eq!(fixed["update"]["radius"]["kind"], "fixed");
+    assert_eq!(fixed["update"]["radius"]["kl"], 1e-4);
+    // A fixed radius is what each step's sample KL is held to (at most 1.5 δ).
+    for record in fixed["iterations"].as_array().unwrap() {
+        let kl = record["kl_step"].as_f64().unwrap();
+        assert!(kl > 0.0 && kl <= 1.5e-4, "{kl}");
+        assert_eq!(record["trust_radius"], 1e-4);
+    }
+    let natural = run(&["--update", "natural"]);
+    assert_eq!(natural["update"]["radius"]["kappa"], 0.01);
+    // The continuous domains default to the natural rule with κ = 0.01.
+    let continuous = json_of(&[
+        "--domain",
+        "cartpole-swingup",
+        "--policy",
+        "pie",
+        "--iterations",
+        "2",
+        "--batch",
+        "16",
+        "--json",
+    ]);
+    assert_eq!(continuous["update"]["rule"], "natural");
+    assert_eq!(continuous["update"]["radius"]["kappa"], 0.01);
+    assert_eq!(continuous["diagnostics"]["reliable"], true);
+}
+
+#[test]
+fn a_collapsed_run_says_so_and_a_healthy_one_does_not() {
+    // Plain descent at α = 0.1 on π1 collapses the behavior policy (its effective sample size
+    // falls to a few trajectories); the defaults do not. Deterministic given the seed.
+    let policy = ["--domain", "gridworld", "--policy", "pi1"];
+    let collapsed = json_of(&[&policy[..], &["--step-size", "0.1", "--json"]].concat());
+    assert_eq!(collapsed["diagnostics"]["reliable"], false, "{collapsed}");
+    assert!(collapsed["diagnostics"]["min_batch_ess"].as_f64().unwrap() < 5.0);
+    let warnings = collapsed["diagnostics"]["warnings"].as_array().unwrap();
+    assert!(
+        warnings
+            .iter()
+            .any(|w| w["kind"] == "low_effective_sample_size"),
+        "{warnings:?}"
+    );
+    let text = bpg(&[&policy[..], &["--step-size", "0.1"]].concat(), "2");
+    let stdout = String::from_utf8_lossy(&text.stdout);
+    assert!(stdout.contains("WARNING: this run is not reliable"), "{stdout}");
+    let healthy = json_of(&[&policy[..], &["--json"]].concat());
+    assert_eq!(healthy["diagnostics"]["reliable"], true, "{healthy}");
+    assert!(
+        healthy["diagnostics"]["warnings"]
+            .as_array()
+            .unwrap()
+            .is_empty()
+    );
+    let text = bpg(&policy, "2");
+    assert!(!String::from_utf8_lossy(&text.stdout).contains("WARNING"));
+}
+
 #[test]
 fn bad_flags_are_rejected() {
     assert_rejected(
@@ -115,4 +216,21 @@ fn bad_flags_are_rejected() {
         &["--domain", "mars", "--policy", "pi1"],
         "unknown domain \"mars\"",
     );
+    for (flags, message) in [
+        (
+            &["--kappa", "0.01", "--kl-radius", "1e-4"][..],
+            "exclude each other",
+        ),
+        (&["--update", "natural", "--step-size", "1e-4"], "sgd's"),
+        (&["--update", "sgd", "--kappa", "0.01"], "natural's"),
+        (&["--update", "sgd", "--kl-radius", "1e-4"], "natural's"),
+        (&["--update", "adam"], "invalid value 'adam'"),
+        (&["--kappa", "0"], "--kappa must be finite and positive"),
+        (&["--kl-radius", "-1"], "--kl-radius must be finite and positive"),
+        (&["--method", "mc", "--step-size", "1e-4"], "no effect on --method mc"),
+        (&["--method", "oracle-cem", "--update", "sgd"], "no effect on --method oracle-cem"),
+        (&["--threads", "0"], "--threads must be at least 1"),
+    ] {
+        assert_rejected(&[&SMALL[..], flags].concat(), message);
+    }
 }

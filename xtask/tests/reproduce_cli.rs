@@ -374,7 +374,12 @@ fn another_configuration_in_the_same_folder_is_refused_and_left_as_it_is() {
         (
             "step-size",
             with("2", "4", "0"),
-            |c| c["experiment"]["methods"][1]["kind"]["step_size"] = 0.5.into(),
+            |c| {
+                c["experiment"]["methods"][1]["kind"]["update"] = serde_json::json!({
+                    "rule": "sgd", "step_size": 0.5, "max_step_kl": 0.1,
+                    "max_halvings": 20, "monitored_states": 256
+                })
+            },
             "methods: different settings in the folder and in this run",
         ),
         (

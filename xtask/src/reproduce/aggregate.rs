@@ -427,7 +427,7 @@ mod tests {
         //   MC  trial 0: (m, U) = (1, 2), (3, 10) → 1.75, 1.75 → 1.75
         //   MC  trial 1: (2, 5), (2, 6)           → 0.75, 1.75 → 1.25
         //   BPG trial 0: (1, 2), (2, 4.5)         → 1.75, 0.25 → 1.0
-        //   BPG trial 1: (2, 5), (2, 4.25)        → 0.75, 0.25 → 0.5
+        //   BPG trial 1: (2, 5), (2, 4.5)         → 0.75, 0.25 → 0.5
         let experiment = Experiment {
             name: "test".into(),
             purpose: Purpose::Comparison,
@@ -467,7 +467,7 @@ mod tests {
             "bpg".to_string(),
             vec![
                 with("bpg", 0, [1.0, 2.0], [2.0, 4.5]),
-                with("bpg", 1, [2.0, 2.0], [5.0, 4.25]),
+                with("bpg", 1, [2.0, 2.0], [5.0, 4.5]),
             ],
         );
         let truth = Truth {
@@ -477,7 +477,7 @@ mod tests {
         let results = aggregate(&experiment, truth, None, &trials).unwrap();
         let close = |a: f64, b: f64| (a - b).abs() < 1e-12;
         let (mc, bpg) = (&results.methods["mc"], &results.methods["bpg"]);
-        assert!(close(mc.per_trajectory_mse, 1.5));
+        assert!(close(mc.per_trajectory_mse, 1.5), "{}", mc.per_trajectory_mse);
         assert!(close(bpg.per_trajectory_mse, 0.75));
         // Over trials: 1.0 and 0.5 have sample variance 0.125, standard error 0.25.
         assert!(close(bpg.per_trajectory_mse_ci95[0], 0.75 - Z_95 * 0.25));

@@ -664,14 +664,7 @@ fn finish(
         }
         header.push('\n');
     }
-    header.push_str(
-        "MSE is the mean over trials of (estimate − ρ(πe))², with a 95% normal interval; \
-         \"MSE / MC\" compares each method with on-policy Monte Carlo on paired trials (the same \
-         seeds, so every method starts from the same first batch), with a 95% interval from the \
-         delta method on the log-ratio. A method beat MC significantly when that interval lies \
-         below 1. A trial that stopped early (see \"ended\") keeps its last estimate at the \
-         later iterations.\n\n",
-    );
+    header.push_str(report::MEASURES);
     store::write_atomically(&path, (header + &sections.concat()).as_bytes())?;
     Ok(Written {
         path,

@@ -10,6 +10,25 @@ use super::aggregate::{MethodResults, Results};
 use super::config::{MethodKind, Purpose};
 use super::store::write_atomically;
 
+/// How the report measures MSE, for its header.
+pub(crate) const MEASURES: &str = "Two measures of MSE, both against ρ(πe) and both compared with on-policy Monte Carlo \
+on paired trials (the same seeds, so every method starts from the same first batch), with 95% \
+intervals from the delta method on the log-ratio:\n\n\
+- **Per-trajectory MSE** (primary): the mean over trials, and over every trajectory a trial \
+counted, of (OPE − ρ)², computed from each batch's mean and uncentered variance. Each batch's \
+behavior policy depends only on earlier batches, so for an unbiased method the final estimate's \
+MSE after N trajectories is exactly (1/N²) Σ_j E[Σ_{h in batch j} (OPE_h − ρ)²]: this measures \
+the same ratio to MC with intervals about a hundred times narrower. It is refused (struck \
+through) for a method whose behavior policy collapsed in some trial, where the samples miss \
+the weight that carries E[OPE²].\n\
+- **Final MSE**: the mean over trials of (final estimate − ρ)², as in the paper; a trial that \
+stopped early keeps its last estimate. Over tens of trials it cannot resolve a gain under \
+about 30%.\n\n\
+A method beat MC significantly when the interval of its ratio lies below 1. \"collapsed\" counts \
+the trials whose diagnostics flag a collapsed behavior policy (effective sample size far \
+below the batch, one trajectory carrying most of the weight, the uncentered variance far \
+below the on-policy squared mean, or a step of large KL).\n\n";
+
 /// Writes `results.json` and `mse.csv` into `dir`.
 pub(crate) fn write_tables(dir: &Path, results: &Results) -> Result<()> {
     write_atomically(
