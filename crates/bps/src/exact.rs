@@ -83,71 +83,16 @@ impl<'a> ExactOracle<'a> {
                 });
             }
         };
-        let model = match (estimator, model) {
-            (Estimator::Dr, None) => {
-                return Err(Error::InvalidConfig {
-                    name: "model",
-                    reason: "DR needs a model (v̂, q̂)".into(),
-                });
-            }
-            (Estimator::Dr, Some(model)) => {
-                if model.n_states() != mdp.n_states()
-                    || model.n_actions() != mdp.n_actions()
-                    || model.horizon() < mdp.horizon()
-                {
-                    return Err(Error::InvalidConfig {
-                        name: "model",
-                        reason: format!(
-                            "a model of {} states, {} actions and horizon {} does not fit an MDP \
-                             of {} states, {} actions and horizon {}",
-                            model.n_states(),
-                            model.n_actions(),
-                            model.horizon(),
-                            mdp.n_states(),
-                            mdp.n_actions(),
-                            mdp.horizon()
-                        ),
-                    });
-                }
-                Some(model)
-            }
-            _ => None,
-        };
-        let (horizon, n_actions) = (mdp.horizon(), mdp.n_actions());
-        let gamma = mdp.discount();
-        let mut terms = Vec::with_capacity(horizon);
-        let mut discount = 1.0;
-        for t in 0..horizon {
-            let mut row = Vec::new();
-            for s in 0..mdp.n_states() {
-                for a in 0..n_actions {
-                    let q_hat =
-                        model.map_or(0.0, |m| m.action_values(horizon - t)[s * n_actions + a]);
-                    for outcome in mdp.outcomes(s, a) {
-                        let next = outcome.next_state;
-                        // v̂ after the last step of an episode is 0, whatever the model says.
-                        let v_next = match model {
-                            Some(m) if t + 1 < horizon && !mdp.is_terminal(next) => {
-                                m.state_values(horizon - t - 1)[next]
-                            }
-                            _ => 0.0,
-                        };
-                        row.push(discount * td_error(outcome.reward, q_hat, gamma * v_next));
-                    }
-                }
-            }
-            terms.push(row);
-            discount *= gamma;
-        }
+        let model = checked_model(mdp, estimator, model)?;
         let initial_estimate = (0..mdp.n_states())
-            .map(|s| model.map_or(0.0, |m| m.state_values(horizon)[s]))
+            .map(|s| model.map_or(0.0, |m| m.state_values(mdp.horizon())[s]))
             .collect();
         Ok(Self {
             mdp,
             evaluation: evaluation.to_vec(),
             value,
             kind,
-            terms,
+            terms: per_step_terms(mdp, model),
             initial_estimate,
         })
     }
@@ -358,6 +303,73 @@ impl<'a> ExactOracle<'a> {
     }
 }
 
+/// The model DR reads (`None` for IS and PDIS), checked against the MDP.
+fn checked_model<'m>(
+    mdp: &TabularMdp,
+    estimator: Estimator,
+    model: Option<&'m FiniteHorizonValues>,
+) -> Result<Option<&'m FiniteHorizonValues>> {
+    match (estimator, model) {
+        (Estimator::Dr, None) => Err(Error::InvalidConfig {
+            name: "model",
+            reason: "DR needs a model (v̂, q̂)".into(),
+        }),
+        (Estimator::Dr, Some(model)) => {
+            if model.n_states() != mdp.n_states()
+                || model.n_actions() != mdp.n_actions()
+                || model.horizon() < mdp.horizon()
+            {
+                return Err(Error::InvalidConfig {
+                    name: "model",
+                    reason: format!(
+                        "a model of {} states, {} actions and horizon {} does not fit an MDP \
+                         of {} states, {} actions and horizon {}",
+                        model.n_states(),
+                        model.n_actions(),
+                        model.horizon(),
+                        mdp.n_states(),
+                        mdp.n_actions(),
+                        mdp.horizon()
+                    ),
+                });
+            }
+            Ok(Some(model))
+        }
+        _ => Ok(None),
+    }
+}
+
+/// x_t for each (t, s, a, outcome): γ^t (R − q̂_t(s,a) + γ v̂_{t+1}(s')) with `model`, γ^t R
+/// without, flattened as [t][s·A + a][outcome index].
+fn per_step_terms(mdp: &TabularMdp, model: Option<&FiniteHorizonValues>) -> Vec<Vec<f64>> {
+    let (horizon, n_actions) = (mdp.horizon(), mdp.n_actions());
+    let gamma = mdp.discount();
+    let mut terms = Vec::with_capacity(horizon);
+    let mut discount = 1.0;
+    for t in 0..horizon {
+        let mut row = Vec::new();
+        for s in 0..mdp.n_states() {
+            for a in 0..n_actions {
+                let q_hat = model.map_or(0.0, |m| m.action_values(horizon - t)[s * n_actions + a]);
+                for outcome in mdp.outcomes(s, a) {
+                    let next = outcome.next_state;
+                    // v̂ after the last step of an episode is 0, whatever the model says.
+                    let v_next = match model {
+                        Some(m) if t + 1 < horizon && !mdp.is_terminal(next) => {
+                            m.state_values(horizon - t - 1)[next]
+                        }
+                        _ => 0.0,
+                    };
+                    row.push(discount * td_error(outcome.reward, q_hat, gamma * v_next));
+                }
+            }
+        }
+        terms.push(row);
+        discount *= gamma;
+    }
+    terms
+}
+
 /// δ = R − q̂ + γv̂', snapped to exactly 0 when it is within rounding of 0. With an exact model
 /// of deterministic dynamics δ is 0 in exact arithmetic, but its floating-point value is a few
 /// ulp; the recursion multiplies it by E[W²], which can exceed 1e39 for a distant behavior
@@ -372,7 +384,8 @@ fn td_error(reward: f64, q_hat: f64, next_value: f64) -> f64 {
     }
 }
 
-/// π(a|s) = softmax(θ_s/τ)_a as a row-major table, computed stably.
+/// π(a|s) = softmax(θ_s/τ)_a as a row-major table, computed stably (the largest logit of each
+/// row subtracted), with the pure-Rust `libm` exp so that the bits are the same on every CPU.
 pub fn softmax_table(logits: &[f64], n_actions: usize, temperature: f64) -> Result<Vec<f64>> {
     if !(temperature.is_finite() && temperature > 0.0) {
         return Err(Error::InvalidConfig {
@@ -393,7 +406,7 @@ pub fn softmax_table(logits: &[f64], n_actions: usize, temperature: f64) -> Resu
     for row in logits.chunks_exact(n_actions) {
         let max = row.iter().copied().fold(f64::NEG_INFINITY, f64::max);
         let start = table.len();
-        table.extend(row.iter().map(|t| ((t - max) / temperature).exp()));
+        table.extend(row.iter().map(|t| libm::exp((t - max) / temperature)));
         let total: f64 = table[start..].iter().sum();
         table[start..].iter_mut().for_each(|p| *p /= total);
     }
@@ -409,6 +422,10 @@ pub struct DescentConfig {
     pub relative_tolerance: f64,
     /// The number of curvature pairs L-BFGS remembers.
     pub memory: usize,
+    /// The end point counts as stationary (converged) when ‖∇θ E\[OPE²\]‖₂ is at most this
+    /// fraction of E\[OPE²\]: a unit step in the logits could then lower E\[OPE²\] by at most
+    /// that fraction, to first order.
+    pub gradient_tolerance: f64,
 }
 
 impl Default for DescentConfig {
@@ -417,8 +434,23 @@ impl Default for DescentConfig {
             max_iterations: 500,
             relative_tolerance: 1e-7,
             memory: 10,
+            gradient_tolerance: 1e-3,
         }
     }
+}
+
+/// Why [`ExactOracle::best_behavior`] stopped.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum DescentStop {
+    /// The MSE fell by less than the relative tolerance over the last 10 accepted steps.
+    Tolerance,
+    /// The line search found no step whose decrease of E\[OPE²\] stands above rounding.
+    NoDecrease,
+    /// The gradient is exactly zero.
+    ZeroGradient,
+    /// The iteration limit.
+    IterationLimit,
 }
 
 /// The result of [`ExactOracle::best_behavior`].
@@ -432,16 +464,36 @@ pub struct BestBehavior {
     pub initial: ExactMse,
     /// The MSE after each accepted step, starting with the initial one; never increasing.
     pub history: Vec<f64>,
-    /// Whether the relative-tolerance test stopped the descent (rather than the iteration
-    /// limit or a line search that found no decrease).
+    /// Whether the end point is stationary: ‖∇θ E\[OPE²\]‖₂ ≤
+    /// [`DescentConfig::gradient_tolerance`] · E\[OPE²\] there. A descent that stalls far from
+    /// a stationary point (rounding swallows its steps) says `false`, whatever stopped it.
     pub converged: bool,
+    /// ‖∇θ E\[OPE²\]‖₂ at the end point.
+    pub gradient_norm: f64,
+    /// Why the descent stopped.
+    pub stop: DescentStop,
 }
+
+/// How far below E\[OPE²\] a decrease must reach to be told apart from the rounding of the
+/// forward recursion, in units of f64::EPSILON · E\[OPE²\].
+const ROUNDING_ULPS: f64 = 64.0;
+
+/// The Armijo constant: a step must achieve this fraction of the decrease its slope predicts.
+const ARMIJO: f64 = 1e-4;
+
+/// L-BFGS's memory of (s, y) pairs.
+type CurvaturePairs = std::collections::VecDeque<(Vec<f64>, Vec<f64>)>;
 
 impl ExactOracle<'_> {
     /// Minimises the exact MSE over softmax behavior policies from `start_logits` (usually θe)
     /// by L-BFGS with a backtracking (Armijo) line search, so every accepted step lowers the
-    /// MSE. Stops when the MSE fell by less than `relative_tolerance` over the last 10 accepted
-    /// steps, when the line search finds no decrease, or after `max_iterations`.
+    /// MSE by more than rounding. Stops when the MSE fell by less than `relative_tolerance`
+    /// over the last 10 accepted steps, when the line search finds no such decrease, or after
+    /// `max_iterations`; [`BestBehavior::converged`] then says whether the end point is
+    /// stationary.
+    ///
+    /// # Errors
+    /// As [`ExactOracle::mse_and_gradient`] at the start.
     pub fn best_behavior(
         &self,
         start_logits: &[f64],
@@ -453,74 +505,40 @@ impl ExactOracle<'_> {
         let mut theta = start_logits.to_vec();
         let mut current = initial;
         let mut history = vec![initial.mse_per_trajectory];
-        let mut pairs: std::collections::VecDeque<(Vec<f64>, Vec<f64>)> = Default::default();
-        let mut converged = false;
+        let mut pairs = CurvaturePairs::new();
+        let mut stop = DescentStop::IterationLimit;
         for _ in 0..config.max_iterations {
-            let direction = lbfgs_direction(&gradient, &pairs);
-            let slope: f64 = direction.iter().zip(&gradient).map(|(d, g)| d * g).sum();
-            let (direction, slope) = if slope < 0.0 {
-                (direction, slope)
-            } else {
-                pairs.clear();
-                let d: Vec<f64> = gradient.iter().map(|g| -g).collect();
-                let s = -gradient.iter().map(|g| g * g).sum::<f64>();
-                (d, s)
-            };
+            let (direction, slope) = descent_direction(&gradient, &mut pairs);
             if slope == 0.0 {
-                converged = true;
+                stop = DescentStop::ZeroGradient;
                 break;
             }
-            // The first step (no curvature yet) moves the logits by at most 1.
-            let mut step = if pairs.is_empty() {
-                1.0 / direction.iter().fold(0.0f64, |m, d| m.max(d.abs()))
-            } else {
-                1.0
-            };
-            let mut accepted = None;
-            for _ in 0..60 {
-                let candidate: Vec<f64> = theta
-                    .iter()
-                    .zip(&direction)
-                    .map(|(t, d)| t + step * d)
-                    .collect();
-                if let Ok((mse, g)) = evaluate(&candidate) {
-                    if mse.second_moment <= current.second_moment + 1e-4 * step * slope {
-                        accepted = Some((candidate, mse, g));
-                        break;
-                    }
-                }
-                step *= 0.5;
-            }
-            let Some((candidate, mse, g)) = accepted else {
+            let first_step = pairs.is_empty();
+            let Some((candidate, mse, g)) =
+                line_search(&evaluate, &theta, current, &direction, slope, first_step)
+            else {
+                stop = DescentStop::NoDecrease;
                 break;
             };
-            let s: Vec<f64> = candidate.iter().zip(&theta).map(|(a, b)| a - b).collect();
-            let y: Vec<f64> = g.iter().zip(&gradient).map(|(a, b)| a - b).collect();
-            if s.iter().zip(&y).map(|(a, b)| a * b).sum::<f64>() > 1e-300 {
-                pairs.push_back((s, y));
-                if pairs.len() > config.memory {
-                    pairs.pop_front();
-                }
-            }
+            remember_curvature(&mut pairs, &candidate, &theta, &g, &gradient, config.memory);
             theta = candidate;
             gradient = g;
             current = mse;
             history.push(mse.mse_per_trajectory);
-            if history.len() > 10 {
-                let before = history[history.len() - 11];
-                let now = mse.mse_per_trajectory;
-                if (before - now) <= config.relative_tolerance * before.abs() {
-                    converged = true;
-                    break;
-                }
+            if stalled(&history, config.relative_tolerance) {
+                stop = DescentStop::Tolerance;
+                break;
             }
         }
+        let gradient_norm = gradient.iter().map(|g| g * g).sum::<f64>().sqrt();
         Ok(BestBehavior {
             logits: theta,
             mse: current,
             initial,
             history,
-            converged,
+            converged: gradient_norm <= config.gradient_tolerance * current.second_moment.abs(),
+            gradient_norm,
+            stop,
         })
     }
 
@@ -535,11 +553,91 @@ impl ExactOracle<'_> {
     }
 }
 
-/// L-BFGS two-loop recursion: −H g from the stored (s, y) pairs.
-fn lbfgs_direction(
+/// The L-BFGS direction and its slope dᵀg, or the steepest descent direction (forgetting the
+/// curvature pairs) when the L-BFGS direction does not descend.
+fn descent_direction(gradient: &[f64], pairs: &mut CurvaturePairs) -> (Vec<f64>, f64) {
+    let direction = lbfgs_direction(gradient, pairs);
+    let slope: f64 = direction.iter().zip(gradient).map(|(d, g)| d * g).sum();
+    if slope < 0.0 {
+        return (direction, slope);
+    }
+    pairs.clear();
+    let steepest = gradient.iter().map(|g| -g).collect();
+    (steepest, -gradient.iter().map(|g| g * g).sum::<f64>())
+}
+
+/// Backtracks from a unit step (at most 1 in any logit on the first iteration, which has no
+/// curvature yet) until E\[OPE²\] falls by the Armijo fraction of the predicted decrease and by
+/// more than its rounding; `None` when the predicted decrease itself falls below rounding first.
+fn line_search(
+    evaluate: &impl Fn(&[f64]) -> Result<(ExactMse, Vec<f64>)>,
+    theta: &[f64],
+    current: ExactMse,
+    direction: &[f64],
+    slope: f64,
+    first_step: bool,
+) -> Option<(Vec<f64>, ExactMse, Vec<f64>)> {
+    let rounding = ROUNDING_ULPS * f64::EPSILON * current.second_moment.abs();
+    let mut step = if first_step {
+        1.0 / direction.iter().fold(0.0f64, |m, d| m.max(d.abs()))
+    } else {
+        1.0
+    };
+    for _ in 0..60 {
+        let predicted = -step * slope;
+        if predicted <= rounding {
+            return None;
+        }
+        let candidate: Vec<f64> = theta
+            .iter()
+            .zip(direction)
+            .map(|(t, d)| t + step * d)
+            .collect();
+        if let Ok((mse, g)) = evaluate(&candidate) {
+            let armijo = mse.second_moment <= current.second_moment + ARMIJO * step * slope;
+            if armijo && current.second_moment - mse.second_moment > rounding {
+                return Some((candidate, mse, g));
+            }
+        }
+        step *= 0.5;
+    }
+    None
+}
+
+/// Stores the step s = θ' − θ and the gradient change y when sᵀy > 0 (so the L-BFGS matrix
+/// stays positive definite), keeping the last `memory`.
+fn remember_curvature(
+    pairs: &mut CurvaturePairs,
+    candidate: &[f64],
+    theta: &[f64],
+    new_gradient: &[f64],
     gradient: &[f64],
-    pairs: &std::collections::VecDeque<(Vec<f64>, Vec<f64>)>,
-) -> Vec<f64> {
+    memory: usize,
+) {
+    let s: Vec<f64> = candidate.iter().zip(theta).map(|(a, b)| a - b).collect();
+    let y: Vec<f64> = new_gradient
+        .iter()
+        .zip(gradient)
+        .map(|(a, b)| a - b)
+        .collect();
+    if s.iter().zip(&y).map(|(a, b)| a * b).sum::<f64>() > 1e-300 {
+        pairs.push_back((s, y));
+        if pairs.len() > memory {
+            pairs.pop_front();
+        }
+    }
+}
+
+/// Whether the MSE fell by less than `relative_tolerance` over the last 10 accepted steps.
+fn stalled(history: &[f64], relative_tolerance: f64) -> bool {
+    let [.., before, _, _, _, _, _, _, _, _, _, now] = history else {
+        return false;
+    };
+    (before - now) <= relative_tolerance * before.abs()
+}
+
+/// L-BFGS two-loop recursion: −H g from the stored (s, y) pairs.
+fn lbfgs_direction(gradient: &[f64], pairs: &CurvaturePairs) -> Vec<f64> {
     let dot = |a: &[f64], b: &[f64]| a.iter().zip(b).map(|(x, y)| x * y).sum::<f64>();
     let mut q = gradient.to_vec();
     let mut alphas = Vec::with_capacity(pairs.len());

@@ -1,6 +1,7 @@
 //! The unbiasedness check of SPEC §7.5 (the paper's Appendix B): over many independent trials,
 //! the mean of the running estimate at every iteration should agree with ρ(πe).
 
+use ope_core::stats::{Summary, two_sided_t_p_value};
 use serde::{Deserialize, Serialize};
 
 use crate::executor::RunReport;
@@ -91,10 +92,7 @@ pub fn check_estimates(
     confidence_level: f64,
 ) -> Result<UnbiasednessCheck> {
     if estimates.len() < 2 {
-        return Err(Error::InvalidConfig {
-            name: "trials",
-            reason: format!("need at least two trials, got {}", estimates.len()),
-        });
+        return Err(too_few_trials(estimates.len()));
     }
     if !(confidence_level > 0.0 && confidence_level < 1.0) {
         return Err(Error::InvalidConfig {
@@ -110,9 +108,18 @@ pub fn check_estimates(
         .min(n_trajectories.len());
     let m = estimates.len() as f64;
     let mut iterations = Vec::with_capacity(n_iterations);
+    let mut column = Vec::with_capacity(estimates.len());
     for i in 0..n_iterations {
-        let mean = estimates.iter().map(|e| e[i]).sum::<f64>() / m;
-        let variance = estimates.iter().map(|e| (e[i] - mean).powi(2)).sum::<f64>() / (m - 1.0);
+        column.clear();
+        column.extend(estimates.iter().map(|e| e[i]));
+        let (mean, variance) = match Summary::of(&column) {
+            Some(Summary {
+                mean,
+                sample_variance: Some(variance),
+                ..
+            }) => (mean, variance),
+            _ => return Err(too_few_trials(column.len())),
+        };
         let (sampling, truth_variance) = (variance / m, truth_std_error * truth_std_error);
         let std_error = (sampling + truth_variance).sqrt();
         let statistic = if std_error > 0.0 {
@@ -150,44 +157,11 @@ pub fn check_estimates(
     })
 }
 
-/// P(|T| ≥ |t|) for Student's t with `degrees_of_freedom` (the normal when infinite).
-pub fn two_sided_t_p_value(t: f64, degrees_of_freedom: f64) -> f64 {
-    use statrs::distribution::{ContinuousCDF, StudentsT};
-    if t.is_nan() || degrees_of_freedom.is_nan() {
-        return f64::NAN;
+fn too_few_trials(n_trials: usize) -> Error {
+    Error::InvalidConfig {
+        name: "trials",
+        reason: format!("need at least two trials, got {n_trials}"),
     }
-    if t.is_infinite() {
-        return 0.0;
-    }
-    match StudentsT::new(0.0, 1.0, degrees_of_freedom) {
-        Ok(distribution) if degrees_of_freedom.is_finite() => 2.0 * distribution.cdf(-t.abs()),
-        _ => two_sided_p_value(t),
-    }
-}
-
-/// P(|Z| ≥ |z|) for a standard normal Z: erfc(|z|/√2).
-pub fn two_sided_p_value(z: f64) -> f64 {
-    if z.is_nan() {
-        return f64::NAN;
-    }
-    erfc(z.abs() / std::f64::consts::SQRT_2)
-}
-
-/// The complementary error function, by the Chebyshev fit of Numerical Recipes (`erfcc`):
-/// relative error below 1.2e-7 everywhere, ample for p-values.
-pub fn erfc(x: f64) -> f64 {
-    let z = x.abs();
-    let t = 1.0 / (1.0 + 0.5 * z);
-    let poly = -z * z - 1.265_512_23
-        + t * (1.000_023_68
-            + t * (0.374_091_96
-                + t * (0.096_784_18
-                    + t * (-0.186_288_06
-                        + t * (0.278_868_07
-                            + t * (-1.135_203_98
-                                + t * (1.488_515_87 + t * (-0.822_152_23 + t * 0.170_872_77))))))));
-    let value = t * poly.exp();
-    if x >= 0.0 { value } else { 2.0 - value }
 }
 
 #[cfg(test)]
@@ -195,26 +169,17 @@ mod tests {
     use super::*;
 
     #[test]
-    fn erfc_matches_tabulated_values() {
-        // Abramowitz & Stegun, Table 7.1: erfc(0.5) = 0.4795001222, erfc(1) = 0.1572992071,
-        // erfc(2) = 0.004677734981.
-        for (x, expected) in [
-            (0.0, 1.0),
-            (0.5, 0.479_500_122_2),
-            (1.0, 0.157_299_207_1),
-            (2.0, 0.004_677_734_981),
-        ] {
-            assert!((erfc(x) - expected).abs() <= 1.2e-7 * expected, "erfc({x})");
-            assert!((erfc(-x) - (2.0 - expected)).abs() < 1e-6);
-        }
-        // z = 1.959964 is the two-sided 5% point.
-        assert!((two_sided_p_value(1.959_964) - 0.05).abs() < 1e-6);
-        // Student's t: the two-sided 5% points for 4 and 19 degrees of freedom are 2.776445
-        // and 2.093024 (standard tables); for 1 degree of freedom P(|T| > 1) = 1/2 exactly
-        // (the Cauchy distribution).
-        assert!((two_sided_t_p_value(2.776_445, 4.0) - 0.05).abs() < 1e-6);
-        assert!((two_sided_t_p_value(2.093_024, 19.0) - 0.05).abs() < 1e-6);
-        assert!((two_sided_t_p_value(1.0, 1.0) - 0.5).abs() < 1e-12);
-        assert_eq!(two_sided_t_p_value(f64::INFINITY, 5.0), 0.0);
+    fn an_estimate_off_the_truth_by_two_standard_errors_has_a_small_p_value() {
+        // Trials 1, 2, 3 against the truth 0: mean 2, s² = 1, standard error 1/√3, t = 2√3
+        // with 2 degrees of freedom: P(|T| ≥ t) = 1 − t/√(t² + 2) = 1 − √(12/14) = 0.074180.
+        let estimates = vec![vec![1.0], vec![2.0], vec![3.0]];
+        let check = check_estimates(&estimates, &[10], 0.0, 0.0, 0.95).unwrap();
+        let test = &check.iterations[0];
+        assert!((test.mean_estimate - 2.0).abs() < 1e-15);
+        assert!((test.std_error - (1.0f64 / 3.0).sqrt()).abs() < 1e-15);
+        assert!((test.degrees_of_freedom - 2.0).abs() < 1e-12);
+        assert!((test.p_value - (1.0 - (12.0f64 / 14.0).sqrt())).abs() < 1e-9);
+        assert!(check.passed, "0.074 > 0.05");
+        assert!(check_estimates(&estimates[..1], &[10], 0.0, 0.0, 0.95).is_err());
     }
 }

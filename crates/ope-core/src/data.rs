@@ -77,6 +77,32 @@ impl<O, A> Trajectory<O, A> {
     pub fn discounted_return(&self, discount: f64) -> f64 {
         discounted_sum(self.steps.iter().map(|step| step.reward), discount)
     }
+
+    /// The return-to-go of every step, G_t = Σ_{j≥t} γ^{j−t} R_j, so G_0 = g(H).
+    ///
+    /// ```
+    /// use ope_core::{Step, Trajectory};
+    /// let step = |reward| Step { observation: 0usize, action: 0usize, reward, behavior_log_prob: 0.0 };
+    /// let h = Trajectory { steps: vec![step(1.0), step(2.0), step(4.0)], final_observation: None, terminated: true };
+    /// assert_eq!(h.returns_to_go(0.5), [1.0 + 0.5 * (2.0 + 0.5 * 4.0), 2.0 + 0.5 * 4.0, 4.0]);
+    /// ```
+    pub fn returns_to_go(&self, discount: f64) -> Vec<f64> {
+        let mut to_go = Vec::new();
+        self.returns_to_go_into(discount, &mut to_go);
+        to_go
+    }
+
+    /// [`Trajectory::returns_to_go`] into a reused buffer (cleared first), computed backwards
+    /// as G_t = R_t + γ G_{t+1} with G_T = 0.
+    pub fn returns_to_go_into(&self, discount: f64, to_go: &mut Vec<f64>) {
+        to_go.clear();
+        to_go.resize(self.steps.len(), 0.0);
+        let mut running = 0.0;
+        for (g, step) in to_go.iter_mut().zip(&self.steps).rev() {
+            running = step.reward + discount * running;
+            *g = running;
+        }
+    }
 }
 
 /// Σ_t γ^t x_t for a sequence x_0, x_1, ...

@@ -25,14 +25,13 @@
 use rand::RngExt;
 use serde::{Deserialize, Serialize};
 
+use crate::stats::{Summary, Z_95};
+use crate::weighted::{self, td_error};
 use crate::{Dataset, Error, Policy, Result, Trajectory};
 
 /// The largest log-weight whose exponential is a finite `f64`, with a margin for the products
 /// that follow it.
 pub const MAX_LOG_WEIGHT: f64 = 700.0;
-
-/// The 0.975 quantile of the standard normal distribution, for 95% intervals.
-pub const Z_95: f64 = 1.959_963_984_540_054;
 
 /// What an estimator needs to know about one step.
 #[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
@@ -438,12 +437,6 @@ fn per_decision_sum(
     total
 }
 
-/// δ_t = R_t − q̂_t + γ v̂_{t+1}, with v̂ = 0 after the last step.
-fn td_error(steps: &[OffPolicyStep], discount: f64, t: usize) -> f64 {
-    let next_v = steps.get(t + 1).map_or(0.0, |s| s.v_hat);
-    steps[t].reward - steps[t].q_hat + discount * next_v
-}
-
 impl UnbiasedEstimator for PerDecisionImportanceSampling {
     fn name(&self) -> &'static str {
         "pdis"
@@ -605,8 +598,8 @@ impl Estimator {
         }
         let (value, std_error) = if self.is_unbiased() {
             let values = self.per_trajectory_values(data)?;
-            let (mean, se) = mean_and_std_error(&values);
-            (mean, se)
+            let summary = Summary::of(&values).ok_or(Error::EmptyDataset)?;
+            (summary.mean, summary.std_error())
         } else {
             let all: Vec<usize> = (0..data.len()).collect();
             let value = self
@@ -707,23 +700,12 @@ impl Estimator {
     /// WIS, WPDIS or WDR over the trajectories listed in `indices` (repeats allowed); `None`
     /// when every weight is zero and the self-normalised estimate is undefined.
     fn weighted_value(self, data: &OffPolicyData, indices: &[usize]) -> Result<Option<f64>> {
-        let discount = data.discount();
-        match self {
-            Estimator::Wis => {
-                let (mut numerator, mut denominator) = (0.0, 0.0);
-                for &j in indices {
-                    let steps = data.trajectory(j);
-                    let w = log_weight(steps).exp();
-                    let g = crate::data::discounted_sum(steps.iter().map(|s| s.reward), discount);
-                    numerator += w * g;
-                    denominator += w;
-                }
-                Ok((denominator > 0.0).then(|| numerator / denominator))
-            }
-            Estimator::Wpdis => weighted_per_decision(data, indices, false),
-            Estimator::Wdr => weighted_per_decision(data, indices, true),
+        Ok(match self {
+            Estimator::Wis => weighted::weighted_importance_sampling(data, indices),
+            Estimator::Wpdis => weighted::weighted_per_decision(data, indices, false),
+            Estimator::Wdr => weighted::weighted_per_decision(data, indices, true),
             _ => unreachable!("only the weighted estimators are self-normalised"),
-        }
+        })
     }
 }
 
@@ -734,81 +716,6 @@ fn all_weights_zero() -> Error {
                  actions, so a self-normalised estimate is undefined"
             .into(),
     }
-}
-
-/// Σ_t γ^t Σ_j w_{j,t} X_{j,t} / Σ_j w_{j,t} with X = R (WPDIS) or X = δ plus the mean v̂(S_0)
-/// (WDR). Ended trajectories keep their last weight in the normaliser. `None` when no
-/// trajectory has weight at the first step.
-fn weighted_per_decision(
-    data: &OffPolicyData,
-    indices: &[usize],
-    doubly_robust: bool,
-) -> Result<Option<f64>> {
-    let discount = data.discount();
-    let max_len = indices
-        .iter()
-        .map(|&j| data.trajectory(j).len())
-        .max()
-        .unwrap_or(0);
-    // Per time step: Σ_j w X over trajectories still running, Σ_j w over them, and the weight
-    // mass of trajectories that ended exactly there.
-    let mut numerator = vec![0.0; max_len];
-    let mut running_weight = vec![0.0; max_len];
-    let mut ended_weight = vec![0.0; max_len + 1];
-    let mut mean_v0 = 0.0;
-    for &j in indices {
-        let steps = data.trajectory(j);
-        let mut log_w = 0.0;
-        for (t, step) in steps.iter().enumerate() {
-            log_w += step.log_ratio;
-            let w = log_w.exp();
-            let x = if doubly_robust {
-                td_error(steps, discount, t)
-            } else {
-                step.reward
-            };
-            numerator[t] += w * x;
-            running_weight[t] += w;
-        }
-        ended_weight[steps.len()] += log_w.exp();
-        if doubly_robust {
-            mean_v0 += steps.first().map_or(0.0, |s| s.v_hat);
-        }
-    }
-    let mut total = if doubly_robust {
-        mean_v0 / indices.len() as f64
-    } else {
-        0.0
-    };
-    if max_len > 0 && running_weight[0] + ended_weight[0] <= 0.0 {
-        // No trajectory has weight on its first action: nothing to normalise by.
-        return Ok(None);
-    }
-    let mut ended = ended_weight[0];
-    let mut factor = 1.0;
-    for t in 0..max_len {
-        let normaliser = running_weight[t] + ended;
-        // A nonzero numerator has a positive weight that is also in the normaliser; a step
-        // where every weight has fallen to zero contributes nothing.
-        if numerator[t] != 0.0 {
-            total += factor * numerator[t] / normaliser;
-        }
-        ended += ended_weight[t + 1];
-        factor *= discount;
-    }
-    Ok(Some(total))
-}
-
-/// The sample mean and, for at least two values, the standard error of the mean
-/// (sample standard deviation with n − 1, over √n).
-pub fn mean_and_std_error(values: &[f64]) -> (f64, Option<f64>) {
-    let n = values.len() as f64;
-    let mean = values.iter().sum::<f64>() / n;
-    if values.len() < 2 {
-        return (mean, None);
-    }
-    let sum_sq: f64 = values.iter().map(|v| (v - mean) * (v - mean)).sum();
-    (mean, Some((sum_sq / (n - 1.0) / n).sqrt()))
 }
 
 /// Linear interpolation between order statistics of a sorted sample.

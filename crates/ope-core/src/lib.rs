@@ -15,6 +15,9 @@
 //!   errors and confidence intervals ([`Estimator::estimate`]).
 //! - [`gradient`]: Lemma 1 for any [`UnbiasedEstimator`], as per-step coefficients.
 //! - [`seeding`]: one generator per unit of work, so results do not depend on scheduling.
+//! - [`stats`]: mean, variance, standard error, normal and Student-t quantiles and p-values.
+//! - `testing` (feature `testing`): small policies for the tests, examples and benches of the
+//!   crates above.
 //!
 //! ## Example: estimating a policy's value from logged data
 //!
@@ -40,6 +43,10 @@ pub mod estimators;
 pub mod gradient;
 mod policy;
 pub mod seeding;
+pub mod stats;
+#[cfg(feature = "testing")]
+pub mod testing;
+mod weighted;
 
 pub use data::{Dataset, Step, Trajectory};
 pub use environment::{Environment, Transition, rollout, rollout_into};

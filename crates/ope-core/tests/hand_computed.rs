@@ -123,8 +123,7 @@ fn batch_coefficients_apply_each_baseline() {
     assert!(close(out.values[0], 2.0) && close(out.values[1], 0.75));
     assert!(close(out.coefficients[0], -4.0) && close(out.coefficients[2], -0.5625));
     assert!(close(out.mean_coefficient, -8.5625 / 3.0));
-    // Uncentered variance (2² + 0.75²)/2.
-    assert!(close(out.uncentered_variance(), (4.0 + 0.5625) / 2.0));
+    assert_eq!(out.log2_scale, 0);
 
     batch_gradient_coefficients(
         &ImportanceSampling,

@@ -7,32 +7,10 @@
 use std::hint::black_box;
 
 use criterion::{Criterion, criterion_group, criterion_main};
-use ope_core::Policy;
 use ope_core::seeding::rng_for;
+use ope_core::testing::UniformPolicy;
 use ope_envs::Gridworld;
-use rand::{Rng, RngExt};
-
-/// The uniform policy over the gridworld's four actions.
-struct Uniform;
-
-impl Policy<usize, usize> for Uniform {
-    type Workspace = ();
-
-    fn workspace(&self) {}
-
-    fn log_prob(&self, _state: &usize, action: &usize, _workspace: &mut ()) -> f64 {
-        if *action < Gridworld::N_ACTIONS {
-            -(Gridworld::N_ACTIONS as f64).ln()
-        } else {
-            f64::NEG_INFINITY
-        }
-    }
-
-    fn sample<R: Rng + ?Sized>(&self, _state: &usize, rng: &mut R, _ws: &mut ()) -> (usize, f64) {
-        let action = rng.random_range(0..Gridworld::N_ACTIONS);
-        (action, -(Gridworld::N_ACTIONS as f64).ln())
-    }
-}
+use rand::RngExt;
 
 fn bench_dynamic_programming(c: &mut Criterion) {
     let gridworld = Gridworld::stochastic();
@@ -63,7 +41,9 @@ fn bench_dynamic_programming(c: &mut Criterion) {
         |b| {
             b.iter(|| {
                 let values = gridworld
-                    .evaluate_policy(black_box(&Uniform))
+                    .evaluate_policy(black_box(&UniformPolicy {
+                        n_actions: Gridworld::N_ACTIONS,
+                    }))
                     .expect("a valid policy");
                 black_box(values.value())
             })

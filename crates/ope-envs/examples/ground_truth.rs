@@ -9,39 +9,14 @@
 
 use std::time::Instant;
 
-use ope_core::Policy;
+use ope_core::testing::{GaussianPolicy, UniformPolicy};
 use ope_envs::{Acrobot, CartPoleSwingUp, Gridworld, monte_carlo_value};
-use rand::{Rng, RngExt};
-use rand_distr::StandardNormal;
-
-/// The uniform random policy over four moves.
-struct Uniform;
-
-impl Policy<usize, usize> for Uniform {
-    type Workspace = ();
-    fn workspace(&self) {}
-    fn log_prob(&self, _state: &usize, _action: &usize, _ws: &mut ()) -> f64 {
-        0.25f64.ln()
-    }
-    fn sample<R: Rng + ?Sized>(&self, _state: &usize, rng: &mut R, _ws: &mut ()) -> (usize, f64) {
-        (rng.random_range(0..4), 0.25f64.ln())
-    }
-}
 
 /// a ~ N(0, 1) whatever the observation.
-struct StandardGaussian;
-
-impl<O> Policy<O, [f64; 1]> for StandardGaussian {
-    type Workspace = ();
-    fn workspace(&self) {}
-    fn log_prob(&self, _observation: &O, action: &[f64; 1], _ws: &mut ()) -> f64 {
-        -0.5 * action[0] * action[0] - 0.5 * (2.0 * std::f64::consts::PI).ln()
-    }
-    fn sample<R: Rng + ?Sized>(&self, o: &O, rng: &mut R, ws: &mut ()) -> ([f64; 1], f64) {
-        let action = [rng.sample::<f64, _>(StandardNormal)];
-        (action, self.log_prob(o, &action, ws))
-    }
-}
+const STANDARD_GAUSSIAN: GaussianPolicy = GaussianPolicy {
+    mean: 0.0,
+    std: 1.0,
+};
 
 fn main() -> Result<(), ope_envs::Error> {
     let n_rollouts = match std::env::args().nth(1) {
@@ -54,13 +29,15 @@ fn main() -> Result<(), ope_envs::Error> {
         ("gridworld", Gridworld::deterministic()),
         ("stochastic-gridworld", Gridworld::stochastic()),
     ] {
-        let value = gridworld.evaluate_policy(&Uniform)?.value();
+        let value = gridworld
+            .evaluate_policy(&UniformPolicy { n_actions: 4 })?
+            .value();
         println!("{name}: exact {value:?}");
     }
     let start = Instant::now();
     let estimate = monte_carlo_value(
         &CartPoleSwingUp::default(),
-        &StandardGaussian,
+        &STANDARD_GAUSSIAN,
         n_rollouts,
         0,
     )?;
@@ -72,7 +49,7 @@ fn main() -> Result<(), ope_envs::Error> {
         start.elapsed()
     );
     let start = Instant::now();
-    let estimate = monte_carlo_value(&Acrobot::default(), &StandardGaussian, n_rollouts, 0)?;
+    let estimate = monte_carlo_value(&Acrobot::default(), &STANDARD_GAUSSIAN, n_rollouts, 0)?;
     println!(
         "acrobot: {} ± {} ({} roll-outs, {:.2?})",
         estimate.value,

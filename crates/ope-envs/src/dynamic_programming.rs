@@ -111,6 +111,28 @@ impl ValueModel<usize, usize> for FiniteHorizonValues {
     }
 }
 
+/// The row-major S×A table of π(a | s) = exp(log π(a | s)) for states 0..`n_states` and
+/// actions 0..`n_actions`, unchecked: [`TabularMdp::policy_table`] checks it against an MDP.
+///
+/// ```
+/// use ope_core::testing::UniformPolicy;
+/// let table = ope_envs::tabulate_policy(&UniformPolicy { n_actions: 2 }, 3, 2);
+/// assert_eq!(table, [0.5; 6]);
+/// ```
+pub fn tabulate_policy<P>(policy: &P, n_states: usize, n_actions: usize) -> Vec<f64>
+where
+    P: Policy<usize, usize> + ?Sized,
+{
+    let mut workspace = policy.workspace();
+    let mut table = Vec::with_capacity(n_states * n_actions);
+    for state in 0..n_states {
+        for action in 0..n_actions {
+            table.push(policy.log_prob(&state, &action, &mut workspace).exp());
+        }
+    }
+    table
+}
+
 impl TabularMdp {
     /// The row-major S×A table of π(a | s) = exp(log π(a | s)) of any tabular policy, checked
     /// to be a probability distribution at every state.
@@ -122,13 +144,7 @@ impl TabularMdp {
     where
         P: Policy<usize, usize> + ?Sized,
     {
-        let mut workspace = policy.workspace();
-        let mut table = Vec::with_capacity(self.n_states() * self.n_actions());
-        for state in 0..self.n_states() {
-            for action in 0..self.n_actions() {
-                table.push(policy.log_prob(&state, &action, &mut workspace).exp());
-            }
-        }
+        let table = tabulate_policy(policy, self.n_states(), self.n_actions());
         self.check_policy_table(&table)?;
         Ok(table)
     }

@@ -9,6 +9,7 @@
 
 use std::sync::atomic::{AtomicU64, Ordering};
 
+use ope_core::stats::RunningMoments;
 use ope_core::{Environment, Policy, Trajectory, rollout_into, seeding::rng_for};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
@@ -33,72 +34,18 @@ pub struct MonteCarloValue {
     pub n_rollouts: usize,
 }
 
-/// Running statistics of a set of returns: count, mean, and sum of squared deviations.
-#[derive(Debug, Clone, Copy)]
-struct Moments {
-    count: f64,
-    mean: f64,
-    sum_squared_deviations: f64,
-}
-
-impl Moments {
-    const EMPTY: Self = Self {
-        count: 0.0,
-        mean: 0.0,
-        sum_squared_deviations: 0.0,
-    };
-
-    /// Welford's update.
-    fn push(&mut self, value: f64) {
-        self.count += 1.0;
-        let delta = value - self.mean;
-        self.mean += delta / self.count;
-        self.sum_squared_deviations += delta * (value - self.mean);
-    }
-
-    /// Chan, Golub and LeVeque's merge of two disjoint sets.
-    fn merge(self, other: Self) -> Self {
-        if other.count == 0.0 {
-            return self;
-        }
-        if self.count == 0.0 {
-            return other;
-        }
-        let count = self.count + other.count;
-        let delta = other.mean - self.mean;
-        Self {
-            count,
-            mean: self.mean + delta * other.count / count,
-            sum_squared_deviations: self.sum_squared_deviations
-                + other.sum_squared_deviations
-                + delta * delta * self.count * other.count / count,
-        }
-    }
-}
-
 /// Estimates ρ(π) of `policy` in `environment` from `n_rollouts` roll-outs on rayon's current
 /// thread pool; roll-out i is seeded by `rng_for(seed, &[i])`. The result does not depend on
 /// the number of threads.
 ///
 /// ```
-/// use ope_core::Policy;
+/// use ope_core::testing::UniformPolicy; // the `testing` feature of ope-core
 /// use ope_envs::{Gridworld, monte_carlo_value};
-/// use rand::{Rng, RngExt};
-///
-/// /// The uniform random policy over the four moves.
-/// struct Uniform;
-/// impl Policy<usize, usize> for Uniform {
-///     type Workspace = ();
-///     fn workspace(&self) {}
-///     fn log_prob(&self, _s: &usize, _a: &usize, _ws: &mut ()) -> f64 { 0.25f64.ln() }
-///     fn sample<R: Rng + ?Sized>(&self, _s: &usize, rng: &mut R, _ws: &mut ()) -> (usize, f64) {
-///         (rng.random_range(0..4), 0.25f64.ln())
-///     }
-/// }
 ///
 /// let gridworld = Gridworld::deterministic();
-/// let estimate = monte_carlo_value(&gridworld, &Uniform, 20_000, 1)?;
-/// let exact = gridworld.evaluate_policy(&Uniform)?.value();
+/// let uniform = UniformPolicy { n_actions: 4 };
+/// let estimate = monte_carlo_value(&gridworld, &uniform, 20_000, 1)?;
+/// let exact = gridworld.evaluate_policy(&uniform)?.value();
 /// // Five standard errors: a failure would be a 1-in-1.7-million event, and the seed is fixed.
 /// assert!((estimate.value - exact).abs() < 5.0 * estimate.std_error);
 /// # Ok::<(), ope_envs::Error>(())
@@ -146,14 +93,14 @@ where
     }
     let discount = environment.discount();
     let n_chunks = n_rollouts.div_ceil(CHUNK_SIZE);
-    let chunks: Vec<Result<Moments>> = (0..n_chunks)
+    let chunks: Vec<Result<RunningMoments>> = (0..n_chunks)
         .into_par_iter()
         .map(|chunk| {
             let first = chunk * CHUNK_SIZE;
             let last = (first + CHUNK_SIZE).min(n_rollouts);
             let mut workspace = policy.workspace();
             let mut trajectory = Trajectory::new();
-            let mut moments = Moments::EMPTY;
+            let mut moments = RunningMoments::new();
             for index in first..last {
                 let rollout = index as u64;
                 let mut rng = rng_for(seed, &[rollout]);
@@ -179,14 +126,19 @@ where
             Ok(moments)
         })
         .collect();
-    let mut total = Moments::EMPTY;
+    let mut total = RunningMoments::new();
     for chunk in chunks {
         total = total.merge(chunk?);
     }
-    let variance = total.sum_squared_deviations / (total.count - 1.0);
     Ok(MonteCarloValue {
-        value: total.mean,
-        std_error: (variance / total.count).sqrt(),
+        value: total.mean(),
+        std_error: total.std_error().ok_or_else(|| {
+            invalid(
+                "Monte Carlo",
+                "n_rollouts",
+                "a standard error needs at least 2 roll-outs".into(),
+            )
+        })?,
         n_rollouts,
     })
 }

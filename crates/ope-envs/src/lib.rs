@@ -59,7 +59,7 @@ mod tabular;
 
 pub use acrobot::{Acrobot, AcrobotConfig};
 pub use cartpole::{CartPoleSwingUp, CartPoleSwingUpConfig};
-pub use dynamic_programming::{FiniteHorizonValues, POLICY_TOLERANCE};
+pub use dynamic_programming::{FiniteHorizonValues, POLICY_TOLERANCE, tabulate_policy};
 pub use error::{Error, Result};
 pub use gridworld::{Gridworld, GridworldConfig};
 pub use ground_truth::{

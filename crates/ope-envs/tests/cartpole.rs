@@ -2,11 +2,9 @@
 //! mirror symmetry, energy conservation with a small time step, the out-of-bounds penalty, the
 //! initial-state box, and bad actions and constants.
 
-mod common;
-
 use std::f64::consts::PI;
 
-use common::Gaussian;
+use ope_core::testing::GaussianPolicy;
 use ope_core::{Environment, rollout, seeding::rng_for};
 use ope_envs::{CartPoleSwingUp, CartPoleSwingUpConfig, Error};
 use rand::RngExt;
@@ -152,7 +150,7 @@ fn leaving_the_track_ends_the_episode_with_the_penalty() {
         ..CartPoleSwingUpConfig::default()
     };
     let cartpole = CartPoleSwingUp::new(config).unwrap();
-    let policy = Gaussian {
+    let policy = GaussianPolicy {
         mean: 0.0,
         std: 1.0,
     };

@@ -3,9 +3,7 @@
 //! this file's own geometry, Monte Carlo), dynamic programming against Monte Carlo for a random
 //! softmax table, the layout, slips and walls, and bad configurations.
 
-mod common;
-
-use common::{SoftmaxTable, Uniform};
+use ope_core::testing::{TablePolicy, UniformPolicy};
 use ope_core::{Environment, ValueModel, seeding::rng_for};
 use ope_envs::{Error, Gridworld, GridworldConfig, Outcome, monte_carlo_value};
 use rand::RngExt;
@@ -20,7 +18,7 @@ const UNIFORM_VALUE_4X4: f64 = -72.412_722_598_253_01;
 /// the crate's backward induction gives -126.0408212141468.
 const UNIFORM_VALUE_10X10: f64 = -126.040_821_214_150_23;
 
-const UNIFORM: Uniform = Uniform { n_actions: 4 };
+const UNIFORM: UniformPolicy = UniformPolicy { n_actions: 4 };
 
 /// SPEC §4's geometry, written again here independently of the crate: the cell reached from
 /// (x, y) by direction d (0 north y+1, 1 south y−1, 2 west x−1, 3 east x+1) in an n x n grid.
@@ -166,10 +164,10 @@ fn dynamic_programming_matches_brute_force_enumeration_on_short_horizons() {
         (Gridworld::deterministic(), SPEC_4X4, 8),
         (Gridworld::stochastic(), SPEC_10X10, 4),
     ] {
-        let softmax = SoftmaxTable::random(gridworld.n_states(), 4, 1.0, &mut rng);
+        let softmax = TablePolicy::random_softmax(gridworld.n_states(), 4, 1.0, &mut rng).unwrap();
         let uniform = vec![0.25; gridworld.n_states() * 4];
         let mdp = gridworld.mdp().clone().with_horizon(horizon).unwrap();
-        for probabilities in [uniform, softmax.probabilities()] {
+        for probabilities in [uniform, softmax.probabilities().to_vec()] {
             let dp = mdp.evaluate_table(&probabilities).unwrap();
             // Every step-k value, from every non-terminal cell.
             for k in 0..=horizon {
@@ -213,7 +211,7 @@ fn dynamic_programming_agrees_with_monte_carlo_for_a_random_softmax_table() {
         .enumerate()
     {
         let mut rng = rng_for(21, &[index as u64]);
-        let policy = SoftmaxTable::random(gridworld.n_states(), 4, 2.0, &mut rng);
+        let policy = TablePolicy::random_softmax(gridworld.n_states(), 4, 2.0, &mut rng).unwrap();
         let exact = gridworld.evaluate_policy(&policy).unwrap().value();
         let estimate = monte_carlo_value(&gridworld, &policy, 40_000, 22).unwrap();
         assert!(

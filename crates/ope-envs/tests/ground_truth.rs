@@ -1,18 +1,17 @@
 //! Monte Carlo ground truth: identical bits on 1 and 3 threads, the same numbers as a plain
 //! sequential loop over the same roll-outs, progress counting, and errors.
 
-mod common;
-
 use std::sync::atomic::{AtomicU64, Ordering};
 
-use common::{Gaussian, Uniform};
+use ope_core::stats::Summary;
+use ope_core::testing::{GaussianPolicy, UniformPolicy};
 use ope_core::{Environment, rollout, seeding::rng_for};
 use ope_envs::{
     Acrobot, CartPoleSwingUp, Error, Gridworld, MonteCarloValue, monte_carlo_value,
     monte_carlo_value_with_progress,
 };
 
-const GAUSSIAN: Gaussian = Gaussian {
+const GAUSSIAN: GaussianPolicy = GaussianPolicy {
     mean: 0.0,
     std: 1.0,
 };
@@ -46,7 +45,7 @@ fn the_result_has_the_same_bits_on_one_and_three_threads() {
     assert_eq!(bits(one), bits(three));
 
     let gridworld = Gridworld::stochastic();
-    let uniform = Uniform { n_actions: 4 };
+    let uniform = UniformPolicy { n_actions: 4 };
     let one = on_threads(1, || {
         monte_carlo_value(&gridworld, &uniform, 3_000, 8).unwrap()
     });
@@ -75,9 +74,8 @@ fn the_estimate_equals_a_sequential_two_pass_computation_over_the_same_rollouts(
                 .discounted_return(acrobot.discount())
         })
         .collect();
-    let mean = returns.iter().sum::<f64>() / n as f64;
-    let variance = returns.iter().map(|g| (g - mean).powi(2)).sum::<f64>() / (n - 1) as f64;
-    let std_error = (variance / n as f64).sqrt();
+    let two_pass = Summary::of(&returns).unwrap();
+    let (mean, std_error) = (two_pass.mean, two_pass.std_error().unwrap());
     let estimate = monte_carlo_value(&acrobot, &GAUSSIAN, n, seed).unwrap();
     assert_eq!(estimate.n_rollouts, n);
     assert!(
@@ -94,7 +92,7 @@ fn the_estimate_equals_a_sequential_two_pass_computation_over_the_same_rollouts(
 fn progress_counts_every_rollout() {
     let progress = AtomicU64::new(0);
     let gridworld = Gridworld::deterministic();
-    let uniform = Uniform { n_actions: 4 };
+    let uniform = UniformPolicy { n_actions: 4 };
     monte_carlo_value_with_progress(&gridworld, &uniform, 2_050, 0, &progress).unwrap();
     assert_eq!(progress.load(Ordering::Relaxed), 2_050);
 }
@@ -102,7 +100,7 @@ fn progress_counts_every_rollout() {
 #[test]
 fn too_few_rollouts_and_failing_rollouts_are_errors() {
     let gridworld = Gridworld::deterministic();
-    let uniform = Uniform { n_actions: 4 };
+    let uniform = UniformPolicy { n_actions: 4 };
     for n in [0, 1] {
         assert!(matches!(
             monte_carlo_value(&gridworld, &uniform, n, 0),
@@ -113,7 +111,7 @@ fn too_few_rollouts_and_failing_rollouts_are_errors() {
         ));
     }
     // A policy choosing a fifth action fails every roll-out: the lowest index is reported.
-    let bad_policy = Uniform { n_actions: 5 };
+    let bad_policy = UniformPolicy { n_actions: 5 };
     let error = on_threads(3, || {
         monte_carlo_value(&gridworld, &bad_policy, 10_000, 1).unwrap_err()
     });
@@ -131,7 +129,7 @@ fn too_few_rollouts_and_failing_rollouts_are_errors() {
         other => panic!("expected a failed roll-out, got {other:?}"),
     }
     // A NaN action from a continuous policy is an invalid action too.
-    let nan_policy = Gaussian {
+    let nan_policy = GaussianPolicy {
         mean: f64::NAN,
         std: 1.0,
     };

@@ -2,9 +2,7 @@
 //! change in the dynamics, the initial-state distributions or the seeding shows up in review.
 //! Each step is one line: the observation, the action and the reward.
 
-mod common;
-
-use common::{Gaussian, Uniform, round9};
+use ope_core::testing::{GaussianPolicy, UniformPolicy};
 use ope_core::{Environment, Policy, Trajectory, rollout, seeding::rng_for};
 use ope_envs::{Acrobot, CartPoleSwingUp, Gridworld};
 
@@ -56,19 +54,23 @@ where
 
 #[test]
 fn gridworld_trajectory() {
-    let trajectory = roll(&Gridworld::deterministic(), &Uniform { n_actions: 4 }, 1);
+    let trajectory = roll(
+        &Gridworld::deterministic(),
+        &UniformPolicy { n_actions: 4 },
+        1,
+    );
     insta::assert_json_snapshot!(lines(&trajectory, |s| s.to_string(), |a| a.to_string()));
 }
 
 #[test]
 fn stochastic_gridworld_trajectory() {
-    let trajectory = roll(&Gridworld::stochastic(), &Uniform { n_actions: 4 }, 1);
+    let trajectory = roll(&Gridworld::stochastic(), &UniformPolicy { n_actions: 4 }, 1);
     insta::assert_json_snapshot!(lines(&trajectory, |s| s.to_string(), |a| a.to_string()));
 }
 
 #[test]
 fn cartpole_swingup_trajectory() {
-    let policy = Gaussian {
+    let policy = GaussianPolicy {
         mean: 0.0,
         std: 1.0,
     };
@@ -78,10 +80,15 @@ fn cartpole_swingup_trajectory() {
 
 #[test]
 fn acrobot_trajectory() {
-    let policy = Gaussian {
+    let policy = GaussianPolicy {
         mean: 0.0,
         std: 1.0,
     };
     let trajectory = roll(&Acrobot::default(), &policy, 1);
     insta::assert_json_snapshot!(lines(&trajectory, |o| numbers(o), |a| numbers(a)));
+}
+
+/// x rounded to 1e-9, so snapshots do not depend on the last bits of libm.
+fn round9(x: f64) -> f64 {
+    (x * 1e9).round() / 1e9
 }

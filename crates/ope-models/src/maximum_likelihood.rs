@@ -20,7 +20,7 @@
 //! Σ_{s'} P̂(s'|s,a) r̂(s,a,s') = Σ_{s'} (n_{s'}/n)(Σ_{s'} r / n_{s'}) = (Σ r)/n, the per-pair mean.
 
 use ope_core::{Policy, Trajectory, ValueModel};
-use ope_envs::{FiniteHorizonValues, Outcome, TabularMdp};
+use ope_envs::{FiniteHorizonValues, Outcome, TabularMdp, tabulate_policy};
 use serde::{Deserialize, Serialize};
 
 use crate::{Error, LearnedModel, Result};
@@ -201,27 +201,17 @@ impl TransitionCount {
 /// part and recomputes the values from the fitted MDP.
 ///
 /// ```
-/// use ope_core::{Policy, ValueModel, rollout, seeding::rng_for};
+/// use ope_core::{ValueModel, rollout, seeding::rng_for};
 /// use ope_envs::Gridworld;
 /// use ope_models::{MaximumLikelihoodConfig, MaximumLikelihoodModel};
-/// use rand::{Rng, RngExt};
-///
-/// /// The uniform random policy over the four moves.
-/// struct Uniform;
-/// impl Policy<usize, usize> for Uniform {
-///     type Workspace = ();
-///     fn workspace(&self) {}
-///     fn log_prob(&self, _s: &usize, _a: &usize, _ws: &mut ()) -> f64 { 0.25f64.ln() }
-///     fn sample<R: Rng + ?Sized>(&self, _s: &usize, rng: &mut R, _ws: &mut ()) -> (usize, f64) {
-///         (rng.random_range(0..4), 0.25f64.ln())
-///     }
-/// }
+/// use ope_policies::SoftmaxTable;
 ///
 /// let gridworld = Gridworld::stochastic();
+/// let uniform = SoftmaxTable::uniform(gridworld.n_states(), Gridworld::N_ACTIONS)?;
 /// let config = MaximumLikelihoodConfig::for_mdp(gridworld.mdp());
-/// let mut model = MaximumLikelihoodModel::with_policy(config, &Uniform)?;
+/// let mut model = MaximumLikelihoodModel::with_policy(config, &uniform)?;
 /// let trajectories = (0..200)
-///     .map(|i| rollout(&gridworld, &Uniform, &mut rng_for(7, &[i]), &mut ()))
+///     .map(|i| rollout(&gridworld, &uniform, &mut rng_for(7, &[i]), &mut ()))
 ///     .collect::<Result<Vec<_>, _>>()?;
 /// model.add_batch(&trajectories)?;
 /// model.refit()?;
@@ -305,17 +295,7 @@ impl MaximumLikelihoodModel {
         P: Policy<usize, usize> + ?Sized,
     {
         config.validate()?;
-        let mut workspace = evaluation_policy.workspace();
-        let mut table = Vec::with_capacity(config.n_states * config.n_actions);
-        for state in 0..config.n_states {
-            for action in 0..config.n_actions {
-                table.push(
-                    evaluation_policy
-                        .log_prob(&state, &action, &mut workspace)
-                        .exp(),
-                );
-            }
-        }
+        let table = tabulate_policy(evaluation_policy, config.n_states, config.n_actions);
         Self::new(config, table)
     }
 

@@ -7,7 +7,7 @@
 mod common;
 
 use common::{TablePolicy, trajectories};
-use ope_core::estimators::mean_and_std_error;
+use ope_core::stats::{self, Summary};
 use ope_core::{Estimator, OffPolicyData, Trajectory, ValueModel};
 use ope_envs::{Gridworld, TabularMdp};
 use ope_models::{
@@ -142,14 +142,13 @@ fn the_maximum_likelihood_model_converges_to_the_true_mdp_and_its_value() {
         // the MC mean's (another asymptotically normal estimator from the same data) in the
         // limit, and in fact far smaller because the model uses the known πe. Errors seen with
         // this seed: 0.009, 0.28 and 0.13 against bounds of 17, 5.0 and 1.5.
-        let (_, std_error) = mean_and_std_error(&returns);
-        let bound = 5.0 * std_error.unwrap();
+        let bound = 5.0 * stats::std_error(&returns).unwrap();
         let error = (model.state_value(&start, horizon) - exact_value).abs();
         assert!(error < bound, "{n} trajectories: error {error} ≥ {bound}");
         assert_eq!(model.values().value(), model.state_value(&start, horizon));
     }
     // The last bound is tight enough to mean something: 1.5 is 1.2% of |v|.
-    assert!(5.0 * mean_and_std_error(&returns).1.unwrap() < 2.0);
+    assert!(5.0 * stats::std_error(&returns).unwrap() < 2.0);
 }
 
 /// The exact variances, on-policy, of MC (= PDIS) and of DR with the exact model.
@@ -220,9 +219,9 @@ fn exact_on_policy_variances(mdp: &TabularMdp, policy: &[f64], start: usize) -> 
 /// The sample variance of `values` and the standard error of that sample variance,
 /// √((m₄ − s⁴)/n) (the delta method, m₄ the sample fourth central moment).
 fn sample_variance(values: &[f64]) -> (f64, f64) {
+    let summary = Summary::of(values).unwrap();
+    let (mean, variance) = (summary.mean, summary.sample_variance.unwrap());
     let n = values.len() as f64;
-    let mean = values.iter().sum::<f64>() / n;
-    let variance = values.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / (n - 1.0);
     let m4 = values.iter().map(|v| (v - mean).powi(4)).sum::<f64>() / n;
     (variance, ((m4 - variance * variance) / n).sqrt())
 }

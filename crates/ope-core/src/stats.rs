@@ -1,0 +1,302 @@
+//! Summary statistics and the normal and Student-t distributions, written once for every crate.
+//!
+//! Two ways to compute a sample variance are offered because results depend on both:
+//! [`Summary`] makes two passes over a slice (the mean, then Σ(x − mean)²), and
+//! [`RunningMoments`] makes one pass (Welford's update) and merges disjoint parts exactly as
+//! Chan, Golub and LeVeque do, for data that arrives one value at a time or in parallel chunks.
+//! The two agree to rounding, not to the bit.
+//!
+//! Quantiles and p-values come from `statrs`.
+
+use statrs::distribution::{ContinuousCDF, Normal, StudentsT};
+
+use crate::{Error, Result};
+
+/// The 0.975 quantile of the standard normal distribution, for two-sided 95% intervals:
+/// [`normal_quantile`]`(0.975)` to the last digit.
+pub const Z_95: f64 = 1.959_963_984_540_054;
+
+/// The sample mean and sample variance of a slice, computed in two passes.
+///
+/// ```
+/// use ope_core::stats::Summary;
+/// let summary = Summary::of(&[1.0, 2.0, 6.0]).unwrap();
+/// assert_eq!(summary.mean, 3.0);
+/// assert_eq!(summary.sample_variance, Some(7.0)); // (4 + 1 + 9) / 2
+/// assert_eq!(summary.std_error(), Some((7.0f64 / 3.0).sqrt()));
+/// ```
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Summary {
+    /// The number of values n.
+    pub count: usize,
+    /// (1/n) Σ x_i.
+    pub mean: f64,
+    /// s² = Σ (x_i − mean)² / (n − 1); `None` for fewer than two values.
+    pub sample_variance: Option<f64>,
+}
+
+impl Summary {
+    /// The summary of `values`; `None` when there are none.
+    pub fn of(values: &[f64]) -> Option<Self> {
+        if values.is_empty() {
+            return None;
+        }
+        let n = values.len() as f64;
+        let mean = values.iter().sum::<f64>() / n;
+        let sample_variance = (values.len() >= 2).then(|| {
+            let sum_sq: f64 = values.iter().map(|v| (v - mean) * (v - mean)).sum();
+            sum_sq / (n - 1.0)
+        });
+        Some(Self {
+            count: values.len(),
+            mean,
+            sample_variance,
+        })
+    }
+
+    /// The standard error of the mean, √(s² / n); `None` for fewer than two values.
+    pub fn std_error(&self) -> Option<f64> {
+        self.sample_variance
+            .map(|variance| (variance / self.count as f64).sqrt())
+    }
+}
+
+/// (1/n) Σ x_i; `None` for an empty slice.
+pub fn mean(values: &[f64]) -> Option<f64> {
+    Summary::of(values).map(|s| s.mean)
+}
+
+/// The unbiased sample variance Σ (x_i − mean)² / (n − 1) (two passes); `None` for fewer than
+/// two values.
+pub fn sample_variance(values: &[f64]) -> Option<f64> {
+    Summary::of(values).and_then(|s| s.sample_variance)
+}
+
+/// The standard error of the mean √(s² / n); `None` for fewer than two values.
+pub fn std_error(values: &[f64]) -> Option<f64> {
+    Summary::of(values).and_then(|s| s.std_error())
+}
+
+/// A running count, mean and sum of squared deviations (Welford's one-pass update), for values
+/// that arrive one at a time; two sets of moments merge exactly as one
+/// (Chan, Golub and LeVeque's pairwise formula), so parallel chunks merged in a fixed order give
+/// the same bits whatever thread ran which chunk.
+///
+/// ```
+/// use ope_core::stats::RunningMoments;
+/// let mut left = RunningMoments::new();
+/// let mut right = RunningMoments::new();
+/// [1.0, 2.0].into_iter().for_each(|x| left.push(x));
+/// right.push(6.0);
+/// let all = left.merge(right);
+/// assert_eq!(all.count(), 3);
+/// assert_eq!(all.mean(), 3.0);
+/// assert_eq!(all.sample_variance(), Some(7.0));
+/// ```
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct RunningMoments {
+    count: u64,
+    mean: f64,
+    sum_squared_deviations: f64,
+}
+
+impl RunningMoments {
+    /// No values yet.
+    pub const fn new() -> Self {
+        Self {
+            count: 0,
+            mean: 0.0,
+            sum_squared_deviations: 0.0,
+        }
+    }
+
+    /// Adds one value (Welford's update).
+    pub fn push(&mut self, value: f64) {
+        self.count += 1;
+        let delta = value - self.mean;
+        self.mean += delta / self.count as f64;
+        self.sum_squared_deviations += delta * (value - self.mean);
+    }
+
+    /// The moments of the union of two disjoint sets of values.
+    pub fn merge(self, other: Self) -> Self {
+        if other.count == 0 {
+            return self;
+        }
+        if self.count == 0 {
+            return other;
+        }
+        let (n_self, n_other) = (self.count as f64, other.count as f64);
+        let count = n_self + n_other;
+        let delta = other.mean - self.mean;
+        Self {
+            count: self.count + other.count,
+            mean: self.mean + delta * n_other / count,
+            sum_squared_deviations: self.sum_squared_deviations
+                + other.sum_squared_deviations
+                + delta * delta * n_self * n_other / count,
+        }
+    }
+
+    /// The number of values.
+    pub fn count(&self) -> u64 {
+        self.count
+    }
+
+    /// The mean (0 before the first value).
+    pub fn mean(&self) -> f64 {
+        self.mean
+    }
+
+    /// Σ (x_i − mean)² / (n − 1); `None` for fewer than two values.
+    pub fn sample_variance(&self) -> Option<f64> {
+        (self.count >= 2).then(|| self.sum_squared_deviations / (self.count - 1) as f64)
+    }
+
+    /// √(s² / n); `None` for fewer than two values.
+    pub fn std_error(&self) -> Option<f64> {
+        self.sample_variance()
+            .map(|variance| (variance / self.count as f64).sqrt())
+    }
+}
+
+fn check_probability(p: f64) -> Result<()> {
+    if p > 0.0 && p < 1.0 {
+        Ok(())
+    } else {
+        Err(Error::InvalidParameter {
+            name: "probability",
+            reason: format!("a quantile needs a probability strictly between 0 and 1, got {p}"),
+        })
+    }
+}
+
+/// The p-quantile of the standard normal distribution, Φ⁻¹(p).
+///
+/// ```
+/// use ope_core::stats::{Z_95, normal_quantile};
+/// assert!((normal_quantile(0.975)? - Z_95).abs() < 1e-12);
+/// # Ok::<(), ope_core::Error>(())
+/// ```
+///
+/// # Errors
+/// [`Error::InvalidParameter`] unless 0 < p < 1.
+pub fn normal_quantile(p: f64) -> Result<f64> {
+    check_probability(p)?;
+    Ok(standard_normal().inverse_cdf(p))
+}
+
+/// The p-quantile of Student's t distribution with `degrees_of_freedom` ν (the normal's when ν
+/// is infinite): the multiplier of a standard error in a t interval, for example
+/// `student_t_quantile(0.975, 9.0)` = 2.262… for 10 values.
+///
+/// ```
+/// use ope_core::stats::student_t_quantile;
+/// // Standard tables: t(0.975; 9) = 2.262157.
+/// assert!((student_t_quantile(0.975, 9.0)? - 2.262_157).abs() < 1e-6);
+/// # Ok::<(), ope_core::Error>(())
+/// ```
+///
+/// # Errors
+/// [`Error::InvalidParameter`] unless 0 < p < 1 and ν > 0.
+pub fn student_t_quantile(p: f64, degrees_of_freedom: f64) -> Result<f64> {
+    check_probability(p)?;
+    if degrees_of_freedom.is_infinite() && degrees_of_freedom > 0.0 {
+        return normal_quantile(p);
+    }
+    Ok(students_t(degrees_of_freedom)?.inverse_cdf(p))
+}
+
+/// P(|Z| ≥ |z|) for a standard normal Z; NaN for a NaN z.
+pub fn two_sided_normal_p_value(z: f64) -> f64 {
+    if z.is_nan() {
+        return f64::NAN;
+    }
+    2.0 * standard_normal().cdf(-z.abs())
+}
+
+/// P(|T| ≥ |t|) for Student's t with `degrees_of_freedom` (the normal when infinite); NaN when
+/// either is NaN or ν ≤ 0.
+pub fn two_sided_t_p_value(t: f64, degrees_of_freedom: f64) -> f64 {
+    if t.is_nan() || degrees_of_freedom.is_nan() || degrees_of_freedom <= 0.0 {
+        return f64::NAN;
+    }
+    if t.is_infinite() {
+        return 0.0;
+    }
+    if degrees_of_freedom.is_infinite() {
+        return two_sided_normal_p_value(t);
+    }
+    match students_t(degrees_of_freedom) {
+        Ok(distribution) => 2.0 * distribution.cdf(-t.abs()),
+        Err(_) => f64::NAN,
+    }
+}
+
+fn standard_normal() -> Normal {
+    Normal::standard()
+}
+
+fn students_t(degrees_of_freedom: f64) -> Result<StudentsT> {
+    StudentsT::new(0.0, 1.0, degrees_of_freedom).map_err(|error| Error::InvalidParameter {
+        name: "degrees_of_freedom",
+        reason: format!("must be positive, got {degrees_of_freedom} ({error})"),
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn p_values_and_quantiles_match_tabulated_values() {
+        // z = 1.959964 is the two-sided 5% point of the normal.
+        assert!((two_sided_normal_p_value(1.959_964) - 0.05).abs() < 1e-6);
+        assert!((two_sided_t_p_value(1.959_964, f64::INFINITY) - 0.05).abs() < 1e-6);
+        // Student's t: the two-sided 5% points for 4 and 19 degrees of freedom are 2.776445
+        // and 2.093024 (standard tables); for 1 degree of freedom P(|T| > 1) = 1/2 exactly
+        // (the Cauchy distribution).
+        assert!((two_sided_t_p_value(2.776_445, 4.0) - 0.05).abs() < 1e-6);
+        assert!((two_sided_t_p_value(2.093_024, 19.0) - 0.05).abs() < 1e-6);
+        assert!((two_sided_t_p_value(1.0, 1.0) - 0.5).abs() < 1e-12);
+        assert_eq!(two_sided_t_p_value(f64::INFINITY, 5.0), 0.0);
+        assert!(two_sided_t_p_value(1.0, 0.0).is_nan());
+        assert!((student_t_quantile(0.975, 4.0).unwrap() - 2.776_445).abs() < 1e-6);
+        assert!((student_t_quantile(0.025, 19.0).unwrap() + 2.093_024).abs() < 1e-6);
+        assert_eq!(
+            student_t_quantile(0.975, f64::INFINITY).unwrap(),
+            normal_quantile(0.975).unwrap()
+        );
+        assert!((normal_quantile(0.975).unwrap() - Z_95).abs() < 1e-12);
+        for p in [0.0, 1.0, f64::NAN, -0.5] {
+            assert!(normal_quantile(p).is_err(), "{p}");
+            assert!(student_t_quantile(p, 3.0).is_err(), "{p}");
+        }
+        assert!(student_t_quantile(0.5, -1.0).is_err());
+    }
+
+    #[test]
+    fn one_pass_and_two_pass_moments_agree_with_the_hand_computation() {
+        // 1, 2, 6, 7: mean 4, Σ(x − 4)² = 9 + 4 + 4 + 9 = 26, s² = 26/3, SE = √(26/12).
+        let values = [1.0, 2.0, 6.0, 7.0];
+        let summary = Summary::of(&values).unwrap();
+        assert_eq!(summary.mean, 4.0);
+        assert_eq!(summary.sample_variance, Some(26.0 / 3.0));
+        assert_eq!(summary.std_error(), Some((26.0f64 / 3.0 / 4.0).sqrt()));
+        let mut first = RunningMoments::new();
+        let mut second = RunningMoments::new();
+        values[..1].iter().for_each(|&x| first.push(x));
+        values[1..].iter().for_each(|&x| second.push(x));
+        let merged = first.merge(second);
+        assert_eq!(merged.count(), 4);
+        assert!((merged.mean() - 4.0).abs() < 1e-15);
+        assert!((merged.sample_variance().unwrap() - 26.0 / 3.0).abs() < 1e-14);
+        assert_eq!(merged.merge(RunningMoments::new()), merged);
+        assert_eq!(RunningMoments::new().merge(merged), merged);
+        // Too few values have no variance, and no values no mean.
+        assert_eq!(mean(&[]), None);
+        assert_eq!(sample_variance(&[3.0]), None);
+        assert_eq!(std_error(&[3.0]), None);
+        assert_eq!(RunningMoments::new().std_error(), None);
+    }
+}
