@@ -1,12 +1,12 @@
 //! Behavior Policy Gradient (Algorithm 1 of Hanna et al. 2017) and the on-policy baselines.
 
-use ope_core::gradient::{Baseline, BatchCoefficients, batch_gradient_coefficients};
+use ope_core::gradient::{Baseline, BatchCoefficients, OnOverflow, batch_gradient_coefficients};
 use ope_core::{DifferentiablePolicy, Environment, Estimator, UnbiasedEstimator};
 use serde::{Deserialize, Serialize};
 
 use ope_models::LearnedModel;
 
-use crate::collect::GradientRequest;
+use crate::collect::{BatchSpec, GradientRequest};
 use crate::method::{BehaviorSearch, Context, IterationOutcome, Update, stream};
 use crate::{Error, Result};
 
@@ -181,19 +181,23 @@ where
         };
         let gradient_done = match constant_baseline {
             Some(beta) if !self.frozen => {
-                context.collector.collect_with_gradient(
-                    context.environment,
-                    &self.behavior,
-                    context.evaluation_policy,
+                let spec = BatchSpec {
+                    environment: context.environment,
+                    behavior: &self.behavior,
+                    evaluation: context.evaluation_policy,
                     model,
-                    context.batch_size,
-                    context.seed,
-                    &[stream::BATCH, iteration as u64],
+                    n_trajectories: context.batch_size,
+                    seed: context.seed,
+                    stream: &[stream::BATCH, iteration as u64],
+                };
+                context.collector.collect_with_gradient(
+                    spec,
                     &mut context.batch,
                     GradientRequest {
                         estimator: self.config.estimator.estimator(),
                         baseline: beta,
                         divisor: k,
+                        on_overflow: OnOverflow::Error,
                     },
                     &mut self.coefficients,
                     &mut self.gradient,

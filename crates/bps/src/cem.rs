@@ -6,7 +6,7 @@ use ope_core::{DifferentiablePolicy, Environment, Estimator};
 use rand_distr::{Distribution, StandardNormal};
 use serde::{Deserialize, Serialize};
 
-use crate::collect::Batch;
+use crate::collect::{Batch, BatchSpec};
 use crate::method::{BehaviorSearch, Context, IterationOutcome, Update, stream};
 use crate::{Error, Result};
 
@@ -159,16 +159,16 @@ where
                 })
                 .collect();
             self.candidate.set_parameters(&theta)?;
-            let score = match context.collector.collect(
-                context.environment,
-                &self.candidate,
-                context.evaluation_policy,
-                None,
-                self.config.scoring_trajectories,
-                context.seed,
-                &[stream::CEM_SCORE, iteration as u64],
-                scoring,
-            ) {
+            let spec = BatchSpec {
+                environment: context.environment,
+                behavior: &self.candidate,
+                evaluation: context.evaluation_policy,
+                model: None,
+                n_trajectories: self.config.scoring_trajectories,
+                seed: context.seed,
+                stream: &[stream::CEM_SCORE, iteration as u64],
+            };
+            let score = match context.collector.collect(spec, scoring) {
                 Ok(()) => {
                     let is = Estimator::Is.per_trajectory_values(&scoring.data)?;
                     outcome.n_extra_steps += scoring.n_steps();

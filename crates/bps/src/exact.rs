@@ -474,9 +474,10 @@ pub struct BestBehavior {
     pub stop: DescentStop,
 }
 
-/// How far below E\[OPE²\] a decrease must reach to be told apart from the rounding of the
-/// forward recursion, in units of f64::EPSILON · E\[OPE²\].
-const ROUNDING_ULPS: f64 = 64.0;
+/// How large a decrease of E\[OPE²\] must be to count, in units of f64::EPSILON · E\[OPE²\]: a
+/// few ulps, so that a step too small to change E\[OPE²\] (or θ at all) is never accepted.
+/// (64 would also refuse some genuine last steps of the descents from θe on the gridworlds.)
+const ROUNDING_ULPS: f64 = 4.0;
 
 /// The Armijo constant: a step must achieve this fraction of the decrease its slope predicts.
 const ARMIJO: f64 = 1e-4;
@@ -513,10 +514,14 @@ impl ExactOracle<'_> {
                 stop = DescentStop::ZeroGradient;
                 break;
             }
-            let first_step = pairs.is_empty();
-            let Some((candidate, mse, g)) =
-                line_search(&evaluate, &theta, current, &direction, slope, first_step)
-            else {
+            let mut found = line_search(&evaluate, &theta, current, &direction, slope, &pairs);
+            if found.is_none() && !pairs.is_empty() {
+                // The curvature pairs may mislead far from the optimum: try steepest descent.
+                pairs.clear();
+                let (direction, slope) = descent_direction(&gradient, &mut pairs);
+                found = line_search(&evaluate, &theta, current, &direction, slope, &pairs);
+            }
+            let Some((candidate, mse, g)) = found else {
                 stop = DescentStop::NoDecrease;
                 break;
             };
@@ -575,10 +580,10 @@ fn line_search(
     current: ExactMse,
     direction: &[f64],
     slope: f64,
-    first_step: bool,
+    pairs: &CurvaturePairs,
 ) -> Option<(Vec<f64>, ExactMse, Vec<f64>)> {
     let rounding = ROUNDING_ULPS * f64::EPSILON * current.second_moment.abs();
-    let mut step = if first_step {
+    let mut step = if pairs.is_empty() {
         1.0 / direction.iter().fold(0.0f64, |m, d| m.max(d.abs()))
     } else {
         1.0

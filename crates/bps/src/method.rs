@@ -6,7 +6,7 @@ use ope_core::{DifferentiablePolicy, Environment, ValueModel};
 use serde::{Deserialize, Serialize};
 
 use crate::Result;
-use crate::collect::{Batch, Collector};
+use crate::collect::{Batch, BatchSpec, Collector};
 
 /// What a method needs to run an iteration: the problem and the shared collection buffers.
 pub struct Context<'a, E: Environment, P: DifferentiablePolicy<E::Observation, E::Action>> {
@@ -48,16 +48,16 @@ where
         model: Option<&dyn ValueModel<E::Observation, E::Action>>,
         iteration: usize,
     ) -> Result<()> {
-        self.collector.collect(
-            self.environment,
+        let spec = BatchSpec {
+            environment: self.environment,
             behavior,
-            self.evaluation_policy,
+            evaluation: self.evaluation_policy,
             model,
-            self.batch_size,
-            self.seed,
-            &[stream::BATCH, iteration as u64],
-            &mut self.batch,
-        )
+            n_trajectories: self.batch_size,
+            seed: self.seed,
+            stream: &[stream::BATCH, iteration as u64],
+        };
+        self.collector.collect(spec, &mut self.batch)
     }
 }
 

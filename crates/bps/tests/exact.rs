@@ -3,7 +3,7 @@
 //! and central finite differences of the MSE.
 
 use bps::Error;
-use bps::exact::{DescentConfig, ExactOracle, return_distribution, softmax_table};
+use bps::exact::{DescentConfig, DescentStop, ExactOracle, return_distribution, softmax_table};
 use ope_core::seeding::rng_for;
 use ope_core::{
     DoublyRobust, Estimator, ImportanceSampling, OffPolicyStep, PerDecisionImportanceSampling,
@@ -224,6 +224,64 @@ fn descent_lowers_the_mse_monotonically_below_on_policy() {
         "{floor} vs {}",
         best.mse.mse_per_trajectory
     );
+}
+
+#[test]
+fn descent_from_uniform_logits_reaches_the_same_stationary_point_as_from_theta_e() {
+    // π1 on the 4x4 gridworld is nearly deterministic, so uniform logits start at
+    // E[IS²] ≈ 1.9e42. The descent once stalled at an MSE of 9.8e11 with a gradient norm of
+    // 3.5e13 and called it converged, its line search accepting steps lost in rounding. It must
+    // now either reach the optimum found from θe (MSE 23.386, relative gradient norm 1e-5) or
+    // say it did not converge.
+    let gridworld = Gridworld::deterministic();
+    let path = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../../data/policies/gridworld-pi1.json"
+    );
+    let pi1 = ope_policies::SoftmaxTable::load_json(path).unwrap();
+    let oracle = ExactOracle::new(
+        gridworld.mdp(),
+        pi1.probability_matrix(),
+        Estimator::Is,
+        None,
+    )
+    .unwrap();
+    let config = DescentConfig::default();
+    let from_theta_e = oracle
+        .best_behavior(pi1.theta(), pi1.temperature(), config)
+        .unwrap();
+    let uniform = vec![0.0; pi1.theta().len()];
+    let from_uniform = oracle
+        .best_behavior(&uniform, pi1.temperature(), config)
+        .unwrap();
+    for best in [&from_theta_e, &from_uniform] {
+        assert!(best.converged, "{:?} {:?}", best.stop, best.mse);
+        assert_eq!(best.stop, DescentStop::Tolerance);
+        let (mse, gradient) = oracle
+            .mse_and_gradient(&best.logits, pi1.temperature())
+            .unwrap();
+        let norm = gradient.iter().map(|g| g * g).sum::<f64>().sqrt();
+        assert_eq!(norm, best.gradient_norm);
+        assert!(norm <= config.gradient_tolerance * mse.second_moment);
+    }
+    assert!(from_uniform.initial.mse_per_trajectory > 1e40);
+    let (a, b) = (
+        from_theta_e.mse.mse_per_trajectory,
+        from_uniform.mse.mse_per_trajectory,
+    );
+    assert!((a - b).abs() < 1e-7 * a, "{a} vs {b}");
+
+    // Stopped after two steps, far from the optimum, it says so.
+    let short = DescentConfig {
+        max_iterations: 2,
+        ..config
+    };
+    let early = oracle
+        .best_behavior(&uniform, pi1.temperature(), short)
+        .unwrap();
+    assert_eq!(early.stop, DescentStop::IterationLimit);
+    assert!(!early.converged, "{early:?}");
+    assert!(early.gradient_norm > config.gradient_tolerance * early.mse.second_moment);
 }
 
 #[test]

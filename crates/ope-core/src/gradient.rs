@@ -230,6 +230,40 @@ pub fn scaled_batch_gradient_coefficients<E: UnbiasedEstimator + ?Sized>(
     }
 }
 
+/// What happens to a batch's coefficients when they overflow f64.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum OnOverflow {
+    /// An error naming the first trajectory and step ([`batch_gradient_coefficients`]): for a
+    /// caller that needs the gradient itself.
+    #[default]
+    Error,
+    /// The coefficients are stored divided by a power of two
+    /// ([`scaled_batch_gradient_coefficients`]): for a caller that needs only the gradient's
+    /// direction.
+    Rescale,
+}
+
+impl OnOverflow {
+    /// [`batch_gradient_coefficients`] or [`scaled_batch_gradient_coefficients`].
+    ///
+    /// # Errors
+    /// As the function it calls.
+    pub fn batch_gradient_coefficients<E: UnbiasedEstimator + ?Sized>(
+        self,
+        estimator: &E,
+        data: &OffPolicyData,
+        baseline: Baseline,
+        out: &mut BatchCoefficients,
+    ) -> Result<()> {
+        match self {
+            OnOverflow::Error => batch_gradient_coefficients(estimator, data, baseline, out),
+            OnOverflow::Rescale => {
+                scaled_batch_gradient_coefficients(estimator, data, baseline, out)
+            }
+        }
+    }
+}
+
 fn check_inputs(data: &OffPolicyData, baseline: Baseline) -> Result<()> {
     if data.is_empty() {
         return Err(Error::EmptyDataset);

@@ -1,0 +1,394 @@
+//! One chunk's roll-outs, in lock-step or one trajectory at a time, and its estimator inputs.
+
+use ope_core::gradient::BatchCoefficients;
+use ope_core::seeding::{SeedRng, rng_for};
+use ope_core::{
+    DifferentiablePolicy, Environment, OffPolicyData, OffPolicyStep, Policy, Step, Trajectory,
+    rollout_into,
+};
+
+use super::BatchSpec;
+use crate::{Error, Result};
+
+/// Scratch memory of one chunk, reused from batch to batch.
+pub(super) struct Chunk<E: Environment, W> {
+    states: Vec<E::State>,
+    rngs: Vec<SeedRng>,
+    /// `slots[p]` is the index, within the chunk, of the trajectory in active position p.
+    slots: Vec<usize>,
+    observations: Vec<E::Observation>,
+    actions: Vec<E::Action>,
+    log_probs: Vec<f64>,
+    /// Every step of the chunk in the order the behavior policy sampled it (time step by time
+    /// step in lock-step, trajectory by trajectory otherwise): the rows of its recorded forward
+    /// passes, of πe's batched log-probabilities and of the gradient pass.
+    pub(super) row_observations: Vec<E::Observation>,
+    pub(super) row_actions: Vec<E::Action>,
+    /// The chunk-local index of each row's trajectory.
+    row_trajectories: Vec<usize>,
+    /// log πe of each row.
+    pub(super) row_target_log_probs: Vec<f64>,
+    /// The gradient pass's weight of each row.
+    pub(super) row_weights: Vec<f64>,
+    /// Whether the rows are in trajectory order (`rows` is then not used).
+    pub(super) rows_in_order: bool,
+    /// `rows[i]` is the row of the chunk's i-th step in trajectory order.
+    pub(super) rows: Vec<usize>,
+    /// Where the next step of each trajectory goes in trajectory order.
+    cursors: Vec<usize>,
+    /// The estimator inputs of the chunk's trajectories, in order.
+    pub(super) data: OffPolicyData,
+    /// The error of the chunk's last collection, if any.
+    pub(super) error: Option<Error>,
+    /// The chunk's MSE-gradient coefficients, when asked for with the batch.
+    pub(super) coefficients: BatchCoefficients,
+    /// The error of computing them, if any.
+    pub(super) coefficient_error: Option<Error>,
+    pub(super) behavior_workspace: W,
+    pub(super) evaluation_workspace: W,
+    /// The chunk's share of the weighted gradient.
+    pub(super) gradient: Vec<f64>,
+}
+
+impl<E: Environment, W> Chunk<E, W> {
+    /// Empty buffers, with workspaces of the two policies.
+    pub(super) fn new<P>(behavior: &P, evaluation: &P) -> Self
+    where
+        P: Policy<E::Observation, E::Action, Workspace = W>,
+    {
+        Self {
+            states: Vec::new(),
+            rngs: Vec::new(),
+            slots: Vec::new(),
+            observations: Vec::new(),
+            actions: Vec::new(),
+            log_probs: Vec::new(),
+            row_observations: Vec::new(),
+            row_actions: Vec::new(),
+            row_trajectories: Vec::new(),
+            row_target_log_probs: Vec::new(),
+            row_weights: Vec::new(),
+            rows_in_order: true,
+            rows: Vec::new(),
+            cursors: Vec::new(),
+            data: OffPolicyData::new(1.0).expect("1 is a valid discount"),
+            error: None,
+            coefficients: BatchCoefficients::default(),
+            coefficient_error: None,
+            behavior_workspace: behavior.workspace(),
+            evaluation_workspace: evaluation.workspace(),
+            gradient: Vec::new(),
+        }
+    }
+
+    /// The number of steps in the chunk's last batch.
+    pub(super) fn n_rows(&self) -> usize {
+        self.row_observations.len()
+    }
+
+    /// The row of the chunk's i-th step in trajectory order.
+    pub(super) fn row(&self, i: usize) -> usize {
+        if self.rows_in_order { i } else { self.rows[i] }
+    }
+}
+
+/// A chunk-local error made global: the trajectory it names is counted from `offset`.
+pub(super) fn offset_trajectory(mut error: ope_core::Error, offset: usize) -> ope_core::Error {
+    match &mut error {
+        ope_core::Error::NonFinite { trajectory, .. }
+        | ope_core::Error::WeightOverflow { trajectory, .. } => *trajectory += offset,
+        _ => {}
+    }
+    error
+}
+
+/// Rolls out trajectories `first_index..` of the batch `spec` into `trajectories` and builds
+/// their estimator inputs: the roll-out, πe's log-probabilities of every row, and the
+/// validated data.
+pub(super) fn collect_chunk<E, P>(
+    spec: BatchSpec<'_, E, P>,
+    same_distribution: bool,
+    first_index: usize,
+    chunk: &mut Chunk<E, P::Workspace>,
+    trajectories: &mut [Trajectory<E::Observation, E::Action>],
+) -> Result<()>
+where
+    E: Environment,
+    P: DifferentiablePolicy<E::Observation, E::Action>,
+{
+    roll_out(spec, first_index, chunk, trajectories)?;
+    // The roll-out stored the behavior policy's log-probabilities; πe's replace them unless
+    // they are the same.
+    if !same_distribution {
+        spec.evaluation.log_prob_batch(
+            &chunk.row_observations,
+            &chunk.row_actions,
+            &mut chunk.row_target_log_probs,
+            &mut chunk.evaluation_workspace,
+        );
+    }
+    build_data(spec, first_index, chunk, trajectories)
+}
+
+/// The roll-out of a chunk, recorded by the behavior policy for the gradient pass: in
+/// lock-step for a policy that prefers batches, one trajectory at a time otherwise.
+fn roll_out<E, P>(
+    spec: BatchSpec<'_, E, P>,
+    first_index: usize,
+    chunk: &mut Chunk<E, P::Workspace>,
+    trajectories: &mut [Trajectory<E::Observation, E::Action>],
+) -> Result<()>
+where
+    E: Environment,
+    P: DifferentiablePolicy<E::Observation, E::Action>,
+{
+    chunk.row_observations.clear();
+    chunk.row_actions.clear();
+    chunk.row_trajectories.clear();
+    chunk.row_target_log_probs.clear();
+    let mut path = Vec::with_capacity(spec.stream.len() + 1);
+    path.extend_from_slice(spec.stream);
+    path.push(0);
+    let behavior = spec.behavior;
+    behavior.start_recording(&mut chunk.behavior_workspace);
+    let rolled_out = if behavior.prefers_batches() {
+        roll_out_lock_step(spec, &mut path, first_index, chunk, trajectories)
+    } else {
+        roll_out_one_by_one(spec, &mut path, first_index, chunk, trajectories)
+    };
+    behavior.stop_recording(&mut chunk.behavior_workspace);
+    rolled_out?;
+    chunk.rows_in_order = !behavior.prefers_batches();
+    if !chunk.rows_in_order {
+        index_rows(chunk, trajectories);
+    }
+    Ok(())
+}
+
+/// Fills `chunk.data` with the rewards, log-ratios and model values of `trajectories`.
+fn build_data<E, P>(
+    spec: BatchSpec<'_, E, P>,
+    first_index: usize,
+    chunk: &mut Chunk<E, P::Workspace>,
+    trajectories: &[Trajectory<E::Observation, E::Action>],
+) -> Result<()>
+where
+    E: Environment,
+    P: Policy<E::Observation, E::Action>,
+{
+    let discount = spec.environment.discount();
+    if chunk.data.discount() != discount {
+        chunk.data = OffPolicyData::new(discount)?;
+    }
+    chunk.data.clear();
+    let horizon = spec.environment.horizon();
+    let mut offset = 0;
+    for trajectory in trajectories {
+        let (targets, rows, in_order) = (
+            &chunk.row_target_log_probs,
+            &chunk.rows,
+            chunk.rows_in_order,
+        );
+        let steps = trajectory.steps.iter().enumerate().map(|(t, step)| {
+            let row = if in_order {
+                offset + t
+            } else {
+                rows[offset + t]
+            };
+            let (v_hat, q_hat) = match spec.model {
+                Some(model) => (
+                    model.state_value(&step.observation, horizon - t),
+                    model.action_value(&step.observation, &step.action, horizon - t),
+                ),
+                None => (0.0, 0.0),
+            };
+            OffPolicyStep {
+                reward: step.reward,
+                log_ratio: targets[row] - step.behavior_log_prob,
+                v_hat,
+                q_hat,
+            }
+        });
+        chunk
+            .data
+            .push(steps)
+            .map_err(|error| offset_trajectory(error, first_index))?;
+        offset += trajectory.len();
+    }
+    Ok(())
+}
+
+/// Fills `chunk.rows` from `chunk.row_trajectories`: the rows of each trajectory, in the order
+/// they were sampled, are its steps in time order.
+fn index_rows<E: Environment, W>(
+    chunk: &mut Chunk<E, W>,
+    trajectories: &[Trajectory<E::Observation, E::Action>],
+) {
+    chunk.cursors.clear();
+    let mut start = 0;
+    for trajectory in trajectories {
+        chunk.cursors.push(start);
+        start += trajectory.len();
+    }
+    chunk.rows.clear();
+    chunk.rows.resize(start, 0);
+    for (row, &trajectory) in chunk.row_trajectories.iter().enumerate() {
+        let cursor = &mut chunk.cursors[trajectory];
+        chunk.rows[*cursor] = row;
+        *cursor += 1;
+    }
+}
+
+/// Rolls out the trajectories of one chunk one after the other, for policies that gain nothing
+/// from batches: each trajectory draws from its own generator in the same order as in
+/// lock-step, so the trajectories are the same.
+fn roll_out_one_by_one<E, P>(
+    spec: BatchSpec<'_, E, P>,
+    path: &mut [u64],
+    first_index: usize,
+    chunk: &mut Chunk<E, P::Workspace>,
+    trajectories: &mut [Trajectory<E::Observation, E::Action>],
+) -> Result<()>
+where
+    E: Environment,
+    P: Policy<E::Observation, E::Action>,
+{
+    let last = path.len() - 1;
+    for (c, trajectory) in trajectories.iter_mut().enumerate() {
+        path[last] = (first_index + c) as u64;
+        let mut rng = rng_for(spec.seed, path);
+        rollout_into(
+            spec.environment,
+            spec.behavior,
+            &mut rng,
+            &mut chunk.behavior_workspace,
+            trajectory,
+        )?;
+        for step in &trajectory.steps {
+            chunk.row_observations.push(step.observation.clone());
+            chunk.row_actions.push(step.action.clone());
+            chunk.row_trajectories.push(c);
+            chunk.row_target_log_probs.push(step.behavior_log_prob);
+        }
+    }
+    Ok(())
+}
+
+/// Runs the trajectories of one chunk in lock-step until each terminates or reaches the
+/// horizon. Active trajectories are kept in positions 0..n_active so that the policy sees one
+/// contiguous batch per time step.
+fn roll_out_lock_step<E, P>(
+    spec: BatchSpec<'_, E, P>,
+    path: &mut [u64],
+    first_index: usize,
+    chunk: &mut Chunk<E, P::Workspace>,
+    trajectories: &mut [Trajectory<E::Observation, E::Action>],
+) -> Result<()>
+where
+    E: Environment,
+    P: Policy<E::Observation, E::Action>,
+{
+    let environment = spec.environment;
+    chunk.states.clear();
+    chunk.rngs.clear();
+    chunk.slots.clear();
+    let last = path.len() - 1;
+    for (c, trajectory) in trajectories.iter_mut().enumerate() {
+        trajectory.clear();
+        path[last] = (first_index + c) as u64;
+        let mut rng = rng_for(spec.seed, path);
+        chunk.states.push(environment.reset(&mut rng));
+        chunk.rngs.push(rng);
+        chunk.slots.push(c);
+    }
+    let mut n_active = trajectories.len();
+    for _ in 0..environment.horizon() {
+        if n_active == 0 {
+            break;
+        }
+        sample_active(environment, spec.behavior, chunk, n_active);
+        n_active = step_active(environment, chunk, trajectories, n_active)?;
+    }
+    for p in 0..n_active {
+        trajectories[chunk.slots[p]].final_observation =
+            Some(environment.observe(&chunk.states[p]));
+    }
+    Ok(())
+}
+
+/// One batched call of the behavior policy for the `n_active` active trajectories, recorded as
+/// rows.
+fn sample_active<E, P>(
+    environment: &E,
+    behavior: &P,
+    chunk: &mut Chunk<E, P::Workspace>,
+    n_active: usize,
+) where
+    E: Environment,
+    P: Policy<E::Observation, E::Action>,
+{
+    chunk.observations.clear();
+    chunk.observations.extend(
+        chunk.states[..n_active]
+            .iter()
+            .map(|s| environment.observe(s)),
+    );
+    chunk.actions.resize(n_active, E::Action::default());
+    chunk.log_probs.resize(n_active, 0.0);
+    behavior.sample_batch(
+        &chunk.observations,
+        &mut chunk.rngs[..n_active],
+        &mut chunk.actions[..n_active],
+        &mut chunk.log_probs[..n_active],
+        &mut chunk.behavior_workspace,
+    );
+    chunk
+        .row_observations
+        .extend_from_slice(&chunk.observations);
+    chunk
+        .row_actions
+        .extend_from_slice(&chunk.actions[..n_active]);
+    chunk
+        .row_trajectories
+        .extend_from_slice(&chunk.slots[..n_active]);
+    chunk
+        .row_target_log_probs
+        .extend_from_slice(&chunk.log_probs[..n_active]);
+}
+
+/// Steps every active trajectory with its sampled action; a trajectory that terminates leaves
+/// the active positions. Returns the new number of active trajectories.
+fn step_active<E: Environment, W>(
+    environment: &E,
+    chunk: &mut Chunk<E, W>,
+    trajectories: &mut [Trajectory<E::Observation, E::Action>],
+    mut n_active: usize,
+) -> Result<usize> {
+    let mut p = 0;
+    while p < n_active {
+        let transition =
+            environment.step(&mut chunk.states[p], &chunk.actions[p], &mut chunk.rngs[p])?;
+        let trajectory = &mut trajectories[chunk.slots[p]];
+        trajectory.steps.push(Step {
+            observation: chunk.observations[p].clone(),
+            action: chunk.actions[p].clone(),
+            reward: transition.reward,
+            behavior_log_prob: chunk.log_probs[p],
+        });
+        if transition.terminated {
+            trajectory.terminated = true;
+            trajectory.final_observation = Some(environment.observe(&chunk.states[p]));
+            // Move the last active trajectory into this position; it has not stepped yet.
+            n_active -= 1;
+            chunk.states.swap(p, n_active);
+            chunk.rngs.swap(p, n_active);
+            chunk.slots.swap(p, n_active);
+            chunk.observations.swap(p, n_active);
+            chunk.actions.swap(p, n_active);
+            chunk.log_probs.swap(p, n_active);
+        } else {
+            p += 1;
+        }
+    }
+    Ok(n_active)
+}
