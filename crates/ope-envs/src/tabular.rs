@@ -474,6 +474,51 @@ impl TabularMdpBuilder {
     /// its reward is not finite, or a pair's probabilities do not sum to 1 within
     /// [`PROBABILITY_TOLERANCE`].
     pub fn build(&self) -> Result<TabularMdp> {
+        let (horizon, start) = self.checked_header()?;
+        let n_pairs = self.n_states * self.n_actions;
+        let mut offsets = Vec::with_capacity(n_pairs + 1);
+        offsets.push(0);
+        let n_outcomes = self.outcomes.iter().map(Vec::len).sum();
+        let mut outcomes = Vec::with_capacity(n_outcomes);
+        let mut thresholds = Vec::with_capacity(n_outcomes);
+        let mut draws = Vec::with_capacity(n_pairs);
+        for state in 0..self.n_states {
+            for action in 0..self.n_actions {
+                let pair_outcomes = &self.outcomes[state * self.n_actions + action];
+                self.check_pair(state, action, pair_outcomes)?;
+                if self.terminal[state] {
+                    draws.push(Draw::Fixed(0));
+                } else {
+                    draws.push(sampler(
+                        pair_outcomes.iter().map(|o| o.probability),
+                        &mut thresholds,
+                    ));
+                    outcomes.extend_from_slice(pair_outcomes);
+                }
+                offsets.push(outcomes.len());
+            }
+        }
+        let mut start_thresholds = Vec::with_capacity(self.n_states);
+        let start_draw = sampler(start.iter().copied(), &mut start_thresholds);
+        Ok(TabularMdp {
+            n_states: self.n_states,
+            n_actions: self.n_actions,
+            offsets,
+            outcomes,
+            thresholds,
+            draws,
+            terminal: self.terminal.clone(),
+            start: start.to_vec(),
+            start_thresholds,
+            start_draw,
+            horizon,
+            discount: self.discount,
+        })
+    }
+
+    /// The sizes, the first recorded error, the horizon, the discount and the start
+    /// distribution checked; the horizon and the start distribution.
+    fn checked_header(&self) -> Result<(usize, &[f64])> {
         let fail = |reason: String| Err(Error::InvalidMdp { reason });
         if self.n_states == 0 || self.n_actions == 0 {
             return fail(format!(
@@ -507,76 +552,46 @@ impl TabularMdpBuilder {
         }
         check_distribution("the start distribution", start.iter().copied())
             .map_err(|reason| Error::InvalidMdp { reason })?;
+        Ok((horizon, start))
+    }
 
-        let n_pairs = self.n_states * self.n_actions;
-        let mut offsets = Vec::with_capacity(n_pairs + 1);
-        offsets.push(0);
-        let n_outcomes = self.outcomes.iter().map(Vec::len).sum();
-        let mut outcomes = Vec::with_capacity(n_outcomes);
-        let mut thresholds = Vec::with_capacity(n_outcomes);
-        let mut draws = Vec::with_capacity(n_pairs);
-        for state in 0..self.n_states {
-            for action in 0..self.n_actions {
-                let pair_outcomes = &self.outcomes[state * self.n_actions + action];
-                let pair = format!("the outcomes of state {state}, action {action}");
-                if self.terminal[state] {
-                    if !pair_outcomes.is_empty() {
-                        return fail(format!(
-                            "state {state} is terminal but action {action} has outcomes; a \
-                             terminal state ends the episode and has none"
-                        ));
-                    }
-                    draws.push(Draw::Fixed(0));
-                } else {
-                    if pair_outcomes.is_empty() {
-                        return fail(format!(
-                            "state {state}, action {action} has no outcomes (every action of a \
-                             non-terminal state needs at least one)"
-                        ));
-                    }
-                    for (i, outcome) in pair_outcomes.iter().enumerate() {
-                        if outcome.next_state >= self.n_states {
-                            return fail(format!(
-                                "outcome {i} of state {state}, action {action} leads to state {}, \
-                                 out of range ({} states)",
-                                outcome.next_state, self.n_states
-                            ));
-                        }
-                        if !outcome.reward.is_finite() {
-                            return fail(format!(
-                                "outcome {i} of state {state}, action {action} has a non-finite \
-                                 reward ({})",
-                                outcome.reward
-                            ));
-                        }
-                    }
-                    check_distribution(&pair, pair_outcomes.iter().map(|o| o.probability))
-                        .map_err(|reason| Error::InvalidMdp { reason })?;
-                    draws.push(sampler(
-                        pair_outcomes.iter().map(|o| o.probability),
-                        &mut thresholds,
-                    ));
-                    outcomes.extend_from_slice(pair_outcomes);
-                }
-                offsets.push(outcomes.len());
+    /// Checks the outcomes of one pair: none for a terminal state; otherwise at least one,
+    /// each to a state in range with a finite reward, their probabilities a distribution.
+    fn check_pair(&self, state: usize, action: usize, pair_outcomes: &[Outcome]) -> Result<()> {
+        let fail = |reason: String| Err(Error::InvalidMdp { reason });
+        if self.terminal[state] {
+            if !pair_outcomes.is_empty() {
+                return fail(format!(
+                    "state {state} is terminal but action {action} has outcomes; a terminal \
+                     state ends the episode and has none"
+                ));
+            }
+            return Ok(());
+        }
+        if pair_outcomes.is_empty() {
+            return fail(format!(
+                "state {state}, action {action} has no outcomes (every action of a \
+                 non-terminal state needs at least one)"
+            ));
+        }
+        for (i, outcome) in pair_outcomes.iter().enumerate() {
+            if outcome.next_state >= self.n_states {
+                return fail(format!(
+                    "outcome {i} of state {state}, action {action} leads to state {}, out of \
+                     range ({} states)",
+                    outcome.next_state, self.n_states
+                ));
+            }
+            if !outcome.reward.is_finite() {
+                return fail(format!(
+                    "outcome {i} of state {state}, action {action} has a non-finite reward ({})",
+                    outcome.reward
+                ));
             }
         }
-        let mut start_thresholds = Vec::with_capacity(self.n_states);
-        let start_draw = sampler(start.iter().copied(), &mut start_thresholds);
-        Ok(TabularMdp {
-            n_states: self.n_states,
-            n_actions: self.n_actions,
-            offsets,
-            outcomes,
-            thresholds,
-            draws,
-            terminal: self.terminal.clone(),
-            start: start.clone(),
-            start_thresholds,
-            start_draw,
-            horizon,
-            discount: self.discount,
-        })
+        let pair = format!("the outcomes of state {state}, action {action}");
+        check_distribution(&pair, pair_outcomes.iter().map(|o| o.probability))
+            .map_err(|reason| Error::InvalidMdp { reason })
     }
 }
 

@@ -136,103 +136,107 @@ fn build_error(edit: impl FnOnce(&mut TabularMdpBuilder)) -> String {
     }
 }
 
+/// A one-state, one-action MDP of horizon 1 whose single outcome is `outcome`, started in 0.
+fn one_state(outcome: Outcome) -> TabularMdpBuilder {
+    let mut builder = TabularMdp::builder(1, 1);
+    builder.horizon(1).start_state(0).outcome(0, 0, outcome);
+    builder
+}
+
+fn has(message: String, needle: &str) {
+    assert!(
+        message.contains(needle),
+        "{message:?} should mention {needle:?}"
+    );
+}
+
 #[test]
-fn invalid_mdps_are_errors_that_say_what_is_wrong() {
-    let has = |message: String, needle: &str| {
-        assert!(
-            message.contains(needle),
-            "{message:?} should mention {needle:?}"
-        );
-    };
-    has(
-        build_error(|b| {
-            b.outcome(1, 0, Outcome::new(0, 0.1, 0.0));
-        }),
-        "sum to 1.1",
-    );
-    has(
-        build_error(|b| {
-            b.outcome(0, 0, Outcome::new(2, -0.5, 0.0));
-        }),
-        "outside [0, 1]",
-    );
-    has(
-        build_error(|b| {
-            b.outcome(2, 0, Outcome::new(0, 1.0, 0.0));
-        }),
-        "state 2 is terminal",
-    );
-    has(
-        build_error(|b| {
-            b.outcome(5, 0, Outcome::new(0, 1.0, 0.0));
-        }),
-        "state 5 is out of range",
-    );
-    has(
-        build_error(|b| {
-            b.outcome(0, 2, Outcome::new(0, 1.0, 0.0));
-        }),
-        "action 2 of state 0 is out of range",
-    );
-    has(
-        build_error(|b| {
-            b.horizon(0);
-        }),
-        "horizon",
-    );
-    has(
-        build_error(|b| {
-            b.discount(1.5);
-        }),
-        "discount",
-    );
-    has(
-        build_error(|b| {
-            b.start_distribution(vec![0.5, 0.6, 0.0]);
-        }),
-        "start distribution",
-    );
-    has(
-        build_error(|b| {
-            b.start_distribution(vec![1.0]);
-        }),
-        "1 entries",
-    );
+fn invalid_edits_of_an_mdp_are_errors_that_say_what_is_wrong() {
+    // Edits of the valid small MDP, each with what its error must say.
+    let edits: [(fn(&mut TabularMdpBuilder), &str); 9] = [
+        (
+            |b| {
+                b.outcome(1, 0, Outcome::new(0, 0.1, 0.0));
+            },
+            "sum to 1.1",
+        ),
+        (
+            |b| {
+                b.outcome(0, 0, Outcome::new(2, -0.5, 0.0));
+            },
+            "outside [0, 1]",
+        ),
+        (
+            |b| {
+                b.outcome(2, 0, Outcome::new(0, 1.0, 0.0));
+            },
+            "state 2 is terminal",
+        ),
+        (
+            |b| {
+                b.outcome(5, 0, Outcome::new(0, 1.0, 0.0));
+            },
+            "state 5 is out of range",
+        ),
+        (
+            |b| {
+                b.outcome(0, 2, Outcome::new(0, 1.0, 0.0));
+            },
+            "action 2 of state 0 is out of range",
+        ),
+        (
+            |b| {
+                b.horizon(0);
+            },
+            "horizon",
+        ),
+        (
+            |b| {
+                b.discount(1.5);
+            },
+            "discount",
+        ),
+        (
+            |b| {
+                b.start_distribution(vec![0.5, 0.6, 0.0]);
+            },
+            "start distribution",
+        ),
+        (
+            |b| {
+                b.start_distribution(vec![1.0]);
+            },
+            "1 entries",
+        ),
+    ];
+    for (edit, needle) in edits {
+        has(build_error(edit), needle);
+    }
+    assert!(small_mdp().build().unwrap().with_horizon(0).is_err());
+}
+
+#[test]
+fn incomplete_mdps_are_errors_that_say_what_is_wrong() {
     let mut missing = TabularMdp::builder(2, 1);
     missing
         .horizon(1)
         .start_state(0)
         .outcome(0, 0, Outcome::new(1, 1.0, 0.0));
-    has(
-        missing.build().unwrap_err().to_string(),
-        "state 1, action 0 has no outcomes",
-    );
-    let mut bad_next = TabularMdp::builder(1, 1);
-    bad_next
-        .horizon(1)
-        .start_state(0)
-        .outcome(0, 0, Outcome::new(3, 1.0, 0.0));
-    has(
-        bad_next.build().unwrap_err().to_string(),
-        "leads to state 3",
-    );
-    let mut bad_reward = TabularMdp::builder(1, 1);
-    bad_reward
-        .horizon(1)
-        .start_state(0)
-        .outcome(0, 0, Outcome::new(0, 1.0, f64::NAN));
-    has(
-        bad_reward.build().unwrap_err().to_string(),
-        "non-finite reward",
-    );
     let mut no_start = TabularMdp::builder(1, 1);
     no_start.horizon(1).outcome(0, 0, Outcome::new(0, 1.0, 0.0));
-    has(no_start.build().unwrap_err().to_string(), "start");
-    has(
-        TabularMdp::builder(0, 1).build().unwrap_err().to_string(),
-        "at least one state",
-    );
-    assert!(small_mdp().build().unwrap().with_horizon(0).is_err());
+    let builders = [
+        (missing, "state 1, action 0 has no outcomes"),
+        (one_state(Outcome::new(3, 1.0, 0.0)), "leads to state 3"),
+        (
+            one_state(Outcome::new(0, 1.0, f64::NAN)),
+            "non-finite reward",
+        ),
+        (no_start, "start"),
+        (TabularMdp::builder(0, 1), "at least one state"),
+    ];
+    for (builder, needle) in builders {
+        has(builder.build().unwrap_err().to_string(), needle);
+    }
 }
 
 #[test]

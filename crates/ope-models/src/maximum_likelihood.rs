@@ -20,7 +20,7 @@
 //! Σ_{s'} P̂(s'|s,a) r̂(s,a,s') = Σ_{s'} (n_{s'}/n)(Σ_{s'} r / n_{s'}) = (Σ r)/n, the per-pair mean.
 
 use ope_core::{Policy, Trajectory, ValueModel};
-use ope_envs::{FiniteHorizonValues, Outcome, TabularMdp, tabulate_policy};
+use ope_envs::{FiniteHorizonValues, Outcome, TabularMdp, TabularMdpBuilder, tabulate_policy};
 use serde::{Deserialize, Serialize};
 
 use crate::{Error, LearnedModel, Result};
@@ -479,80 +479,88 @@ impl MaximumLikelihoodModel {
         trajectories: &[Trajectory<usize, usize>],
         newly_terminal: &mut Vec<usize>,
     ) -> Result<()> {
-        let (n_states, n_actions) = (self.config.n_states, self.config.n_actions);
-        let invalid = |trajectory, step, reason| Error::InvalidTrajectory {
-            trajectory,
-            step,
-            reason,
-        };
         // Final states first, so that a terminal state revealed anywhere in the batch is known
         // when the steps are checked.
         for (j, trajectory) in trajectories.iter().enumerate() {
-            let Some(final_state) = trajectory.final_observation else {
-                return Err(invalid(
-                    j,
-                    None,
-                    "has no final observation S_T; a tabular model needs the state the last \
-                     step led to (roll-outs always record it)"
-                        .into(),
-                ));
-            };
-            if final_state >= n_states {
-                return Err(invalid(
-                    j,
-                    None,
-                    format!("final state {final_state} is out of range ({n_states} states)"),
-                ));
-            }
-            if trajectory.terminated && !self.terminal[final_state] {
-                if self.has_decisions(final_state) {
-                    return Err(invalid(
-                        j,
-                        None,
-                        format!(
-                            "ends in state {final_state} as terminal, but earlier data took \
-                             actions in that state"
-                        ),
-                    ));
-                }
-                self.terminal[final_state] = true;
-                newly_terminal.push(final_state);
-            }
+            self.check_final_state(j, trajectory, newly_terminal)?;
         }
         for (j, trajectory) in trajectories.iter().enumerate() {
-            for (t, step) in trajectory.steps.iter().enumerate() {
-                let (state, action) = (step.observation, step.action);
-                if state >= n_states {
-                    return Err(invalid(
-                        j,
-                        Some(t),
-                        format!("state {state} is out of range ({n_states} states)"),
-                    ));
-                }
-                if action >= n_actions {
-                    return Err(invalid(
-                        j,
-                        Some(t),
-                        format!("action {action} is out of range ({n_actions} actions)"),
-                    ));
-                }
-                if !step.reward.is_finite() {
-                    return Err(invalid(
-                        j,
-                        Some(t),
-                        format!("the reward is not finite ({})", step.reward),
-                    ));
-                }
-                if self.terminal[state] {
-                    return Err(invalid(
-                        j,
-                        Some(t),
-                        format!(
-                            "takes an action in state {state}, which the data shows is terminal \
-                             (an episode ends on entering a terminal state)"
-                        ),
-                    ));
-                }
+            self.check_steps(j, trajectory)?;
+        }
+        Ok(())
+    }
+
+    /// Checks that trajectory `j` records a final state in range and, if it ended there, that
+    /// the state may be terminal; marks it terminal.
+    fn check_final_state(
+        &mut self,
+        j: usize,
+        trajectory: &Trajectory<usize, usize>,
+        newly_terminal: &mut Vec<usize>,
+    ) -> Result<()> {
+        let n_states = self.config.n_states;
+        let invalid = |reason| Error::InvalidTrajectory {
+            trajectory: j,
+            step: None,
+            reason,
+        };
+        let Some(final_state) = trajectory.final_observation else {
+            return Err(invalid(
+                "has no final observation S_T; a tabular model needs the state the last \
+                 step led to (roll-outs always record it)"
+                    .into(),
+            ));
+        };
+        if final_state >= n_states {
+            return Err(invalid(format!(
+                "final state {final_state} is out of range ({n_states} states)"
+            )));
+        }
+        if trajectory.terminated && !self.terminal[final_state] {
+            if self.has_decisions(final_state) {
+                return Err(invalid(format!(
+                    "ends in state {final_state} as terminal, but earlier data took actions in \
+                     that state"
+                )));
+            }
+            self.terminal[final_state] = true;
+            newly_terminal.push(final_state);
+        }
+        Ok(())
+    }
+
+    /// Checks that every step of trajectory `j` has a state and action in range, a finite
+    /// reward, and a state not known to be terminal.
+    fn check_steps(&self, j: usize, trajectory: &Trajectory<usize, usize>) -> Result<()> {
+        let (n_states, n_actions) = (self.config.n_states, self.config.n_actions);
+        for (t, step) in trajectory.steps.iter().enumerate() {
+            let invalid = |reason| Error::InvalidTrajectory {
+                trajectory: j,
+                step: Some(t),
+                reason,
+            };
+            let (state, action) = (step.observation, step.action);
+            if state >= n_states {
+                return Err(invalid(format!(
+                    "state {state} is out of range ({n_states} states)"
+                )));
+            }
+            if action >= n_actions {
+                return Err(invalid(format!(
+                    "action {action} is out of range ({n_actions} actions)"
+                )));
+            }
+            if !step.reward.is_finite() {
+                return Err(invalid(format!(
+                    "the reward is not finite ({})",
+                    step.reward
+                )));
+            }
+            if self.terminal[state] {
+                return Err(invalid(format!(
+                    "takes an action in state {state}, which the data shows is terminal (an \
+                     episode ends on entering a terminal state)"
+                )));
             }
         }
         Ok(())
@@ -641,52 +649,63 @@ fn build_mdp(
         }
         for action in 0..n_actions {
             let list = &counts[state * n_actions + action];
-            let n: u64 = list.iter().map(|c| c.count).sum();
-            match config.unvisited {
-                UnvisitedPairs::UniformPrior {
-                    pseudo_count,
-                    reward,
-                } => {
-                    for c in list {
-                        dense[c.next_state] = (c.count, c.reward_sum);
-                    }
-                    let pseudo = pseudo_count / n_states as f64;
-                    let total = n as f64 + pseudo_count;
-                    builder.outcomes(
-                        state,
-                        action,
-                        dense.iter().enumerate().map(|(next_state, &(count, sum))| {
-                            let weight = count as f64 + pseudo;
-                            Outcome::new(
-                                next_state,
-                                weight / total,
-                                (sum + pseudo * reward) / weight,
-                            )
-                        }),
-                    );
-                    for c in list {
-                        dense[c.next_state] = (0, 0.0);
-                    }
-                }
-                _ if n > 0 => {
-                    builder.outcomes(
-                        state,
-                        action,
-                        list.iter().map(|c| {
-                            Outcome::new(c.next_state, c.count as f64 / n as f64, c.mean_reward())
-                        }),
-                    );
-                }
-                UnvisitedPairs::Zero => {
-                    builder.outcome(state, action, Outcome::new(sink, 1.0, 0.0));
-                }
-                UnvisitedPairs::SelfLoop => {
-                    builder.outcome(state, action, Outcome::new(state, 1.0, 0.0));
-                }
-            }
+            add_fitted_outcomes(&mut builder, config, (state, action), list, &mut dense);
         }
     }
     Ok(builder.build()?)
+}
+
+/// The fitted outcomes of the pair (s, a) observed with the outcomes `list`: the maximum
+/// likelihood estimates, blended with the uniform prior or replaced for an unvisited pair as
+/// `config.unvisited` says. `dense` is an all-zero buffer of one entry per state for the
+/// prior, left all zero.
+fn add_fitted_outcomes(
+    builder: &mut TabularMdpBuilder,
+    config: &MaximumLikelihoodConfig,
+    (state, action): (usize, usize),
+    list: &[TransitionCount],
+    dense: &mut [(u64, f64)],
+) {
+    let (n_states, sink) = (config.n_states, config.n_states);
+    let n: u64 = list.iter().map(|c| c.count).sum();
+    match config.unvisited {
+        UnvisitedPairs::UniformPrior {
+            pseudo_count,
+            reward,
+        } => {
+            for c in list {
+                dense[c.next_state] = (c.count, c.reward_sum);
+            }
+            let pseudo = pseudo_count / n_states as f64;
+            let total = n as f64 + pseudo_count;
+            builder.outcomes(
+                state,
+                action,
+                dense.iter().enumerate().map(|(next_state, &(count, sum))| {
+                    let weight = count as f64 + pseudo;
+                    Outcome::new(next_state, weight / total, (sum + pseudo * reward) / weight)
+                }),
+            );
+            for c in list {
+                dense[c.next_state] = (0, 0.0);
+            }
+        }
+        _ if n > 0 => {
+            builder.outcomes(
+                state,
+                action,
+                list.iter().map(|c| {
+                    Outcome::new(c.next_state, c.count as f64 / n as f64, c.mean_reward())
+                }),
+            );
+        }
+        UnvisitedPairs::Zero => {
+            builder.outcome(state, action, Outcome::new(sink, 1.0, 0.0));
+        }
+        UnvisitedPairs::SelfLoop => {
+            builder.outcome(state, action, Outcome::new(state, 1.0, 0.0));
+        }
+    }
 }
 
 impl ValueModel<usize, usize> for MaximumLikelihoodModel {
