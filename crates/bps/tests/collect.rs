@@ -113,40 +113,53 @@ fn policies(lock_step: bool) -> (LogTable, LogTable) {
 
 const K: usize = 40;
 
-fn request(on_overflow: OnOverflow) -> GradientRequest<'static> {
-    GradientRequest {
-        estimator: &ImportanceSampling,
-        baseline: 0.0,
-        divisor: K as f64,
-        on_overflow,
-    }
+/// One batch of K trajectories of `behavior` in 8 chunks, with the IS gradient at baseline 0.
+struct Collected {
+    collector: Collector<Ladder, LogTable>,
+    batch: Batch<usize, usize>,
+    coefficients: BatchCoefficients,
+    grad: Vec<f64>,
+    result: bps::Result<()>,
 }
 
-#[test]
-fn overflowing_coefficients_are_an_error_naming_the_first_such_trajectory() {
-    let (evaluation, behavior) = policies(false);
+fn collect(behavior: &LogTable, evaluation: &LogTable, on_overflow: OnOverflow) -> Collected {
     let spec = BatchSpec {
         environment: &Ladder,
-        behavior: &behavior,
-        evaluation: &evaluation,
+        behavior,
+        evaluation,
         model: None,
         n_trajectories: K,
         seed: 3,
         stream: &[0, 0],
     };
-    let mut collector = Collector::new(8);
-    let mut batch = Batch::new();
-    let mut coefficients = BatchCoefficients::default();
-    let mut grad = vec![0.0; N_STATES];
-    let error = collector
-        .collect_with_gradient(
-            spec,
-            &mut batch,
-            request(OnOverflow::Error),
-            &mut coefficients,
-            &mut grad,
-        )
-        .unwrap_err();
+    let request = GradientRequest {
+        estimator: &ImportanceSampling,
+        baseline: 0.0,
+        divisor: K as f64,
+        on_overflow,
+    };
+    let mut collected = Collected {
+        collector: Collector::new(8),
+        batch: Batch::new(),
+        coefficients: BatchCoefficients::default(),
+        grad: vec![0.0; N_STATES],
+        result: Ok(()),
+    };
+    collected.result = collected.collector.collect_with_gradient(
+        spec,
+        &mut collected.batch,
+        request,
+        &mut collected.coefficients,
+        &mut collected.grad,
+    );
+    collected
+}
+
+#[test]
+fn overflowing_coefficients_are_an_error_naming_the_first_such_trajectory() {
+    let (evaluation, behavior) = policies(false);
+    let Collected { batch, result, .. } = collect(&behavior, &evaluation, OnOverflow::Error);
+    let error = result.unwrap_err();
     let first = batch
         .trajectories
         .iter()
@@ -164,28 +177,14 @@ fn overflowing_coefficients_are_an_error_naming_the_first_such_trajectory() {
 fn scaled_coefficients_and_gradient_match_the_whole_batch_and_the_hand_computation() {
     for lock_step in [false, true] {
         let (evaluation, behavior) = policies(lock_step);
-        let spec = BatchSpec {
-            environment: &Ladder,
-            behavior: &behavior,
-            evaluation: &evaluation,
-            model: None,
-            n_trajectories: K,
-            seed: 3,
-            stream: &[0, 0],
-        };
-        let mut collector = Collector::new(8);
-        let mut batch = Batch::new();
-        let mut coefficients = BatchCoefficients::default();
-        let mut grad = vec![0.0; N_STATES];
-        collector
-            .collect_with_gradient(
-                spec,
-                &mut batch,
-                request(OnOverflow::Rescale),
-                &mut coefficients,
-                &mut grad,
-            )
-            .unwrap();
+        let Collected {
+            mut collector,
+            batch,
+            coefficients,
+            grad,
+            result,
+        } = collect(&behavior, &evaluation, OnOverflow::Rescale);
+        result.unwrap();
         // 8 chunks of 5 trajectories: a chunk's scale follows its largest state, so chunks are
         // scaled by different powers of two and brought to the largest.
         let largest_states: Vec<usize> = batch

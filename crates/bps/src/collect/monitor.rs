@@ -163,6 +163,15 @@ mod tests {
 
     use crate::collect::{Batch, BatchSpec, Collector};
 
+    /// The observations of every step of `batch`, trajectories laid end to end.
+    fn all_observations<O: Clone, A>(batch: &Batch<O, A>) -> Vec<O> {
+        batch
+            .trajectories
+            .iter()
+            .flat_map(|h| h.steps.iter().map(|step| step.observation.clone()))
+            .collect()
+    }
+
     #[test]
     fn monitored_observations_are_every_stride_th_step_in_trajectory_order() {
         // 7 trajectories in 3 chunks of 3, 3 and 1; whatever the chunking, the monitored states
@@ -181,11 +190,7 @@ mod tests {
             stream: &[9],
         };
         collector.collect(spec, &mut batch).unwrap();
-        let all: Vec<usize> = batch
-            .trajectories
-            .iter()
-            .flat_map(|h| h.steps.iter().map(|step| step.observation))
-            .collect();
+        let all = all_observations(&batch);
         let stride = all.len().div_ceil(40);
         let expected: Vec<usize> = all.iter().copied().step_by(stride).collect();
         assert!(expected.len() <= 40 && expected.len() >= 20);
@@ -213,11 +218,7 @@ mod tests {
             stream: &[],
         };
         collector.collect(spec, &mut batch).unwrap();
-        let all: Vec<[f64; 4]> = batch
-            .trajectories
-            .iter()
-            .flat_map(|h| h.steps.iter().map(|step| step.observation))
-            .collect();
+        let all = all_observations(&batch);
         let stride = all.len().div_ceil(100);
         let expected: Vec<[f64; 4]> = all.iter().copied().step_by(stride).collect();
         assert_eq!(collector.monitored_observations(3, 100), expected);
