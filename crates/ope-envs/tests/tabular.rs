@@ -143,6 +143,9 @@ fn one_state(outcome: Outcome) -> TabularMdpBuilder {
     builder
 }
 
+/// A change to a builder.
+type Edit = fn(&mut TabularMdpBuilder);
+
 fn has(message: String, needle: &str) {
     assert!(
         message.contains(needle),
@@ -153,7 +156,7 @@ fn has(message: String, needle: &str) {
 #[test]
 fn invalid_edits_of_an_mdp_are_errors_that_say_what_is_wrong() {
     // Edits of the valid small MDP, each with what its error must say.
-    let edits: [(fn(&mut TabularMdpBuilder), &str); 9] = [
+    let edits: [(Edit, &str); 9] = [
         (
             |b| {
                 b.outcome(1, 0, Outcome::new(0, 0.1, 0.0));

@@ -44,7 +44,7 @@ where
     /// trajectories), evenly spaced through it in trajectory order: every ⌈steps/max_states⌉-th
     /// step from the first. The same states as [`Collector::mean_kl_divergence`] and
     /// [`Collector::support_lost`] look at, for example for a Fisher matrix.
-    pub(crate) fn monitored_observations(
+    pub fn monitored_observations(
         &mut self,
         n_trajectories: usize,
         max_states: usize,
