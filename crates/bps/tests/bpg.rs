@@ -10,6 +10,7 @@ use bps::{
     Problem, RunReport, Termination, check_unbiasedness,
 };
 use ope_core::seeding::rng_for;
+use ope_core::stats::Summary;
 use ope_core::{DifferentiablePolicy, Estimator, Trajectory, rollout_into};
 use ope_envs::Gridworld;
 use ope_models::{MaximumLikelihoodConfig, MaximumLikelihoodModel};
@@ -210,11 +211,10 @@ fn the_mean_sampled_bpg_gradient_equals_the_exact_gradient() {
         let (_, exact) = oracle
             .mse_and_gradient(evaluation.parameters(), 1.0)
             .unwrap();
-        let n = samples.len() as f64;
         for k in 0..exact.len() {
-            let mean = samples.iter().map(|g| g[k]).sum::<f64>() / n;
-            let variance = samples.iter().map(|g| (g[k] - mean).powi(2)).sum::<f64>() / (n - 1.0);
-            let se = (variance / n).sqrt();
+            let column: Vec<f64> = samples.iter().map(|g| g[k]).collect();
+            let summary = Summary::of(&column).unwrap();
+            let (mean, se) = (summary.mean, summary.std_error().unwrap());
             assert!(
                 (mean - exact[k]).abs() <= 4.5 * se + 1e-9 * exact[k].abs(),
                 "coordinate {k}: sampled mean {mean} ± {se}, exact {}",

@@ -18,6 +18,7 @@
 
 use std::error::Error;
 
+use ope_core::stats::RunningMoments;
 use ope_core::{Policy, Trajectory, ValueModel, rollout_into, seeding::rng_for};
 use ope_envs::Gridworld;
 use ope_models::{MaximumLikelihoodConfig, MaximumLikelihoodModel, UnvisitedPairs};
@@ -152,7 +153,7 @@ fn main() -> Result<(), Box<dyn Error>> {
     );
     println!("|---:|---:|---:|---:|---:|---:|---:|");
     let mut trajectory = Trajectory::new();
-    let (mut returns_sum, mut returns_sum_sq) = (0.0, 0.0);
+    let mut returns = RunningMoments::new();
     let mut n_done = 0;
     for &n in &options.sizes {
         let mut batch = Vec::with_capacity((n - n_done) as usize);
@@ -165,23 +166,24 @@ fn main() -> Result<(), Box<dyn Error>> {
                 &mut trajectory,
             )?;
             let g = trajectory.discounted_return(mdp.discount());
-            returns_sum += g;
-            returns_sum_sq += g * g;
+            returns.push(g);
             batch.push(trajectory.clone());
         }
         n_done = n;
         model.add_batch(&batch)?;
         model.refit()?;
         let v_hat = model.values().state_value(&start, horizon);
-        let n_f = n as f64;
-        let mc_mean = returns_sum / n_f;
-        let mc_std_error = ((returns_sum_sq - n_f * mc_mean * mc_mean) / (n_f - 1.0) / n_f).sqrt();
+        let mc_mean = returns.mean();
+        // One trajectory has no standard error.
+        let mc_std_error = returns
+            .std_error()
+            .map_or_else(|| "n/a".to_string(), |se| format!("{se:.4}"));
         let visited = (0..mdp.n_states())
             .flat_map(|s| (0..n_actions).map(move |a| (s, a)))
             .filter(|&(s, a)| model.n_visits(s, a) > 0)
             .count();
         println!(
-            "| {n} | {v_hat:.4} | {:+.4} | {mc_mean:.4} | {:+.4} | {mc_std_error:.4} | {visited} |",
+            "| {n} | {v_hat:.4} | {:+.4} | {mc_mean:.4} | {:+.4} | {mc_std_error} | {visited} |",
             v_hat - exact.value(),
             mc_mean - exact.value()
         );
