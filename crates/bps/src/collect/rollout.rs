@@ -239,6 +239,14 @@ fn index_rows<E: Environment, W>(
     }
 }
 
+/// The generator of trajectory `index` of the batch, `rng_for(seed, &[stream.., index])`, `path`
+/// holding the stream and a last entry for the index.
+fn trajectory_rng(seed: u64, path: &mut [u64], index: usize) -> SeedRng {
+    let last = path.len() - 1;
+    path[last] = index as u64;
+    rng_for(seed, path)
+}
+
 /// Rolls out the trajectories of one chunk one after the other, for policies that gain nothing
 /// from batches: each trajectory draws from its own generator in the same order as in
 /// lock-step, so the trajectories are the same.
@@ -253,10 +261,8 @@ where
     E: Environment,
     P: Policy<E::Observation, E::Action>,
 {
-    let last = path.len() - 1;
     for (c, trajectory) in trajectories.iter_mut().enumerate() {
-        path[last] = (first_index + c) as u64;
-        let mut rng = rng_for(spec.seed, path);
+        let mut rng = trajectory_rng(spec.seed, path, first_index + c);
         rollout_into(
             spec.environment,
             spec.behavior,
@@ -292,11 +298,9 @@ where
     chunk.states.clear();
     chunk.rngs.clear();
     chunk.slots.clear();
-    let last = path.len() - 1;
     for (c, trajectory) in trajectories.iter_mut().enumerate() {
         trajectory.clear();
-        path[last] = (first_index + c) as u64;
-        let mut rng = rng_for(spec.seed, path);
+        let mut rng = trajectory_rng(spec.seed, path, first_index + c);
         chunk.states.push(environment.reset(&mut rng));
         chunk.rngs.push(rng);
         chunk.slots.push(c);
