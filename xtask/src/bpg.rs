@@ -226,7 +226,7 @@ pub(crate) fn run(args: &Args) -> Result<()> {
         })
     })?;
     let last = report.last();
-    let half = ope_core::estimators::Z_95 * last.std_error;
+    let half = ope_core::stats::Z_95 * last.std_error;
     let ci95 = [last.estimate - half, last.estimate + half];
     if args.json {
         let output = JsonOutput {

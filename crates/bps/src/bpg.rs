@@ -1,12 +1,12 @@
 //! Behavior Policy Gradient (Algorithm 1 of Hanna et al. 2017) and the on-policy baselines.
 
-use ope_core::gradient::{Baseline, BatchCoefficients, batch_gradient_coefficients};
+use ope_core::gradient::{Baseline, BatchCoefficients, OnOverflow, batch_gradient_coefficients};
 use ope_core::{DifferentiablePolicy, Environment, Estimator, UnbiasedEstimator};
 use serde::{Deserialize, Serialize};
 
 use ope_models::LearnedModel;
 
-use crate::collect::GradientRequest;
+use crate::collect::{BatchSpec, GradientRequest};
 use crate::method::{BehaviorSearch, Context, IterationOutcome, Update, stream};
 use crate::update::{
     BatchSummary, NaturalConfig, Refusal, StepReport, UpdateConfig, UpdateInput, UpdateRule,
@@ -228,19 +228,23 @@ where
         };
         match constant_baseline {
             Some(beta) if !self.frozen => {
-                context.collector.collect_with_gradient(
-                    context.environment,
-                    &self.behavior,
-                    context.evaluation_policy,
+                let spec = BatchSpec {
+                    environment: context.environment,
+                    behavior: &self.behavior,
+                    evaluation: context.evaluation_policy,
                     model,
-                    context.batch_size,
-                    context.seed,
-                    &[stream::BATCH, iteration as u64],
+                    n_trajectories: context.batch_size,
+                    seed: context.seed,
+                    stream: &[stream::BATCH, iteration as u64],
+                };
+                context.collector.collect_with_gradient(
+                    spec,
                     &mut context.batch,
                     GradientRequest {
                         estimator,
                         baseline: beta,
                         divisor: context.batch_size as f64,
+                        on_overflow: OnOverflow::Error,
                     },
                     &mut self.coefficients,
                     &mut self.gradient,
@@ -286,7 +290,7 @@ where
     {
         let states = context
             .collector
-            .sample_observations(context.batch_size, self.update.wanted_states());
+            .monitored_observations(context.batch_size, self.update.wanted_states());
         let input = UpdateInput {
             gradient: &self.gradient,
             states,

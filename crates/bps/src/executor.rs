@@ -1,6 +1,7 @@
 //! The executor: owns the iteration loop of a [`BehaviorSearch`] method, the stopping rules,
 //! the observers and the accounting, and turns what happened into a [`RunReport`].
 
+use ope_core::stats::RunningMoments;
 use ope_core::{DifferentiablePolicy, Environment};
 use serde::{Deserialize, Serialize};
 
@@ -173,30 +174,6 @@ impl RunReport {
     }
 }
 
-/// Welford's running mean and variance.
-#[derive(Debug, Clone, Copy, Default)]
-struct RunningMean {
-    n: usize,
-    mean: f64,
-    m2: f64,
-}
-
-impl RunningMean {
-    fn push(&mut self, x: f64) {
-        self.n += 1;
-        let delta = x - self.mean;
-        self.mean += delta / self.n as f64;
-        self.m2 += delta * (x - self.mean);
-    }
-
-    fn std_error(&self) -> f64 {
-        if self.n < 2 {
-            return 0.0;
-        }
-        (self.m2 / (self.n - 1) as f64 / self.n as f64).sqrt()
-    }
-}
-
 /// Runs a method until its iteration limit or a stopping rule ends it.
 pub struct Executor<'a, E, P, M>
 where
@@ -214,7 +191,7 @@ where
 /// The running totals of a run.
 #[derive(Default)]
 struct Totals {
-    running: RunningMean,
+    running: RunningMoments,
     n_steps: usize,
     n_extra_trajectories: usize,
     n_extra_steps: usize,
@@ -368,13 +345,13 @@ where
         let weights = WeightSummary::of(&context.batch.data);
         Ok(IterationRecord {
             iteration,
-            n_trajectories: totals.running.n,
+            n_trajectories: totals.running.count() as usize,
             n_steps: totals.n_steps,
             n_extra_trajectories: totals.n_extra_trajectories,
             n_extra_steps: totals.n_extra_steps,
             batch_mean: batch_sum / k as f64,
-            estimate: totals.running.mean,
-            std_error: totals.running.std_error(),
+            estimate: totals.running.mean(),
+            std_error: totals.running.std_error().unwrap_or(0.0),
             uncentered_variance: batch_sum_sq / k as f64,
             gradient_norm: outcome.gradient_norm,
             kl_divergence: outcome.kl_divergence,

@@ -58,12 +58,9 @@ impl BatchSummary {
     /// The summary of a batch's estimates `values`, whose trajectories took `n_steps` steps.
     pub fn new(values: &[f64], n_steps: usize) -> Self {
         let k = values.len();
-        let mean = values.iter().sum::<f64>() / k.max(1) as f64;
-        let variance = if k < 2 {
-            0.0
-        } else {
-            values.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / (k - 1) as f64
-        };
+        let summary = ope_core::stats::Summary::of(values);
+        let mean = summary.map_or(0.0, |s| s.mean);
+        let variance = summary.and_then(|s| s.sample_variance).unwrap_or(0.0);
         Self {
             n_trajectories: k,
             n_steps,

@@ -10,7 +10,7 @@ use bps::{
     TrustRadius, Update, UpdateConfig, WarningKind,
 };
 use ope_core::seeding::rng_for;
-use ope_core::{DifferentiablePolicy, Policy};
+use ope_core::DifferentiablePolicy;
 use ope_envs::Gridworld;
 use ope_policies::{GaussianMlp, MlpConfig, SoftmaxTable};
 use rand::RngExt;

@@ -3,13 +3,12 @@
 
 use std::collections::BTreeMap;
 
+use ope_core::stats::{Summary, Z_95};
 use serde::{Deserialize, Serialize};
 
 use super::config::{Experiment, Purpose};
 use super::run::{ExactBaselines, TrialRecord, Truth};
 
-/// The 0.975 quantile of the standard normal.
-const Z_95: f64 = 1.959_963_984_540_054;
 
 /// Per-iteration results of one method over its trials.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -80,14 +79,11 @@ pub(crate) struct Results {
     pub(crate) unbiasedness: Option<bps::UnbiasednessCheck>,
 }
 
+/// The mean and sample variance (0 for one value) of `values`.
 fn mean_and_variance(values: &[f64]) -> (f64, f64) {
-    let n = values.len() as f64;
-    let mean = values.iter().sum::<f64>() / n;
-    if values.len() < 2 {
-        return (mean, 0.0);
-    }
-    let variance = values.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / (n - 1.0);
-    (mean, variance)
+    Summary::of(values).map_or((f64::NAN, 0.0), |s| {
+        (s.mean, s.sample_variance.unwrap_or(0.0))
+    })
 }
 
 /// Each batch's mean of (OPE − ρ̂)², from its mean m and uncentered variance U:

@@ -422,15 +422,6 @@ where
     finish(chart, &root)
 }
 
-/// The p-quantile of Student's t with `degrees_of_freedom` (the normal's for infinite ones).
-fn student_t_quantile(p: f64, degrees_of_freedom: f64) -> f64 {
-    use statrs::distribution::{ContinuousCDF, Normal, StudentsT};
-    match StudentsT::new(0.0, 1.0, degrees_of_freedom) {
-        Ok(t) if degrees_of_freedom.is_finite() => t.inverse_cdf(p),
-        _ => Normal::standard().inverse_cdf(p),
-    }
-}
-
 /// The mean estimate over trials at every iteration with its 95% interval (Student's t, the
 /// check's own), against the truth.
 fn unbiasedness_chart<DB: DrawingBackend>(
@@ -450,14 +441,14 @@ where
         .iterations
         .iter()
         .map(|t| {
-            let quantile = student_t_quantile(0.975, t.degrees_of_freedom);
-            (
+            let quantile = ope_core::stats::student_t_quantile(0.975, t.degrees_of_freedom)?;
+            Ok((
                 t.n_trajectories as f64,
                 t.mean_estimate,
                 quantile * t.std_error,
-            )
+            ))
         })
-        .collect();
+        .collect::<Result<_, ope_core::Error>>()?;
     let (x_lo, x_hi) = bars
         .iter()
         .fold((f64::INFINITY, 0.0f64), |(lo, hi), b| (lo.min(b.0), hi.max(b.0)));
