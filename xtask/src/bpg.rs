@@ -30,7 +30,7 @@ pub(crate) struct Args {
     #[arg(long)]
     batch: Option<usize>,
     /// The update rule: sgd (θ − αĝ) or natural (a natural-gradient trust-region step).
-    /// Default: the rule the reproduce experiments use for this domain (natural with κ = 0.01
+    /// Default: the rule the reproduce experiments use for this domain (natural with κ = 0.005
     /// on the continuous domains, sgd on the gridworlds); --step-size alone means sgd, and
     /// --kl-radius or --kappa alone mean natural.
     #[arg(long, value_parser = ["sgd", "natural"])]
@@ -43,7 +43,7 @@ pub(crate) struct Args {
     #[arg(long, allow_hyphen_values = true)]
     kl_radius: Option<f64>,
     /// natural's automatic radius δ = κ·Var̂(OPE)/(2·mean(OPE²)·T̄): the share κ of the
-    /// batch's variance one step may cost (default 0.01).
+    /// batch's variance one step may cost (default 0.005).
     #[arg(long, allow_hyphen_values = true)]
     kappa: Option<f64>,
     /// The run's seed.

@@ -142,8 +142,8 @@ fn the_update_flags_choose_the_rule_and_the_json_records_it() {
         assert_eq!(record["trust_radius"], 1e-4);
     }
     let natural = run(&["--update", "natural"]);
-    assert_eq!(natural["update"]["radius"]["kappa"], 0.01);
-    // The continuous domains default to the natural rule with κ = 0.01.
+    assert_eq!(natural["update"]["radius"]["kappa"], 0.005);
+    // The continuous domains default to the natural rule with κ = 0.005.
     let continuous = json_of(&[
         "--domain",
         "cartpole-swingup",
@@ -156,7 +156,7 @@ fn the_update_flags_choose_the_rule_and_the_json_records_it() {
         "--json",
     ]);
     assert_eq!(continuous["update"]["rule"], "natural");
-    assert_eq!(continuous["update"]["radius"]["kappa"], 0.01);
+    assert_eq!(continuous["update"]["radius"]["kappa"], 0.005);
     assert_eq!(continuous["diagnostics"]["reliable"], true);
 }
 

@@ -69,8 +69,13 @@ pub struct BpgConfig {
 }
 
 impl Default for BpgConfig {
-    /// IS, the natural rule with the automatic radius (κ = 0.01), the previous batch's mean as
-    /// baseline, 256 monitored states.
+    /// IS, the natural rule with the automatic radius (κ = [`crate::update::DEFAULT_KAPPA`]),
+    /// the previous batch's mean as baseline, 256 monitored states.
+    ///
+    /// The natural rule is the default for neural policies, where plain descent either
+    /// collapses the behavior policy or barely moves it. For softmax tables the experiments use
+    /// [`UpdateConfig::sgd`] at a tuned step size: the natural rule does better for the
+    /// gridworlds' π1 but fails on the nearly deterministic π2 (SPEC §3.4).
     fn default() -> Self {
         Self {
             estimator: BpgEstimator::Is,

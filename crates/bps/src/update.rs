@@ -345,6 +345,12 @@ impl TrustRadius {
     }
 }
 
+/// κ of the default automatic radius: chosen by measurement on the 2×32 Gaussian MLPs of
+/// cart-pole swing-up and acrobot (SPEC §3.4). Per-trajectory MSE / MC over 20 trials × 30
+/// iterations × 500 trajectories: cart-pole 0.878, 0.874, 0.871 at κ = 0.003, 0.005, 0.01;
+/// acrobot 0.972, 0.974, 0.979 — and 1.013 at κ = 0.03.
+pub const DEFAULT_KAPPA: f64 = 0.005;
+
 /// The settings of [`NaturalGradient`].
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct NaturalConfig {
@@ -366,11 +372,14 @@ pub struct NaturalConfig {
 }
 
 impl Default for NaturalConfig {
-    /// κ = 0.01 (automatic radius), 10 conjugate-gradient iterations, damping 1e-3, at most 2,500
-    /// states, KL tolerance 1.5, backtracking by halves at most 10 times (SPEC §3).
+    /// κ = [`DEFAULT_KAPPA`] (automatic radius), 10 conjugate-gradient iterations, damping
+    /// 1e-3, at most 2,500 states, KL tolerance 1.5, backtracking by halves at most 10 times
+    /// (SPEC §3.2).
     fn default() -> Self {
         Self {
-            radius: TrustRadius::Automatic { kappa: 0.01 },
+            radius: TrustRadius::Automatic {
+                kappa: DEFAULT_KAPPA,
+            },
             cg_iterations: 10,
             damping: 1e-3,
             max_fisher_states: 2500,

@@ -166,14 +166,31 @@ pub(crate) fn default_step_size(domain: Domain, policy: &str, per_decision: bool
 }
 
 /// BPG's update rule for an evaluation policy of a domain, in the comparison experiments and
-/// as `cargo xtask bpg`'s default: the natural rule with the automatic radius on the neural
-/// policies of the continuous domains, where every step size of plain descent either collapses
-/// the behavior policy or barely moves it; `sgd` at [`default_step_size`] on the gridworlds.
+/// as `cargo xtask bpg`'s default, chosen per policy class by measurement (SPEC §3.4): the
+/// natural rule with κ = [`bps::update::DEFAULT_KAPPA`] for the Gaussian MLPs of the continuous
+/// domains, where every step size of plain descent either collapses the behavior policy or
+/// barely moves it; `sgd` at [`default_step_size`] for the softmax tables of the gridworlds,
+/// where the natural rule is better for π1 but fails on the nearly deterministic π2.
 pub(crate) fn default_update(domain: Domain, policy: &str, per_decision: bool) -> UpdateConfig {
     if domain.is_tabular() {
         UpdateConfig::sgd(default_step_size(domain, policy, per_decision))
     } else {
-        UpdateConfig::natural_automatic(0.01)
+        UpdateConfig::Natural(bps::NaturalConfig::default())
+    }
+}
+
+/// The rule of the other class, run beside the default in the comparisons: the natural rule's
+/// default on the gridworlds, today's tuned plain descent on the continuous domains.
+fn other_update(domain: Domain, policy: &str) -> (&'static str, UpdateConfig) {
+    match default_update(domain, policy, false) {
+        UpdateConfig::Sgd(_) => (
+            "bpg-natural",
+            UpdateConfig::Natural(bps::NaturalConfig::default()),
+        ),
+        UpdateConfig::Natural(_) => (
+            "bpg-sgd",
+            UpdateConfig::sgd(default_step_size(domain, policy, false)),
+        ),
     }
 }
 
@@ -225,9 +242,9 @@ fn sweep_methods(domain: Domain) -> Vec<Method> {
 }
 
 /// The methods of a comparison experiment on `domain` with `policy`: MC, BPG with the default
-/// rule, BPG with plain descent at its tuned step size (today's rule, for comparison), and the
-/// domain's other methods (Oracle-CEM on the 4x4 gridworld; on-policy DR, DR-BPG and PDIS-BPG
-/// on the stochastic gridworld).
+/// rule, BPG with the other rule ([`other_update`]), and the domain's other methods
+/// (Oracle-CEM on the 4x4 gridworld; on-policy DR, DR-BPG and PDIS-BPG on the stochastic
+/// gridworld).
 fn comparison_methods(domain: Domain, policy: &str) -> Vec<Method> {
     let mut methods = vec![
         Method::new("mc", MethodKind::Mc),
@@ -238,14 +255,8 @@ fn comparison_methods(domain: Domain, policy: &str) -> Vec<Method> {
             },
         ),
     ];
-    if !matches!(default_update(domain, policy, false), UpdateConfig::Sgd(_)) {
-        methods.push(Method::new(
-            "bpg-sgd",
-            MethodKind::Bpg {
-                update: UpdateConfig::sgd(default_step_size(domain, policy, false)),
-            },
-        ));
-    }
+    let (key, update) = other_update(domain, policy);
+    methods.push(Method::new(key, MethodKind::Bpg { update }));
     match domain {
         Domain::Gridworld => methods.push(Method::new("oracle-cem", MethodKind::OracleCem)),
         Domain::StochasticGridworld => {
