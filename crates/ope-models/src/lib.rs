@@ -145,12 +145,17 @@
 //! # Ok::<(), ope_models::Error>(())
 //! ```
 
+mod continuous;
 mod error;
 mod exact;
 mod maximum_likelihood;
 mod model;
 mod zero;
 
+pub use continuous::{
+    AdvantageBasis, FitSummary, LinearSolver, ObservationScaling, RidgeActionValueModel,
+    RidgeStateValueModel, Standardisation, ValueRegressionConfig,
+};
 pub use error::{Error, Result};
 pub use exact::ExactModel;
 pub use maximum_likelihood::{
