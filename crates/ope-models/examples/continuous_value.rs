@@ -157,13 +157,16 @@ fn variance_ratio(
     (ratio, ratios[25], ratios[974])
 }
 
+/// The trajectories of one environment.
+type Batch<E> = Vec<Trajectory<<E as Environment>::Observation, <E as Environment>::Action>>;
+
 fn rollouts<E: Environment>(
     environment: &E,
     policy: &GaussianMlp,
     seed: u64,
     stream: u64,
     n: u64,
-) -> Result<Vec<Trajectory<E::Observation, E::Action>>, Box<dyn Error>>
+) -> Result<Batch<E>, Box<dyn Error>>
 where
     E::Observation: AsRef<[f64]>,
     E::Action: ope_policies::ContinuousAction,

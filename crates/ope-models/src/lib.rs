@@ -13,9 +13,32 @@
 //!   and a test oracle.
 //! - [`ZeroModel`]: v̂ = q̂ = 0 for any observation and action types, where DR is exactly PDIS;
 //!   for domains without a model.
+//! - [`RidgeStateValueModel`] and [`RidgeActionValueModel`]: regression models for continuous
+//!   observations (cart-pole swing-up, acrobot), see below.
 //!
-//! All three implement [`LearnedModel`] (record trajectories, refit, serve the values) and
+//! All of them implement [`LearnedModel`] (record trajectories, refit, serve the values) and
 //! serialise with serde, checked when read back.
+//!
+//! ## Continuous observations
+//!
+//! Both regression models fit the returns-to-go y_t = Σ_{t'≥t} γ^{t'−t} R_{t'} of every
+//! recorded step by ridge regression on features of the observation and the steps left k
+//! ([`ValueRegressionConfig`]: random Fourier features of the standardised observation crossed
+//! with hat functions of k). `add_batch` only accumulates sufficient statistics (time linear
+//! in the data), `refit` solves the normal equations with faer, and several batches give the
+//! fit of all their data at once.
+//!
+//! - [`RidgeStateValueModel`]: v̂_k(o), with q̂ := v̂. DR is then the *state-only* doubly robust
+//!   estimator Σ_t γ^t w_t R_t + Σ_t γ^t (w_{t−1} − w_t) v̂_k(S_t) (w_{−1} = 1), unbiased for
+//!   any fitted model because E_πb[ρ_t | S_t] = 1. It lowers the variance importance weights add
+//!   off-policy; on-policy (w ≡ 1) it is exactly Monte Carlo.
+//! - [`RidgeActionValueModel`]: q̂_k(o, a) = v̂_k(o) plus terms in He₁(c), He₂(c) of the action
+//!   standardised under a Gaussian πe, c = (a − μ(o))/σ, so that v̂_k(o) = E_{a∼πe} q̂_k(o, a)
+//!   exactly and DR stays unbiased. It also removes variance due to the actions on-policy.
+//!
+//! No DR estimate removes the variance of the start state: E[DR | S_0] = v(S_0) for any fixed
+//! model, so Var(DR) ≥ Var(v(S_0)) whatever the behavior policy (on cart-pole swing-up about
+//! 0.6 of Var(g); the README has the measurements).
 //!
 //! ## Example: DR with a fitted model on the stochastic gridworld
 //!

@@ -154,6 +154,22 @@ impl ValueModel<[f64; 1], [f64; 1]> for ShiftedActionValues<'_> {
 /// 40,000 of them make the mean's distribution normal to well within that).
 const Z: f64 = 4.0;
 
+/// The mean DR estimate on `batch` is within Z standard errors of the exact value, and that
+/// standard error is small enough that a bias of 0.3 (8% of the value) would be caught (a wrong
+/// model makes each estimate vary by about 10; measured standard errors 0.05–0.055).
+fn assert_dr_unbiased(
+    batch: &[Trajectory<[f64; 1], [f64; 1]>],
+    model: &dyn ValueModel<[f64; 1], [f64; 1]>,
+) {
+    let (mean, std_error) = mean_and_std_error(&estimates(batch, model, Estimator::Dr));
+    let std_error = std_error.unwrap();
+    assert!(std_error < 0.075, "std error {std_error}");
+    assert!(
+        (mean - TRUE_VALUE).abs() < Z * std_error,
+        "DR {mean} ± {std_error}, exact {TRUE_VALUE}"
+    );
+}
+
 #[test]
 fn state_only_dr_with_a_wrong_model_is_unbiased_off_policy() {
     let behavior = behavior_policy();
@@ -170,16 +186,7 @@ fn state_only_dr_with_a_wrong_model_is_unbiased_off_policy() {
     );
 
     let batch = trajectories(&behavior, 2, 40_000);
-    let dr = estimates(&batch, &model, Estimator::Dr);
-    let (mean, std_error) = mean_and_std_error(&dr);
-    let std_error = std_error.unwrap();
-    // Small enough that a bias of 0.3 (8% of the value) would be caught; the wrong model makes
-    // each estimate vary by about 10 (measured: std error 0.055).
-    assert!(std_error < 0.075, "std error {std_error}");
-    assert!(
-        (mean - TRUE_VALUE).abs() < Z * std_error,
-        "DR {mean} ± {std_error}, exact {TRUE_VALUE}"
-    );
+    assert_dr_unbiased(&batch, &model);
     let (pdis, pdis_error) = mean_and_std_error(&estimates(&batch, &model, Estimator::Pdis));
     assert!((pdis - TRUE_VALUE).abs() < Z * pdis_error.unwrap());
 
@@ -201,14 +208,7 @@ fn action_value_dr_with_a_wrong_model_is_unbiased_off_policy() {
         .unwrap();
     model.refit().unwrap();
     assert!(model.value(&[0.0], HORIZON) > TRUE_VALUE + 10.0);
-    let dr = estimates(&trajectories(&behavior, 4, 40_000), &model, Estimator::Dr);
-    let (mean, std_error) = mean_and_std_error(&dr);
-    let std_error = std_error.unwrap();
-    assert!(std_error < 0.075, "std error {std_error}");
-    assert!(
-        (mean - TRUE_VALUE).abs() < Z * std_error,
-        "DR {mean} ± {std_error}, exact {TRUE_VALUE}"
-    );
+    assert_dr_unbiased(&trajectories(&behavior, 4, 40_000), &model);
 }
 
 /// E_{c∼N(0,1)} f(c) by the 3-point Gauss–Hermite rule (nodes 0, ±√3, weights 2/3, 1/6, 1/6),
@@ -438,11 +438,13 @@ fn rank_deficient_normal_equations_fall_back_to_the_eigendecomposition() {
     model.add_batch(&batch).unwrap();
     model.refit().unwrap();
     assert_eq!(model.summary().unwrap().solver, LinearSolver::Eigen);
-    let mean = |f: &dyn Fn(&Trajectory<[f64; 1], [f64; 1]>) -> f64| {
-        batch.iter().map(f).sum::<f64>() / batch.len() as f64
-    };
-    let last = mean(&|h| h.steps[1].reward);
-    let both = mean(&|h| h.steps[0].reward + h.steps[1].reward);
+    let n = batch.len() as f64;
+    let last = batch.iter().map(|h| h.steps[1].reward).sum::<f64>() / n;
+    let both = batch
+        .iter()
+        .map(|h| h.steps[0].reward + h.steps[1].reward)
+        .sum::<f64>()
+        / n;
     assert!((model.value(&[0.3], 1) - last).abs() < 1e-9);
     assert!((model.value(&[0.3], 2) - both).abs() < 1e-9);
 }

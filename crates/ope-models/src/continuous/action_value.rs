@@ -17,8 +17,8 @@ use crate::{Error, LearnedModel, Result};
 /// for an evaluation policy πe(·|o) = N(μ(o), diag σ²) given as a [`GaussianMlp`], where
 /// c_d = (a_d − μ_d(o)) / σ_d is the action standardised under πe and He₁(c) = c,
 /// He₂(c) = c² − 1 are the first Hermite polynomials. Under a ∼ πe(·|o) every c_d is a standard
-/// normal, so E[He₁] = E[He₂] = 0 and **v̂_k(o) = E_{a∼πe} q̂_k(o, a) exactly** (the identity
-/// E[a] = μ, E[a²] = μ² + σ² in other coordinates): the doubly robust estimator with this model
+/// normal, so E\[He₁\] = E\[He₂\] = 0 and **v̂_k(o) = E_{a∼πe} q̂_k(o, a) exactly** (the identity
+/// E\[a\] = μ, E\[a²\] = μ² + σ² in other coordinates): the doubly robust estimator with this model
 /// is unbiased for any fitted coefficients. ψ is the observation features of
 /// [`ValueRegressionConfig`], ψ_A its first 1 + D entries (1, z) or all of them
 /// ([`AdvantageBasis`]), h_j the hats of the steps left. θ, α, β are fitted together by one
@@ -121,6 +121,7 @@ impl RidgeActionValueModel {
     /// As [`ValueRegressionConfig::validate`], and [`Error::InvalidParameter`] (`policy`) if
     /// the policy's observation length is not the configuration's D.
     pub fn new(config: ValueRegressionConfig, policy: GaussianMlp) -> Result<Self> {
+        config.validate()?;
         if policy.observation_dim() != config.observation_dim {
             return Err(Error::InvalidParameter {
                 name: "policy",
