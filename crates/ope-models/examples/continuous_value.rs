@@ -4,14 +4,16 @@
 //! ```text
 //! cargo run --release -p ope-models --example continuous_value -- [options]
 //!
-//!   --domain cartpole-swingup   cartpole-swingup | acrobot (πe from data/policies/<domain>-pie.bin)
+//!   --domain cartpole-swingup   cartpole-swingup | acrobot
+//!                               (πe from data/policies/<domain>-pie.bin)
 //!   --fit 2000                  trajectories the models are fitted on
 //!   --test 2000                 fresh trajectories the estimators are compared on
 //!   --paired 2000               start states rolled out twice, for the start state's share
 //!   --behavior-log-std 0        log σ of the behavior policy minus πe's (0: on-policy);
 //!                               the models are fitted on, and tested on, behavior data
-//!   --fourier 64 --bandwidth 2 --knots 5 --ridge 1 --basis full   (ValueRegressionConfig)
-//!   --seed 0
+//!   --fourier M --bandwidth ℓ --knots m --ridge λ --basis affine|full
+//!                               change ValueRegressionConfig::new's defaults
+//!   --seed 0                    seeds the roll-outs and the random features
 //! ```
 //!
 //! Fit trajectory i is rolled out with `rng_for(seed, &[0, i])`, test trajectory i with
@@ -41,12 +43,13 @@ struct Options {
     n_test: u64,
     n_paired: u64,
     behavior_log_std: f64,
-    fourier: usize,
-    bandwidth: f64,
-    knots: usize,
-    ridge: f64,
-    basis: AdvantageBasis,
     seed: u64,
+    /// What to change in `ValueRegressionConfig::new`'s defaults.
+    fourier: Option<usize>,
+    bandwidth: Option<f64>,
+    knots: Option<usize>,
+    ridge: Option<f64>,
+    basis: Option<AdvantageBasis>,
 }
 
 fn parse_options() -> Result<Options, Box<dyn Error>> {
@@ -56,12 +59,12 @@ fn parse_options() -> Result<Options, Box<dyn Error>> {
         n_test: 2000,
         n_paired: 2000,
         behavior_log_std: 0.0,
-        fourier: 64,
-        bandwidth: 2.0,
-        knots: 5,
-        ridge: 1.0,
-        basis: AdvantageBasis::Full,
         seed: 0,
+        fourier: None,
+        bandwidth: None,
+        knots: None,
+        ridge: None,
+        basis: None,
     };
     let mut args = std::env::args().skip(1);
     while let Some(arg) = args.next() {
@@ -72,22 +75,41 @@ fn parse_options() -> Result<Options, Box<dyn Error>> {
             "--test" => options.n_test = value.parse()?,
             "--paired" => options.n_paired = value.parse()?,
             "--behavior-log-std" => options.behavior_log_std = value.parse()?,
-            "--fourier" => options.fourier = value.parse()?,
-            "--bandwidth" => options.bandwidth = value.parse()?,
-            "--knots" => options.knots = value.parse()?,
-            "--ridge" => options.ridge = value.parse()?,
+            "--seed" => options.seed = value.parse()?,
+            "--fourier" => options.fourier = Some(value.parse()?),
+            "--bandwidth" => options.bandwidth = Some(value.parse()?),
+            "--knots" => options.knots = Some(value.parse()?),
+            "--ridge" => options.ridge = Some(value.parse()?),
             "--basis" => {
-                options.basis = match value.as_str() {
+                options.basis = Some(match value.as_str() {
                     "affine" => AdvantageBasis::Affine,
                     "full" => AdvantageBasis::Full,
                     _ => return Err(format!("unknown --basis {value}").into()),
-                }
+                })
             }
-            "--seed" => options.seed = value.parse()?,
             _ => return Err(format!("unknown option {arg}").into()),
         }
     }
     Ok(options)
+}
+
+impl Options {
+    /// The defaults for the domain, with the options' changes; the seed seeds the features too.
+    fn config(
+        &self,
+        observation_dim: usize,
+        horizon: usize,
+        discount: f64,
+    ) -> ValueRegressionConfig {
+        let mut config =
+            ValueRegressionConfig::new(observation_dim, horizon, discount).with_seed(self.seed);
+        config.n_fourier_features = self.fourier.unwrap_or(config.n_fourier_features);
+        config.bandwidth = self.bandwidth.unwrap_or(config.bandwidth);
+        config.n_time_knots = self.knots.unwrap_or(config.n_time_knots);
+        config.ridge = self.ridge.unwrap_or(config.ridge);
+        config.advantage_basis = self.basis.unwrap_or(config.advantage_basis);
+        config
+    }
 }
 
 /// An environment whose every episode starts in one given state: rolls out continuations of
@@ -205,12 +227,7 @@ where
     let behavior = GaussianMlp::from_parameters(evaluation.config().clone(), parameters)?;
     let on_policy = options.behavior_log_std == 0.0;
 
-    let config = ValueRegressionConfig::new(observation_dim, horizon, discount)
-        .with_fourier_features(options.fourier, options.bandwidth)
-        .with_time_knots(options.knots)
-        .with_ridge(options.ridge)
-        .with_seed(options.seed)
-        .with_advantage_basis(options.basis);
+    let config = options.config(observation_dim, horizon, discount);
     println!("{config:?}");
     let fit = rollouts(environment, &behavior, options.seed, 0, options.n_fit)?;
     let mut state_model = RidgeStateValueModel::new(config.clone())?;

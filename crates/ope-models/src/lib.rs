@@ -186,3 +186,8 @@ pub use maximum_likelihood::{
 };
 pub use model::LearnedModel;
 pub use zero::ZeroModel;
+
+/// The README's examples, compiled and run as doctests so they cannot drift.
+#[cfg(doctest)]
+#[doc = include_str!("../README.md")]
+pub struct ReadmeDoctests;

@@ -478,7 +478,7 @@ fn several_batches_fit_like_all_the_data_at_once() {
     let all = trajectories(&behavior, 41, 400);
     let parts = [&all[..100], &all[100..350], &all[350..]];
     // Sums in a different order: the coefficients agree to rounding, 1e-9 relative (measured
-    // differences are around 1e-13).
+    // differences are below 1e-13).
     let tolerance = 1e-9;
 
     // The standardisation comes from the first batch; the one-shot fit is given it.

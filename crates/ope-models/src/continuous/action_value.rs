@@ -38,7 +38,8 @@ use crate::{Error, LearnedModel, Result};
 /// use ope_policies::{GaussianMlp, MlpConfig};
 ///
 /// // A 1-D bandit (horizon 1): reward −(a − 0.5)² for a ∼ πe = N(μ(o), σ²).
-/// let policy = GaussianMlp::new(MlpConfig::new(1, 1).with_hidden_sizes(vec![]), &mut rng_for(0, &[]))?;
+/// let linear = MlpConfig::new(1, 1).with_hidden_sizes(vec![]);
+/// let policy = GaussianMlp::new(linear, &mut rng_for(0, &[]))?;
 /// let mut workspace = policy.new_workspace();
 /// let mut rng = rng_for(1, &[]);
 /// let batch: Vec<Trajectory<[f64; 1], [f64; 1]>> = (0..2000)

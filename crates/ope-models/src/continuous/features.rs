@@ -167,13 +167,17 @@ pub enum AdvantageBasis {
 /// `random::<f64>()` per normal, with `libm`'s ln and cos), then b_i = 2π u. So the features
 /// are the same on every machine, and a model with more features has the same first ones.
 ///
-/// **Defaults** ([`ValueRegressionConfig::new`]): M = 64, ℓ = 2, m = 5, λ = 1, seed 0,
-/// [`ObservationScaling::FirstBatch`], [`AdvantageBasis::Full`]. Chosen on the shipped
-/// evaluation policies of cart-pole swing-up and acrobot (2,000 fitting trajectories, the
-/// crate README has the numbers): ℓ between 1 and 4 and M = 128 change the training R² of the
-/// state-value model by less than 0.02; 10 or 50 hats instead of 5 did not help the action-value
-/// model; the standardised components are O(1), so λ = 1 is negligible against the
-/// 80,000–100,000 rows of such a fit and only keeps rarely excited directions finite.
+/// **Defaults** ([`ValueRegressionConfig::new`]): M = 64, ℓ = 2, m = min(5, L), λ = 100,
+/// seed 0, [`ObservationScaling::FirstBatch`], [`AdvantageBasis::Full`]. Chosen on the shipped
+/// evaluation policies of cart-pole swing-up and acrobot (the crate README has the numbers).
+/// On cart-pole, ℓ between 1 and 4 and M = 128 keep the training R² of the state-value model
+/// within 0.83–0.855, and 10 hats instead of 5 made the action-value model worse (DR at 0.96
+/// instead of 0.88 of Monte Carlo's variance, both at λ = 1). The ridge matters for the action
+/// terms: fitted on 500 trajectories (20,000–25,000 rows) with λ = 1 they overfit and DR's
+/// variance exceeds Monte Carlo's (1.04 and 1.35 of it on cart-pole and acrobot), with λ = 100
+/// it is 0.93 and 0.97; on 2,000 trajectories λ = 100 gives 0.85 and 0.73 against 0.88 and 0.78
+/// with λ = 1. The standardised features are O(1), so λ = 100 shrinks only directions seen in
+/// few rows.
 ///
 /// ```
 /// use ope_models::ValueRegressionConfig;
@@ -219,7 +223,7 @@ impl ValueRegressionConfig {
             n_fourier_features: 64,
             bandwidth: 2.0,
             n_time_knots: horizon.clamp(1, 5),
-            ridge: 1.0,
+            ridge: 100.0,
             seed: 0,
             scaling: ObservationScaling::FirstBatch,
             advantage_basis: AdvantageBasis::Full,

@@ -34,7 +34,7 @@ use crate::{Error, LearnedModel, Result};
 /// and number and recomputes the features from the seed.
 ///
 /// ```
-/// use ope_core::{Estimator, OffPolicyData, Policy, ValueModel, rollout, seeding::rng_for};
+/// use ope_core::{Estimator, OffPolicyData, rollout, seeding::rng_for};
 /// use ope_envs::CartPoleSwingUp;
 /// use ope_models::{RidgeStateValueModel, ValueRegressionConfig};
 /// use ope_policies::{GaussianMlp, MlpConfig};
@@ -47,13 +47,15 @@ use crate::{Error, LearnedModel, Result};
 /// let behavior = GaussianMlp::from_parameters(evaluation.config().clone(), parameters)?;
 /// let batch = |iteration: u64| -> Result<Vec<_>, ope_core::Error> {
 ///     let mut workspace = behavior.new_workspace();
-///     (0..200).map(|i| rollout(&cartpole, &behavior, &mut rng_for(2, &[iteration, i]), &mut workspace)).collect()
+///     (0..200)
+///         .map(|i| rollout(&cartpole, &behavior, &mut rng_for(2, &[iteration, i]), &mut workspace))
+///         .collect()
 /// };
 ///
 /// let mut model = RidgeStateValueModel::new(ValueRegressionConfig::new(4, 50, 1.0))?;
 /// model.add_batch(&batch(0)?)?;
 /// let start = [0.0, 0.0, std::f64::consts::PI, 0.0];
-/// assert_eq!(ValueModel::<[f64; 4], [f64; 1]>::state_value(&model, &start, 50), 0.0); // not refitted
+/// assert_eq!(model.value(&start, 50), 0.0); // not refitted yet
 /// model.refit()?;
 /// assert!(model.summary().unwrap().r_squared() > 0.5);
 ///
