@@ -11,7 +11,7 @@ use std::hint::black_box;
 use criterion::{Criterion, criterion_group, criterion_main};
 use ope_core::seeding::{SeedRng, rng_for};
 use ope_core::{DifferentiablePolicy, Policy};
-use ope_policies::{GaussianMlp, MatmulKernel, MlpConfig, SoftmaxTable, fast_tanh};
+use ope_policies::{GaussianMlp, MatmulKernel, MlpConfig, MlpWorkspace, SoftmaxTable, fast_tanh};
 use rand::RngExt;
 
 type Batch<const D: usize> = (Vec<[f64; D]>, Vec<[f64; 1]>, Vec<f64>);
@@ -32,7 +32,7 @@ fn bench_domain<const D: usize>(c: &mut Criterion, name: &str) {
         let (observations, actions, weights) = batch::<D>(n, 2);
         for kernel in [MatmulKernel::Portable, MatmulKernel::Faer] {
             let id = |pass: &str| format!("{name}-obs{D}-hidden32x32/{pass}/{kernel:?}/batch{n}");
-            let mut workspace = policy.new_workspace().with_kernel(kernel);
+            let mut workspace = MlpWorkspace::default().with_kernel(kernel);
             let mut log_probs = vec![0.0; n];
             c.bench_function(&id("forward"), |b| {
                 b.iter(|| {

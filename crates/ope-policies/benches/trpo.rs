@@ -14,12 +14,13 @@ use std::hint::black_box;
 use criterion::{BatchSize, Criterion, criterion_group, criterion_main};
 use ope_core::Policy;
 use ope_core::seeding::rng_for;
+use ope_policies::MlpWorkspace;
 use ope_policies::training::{TrpoBatch, TrpoConfig, initial_policy, trpo_update};
 use rand::RngExt;
 
 fn batch(policy: &ope_policies::GaussianMlp, n: usize) -> TrpoBatch<[f64; 4], [f64; 1]> {
     let mut rng = rng_for(7, &[n as u64]);
-    let mut workspace = policy.new_workspace();
+    let mut workspace = MlpWorkspace::default();
     let (low, high) = ([-1.0, -2.0, 2.14, -3.0], [1.0, 2.0, 4.14, 3.0]);
     let mut batch = TrpoBatch::default();
     for _ in 0..n {
@@ -50,7 +51,7 @@ fn bench_trpo_update(c: &mut Criterion) {
     let policy = initial_policy(4, 1, 3).expect("a valid architecture");
     let batch = batch(&policy, 5000);
     let config = TrpoConfig::default();
-    let mut workspace = policy.new_workspace();
+    let mut workspace = MlpWorkspace::default();
     c.bench_function(
         "trpo-update/cartpole-obs4-hidden32x32/5000-steps/cg10",
         |b| {

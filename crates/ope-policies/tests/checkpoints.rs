@@ -45,7 +45,7 @@ fn mlp_log_probs(policy: &GaussianMlp) -> Vec<f64> {
         &observations,
         &actions,
         &mut out,
-        &mut policy.new_workspace(),
+        &mut ope_policies::MlpWorkspace::default(),
     );
     out
 }

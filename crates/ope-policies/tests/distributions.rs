@@ -7,7 +7,7 @@
 
 use ope_core::seeding::rng_for;
 use ope_core::{DifferentiablePolicy, Policy};
-use ope_policies::{GaussianMlp, MatmulKernel, MlpConfig, SoftmaxTable};
+use ope_policies::{GaussianMlp, MatmulKernel, MlpConfig, MlpWorkspace, SoftmaxTable};
 
 #[test]
 fn softmax_probabilities_are_worked_out_by_hand() {
@@ -125,7 +125,7 @@ fn gaussian_samples_have_the_policy_mean_and_deviation() {
     theta[offset - 1] = 0.25; // a non-zero output bias
     policy.set_parameters(&theta).unwrap();
     let observation = [0.5, -1.0, 2.0];
-    let mut workspace = policy.new_workspace();
+    let mut workspace = MlpWorkspace::default();
     let mut mean = [0.0; 2];
     policy.mean_batch(&[observation], &mut mean, &mut workspace);
     let n = 100_000;
@@ -186,7 +186,7 @@ fn batched_sampling_equals_single_sampling_with_the_same_generators() {
     let observations: Vec<[f64; 4]> = (0..40)
         .map(|i| [0.1 * i as f64, -0.05 * i as f64, 3.0, 0.5])
         .collect();
-    let mut workspace = policy.new_workspace().with_kernel(MatmulKernel::Portable);
+    let mut workspace = MlpWorkspace::default().with_kernel(MatmulKernel::Portable);
     let mut rngs: Vec<_> = (0..40).map(|i| rng_for(7, &[i])).collect();
     let mut actions = vec![[0.0]; 40];
     let mut log_probs = vec![0.0; 40];
@@ -214,7 +214,7 @@ fn linear_policy(weights: [f64; 2], bias: f64, log_std: f64) -> GaussianMlp {
 #[test]
 fn gaussian_log_density_and_kl_are_worked_out_by_hand() {
     let p = linear_policy([2.0, -1.0], 0.5, 2f64.ln());
-    let mut workspace = p.new_workspace();
+    let mut workspace = MlpWorkspace::default();
     // o = (1, 3): μ = 2 − 3 + 0.5 = −0.5; a = 1.5: z = (1.5 + 0.5)/2 = 1;
     // log π = −½ − ln 2 − ½ ln 2π = −0.5 − 0.6931472 − 0.9189385 = −2.1120857.
     let log_prob = p.log_prob(&[1.0, 3.0], &[1.5], &mut workspace);
@@ -246,7 +246,7 @@ fn gaussian_fisher_of_a_linear_policy_is_worked_out_by_hand() {
     // Jv = (1 + 1, 0 + 1) = (2, 1); Jᵀ(Jv)/σ²/n = [(1,3,1)·2 + (0,2,1)·1] / 4 / 2
     // = (2, 8, 3) / 8 = (0.25, 1, 0.375); log σ entry 2 · 0.5 = 1.
     let p = linear_policy([2.0, -1.0], 0.5, 2f64.ln());
-    let mut workspace = p.new_workspace();
+    let mut workspace = MlpWorkspace::default();
     let mut out = vec![0.0; 4];
     p.fisher_vector_product(
         &[[1.0, 3.0], [0.0, 2.0]],

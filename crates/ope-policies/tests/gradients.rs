@@ -9,7 +9,7 @@
 
 use ope_core::seeding::{SeedRng, rng_for};
 use ope_core::{DifferentiablePolicy, Policy};
-use ope_policies::{Activation, GaussianMlp, MatmulKernel, MlpConfig, SoftmaxTable};
+use ope_policies::{Activation, GaussianMlp, MatmulKernel, MlpConfig, MlpWorkspace, SoftmaxTable};
 use rand::RngExt;
 use rand_distr::StandardNormal;
 
@@ -170,7 +170,7 @@ fn gaussian_mlp_gradient_matches_finite_differences() {
             }
             let action = random_vector(&mut rng, config.action_dim, 3.0);
             let weight = rng.random_range(0.5..2.0);
-            let mut workspace = policy.new_workspace();
+            let mut workspace = MlpWorkspace::default();
             let mut analytic = vec![0.0; policy.n_parameters()];
             policy.add_grad_log_prob(&observation, &action, weight, &mut analytic, &mut workspace);
             let mut probe = policy.clone();
@@ -219,7 +219,7 @@ fn gaussian_mlp_batched_backward_is_the_sum_of_single_gradients() {
         let policy = random_mlp(&mut rng, config);
         let (observations, actions, weights) = random_batch(&mut rng, &policy, 37);
         for kernel in [MatmulKernel::Portable, MatmulKernel::Faer] {
-            let mut workspace = policy.new_workspace().with_kernel(kernel);
+            let mut workspace = MlpWorkspace::default().with_kernel(kernel);
             let mut batched = vec![0.0; policy.n_parameters()];
             policy.add_weighted_grad_log_probs(
                 &observations,
@@ -257,7 +257,7 @@ fn gaussian_mlp_batched_log_probs_match_single_ones() {
     let policy = random_mlp(&mut rng, MlpConfig::new(4, 1));
     let (observations, actions, _) = random_batch(&mut rng, &policy, 101);
     for kernel in [MatmulKernel::Portable, MatmulKernel::Faer] {
-        let mut workspace = policy.new_workspace().with_kernel(kernel);
+        let mut workspace = MlpWorkspace::default().with_kernel(kernel);
         let single: Vec<f64> = observations
             .iter()
             .zip(&actions)
@@ -294,7 +294,7 @@ fn mean_kl_gradient_matches_finite_differences() {
         let old = random_mlp(&mut rng, config.clone());
         let new = random_mlp(&mut rng, config);
         let (observations, _, _) = random_batch(&mut rng, &old, 9);
-        let mut workspace = new.new_workspace();
+        let mut workspace = MlpWorkspace::default();
         let mut analytic = vec![0.0; new.n_parameters()];
         new.add_kl_gradient(&old, &observations, &mut analytic, &mut workspace);
         let mut probe = new.clone();
@@ -317,7 +317,7 @@ fn fisher_vector_product_matches_finite_differences_of_the_kl_gradient() {
             let policy = random_mlp(&mut rng, config.clone());
             let (observations, _, _) = random_batch(&mut rng, &policy, 23);
             let direction = random_vector(&mut rng, policy.n_parameters(), 1.0);
-            let mut workspace = policy.new_workspace().with_kernel(kernel);
+            let mut workspace = MlpWorkspace::default().with_kernel(kernel);
             let mut analytic = vec![0.0; policy.n_parameters()];
             policy.fisher_vector_product(&observations, &direction, &mut analytic, &mut workspace);
             let kl_gradient_at = |sign: f64, workspace: &mut _| {

@@ -6,12 +6,12 @@
 
 use ope_core::seeding::rng_for;
 use ope_core::{Environment, Policy, Transition};
-use ope_policies::GaussianMlp;
 use ope_policies::training::{
     LinearBaselineConfig, LinearFeatureBaseline, ReinforceConfig, TrpoBatch, TrpoConfig,
     cholesky_solve, conjugate_gradient, initial_policy, line_search, natural_gradient_step,
     reinforce, trpo, trpo_update,
 };
+use ope_policies::{GaussianMlp, MlpWorkspace};
 use rand::{Rng, RngExt};
 use rand_distr::StandardNormal;
 
@@ -20,7 +20,7 @@ use rand_distr::StandardNormal;
 /// surrogate can be improved by moving the mean up.
 fn fixed_batch(policy: &GaussianMlp) -> TrpoBatch<[f64; 3], [f64; 1]> {
     let mut rng = rng_for(11, &[0]);
-    let mut workspace = policy.new_workspace();
+    let mut workspace = MlpWorkspace::default();
     let mut batch = TrpoBatch::default();
     for _ in 0..400 {
         let observation: [f64; 3] = std::array::from_fn(|_| rng.sample(StandardNormal));
@@ -40,7 +40,7 @@ fn surrogate_by_hand(
     old: &GaussianMlp,
     batch: &TrpoBatch<[f64; 3], [f64; 1]>,
 ) -> f64 {
-    let (mut ws_new, mut ws_old) = (policy.new_workspace(), old.new_workspace());
+    let (mut ws_new, mut ws_old) = (MlpWorkspace::default(), MlpWorkspace::default());
     let total: f64 = (0..batch.len())
         .map(|i| {
             let (o, a) = (&batch.observations[i], &batch.actions[i]);
@@ -55,7 +55,7 @@ fn surrogate_by_hand(
 /// The mean KL(old ‖ new) recomputed observation by observation from the closed form for
 /// one-dimensional Gaussians, KL = ln(σ'/σ) + (σ² + (μ − μ')²) / (2σ'²) − ½.
 fn kl_by_hand(old: &GaussianMlp, new: &GaussianMlp, batch: &TrpoBatch<[f64; 3], [f64; 1]>) -> f64 {
-    let (mut ws_old, mut ws_new) = (old.new_workspace(), new.new_workspace());
+    let (mut ws_old, mut ws_new) = (MlpWorkspace::default(), MlpWorkspace::default());
     let (s, s_new) = (old.std()[0], new.std()[0]);
     let total: f64 = batch
         .observations
@@ -76,7 +76,7 @@ fn one_trpo_update_respects_the_trust_region_and_improves_the_surrogate() {
     let old = policy.clone();
     let batch = fixed_batch(&policy);
     let config = TrpoConfig::default();
-    let mut workspace = policy.new_workspace();
+    let mut workspace = MlpWorkspace::default();
     let step = trpo_update(&mut policy, &batch, &config, &mut workspace);
     assert!(step.accepted, "{step:?}");
     assert_ne!(policy.parameters(), old.parameters());
@@ -90,7 +90,7 @@ fn one_trpo_update_respects_the_trust_region_and_improves_the_surrogate() {
     assert!((after - step.surrogate_after).abs() < 1e-12);
     assert!(after > before, "surrogate {before} → {after}");
     // The step is a scaled natural-gradient step: θ_new − θ_old = fraction · full step.
-    let full_step = natural_gradient_step(&old, &batch, &config, &mut old.new_workspace());
+    let full_step = natural_gradient_step(&old, &batch, &config, &mut MlpWorkspace::default());
     for ((new, old), s) in policy
         .parameters()
         .iter()
@@ -106,7 +106,7 @@ fn a_bad_step_is_rejected_and_the_parameters_are_unchanged() {
     let old = initial_policy(3, 1, 5).unwrap();
     let batch = fixed_batch(&old);
     let config = TrpoConfig::default();
-    let mut workspace = old.new_workspace();
+    let mut workspace = MlpWorkspace::default();
     // Against the natural gradient: the surrogate falls for every step size along it, since
     // even the smallest try (0.8^14 ≈ 4% of the full step) is a first-order descent.
     let bad_step: Vec<f64> = natural_gradient_step(&old, &batch, &config, &mut workspace)

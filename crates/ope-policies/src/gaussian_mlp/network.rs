@@ -65,12 +65,12 @@ impl Layer {
 ///
 /// ```
 /// use ope_core::{DifferentiablePolicy, Policy};
-/// use ope_policies::{GaussianMlp, MlpConfig};
+/// use ope_policies::{GaussianMlp, MlpConfig, MlpWorkspace};
 /// use rand::SeedableRng;
 ///
 /// let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
 /// let policy = GaussianMlp::new(MlpConfig::new(4, 1), &mut rng)?;
-/// let mut workspace = Policy::<[f64; 4], [f64; 1]>::workspace(&policy);
+/// let mut workspace = MlpWorkspace::default();
 ///
 /// let observation = [0.1, -0.2, 3.0, 0.5];
 /// let (action, log_prob) = policy.sample(&observation, &mut rng, &mut workspace);

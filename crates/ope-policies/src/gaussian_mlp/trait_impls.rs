@@ -17,7 +17,7 @@ where
     type Workspace = MlpWorkspace;
 
     fn workspace(&self) -> MlpWorkspace {
-        self.new_workspace()
+        MlpWorkspace::default()
     }
 
     /// A batch of observations shares each layer's matrix product.

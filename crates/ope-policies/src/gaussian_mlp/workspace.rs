@@ -9,7 +9,8 @@ use ope_core::{DifferentiablePolicy, Policy};
 
 /// Scratch memory of a [`GaussianMlp`] for one thread: the activations of the last batch and
 /// the buffers of the backward pass. It grows to the largest batch it has seen and is then
-/// reused without allocating.
+/// reused without allocating. Make one with `MlpWorkspace::default()` (what
+/// [`Policy::workspace`] returns); every pass sizes it for its batch.
 ///
 /// Batches are processed in tiles of 64 rows through all layers, so that a tile's activations
 /// are still in the L1 cache when the next layer reads them.
@@ -63,14 +64,6 @@ pub(super) fn reserve(buffer: &mut Vec<f64>, len: usize) {
 }
 
 impl GaussianMlp {
-    /// A fresh workspace (the same as [`Policy::workspace`], without naming the observation and
-    /// action types).
-    pub fn new_workspace(&self) -> MlpWorkspace {
-        let mut workspace = MlpWorkspace::default();
-        self.prepare(&mut workspace, 1);
-        workspace
-    }
-
     /// Sizes the buffers every pass uses for a batch of n rows.
     pub(super) fn prepare(&self, workspace: &mut MlpWorkspace, n: usize) {
         let hidden = &self.config.hidden_sizes;

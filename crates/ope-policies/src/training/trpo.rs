@@ -374,13 +374,13 @@ where
     let mut path_observations: Vec<Vec<E::Observation>> = vec![Vec::new(); config.n_paths];
     let mut predictions = Vec::new();
     let mut batch = TrpoBatch::default();
-    let mut workspace = policy.new_workspace();
+    let mut workspace = MlpWorkspace::default();
     let mut curve = Vec::with_capacity(config.n_iterations);
     let env_discount = environment.discount();
     for iteration in 0..config.n_iterations {
         let sampler: &GaussianMlp = policy;
         paths.par_iter_mut().enumerate().try_for_each_init(
-            || sampler.new_workspace(),
+            MlpWorkspace::default,
             |ws, (j, path)| {
                 let mut rng = rng_for(config.seed, &[ROLLOUT_STREAM, iteration as u64, j as u64]);
                 rollout_into(environment, sampler, &mut rng, ws, path)
