@@ -1,7 +1,6 @@
-//! Benchmarks of the Gaussian MLP's batched passes, to choose between the portable loops and
-//! faer: forward (log-densities), sampling and the weighted backward, at batch 1 and 500, for
-//! the default architecture (hidden 32×32) on cart-pole (4 observations) and acrobot (6); and
-//! the fast tanh against the standard library's over one hidden layer of a batch of 500.
+//! Benchmarks of the Gaussian MLP's batched passes: forward (log-densities), sampling and the
+//! weighted backward, at batch 1, 16 and 500, for the default architecture (hidden 32×32) on
+//! cart-pole (4 observations) and acrobot (6); and the softmax table's step in BPG's inner loop.
 //!
 //! Inputs are built from fixed seeds outside the timed closures. Run with
 //! `cargo bench -p ope-policies --bench gaussian_mlp`.
@@ -11,7 +10,7 @@ use std::hint::black_box;
 use criterion::{Criterion, criterion_group, criterion_main};
 use ope_core::seeding::{SeedRng, rng_for};
 use ope_core::{DifferentiablePolicy, Policy};
-use ope_policies::{GaussianMlp, MatmulKernel, MlpConfig, MlpWorkspace, SoftmaxTable, fast_tanh};
+use ope_policies::{GaussianMlp, MlpConfig, MlpWorkspace, SoftmaxTable};
 use rand::RngExt;
 
 type Batch<const D: usize> = (Vec<[f64; D]>, Vec<[f64; 1]>, Vec<f64>);
@@ -30,79 +29,53 @@ fn bench_domain<const D: usize>(c: &mut Criterion, name: &str) {
     let policy = GaussianMlp::new(MlpConfig::new(D, 1), &mut rng_for(1, &[D as u64])).unwrap();
     for n in [1usize, 16, 500] {
         let (observations, actions, weights) = batch::<D>(n, 2);
-        for kernel in [MatmulKernel::Portable, MatmulKernel::Faer] {
-            let id = |pass: &str| format!("{name}-obs{D}-hidden32x32/{pass}/{kernel:?}/batch{n}");
-            let mut workspace = MlpWorkspace::default().with_kernel(kernel);
-            let mut log_probs = vec![0.0; n];
-            c.bench_function(&id("forward"), |b| {
-                b.iter(|| {
-                    policy.log_prob_batch(
-                        black_box(&observations),
-                        &actions,
-                        &mut log_probs,
-                        &mut workspace,
-                    );
-                    black_box(log_probs[0])
-                })
-            });
-            let mut rngs: Vec<SeedRng> = (0..n as u64).map(|i| rng_for(3, &[i])).collect();
-            let mut sampled = vec![[0.0]; n];
-            c.bench_function(&id("sample"), |b| {
-                b.iter(|| {
-                    policy.sample_batch(
-                        black_box(&observations),
-                        &mut rngs,
-                        &mut sampled,
-                        &mut log_probs,
-                        &mut workspace,
-                    );
-                    black_box(sampled[0])
-                })
-            });
-            let mut grad = vec![0.0; policy.n_parameters()];
-            c.bench_function(&id("backward"), |b| {
-                b.iter(|| {
-                    policy.add_weighted_grad_log_probs(
-                        black_box(&observations),
-                        &actions,
-                        &weights,
-                        &mut grad,
-                        &mut workspace,
-                    );
-                    black_box(grad[0])
-                })
-            });
-        }
+        let id = |pass: &str| format!("{name}-obs{D}-hidden32x32/{pass}/batch{n}");
+        let mut workspace = MlpWorkspace::default();
+        let mut log_probs = vec![0.0; n];
+        c.bench_function(&id("forward"), |b| {
+            b.iter(|| {
+                policy.log_prob_batch(
+                    black_box(&observations),
+                    &actions,
+                    &mut log_probs,
+                    &mut workspace,
+                );
+                black_box(log_probs[0])
+            })
+        });
+        let mut rngs: Vec<SeedRng> = (0..n as u64).map(|i| rng_for(3, &[i])).collect();
+        let mut sampled = vec![[0.0]; n];
+        c.bench_function(&id("sample"), |b| {
+            b.iter(|| {
+                policy.sample_batch(
+                    black_box(&observations),
+                    &mut rngs,
+                    &mut sampled,
+                    &mut log_probs,
+                    &mut workspace,
+                );
+                black_box(sampled[0])
+            })
+        });
+        let mut grad = vec![0.0; policy.n_parameters()];
+        c.bench_function(&id("backward"), |b| {
+            b.iter(|| {
+                policy.add_weighted_grad_log_probs(
+                    black_box(&observations),
+                    &actions,
+                    &weights,
+                    &mut grad,
+                    &mut workspace,
+                );
+                black_box(grad[0])
+            })
+        });
     }
 }
 
 fn bench_mlp(c: &mut Criterion) {
     bench_domain::<4>(c, "cartpole");
     bench_domain::<6>(c, "acrobot");
-}
-
-fn bench_tanh(c: &mut Criterion) {
-    let mut rng = rng_for(4, &[]);
-    let values: Vec<f64> = (0..500 * 32).map(|_| rng.random_range(-4.0..4.0)).collect();
-    let mut out = vec![0.0; values.len()];
-    let mut group = c.benchmark_group("tanh-500x32");
-    group.bench_function("fast", |b| {
-        b.iter(|| {
-            for (o, &v) in out.iter_mut().zip(black_box(&values)) {
-                *o = fast_tanh(v);
-            }
-            black_box(out[0])
-        })
-    });
-    group.bench_function("std", |b| {
-        b.iter(|| {
-            for (o, &v) in out.iter_mut().zip(black_box(&values)) {
-                *o = v.tanh();
-            }
-            black_box(out[0])
-        })
-    });
-    group.finish();
 }
 
 /// The softmax table in BPG's inner loop: one sample, one log-probability and one gradient
@@ -125,5 +98,5 @@ fn bench_softmax(c: &mut Criterion) {
     });
 }
 
-criterion_group!(benches, bench_mlp, bench_tanh, bench_softmax);
+criterion_group!(benches, bench_mlp, bench_softmax);
 criterion_main!(benches);

@@ -1,35 +1,13 @@
-//! The numeric kernels of the Gaussian MLP: a fast, accurate tanh and the dense-layer products,
-//! in a portable plain-Rust form and through faer.
+//! The numeric kernels of the Gaussian MLP: a fast, accurate tanh and the dense-layer products.
 //!
 //! Matrices are row-major slices. A layer's weights are stored input-major, `weights[i·out + j]`
-//! connecting input `i` to output `j`, so the portable forward product is a sequence of
-//! contiguous axpy updates the compiler vectorises without reordering any sum.
-
-use faer::linalg::matmul::matmul;
-use faer::{Accum, MatMut, MatRef, Par};
-
-/// How the dense-layer products of a batch are computed. Both give the same numbers up to
-/// rounding (a few ulp); they differ in speed and in reproducibility guarantees.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
-pub enum MatmulKernel {
-    /// Plain Rust loops with a fixed order of operations, register-blocked and run under
-    /// run-time SIMD dispatch without fused multiply-add: every row of a batch gets
-    /// bit-identical results whatever the batch size and grouping, and on every x86-64 CPU.
-    /// The default, because results must not depend on how work is split over threads.
-    #[default]
-    Portable,
-    /// faer's matrix products for batches of at least [`FAER_MIN_ROWS`] rows, portable loops
-    /// for smaller ones. Faster on large batches; faer picks CPU-specific kernels (FMA, AVX2,
-    /// AVX-512) at run time, and small batches take other code paths than large ones, so the
-    /// last bits of a row's results can depend on the machine and on how rows are grouped.
-    Faer,
-}
-
-/// Batches with fewer rows than this use the portable loops even with
-/// [`MatmulKernel::Faer`]. Measured with faer forced at every size (default architecture,
-/// 4 observations): faer's forward took 467 ns against 420 ns for one row, tied at 4 rows
-/// (1.26 µs against 1.12 µs) and won from 16 rows (4.0 µs against 6.0 µs).
-pub const FAER_MIN_ROWS: usize = 8;
+//! connecting input `i` to output `j`, so the forward product is a sequence of contiguous axpy
+//! updates the compiler vectorises without reordering any sum.
+//!
+//! The loops are register-blocked and run under run-time SIMD dispatch (pulp) without fused
+//! multiply-add, in a fixed order of operations: every row of a batch gets bit-identical
+//! results whatever the batch size and grouping, and on every x86-64 CPU, because results must
+//! not depend on how work is split over threads or on the machine.
 
 const LOG2_E: f64 = std::f64::consts::LOG2_E;
 // Cody–Waite split of ln 2 (fdlibm): LN2_HI has trailing zero bits, so k · LN2_HI is exact for
@@ -50,7 +28,7 @@ const MAX_TWICE_ABS: f64 = 40.0;
 /// 2|x| = k ln 2 + r, |r| ≤ ln 2 / 2, a degree-13 Taylor polynomial for expm1(r) (truncation
 /// below 1.2e-17 relative) and u = 2^k expm1(r) + (2^k − 1). NaN propagates.
 #[inline(always)]
-pub fn tanh(x: f64) -> f64 {
+fn tanh(x: f64) -> f64 {
     let y = 2.0 * x.abs();
     let y = if y > MAX_TWICE_ABS { MAX_TWICE_ABS } else { y };
     let t = y * LOG2_E + ROUND_MAGIC;
@@ -106,7 +84,7 @@ impl<R, F: FnOnce(usize) -> R> pulp::WithSimd for WithWidth<F> {
 
 /// Applies [`tanh`] to every value in place, compiled for the widest SIMD instruction set the
 /// CPU has: what the Gaussian MLP's hidden layers run.
-pub fn tanh_in_place(values: &mut [f64]) {
+pub(crate) fn tanh_in_place(values: &mut [f64]) {
     with_simd(
         #[inline(always)]
         |_| {
@@ -131,7 +109,6 @@ pub(crate) fn times_tanh_derivative(delta: &mut [f64], activations: &[f64]) {
 
 /// output (n × out) = input (n × in) · weights (in × out) + bias, row by row.
 pub(crate) fn dense_forward(
-    kernel: MatmulKernel,
     input: &[f64],
     n: usize,
     weights: &[f64],
@@ -139,37 +116,29 @@ pub(crate) fn dense_forward(
     output: &mut [f64],
 ) {
     let d_out = bias.len();
-    if kernel == MatmulKernel::Faer && n >= FAER_MIN_ROWS {
-        for row in output.chunks_exact_mut(d_out) {
-            row.copy_from_slice(bias);
-        }
-        dense_accumulate(kernel, input, n, weights, d_out, output);
-    } else {
-        let d_in = weights.len() / d_out;
-        debug_assert_eq!(input.len(), n * d_in);
-        debug_assert_eq!(output.len(), n * d_out);
-        // The accumulators start from the bias in registers: the same sums as copying the
-        // bias into each row first, without a call to memmove per row.
-        with_simd(
-            #[inline(always)]
-            |width| {
-                accumulate_rows(
-                    width,
-                    input,
-                    d_in,
-                    weights,
-                    d_out,
-                    output,
-                    Start::Bias(bias),
-                )
-            },
-        )
-    }
+    let d_in = weights.len() / d_out;
+    debug_assert_eq!(input.len(), n * d_in);
+    debug_assert_eq!(output.len(), n * d_out);
+    // The accumulators start from the bias in registers: the same sums as copying the bias
+    // into each row first, without a call to memmove per row.
+    with_simd(
+        #[inline(always)]
+        |width| {
+            accumulate_rows(
+                width,
+                input,
+                d_in,
+                weights,
+                d_out,
+                output,
+                Start::Bias(bias),
+            )
+        },
+    )
 }
 
 /// output (n × d_out) += input (n × in) · weights (in × d_out).
 pub(crate) fn dense_accumulate(
-    kernel: MatmulKernel,
     input: &[f64],
     n: usize,
     weights: &[f64],
@@ -179,21 +148,10 @@ pub(crate) fn dense_accumulate(
     let d_in = weights.len() / d_out;
     debug_assert_eq!(input.len(), n * d_in);
     debug_assert_eq!(output.len(), n * d_out);
-    if kernel == MatmulKernel::Faer && n >= FAER_MIN_ROWS {
-        matmul(
-            MatMut::from_row_major_slice_mut(output, n, d_out),
-            Accum::Add,
-            MatRef::from_row_major_slice(input, n, d_in),
-            MatRef::from_row_major_slice(weights, d_in, d_out),
-            1.0,
-            Par::Seq,
-        );
-    } else {
-        with_simd(
-            #[inline(always)]
-            |width| accumulate_rows(width, input, d_in, weights, d_out, output, Start::Output),
-        )
-    }
+    with_simd(
+        #[inline(always)]
+        |width| accumulate_rows(width, input, d_in, weights, d_out, output, Start::Output),
+    )
 }
 
 /// What the portable kernels' accumulators start from, for each output row.
@@ -344,14 +302,11 @@ fn accumulate_row_blocks<const R: usize>(
 /// The backward pass of a dense layer for a batch whose upstream gradient with respect to the
 /// outputs is `delta` (n × out): adds inputᵀ · delta to `grad_weights` (in × out) and the column
 /// sums of `delta` to `grad_bias`; if `delta_input` is given, writes delta · weightsᵀ (n × in)
-/// into it. `weights_transposed` (out × in) is the same matrix transposed, which lets the
-/// portable kernel compute delta · weightsᵀ as contiguous row updates.
-#[allow(clippy::too_many_arguments)]
+/// into it. The weights come transposed (out × in), which makes delta · weightsᵀ contiguous
+/// row updates.
 pub(crate) fn dense_backward(
-    kernel: MatmulKernel,
     input: &[f64],
     n: usize,
-    weights: &[f64],
     weights_transposed: &[f64],
     delta: &[f64],
     grad_weights: &mut [f64],
@@ -359,51 +314,27 @@ pub(crate) fn dense_backward(
     delta_input: Option<&mut [f64]>,
 ) {
     let d_out = grad_bias.len();
-    let d_in = weights.len() / d_out;
+    let d_in = weights_transposed.len() / d_out;
     debug_assert_eq!(input.len(), n * d_in);
     debug_assert_eq!(delta.len(), n * d_out);
-    if kernel == MatmulKernel::Faer && n >= FAER_MIN_ROWS {
-        add_column_sums(delta, grad_bias);
-        let input = MatRef::from_row_major_slice(input, n, d_in);
-        let delta = MatRef::from_row_major_slice(delta, n, d_out);
-        matmul(
-            MatMut::from_row_major_slice_mut(grad_weights, d_in, d_out),
-            Accum::Add,
-            input.transpose(),
-            delta,
-            1.0,
-            Par::Seq,
-        );
-        if let Some(delta_input) = delta_input {
-            matmul(
-                MatMut::from_row_major_slice_mut(delta_input, n, d_in),
-                Accum::Replace,
-                delta,
-                MatRef::from_row_major_slice(weights, d_in, d_out).transpose(),
-                1.0,
-                Par::Seq,
-            );
-        }
-    } else {
-        with_simd(
-            #[inline(always)]
-            |width| {
-                add_column_sums(delta, grad_bias);
-                accumulate_outer_products(width, input, d_in, delta, d_out, grad_weights);
-                if let Some(delta_input) = delta_input {
-                    accumulate_rows(
-                        width,
-                        delta,
-                        d_out,
-                        weights_transposed,
-                        d_in,
-                        delta_input,
-                        Start::Zero,
-                    );
-                }
-            },
-        )
-    }
+    with_simd(
+        #[inline(always)]
+        |width| {
+            add_column_sums(delta, grad_bias);
+            accumulate_outer_products(width, input, d_in, delta, d_out, grad_weights);
+            if let Some(delta_input) = delta_input {
+                accumulate_rows(
+                    width,
+                    delta,
+                    d_out,
+                    weights_transposed,
+                    d_in,
+                    delta_input,
+                    Start::Zero,
+                );
+            }
+        },
+    )
 }
 
 /// sums (d) += the column sums of `rows` (n × d), each column summed over the rows in order.
@@ -544,15 +475,14 @@ mod tests {
         assert!(worst <= 4.0);
     }
 
-    /// Both kernels compute the same products (up to rounding) on a batch large enough for
-    /// faer; inputs are small integers divided by 8, so every product and sum is exact and
-    /// the results must be identical.
+    /// On inputs that are small integers divided by 8 every product and sum is exact, so each
+    /// kernel must equal the textbook sum entry by entry, whatever its blocking and order.
     #[test]
-    fn portable_and_faer_kernels_agree_exactly_on_exact_arithmetic() {
+    fn kernels_equal_the_textbook_sums_on_exact_arithmetic() {
         // Shapes that exercise the register blocks, the column tail, the 4-row groups and the
-        // leftover rows of the portable kernel.
+        // leftover rows.
         for (n, d_in, d_out) in [(13, 5, 7), (13, 6, 35), (3, 4, 16), (9, 32, 1)] {
-            check_kernels_agree(n, d_in, d_out);
+            check_against_textbook_sums(n, d_in, d_out);
         }
     }
 
@@ -658,55 +588,59 @@ mod tests {
         }
     }
 
-    fn check_kernels_agree(n: usize, d_in: usize, d_out: usize) {
+    fn check_against_textbook_sums(n: usize, d_in: usize, d_out: usize) {
         let value = |i: usize| ((i * 7919) % 17) as f64 / 8.0 - 1.0;
         let input: Vec<f64> = (0..n * d_in).map(value).collect();
         let weights: Vec<f64> = (0..d_in * d_out).map(|i| value(i + 3)).collect();
         let bias: Vec<f64> = (0..d_out).map(|i| value(i + 5)).collect();
         let delta: Vec<f64> = (0..n * d_out).map(|i| value(i + 11)).collect();
-        let mut results = Vec::new();
-        for kernel in [MatmulKernel::Portable, MatmulKernel::Faer] {
-            let mut output = vec![0.0; n * d_out];
-            dense_forward(kernel, &input, n, &weights, &bias, &mut output);
-            let mut grad_w = vec![0.5; d_in * d_out];
-            let mut grad_b = vec![0.25; d_out];
-            let mut delta_in = vec![0.0; n * d_in];
-            let mut transposed = vec![0.0; d_in * d_out];
-            for i in 0..d_in {
-                for j in 0..d_out {
-                    transposed[j * d_in + i] = weights[i * d_out + j];
-                }
+        let mut transposed = vec![0.0; d_in * d_out];
+        for i in 0..d_in {
+            for j in 0..d_out {
+                transposed[j * d_in + i] = weights[i * d_out + j];
             }
-            dense_backward(
-                kernel,
-                &input,
-                n,
-                &weights,
-                &transposed,
-                &delta,
-                &mut grad_w,
-                &mut grad_b,
-                Some(&mut delta_in),
-            );
-            results.push((output, grad_w, grad_b, delta_in));
         }
-        // Check one entry of each against a hand-written sum as well.
-        let (output, grad_w, _, delta_in) = &results[0];
-        let (r, i, j) = (n - 1, d_in - 1, d_out - 1);
-        let y: f64 = bias[j]
-            + (0..d_in)
-                .map(|k| input[r * d_in + k] * weights[k * d_out + j])
-                .sum::<f64>();
-        assert_eq!(output[r * d_out + j], y);
-        let gw = 0.5
-            + (0..n)
-                .map(|q| input[q * d_in + i] * delta[q * d_out + j])
-                .sum::<f64>();
-        assert_eq!(grad_w[i * d_out + j], gw);
-        let di: f64 = (0..d_out)
-            .map(|k| delta[r * d_out + k] * weights[i * d_out + k])
-            .sum();
-        assert_eq!(delta_in[r * d_in + i], di);
-        assert_eq!(results[0], results[1]);
+        let mut output = vec![0.0; n * d_out];
+        dense_forward(&input, n, &weights, &bias, &mut output);
+        let mut accumulated = vec![0.25; n * d_out];
+        dense_accumulate(&input, n, &weights, d_out, &mut accumulated);
+        let mut grad_w = vec![0.5; d_in * d_out];
+        let mut grad_b = vec![0.25; d_out];
+        let mut delta_in = vec![0.0; n * d_in];
+        dense_backward(
+            &input,
+            n,
+            &transposed,
+            &delta,
+            &mut grad_w,
+            &mut grad_b,
+            Some(&mut delta_in),
+        );
+        let shape = format!("n {n}, d_in {d_in}, d_out {d_out}");
+        for r in 0..n {
+            for j in 0..d_out {
+                let product: f64 = (0..d_in)
+                    .map(|k| input[r * d_in + k] * weights[k * d_out + j])
+                    .sum();
+                assert_eq!(output[r * d_out + j], bias[j] + product, "{shape}");
+                assert_eq!(accumulated[r * d_out + j], 0.25 + product, "{shape}");
+            }
+            for i in 0..d_in {
+                let back: f64 = (0..d_out)
+                    .map(|k| delta[r * d_out + k] * weights[i * d_out + k])
+                    .sum();
+                assert_eq!(delta_in[r * d_in + i], back, "{shape}");
+            }
+        }
+        for j in 0..d_out {
+            let column: f64 = (0..n).map(|q| delta[q * d_out + j]).sum();
+            assert_eq!(grad_b[j], 0.25 + column, "{shape}");
+            for i in 0..d_in {
+                let outer: f64 = (0..n)
+                    .map(|q| input[q * d_in + i] * delta[q * d_out + j])
+                    .sum();
+                assert_eq!(grad_w[i * d_out + j], 0.5 + outer, "{shape}");
+            }
+        }
     }
 }

@@ -47,9 +47,6 @@ pub use error::{Error, Result};
 pub use gaussian_mlp::{
     Activation, GAUSSIAN_MLP_KIND, GaussianMlp, GaussianMlpFile, MlpConfig, MlpWorkspace,
 };
-pub use kernels::{
-    FAER_MIN_ROWS, MatmulKernel, tanh as fast_tanh, tanh_in_place as fast_tanh_in_place,
-};
 pub use softmax_table::{SOFTMAX_TABLE_KIND, SoftmaxTable, SoftmaxTableFile};
 
 /// The README's example, compiled and run as a doctest so it cannot drift.

@@ -7,7 +7,7 @@
 
 use ope_core::seeding::rng_for;
 use ope_core::{DifferentiablePolicy, Policy};
-use ope_policies::{GaussianMlp, MatmulKernel, MlpConfig, MlpWorkspace, SoftmaxTable};
+use ope_policies::{GaussianMlp, MlpConfig, MlpWorkspace, SoftmaxTable};
 
 #[test]
 fn softmax_probabilities_are_worked_out_by_hand() {
@@ -179,14 +179,14 @@ fn gaussian_samples_have_the_policy_mean_and_deviation() {
 }
 
 /// The i-th sampled action depends only on rngs\[i\] and o_i: a batch draws exactly what
-/// one-at-a-time sampling with the same generators draws (portable kernel, bit for bit).
+/// one-at-a-time sampling with the same generators draws, bit for bit.
 #[test]
 fn batched_sampling_equals_single_sampling_with_the_same_generators() {
     let policy = GaussianMlp::new(MlpConfig::new(4, 1), &mut rng_for(6, &[])).unwrap();
     let observations: Vec<[f64; 4]> = (0..40)
         .map(|i| [0.1 * i as f64, -0.05 * i as f64, 3.0, 0.5])
         .collect();
-    let mut workspace = MlpWorkspace::default().with_kernel(MatmulKernel::Portable);
+    let mut workspace = MlpWorkspace::default();
     let mut rngs: Vec<_> = (0..40).map(|i| rng_for(7, &[i])).collect();
     let mut actions = vec![[0.0]; 40];
     let mut log_probs = vec![0.0; 40];

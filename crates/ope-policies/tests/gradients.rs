@@ -9,7 +9,7 @@
 
 use ope_core::seeding::{SeedRng, rng_for};
 use ope_core::{DifferentiablePolicy, Policy};
-use ope_policies::{Activation, GaussianMlp, MatmulKernel, MlpConfig, MlpWorkspace, SoftmaxTable};
+use ope_policies::{Activation, GaussianMlp, MlpConfig, MlpWorkspace, SoftmaxTable};
 use rand::RngExt;
 use rand_distr::StandardNormal;
 
@@ -210,80 +210,60 @@ fn random_batch(
     (observations, actions, weights)
 }
 
-/// The weighted batched backward equals the sum of single-sample gradients: bit for bit with
-/// the portable kernel (rows are accumulated in the same order), within 1e-12 with faer.
+/// The weighted batched backward equals the sum of single-sample gradients bit for bit: every
+/// gradient entry accumulates the rows in the same order.
 #[test]
 fn gaussian_mlp_batched_backward_is_the_sum_of_single_gradients() {
     for (c, config) in configs().into_iter().enumerate() {
         let mut rng = rng_for(22, &[c as u64]);
         let policy = random_mlp(&mut rng, config);
         let (observations, actions, weights) = random_batch(&mut rng, &policy, 37);
-        for kernel in [MatmulKernel::Portable, MatmulKernel::Faer] {
-            let mut workspace = MlpWorkspace::default().with_kernel(kernel);
-            let mut batched = vec![0.0; policy.n_parameters()];
-            policy.add_weighted_grad_log_probs(
-                &observations,
-                &actions,
-                &weights,
-                &mut batched,
+        let mut workspace = MlpWorkspace::default();
+        let mut batched = vec![0.0; policy.n_parameters()];
+        policy.add_weighted_grad_log_probs(
+            &observations,
+            &actions,
+            &weights,
+            &mut batched,
+            &mut workspace,
+        );
+        let mut summed = vec![0.0; policy.n_parameters()];
+        for i in 0..observations.len() {
+            policy.add_grad_log_prob(
+                &observations[i],
+                &actions[i],
+                weights[i],
+                &mut summed,
                 &mut workspace,
             );
-            let mut summed = vec![0.0; policy.n_parameters()];
-            for i in 0..observations.len() {
-                policy.add_grad_log_prob(
-                    &observations[i],
-                    &actions[i],
-                    weights[i],
-                    &mut summed,
-                    &mut workspace,
-                );
-            }
-            match kernel {
-                MatmulKernel::Portable => assert_eq!(batched, summed, "config {c}"),
-                MatmulKernel::Faer => {
-                    let error = relative_error(&summed, &batched);
-                    assert!(error < 1e-12, "config {c}: relative error {error:e}");
-                }
-            }
         }
+        assert_eq!(batched, summed, "config {c}");
     }
 }
 
-/// Single-sample and batched log-densities: bit-identical with the portable kernel, whatever
-/// the grouping of rows into batches; within 1e-12 relative with faer.
+/// Single-sample and batched log-densities are bit-identical, whatever the grouping of rows
+/// into batches.
 #[test]
 fn gaussian_mlp_batched_log_probs_match_single_ones() {
     let mut rng = rng_for(23, &[]);
     let policy = random_mlp(&mut rng, MlpConfig::new(4, 1));
     let (observations, actions, _) = random_batch(&mut rng, &policy, 101);
-    for kernel in [MatmulKernel::Portable, MatmulKernel::Faer] {
-        let mut workspace = MlpWorkspace::default().with_kernel(kernel);
-        let single: Vec<f64> = observations
-            .iter()
-            .zip(&actions)
-            .map(|(o, a)| policy.log_prob(o, a, &mut workspace))
-            .collect();
-        for group in [101, 50, 13, 8, 7, 1] {
-            let mut batched = vec![0.0; observations.len()];
-            for ((o, a), out) in observations
-                .chunks(group)
-                .zip(actions.chunks(group))
-                .zip(batched.chunks_mut(group))
-            {
-                policy.log_prob_batch(o, a, out, &mut workspace);
-            }
-            match kernel {
-                MatmulKernel::Portable => assert_eq!(batched, single, "groups of {group}"),
-                MatmulKernel::Faer => {
-                    for (b, s) in batched.iter().zip(&single) {
-                        assert!(
-                            (b - s).abs() <= 1e-12 * s.abs().max(1.0),
-                            "groups of {group}"
-                        );
-                    }
-                }
-            }
+    let mut workspace = MlpWorkspace::default();
+    let single: Vec<f64> = observations
+        .iter()
+        .zip(&actions)
+        .map(|(o, a)| policy.log_prob(o, a, &mut workspace))
+        .collect();
+    for group in [101, 50, 13, 8, 7, 1] {
+        let mut batched = vec![0.0; observations.len()];
+        for ((o, a), out) in observations
+            .chunks(group)
+            .zip(actions.chunks(group))
+            .zip(batched.chunks_mut(group))
+        {
+            policy.log_prob_batch(o, a, out, &mut workspace);
         }
+        assert_eq!(batched, single, "groups of {group}");
     }
 }
 
@@ -312,44 +292,39 @@ fn mean_kl_gradient_matches_finite_differences() {
 #[test]
 fn fisher_vector_product_matches_finite_differences_of_the_kl_gradient() {
     for (c, config) in configs().into_iter().enumerate().take(4) {
-        for kernel in [MatmulKernel::Portable, MatmulKernel::Faer] {
-            let mut rng = rng_for(25, &[c as u64]);
-            let policy = random_mlp(&mut rng, config.clone());
-            let (observations, _, _) = random_batch(&mut rng, &policy, 23);
-            let direction = random_vector(&mut rng, policy.n_parameters(), 1.0);
-            let mut workspace = MlpWorkspace::default().with_kernel(kernel);
-            let mut analytic = vec![0.0; policy.n_parameters()];
-            policy.fisher_vector_product(&observations, &direction, &mut analytic, &mut workspace);
-            let kl_gradient_at = |sign: f64, workspace: &mut _| {
-                let theta: Vec<f64> = policy
-                    .parameters()
-                    .iter()
-                    .zip(&direction)
-                    .map(|(t, v)| t + sign * STEP * v)
-                    .collect();
-                let mut moved = policy.clone();
-                moved.set_parameters(&theta).unwrap();
-                let mut grad = vec![0.0; policy.n_parameters()];
-                moved.add_kl_gradient(&policy, &observations, &mut grad, workspace);
-                grad
-            };
-            let (up, down) = (
-                kl_gradient_at(1.0, &mut workspace),
-                kl_gradient_at(-1.0, &mut workspace),
-            );
-            let numeric: Vec<f64> = up
+        let mut rng = rng_for(25, &[c as u64]);
+        let policy = random_mlp(&mut rng, config.clone());
+        let (observations, _, _) = random_batch(&mut rng, &policy, 23);
+        let direction = random_vector(&mut rng, policy.n_parameters(), 1.0);
+        let mut workspace = MlpWorkspace::default();
+        let mut analytic = vec![0.0; policy.n_parameters()];
+        policy.fisher_vector_product(&observations, &direction, &mut analytic, &mut workspace);
+        let kl_gradient_at = |sign: f64, workspace: &mut _| {
+            let theta: Vec<f64> = policy
+                .parameters()
                 .iter()
-                .zip(&down)
-                .map(|(u, d)| (u - d) / (2.0 * STEP))
+                .zip(&direction)
+                .map(|(t, v)| t + sign * STEP * v)
                 .collect();
-            let error = relative_error(&analytic, &numeric);
-            assert!(
-                error < TOLERANCE,
-                "config {c}, {kernel:?}: relative error {error:e}"
-            );
-            // F is symmetric positive semi-definite: vᵀ F v ≥ 0.
-            let quadratic: f64 = analytic.iter().zip(&direction).map(|(f, v)| f * v).sum();
-            assert!(quadratic >= 0.0);
-        }
+            let mut moved = policy.clone();
+            moved.set_parameters(&theta).unwrap();
+            let mut grad = vec![0.0; policy.n_parameters()];
+            moved.add_kl_gradient(&policy, &observations, &mut grad, workspace);
+            grad
+        };
+        let (up, down) = (
+            kl_gradient_at(1.0, &mut workspace),
+            kl_gradient_at(-1.0, &mut workspace),
+        );
+        let numeric: Vec<f64> = up
+            .iter()
+            .zip(&down)
+            .map(|(u, d)| (u - d) / (2.0 * STEP))
+            .collect();
+        let error = relative_error(&analytic, &numeric);
+        assert!(error < TOLERANCE, "config {c}: relative error {error:e}");
+        // F is symmetric positive semi-definite: vᵀ F v ≥ 0.
+        let quadratic: f64 = analytic.iter().zip(&direction).map(|(f, v)| f * v).sum();
+        assert!(quadratic >= 0.0);
     }
 }

@@ -6,7 +6,7 @@ use std::ops::Range;
 
 use super::{GaussianMlp, MlpWorkspace, ROW_TILE};
 use crate::action::ContinuousAction;
-use crate::kernels::{self, MatmulKernel};
+use crate::kernels;
 
 /// What the layers read on the way back, for the n rows being back-propagated: the
 /// observations (n × observation_dim) and each hidden layer's outputs (n × width), from the
@@ -36,7 +36,6 @@ impl GaussianMlp {
     /// (log σ untouched).
     pub(super) fn backward(&self, n: usize, workspace: &mut MlpWorkspace, grad: &mut [f64]) {
         let MlpWorkspace {
-            kernel,
             input,
             hidden,
             upstream,
@@ -48,25 +47,22 @@ impl GaussianMlp {
             observations: input,
             hidden,
         };
-        self.backward_from(n, *kernel, inputs, upstream, delta, delta_below, grad);
+        self.backward_from(n, inputs, upstream, delta, delta_below, grad);
     }
 
     /// [`Self::backward`] with the layer inputs given explicitly, and the upstream gradient
     /// `upstream` (n × action_dim). Rows go [`ROW_TILE`] at a time through all layers; every
     /// gradient entry still accumulates the rows in order, so the result does not depend on
     /// the tiling.
-    #[allow(clippy::too_many_arguments)]
     fn backward_from(
         &self,
         n: usize,
-        kernel: MatmulKernel,
         inputs: LayerInputs<'_>,
         upstream: &[f64],
         delta: &mut Vec<f64>,
         delta_below: &mut Vec<f64>,
         grad: &mut [f64],
     ) {
-        let theta = &self.parameters;
         let d_act = self.config.action_dim;
         for first in (0..n).step_by(ROW_TILE) {
             let t = ROW_TILE.min(n - first);
@@ -76,10 +72,8 @@ impl GaussianMlp {
                 let (grad_weights, grad_bias) = layer.grads(grad);
                 let below = (l > 0).then(|| &mut delta_below[..t * layer.d_in]);
                 kernels::dense_backward(
-                    kernel,
                     layer_input,
                     t,
-                    layer.weights(theta),
                     layer.weights(&self.transposed),
                     &delta[..t * layer.d_out],
                     grad_weights,
@@ -142,7 +136,6 @@ impl GaussianMlp {
         );
         if taped {
             let MlpWorkspace {
-                kernel,
                 tape,
                 upstream,
                 delta,
@@ -153,7 +146,7 @@ impl GaussianMlp {
                 observations: &tape.input,
                 hidden: &tape.hidden,
             };
-            self.backward_from(n, *kernel, inputs, upstream, delta, delta_below, grad);
+            self.backward_from(n, inputs, upstream, delta, delta_below, grad);
         } else {
             self.backward(n, workspace, grad);
         }

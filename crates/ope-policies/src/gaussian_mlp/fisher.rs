@@ -49,7 +49,6 @@ impl GaussianMlp {
         if workspace.tangent.len() < n_layers {
             workspace.tangent.resize_with(n_layers, Vec::new);
         }
-        let kernel = workspace.kernel;
         for (l, layer) in self.layers.iter().enumerate() {
             let (below, here) = workspace.tangent.split_at_mut(l);
             let out_tangent = &mut here[0];
@@ -62,7 +61,6 @@ impl GaussianMlp {
             };
             // x·Ẇ + ḃ
             kernels::dense_forward(
-                kernel,
                 input,
                 n,
                 layer.weights(vector),
@@ -73,7 +71,6 @@ impl GaussianMlp {
                 // + ẋ·W
                 let in_tangent = &below[l - 1][..n * layer.d_in];
                 kernels::dense_accumulate(
-                    kernel,
                     in_tangent,
                     n,
                     layer.weights(&self.parameters),

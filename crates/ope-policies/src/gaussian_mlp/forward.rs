@@ -4,7 +4,7 @@
 
 use super::workspace::reserve;
 use super::{GaussianMlp, MlpWorkspace, ROW_TILE};
-use crate::kernels::{self, MatmulKernel};
+use crate::kernels;
 
 impl GaussianMlp {
     /// Copies the observations into `rows` (n × observation_dim), checking their lengths.
@@ -26,7 +26,6 @@ impl GaussianMlp {
     /// each hidden layer's outputs into rows `first..first + t` of `hidden[l]`.
     fn forward_rows(
         &self,
-        kernel: MatmulKernel,
         input: &[f64],
         t: usize,
         hidden: &mut [Vec<f64>],
@@ -48,7 +47,6 @@ impl GaussianMlp {
                 &mut mean[..t * layer.d_out]
             };
             kernels::dense_forward(
-                kernel,
                 layer_input,
                 t,
                 layer.weights(theta),
@@ -82,7 +80,6 @@ impl GaussianMlp {
         reserve(&mut workspace.input, n * d_obs);
         self.copy_observations(observations, &mut workspace.input[..n * d_obs]);
         let MlpWorkspace {
-            kernel,
             input,
             hidden,
             mean,
@@ -91,7 +88,6 @@ impl GaussianMlp {
         for first in (0..n).step_by(ROW_TILE) {
             let t = ROW_TILE.min(n - first);
             self.forward_rows(
-                *kernel,
                 &input[first * d_obs..(first + t) * d_obs],
                 t,
                 hidden,
@@ -115,7 +111,6 @@ impl GaussianMlp {
         let d_act = self.config.action_dim;
         self.prepare(workspace, n);
         let MlpWorkspace {
-            kernel,
             mean,
             tile_input,
             tile_hidden,
@@ -127,7 +122,7 @@ impl GaussianMlp {
             let tile_input = &mut tile_input[..t * d_obs];
             self.copy_observations(&observations[first..first + t], tile_input);
             let tile_mean = &mut mean[first * d_act..(first + t) * d_act];
-            self.forward_rows(*kernel, tile_input, t, tile_hidden, 0, tile_mean);
+            self.forward_rows(tile_input, t, tile_hidden, 0, tile_mean);
             if record {
                 tape.append_tile(
                     t,

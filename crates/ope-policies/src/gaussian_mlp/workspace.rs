@@ -3,7 +3,6 @@
 
 use super::tape::Tape;
 use super::{GaussianMlp, ROW_TILE};
-use crate::kernels::MatmulKernel;
 #[cfg(doc)]
 use ope_core::{DifferentiablePolicy, Policy};
 
@@ -16,7 +15,6 @@ use ope_core::{DifferentiablePolicy, Policy};
 /// are still in the L1 cache when the next layer reads them.
 #[derive(Debug, Clone, Default)]
 pub struct MlpWorkspace {
-    pub(super) kernel: MatmulKernel,
     /// The observations of the batch, n × observation_dim (kept only by the full forward pass).
     pub(super) input: Vec<f64>,
     /// The post-activation outputs of each hidden layer, n × width (kept only by the full
@@ -41,19 +39,6 @@ pub struct MlpWorkspace {
     /// The forward passes recorded for the gradient pass (see
     /// [`DifferentiablePolicy::start_recording`]).
     pub(super) tape: Tape,
-}
-
-impl MlpWorkspace {
-    /// Chooses how dense-layer products are computed (default [`MatmulKernel::Portable`]).
-    pub fn with_kernel(mut self, kernel: MatmulKernel) -> Self {
-        self.kernel = kernel;
-        self
-    }
-
-    /// The kernel in use.
-    pub fn kernel(&self) -> MatmulKernel {
-        self.kernel
-    }
 }
 
 /// Makes `buffer` at least `len` long, allocating only when it must grow.
