@@ -1,154 +1,15 @@
-//! Training against independent computations: one TRPO update on a fixed batch (the accepted
-//! step's KL and surrogate recomputed here from log-densities; a forced bad step rejected with
-//! the parameters unchanged), the linear baseline against a least-squares solve by Gauss–Jordan
-//! elimination written here, conjugate gradient and Cholesky against hand-solved systems,
-//! REINFORCE on a two-state chain whose optimum is known, and thread-count independence.
+//! Training against independent computations: the linear baseline against a least-squares
+//! solve by Gauss–Jordan elimination written here, REINFORCE on a two-state chain whose optimum
+//! is known, and thread-count independence. (One TRPO update on a fixed batch, and the linear
+//! algebra, are checked by unit tests beside the crate-private steps they exercise.)
 
 use ope_core::seeding::rng_for;
-use ope_core::{Environment, Policy, Transition};
+use ope_core::{Environment, Transition};
 use ope_policies::training::{
-    LinearBaselineConfig, LinearFeatureBaseline, ReinforceConfig, TrpoBatch, TrpoConfig,
-    cholesky_solve, conjugate_gradient, initial_policy, line_search, natural_gradient_step,
-    reinforce, trpo, trpo_update,
+    LinearBaselineConfig, LinearFeatureBaseline, ReinforceConfig, TrpoConfig, initial_policy,
+    reinforce, trpo,
 };
-use ope_policies::{GaussianMlp, MlpWorkspace};
 use rand::{Rng, RngExt};
-use rand_distr::StandardNormal;
-
-/// A fixed batch of 400 steps: observations and actions drawn from the policy itself with a
-/// fixed seed, and advantages that reward actions above the mean (a − μ(o) > 0), so the
-/// surrogate can be improved by moving the mean up.
-fn fixed_batch(policy: &GaussianMlp) -> TrpoBatch<[f64; 3], [f64; 1]> {
-    let mut rng = rng_for(11, &[0]);
-    let mut workspace = MlpWorkspace::default();
-    let mut batch = TrpoBatch::default();
-    for _ in 0..400 {
-        let observation: [f64; 3] = std::array::from_fn(|_| rng.sample(StandardNormal));
-        let (action, _): ([f64; 1], f64) = policy.sample(&observation, &mut rng, &mut workspace);
-        let mut mean = [0.0];
-        policy.mean_batch(&[observation], &mut mean, &mut workspace);
-        batch.observations.push(observation);
-        batch.actions.push(action);
-        batch.advantages.push(action[0] - mean[0]);
-    }
-    batch
-}
-
-/// L(θ) recomputed from single-sample log-densities and the standard library's exp.
-fn surrogate_by_hand(
-    policy: &GaussianMlp,
-    old: &GaussianMlp,
-    batch: &TrpoBatch<[f64; 3], [f64; 1]>,
-) -> f64 {
-    let (mut ws_new, mut ws_old) = (MlpWorkspace::default(), MlpWorkspace::default());
-    let total: f64 = (0..batch.len())
-        .map(|i| {
-            let (o, a) = (&batch.observations[i], &batch.actions[i]);
-            let ratio =
-                (policy.log_prob(o, a, &mut ws_new) - old.log_prob(o, a, &mut ws_old)).exp();
-            ratio * batch.advantages[i]
-        })
-        .sum();
-    total / batch.len() as f64
-}
-
-/// The mean KL(old ‖ new) recomputed observation by observation from the closed form for
-/// one-dimensional Gaussians, KL = ln(σ'/σ) + (σ² + (μ − μ')²) / (2σ'²) − ½.
-fn kl_by_hand(old: &GaussianMlp, new: &GaussianMlp, batch: &TrpoBatch<[f64; 3], [f64; 1]>) -> f64 {
-    let (mut ws_old, mut ws_new) = (MlpWorkspace::default(), MlpWorkspace::default());
-    let (s, s_new) = (old.std()[0], new.std()[0]);
-    let total: f64 = batch
-        .observations
-        .iter()
-        .map(|o| {
-            let (mut m, mut m_new) = ([0.0], [0.0]);
-            old.mean_batch(std::slice::from_ref(o), &mut m, &mut ws_old);
-            new.mean_batch(std::slice::from_ref(o), &mut m_new, &mut ws_new);
-            (s_new / s).ln() + (s * s + (m[0] - m_new[0]).powi(2)) / (2.0 * s_new * s_new) - 0.5
-        })
-        .sum();
-    total / batch.len() as f64
-}
-
-#[test]
-fn one_trpo_update_respects_the_trust_region_and_improves_the_surrogate() {
-    let mut policy = initial_policy(3, 1, 5).unwrap();
-    let old = policy.clone();
-    let batch = fixed_batch(&policy);
-    let config = TrpoConfig::default();
-    let mut workspace = MlpWorkspace::default();
-    let step = trpo_update(&mut policy, &batch, &config, &mut workspace);
-    assert!(step.accepted, "{step:?}");
-    assert_ne!(policy.parameters(), old.parameters());
-    // The reported numbers are the ones recomputed here, and satisfy the acceptance test.
-    let kl = kl_by_hand(&old, &policy, &batch);
-    assert!((kl - step.kl).abs() < 1e-12, "{kl} vs {}", step.kl);
-    assert!(kl <= config.max_kl && kl > 0.0, "KL {kl}");
-    let before = surrogate_by_hand(&old, &old, &batch);
-    let after = surrogate_by_hand(&policy, &old, &batch);
-    assert!((before - step.surrogate_before).abs() < 1e-12);
-    assert!((after - step.surrogate_after).abs() < 1e-12);
-    assert!(after > before, "surrogate {before} → {after}");
-    // The step is a scaled natural-gradient step: θ_new − θ_old = fraction · full step.
-    let full_step = natural_gradient_step(&old, &batch, &config, &mut MlpWorkspace::default());
-    for ((new, old), s) in policy
-        .parameters()
-        .iter()
-        .zip(old.parameters())
-        .zip(&full_step)
-    {
-        assert!((new - old - step.step_fraction * s).abs() <= 1e-12 * (1.0 + s.abs()));
-    }
-}
-
-#[test]
-fn a_bad_step_is_rejected_and_the_parameters_are_unchanged() {
-    let old = initial_policy(3, 1, 5).unwrap();
-    let batch = fixed_batch(&old);
-    let config = TrpoConfig::default();
-    let mut workspace = MlpWorkspace::default();
-    // Against the natural gradient: the surrogate falls for every step size along it, since
-    // even the smallest try (0.8^14 ≈ 4% of the full step) is a first-order descent.
-    let bad_step: Vec<f64> = natural_gradient_step(&old, &batch, &config, &mut workspace)
-        .iter()
-        .map(|s| -s)
-        .collect();
-    let mut policy = old.clone();
-    let step = line_search(
-        &mut policy,
-        &old,
-        &batch,
-        &bad_step,
-        &config,
-        &mut workspace,
-    );
-    assert!(!step.accepted);
-    assert_eq!(step.n_tries, config.max_backtracks);
-    let bits = |p: &GaussianMlp| {
-        p.parameters()
-            .iter()
-            .map(|x| x.to_bits())
-            .collect::<Vec<_>>()
-    };
-    assert_eq!(bits(&policy), bits(&old));
-
-    // A step far outside the trust region: the surrogate may improve, but the KL bound fails
-    // at every try (the smallest try is 0.8^14 · 1000 ≈ 44 times the natural step).
-    let huge_step: Vec<f64> = natural_gradient_step(&old, &batch, &config, &mut workspace)
-        .iter()
-        .map(|s| 1000.0 * s)
-        .collect();
-    let step = line_search(
-        &mut policy,
-        &old,
-        &batch,
-        &huge_step,
-        &config,
-        &mut workspace,
-    );
-    assert!(!step.accepted);
-    assert_eq!(bits(&policy), bits(&old));
-}
 
 /// Solves the n×n system A x = b by Gauss–Jordan elimination with partial pivoting.
 fn gauss_jordan(mut a: Vec<Vec<f64>>, mut b: Vec<f64>) -> Vec<f64> {
@@ -248,35 +109,6 @@ fn the_linear_baseline_is_the_ridge_least_squares_solution() {
             .is_err()
     );
     assert_eq!(baseline.coefficients().unwrap(), &before[..]);
-}
-
-#[test]
-fn cholesky_and_conjugate_gradient_solve_a_hand_solved_system() {
-    // A = [[4, 1, 0], [1, 3, 1], [0, 1, 2]], b = A·[1, −1, 2] = [3, 0, 3].
-    let a = [4.0, 1.0, 0.0, 1.0, 3.0, 1.0, 0.0, 1.0, 2.0];
-    let b = [3.0, 0.0, 3.0];
-    let x = cholesky_solve(&a, 3, &b, 0.0).unwrap();
-    let cg = conjugate_gradient(
-        |v, out| {
-            for i in 0..3 {
-                out[i] = (0..3).map(|j| a[i * 3 + j] * v[j]).sum();
-            }
-        },
-        &b,
-        10,
-        1e-20,
-    );
-    for (found, expected) in [(&x, [1.0, -1.0, 2.0]), (&cg, [1.0, -1.0, 2.0])] {
-        for (f, e) in found.iter().zip(expected) {
-            assert!((f - e).abs() < 1e-12, "{found:?}");
-        }
-    }
-    // With a ridge of 1 the system is (A + I) x = b; checked by multiplying back.
-    let x = cholesky_solve(&a, 3, &b, 1.0).unwrap();
-    for i in 0..3 {
-        let row: f64 = (0..3).map(|j| a[i * 3 + j] * x[j]).sum::<f64>() + x[i];
-        assert!((row - b[i]).abs() < 1e-12);
-    }
 }
 
 /// A two-state chain, horizon 3: in state 0 action 1 moves to state 1 (reward 0) and action 0

@@ -21,11 +21,10 @@ mod reinforce;
 mod trpo;
 
 pub use baseline::{LinearBaselineConfig, LinearFeatureBaseline};
-pub use linalg::{cholesky_solve, conjugate_gradient};
 pub use reinforce::{
     ReinforceConfig, ReinforceRecord, ReinforceRun, first_past_midpoint, reinforce,
 };
 pub use trpo::{
     INITIALISATION_STREAM, ROLLOUT_STREAM, TrpoBatch, TrpoConfig, TrpoIteration, TrpoStep,
-    initial_policy, line_search, natural_gradient_step, surrogate, trpo, trpo_update,
+    initial_policy, trpo, trpo_update,
 };

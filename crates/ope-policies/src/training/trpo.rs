@@ -174,7 +174,7 @@ pub struct TrpoStep {
 ///
 /// # Panics
 /// If the lengths disagree.
-pub fn surrogate<O, A>(
+pub(crate) fn surrogate<O, A>(
     policy: &GaussianMlp,
     batch: &TrpoBatch<O, A>,
     old_log_probs: &[f64],
@@ -207,7 +207,7 @@ where
 ///
 /// # Panics
 /// If the batch's lengths disagree.
-pub fn natural_gradient_step<O, A>(
+pub(crate) fn natural_gradient_step<O, A>(
     policy: &GaussianMlp,
     batch: &TrpoBatch<O, A>,
     config: &TrpoConfig,
@@ -256,7 +256,7 @@ where
 ///
 /// # Panics
 /// If the lengths disagree or `policy` and `old` differ in shape.
-pub fn line_search<O, A>(
+pub(crate) fn line_search<O, A>(
     policy: &mut GaussianMlp,
     old: &GaussianMlp,
     batch: &TrpoBatch<O, A>,
@@ -315,7 +315,12 @@ where
     }
 }
 
-/// One TRPO update of `policy` on `batch`: [`natural_gradient_step`] then [`line_search`].
+/// One TRPO update of `policy` on a batch of steps with their advantages (what [`trpo`] does
+/// after each batch of roll-outs, for a batch collected some other way): the full step
+/// β s along the natural gradient, s ≈ (F + damping·I)⁻¹ g by conjugate gradient on the
+/// analytic Fisher-vector product with β = √(2 δ / (sᵀ(F + damping·I)s + 1e-8)), then the
+/// backtracking line search of the module documentation. `policy` ends at the accepted
+/// parameters, or unchanged if no candidate passes.
 ///
 /// # Panics
 /// If the batch's lengths disagree.
@@ -455,5 +460,157 @@ fn standardise(values: &mut [f64]) {
     let scale = 1.0 / (variance.sqrt() + 1e-8);
     for v in values {
         *v = (*v - mean) * scale;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    //! One TRPO update on a fixed batch: the accepted step's KL and surrogate recomputed here
+    //! from log-densities, and forced bad steps rejected with the parameters unchanged.
+
+    use ope_core::seeding::rng_for;
+    use rand::RngExt;
+    use rand_distr::StandardNormal;
+
+    use super::*;
+
+    /// A fixed batch of 400 steps: observations and actions drawn from the policy itself with a
+    /// fixed seed, and advantages that reward actions above the mean (a − μ(o) > 0), so the
+    /// surrogate can be improved by moving the mean up.
+    fn fixed_batch(policy: &GaussianMlp) -> TrpoBatch<[f64; 3], [f64; 1]> {
+        let mut rng = rng_for(11, &[0]);
+        let mut workspace = MlpWorkspace::default();
+        let mut batch = TrpoBatch::default();
+        for _ in 0..400 {
+            let observation: [f64; 3] = std::array::from_fn(|_| rng.sample(StandardNormal));
+            let (action, _): ([f64; 1], f64) =
+                policy.sample(&observation, &mut rng, &mut workspace);
+            let mut mean = [0.0];
+            policy.mean_batch(&[observation], &mut mean, &mut workspace);
+            batch.observations.push(observation);
+            batch.actions.push(action);
+            batch.advantages.push(action[0] - mean[0]);
+        }
+        batch
+    }
+
+    /// L(θ) recomputed from single-sample log-densities and the standard library's exp.
+    fn surrogate_by_hand(
+        policy: &GaussianMlp,
+        old: &GaussianMlp,
+        batch: &TrpoBatch<[f64; 3], [f64; 1]>,
+    ) -> f64 {
+        let (mut ws_new, mut ws_old) = (MlpWorkspace::default(), MlpWorkspace::default());
+        let total: f64 = (0..batch.len())
+            .map(|i| {
+                let (o, a) = (&batch.observations[i], &batch.actions[i]);
+                let ratio =
+                    (policy.log_prob(o, a, &mut ws_new) - old.log_prob(o, a, &mut ws_old)).exp();
+                ratio * batch.advantages[i]
+            })
+            .sum();
+        total / batch.len() as f64
+    }
+
+    /// The mean KL(old ‖ new) recomputed observation by observation from the closed form for
+    /// one-dimensional Gaussians, KL = ln(σ'/σ) + (σ² + (μ − μ')²) / (2σ'²) − ½.
+    fn kl_by_hand(
+        old: &GaussianMlp,
+        new: &GaussianMlp,
+        batch: &TrpoBatch<[f64; 3], [f64; 1]>,
+    ) -> f64 {
+        let (mut ws_old, mut ws_new) = (MlpWorkspace::default(), MlpWorkspace::default());
+        let (s, s_new) = (old.std()[0], new.std()[0]);
+        let total: f64 = batch
+            .observations
+            .iter()
+            .map(|o| {
+                let (mut m, mut m_new) = ([0.0], [0.0]);
+                old.mean_batch(std::slice::from_ref(o), &mut m, &mut ws_old);
+                new.mean_batch(std::slice::from_ref(o), &mut m_new, &mut ws_new);
+                (s_new / s).ln() + (s * s + (m[0] - m_new[0]).powi(2)) / (2.0 * s_new * s_new) - 0.5
+            })
+            .sum();
+        total / batch.len() as f64
+    }
+
+    #[test]
+    fn one_trpo_update_respects_the_trust_region_and_improves_the_surrogate() {
+        let mut policy = initial_policy(3, 1, 5).unwrap();
+        let old = policy.clone();
+        let batch = fixed_batch(&policy);
+        let config = TrpoConfig::default();
+        let mut workspace = MlpWorkspace::default();
+        let step = trpo_update(&mut policy, &batch, &config, &mut workspace);
+        assert!(step.accepted, "{step:?}");
+        assert_ne!(policy.parameters(), old.parameters());
+        // The reported numbers are the ones recomputed here, and satisfy the acceptance test.
+        let kl = kl_by_hand(&old, &policy, &batch);
+        assert!((kl - step.kl).abs() < 1e-12, "{kl} vs {}", step.kl);
+        assert!(kl <= config.max_kl && kl > 0.0, "KL {kl}");
+        let before = surrogate_by_hand(&old, &old, &batch);
+        let after = surrogate_by_hand(&policy, &old, &batch);
+        assert!((before - step.surrogate_before).abs() < 1e-12);
+        assert!((after - step.surrogate_after).abs() < 1e-12);
+        assert!(after > before, "surrogate {before} → {after}");
+        // The step is a scaled natural-gradient step: θ_new − θ_old = fraction · full step.
+        let full_step = natural_gradient_step(&old, &batch, &config, &mut MlpWorkspace::default());
+        for ((new, old), s) in policy
+            .parameters()
+            .iter()
+            .zip(old.parameters())
+            .zip(&full_step)
+        {
+            assert!((new - old - step.step_fraction * s).abs() <= 1e-12 * (1.0 + s.abs()));
+        }
+    }
+
+    #[test]
+    fn a_bad_step_is_rejected_and_the_parameters_are_unchanged() {
+        let old = initial_policy(3, 1, 5).unwrap();
+        let batch = fixed_batch(&old);
+        let config = TrpoConfig::default();
+        let mut workspace = MlpWorkspace::default();
+        // Against the natural gradient: the surrogate falls for every step size along it, since
+        // even the smallest try (0.8^14 ≈ 4% of the full step) is a first-order descent.
+        let bad_step: Vec<f64> = natural_gradient_step(&old, &batch, &config, &mut workspace)
+            .iter()
+            .map(|s| -s)
+            .collect();
+        let mut policy = old.clone();
+        let step = line_search(
+            &mut policy,
+            &old,
+            &batch,
+            &bad_step,
+            &config,
+            &mut workspace,
+        );
+        assert!(!step.accepted);
+        assert_eq!(step.n_tries, config.max_backtracks);
+        let bits = |p: &GaussianMlp| {
+            p.parameters()
+                .iter()
+                .map(|x| x.to_bits())
+                .collect::<Vec<_>>()
+        };
+        assert_eq!(bits(&policy), bits(&old));
+
+        // A step far outside the trust region: the surrogate may improve, but the KL bound fails
+        // at every try (the smallest try is 0.8^14 · 1000 ≈ 44 times the natural step).
+        let huge_step: Vec<f64> = natural_gradient_step(&old, &batch, &config, &mut workspace)
+            .iter()
+            .map(|s| 1000.0 * s)
+            .collect();
+        let step = line_search(
+            &mut policy,
+            &old,
+            &batch,
+            &huge_step,
+            &config,
+            &mut workspace,
+        );
+        assert!(!step.accepted);
+        assert_eq!(bits(&policy), bits(&old));
     }
 }
