@@ -14,6 +14,7 @@
 use ope_core::{DifferentiablePolicy, Environment, Trajectory, rollout_into, seeding::rng_for};
 use rayon::prelude::*;
 
+use crate::training::returns_to_go_into;
 use crate::{Error, Result, SoftmaxTable};
 
 /// The settings of [`reinforce`]. The defaults are the ones the shipped gridworld policies
@@ -51,13 +52,19 @@ impl Default for ReinforceConfig {
 }
 
 impl ReinforceConfig {
+    /// Whether the convergence test stops the run at the last of `records` (one per iterate,
+    /// θ_0 first): ρ(θ_i) − ρ(θ_{i−window}) < tolerance.
+    fn has_converged(&self, records: &[ReinforceRecord]) -> bool {
+        let iteration = records.len() - 1;
+        iteration >= self.convergence_window
+            && records[iteration].value - records[iteration - self.convergence_window].value
+                < self.convergence_tolerance
+    }
+
+    /// Rejects an empty batch, a step size that is not finite and positive, and a convergence
+    /// test without a window or a finite tolerance.
     fn validate(&self) -> Result<()> {
-        let bad = |reason: String| {
-            Err(Error::Training {
-                algorithm: "REINFORCE",
-                reason,
-            })
-        };
+        let bad = |reason: String| Err(training_error(reason));
         if self.batch_size == 0 {
             return bad("batch_size must be positive".to_owned());
         }
@@ -201,104 +208,30 @@ where
     V: std::fmt::Display,
 {
     config.validate()?;
-    let fail = |reason: String| Error::Training {
-        algorithm: "REINFORCE",
-        reason,
-    };
     let mut policy = SoftmaxTable::uniform(n_states, n_actions)?;
     let discount = environment.discount();
-    let mut batch: Vec<Trajectory<usize, usize>> = vec![Trajectory::new(); config.batch_size];
-    let mut grad = vec![0.0; n_states * n_actions];
-    let mut returns_to_go: Vec<Vec<f64>> = vec![Vec::new(); config.batch_size];
-    let mut baseline_sum = Vec::new();
-    let mut baseline_count = Vec::new();
+    let mut batch = Batch::new(config.batch_size, n_states * n_actions);
     let mut thetas = Vec::new();
     let mut records: Vec<ReinforceRecord> = Vec::new();
     let mut converged = false;
     for iteration in 0..=config.max_iterations {
-        batch
-            .par_iter_mut()
-            .enumerate()
-            .try_for_each(|(j, trajectory)| {
-                let mut rng = rng_for(config.seed, &[iteration as u64, j as u64]);
-                rollout_into(environment, &policy, &mut rng, &mut (), trajectory)
-            })?;
-        let value = evaluate(&policy)
-            .map_err(|e| fail(format!("evaluating iterate {iteration} failed: {e}")))?;
-        if !value.is_finite() {
-            return Err(fail(format!(
-                "the evaluation of iterate {iteration} is not finite ({value})"
-            )));
-        }
-        let mean_return = batch
-            .iter()
-            .map(|h| h.discounted_return(discount))
-            .sum::<f64>()
-            / config.batch_size as f64;
+        batch.sample(environment, &policy, config.seed, iteration)?;
+        let value = evaluate_iterate(&mut evaluate, &policy, iteration)?;
         thetas.push(policy.theta().to_vec());
         records.push(ReinforceRecord {
             iteration,
-            mean_return,
+            mean_return: batch.mean_return(discount),
             value,
         });
-        if iteration >= config.convergence_window
-            && value - records[iteration - config.convergence_window].value
-                < config.convergence_tolerance
-        {
+        if config.has_converged(&records) {
             converged = true;
             break;
         }
         if iteration == config.max_iterations {
             break;
         }
-
-        // Returns-to-go and the time-indexed baseline b_t.
-        baseline_sum.clear();
-        baseline_count.clear();
-        for (trajectory, to_go) in batch.iter().zip(&mut returns_to_go) {
-            to_go.clear();
-            to_go.resize(trajectory.len(), 0.0);
-            let mut running = 0.0;
-            for t in (0..trajectory.len()).rev() {
-                running = trajectory.steps[t].reward + discount * running;
-                to_go[t] = running;
-            }
-            if baseline_sum.len() < to_go.len() {
-                baseline_sum.resize(to_go.len(), 0.0);
-                baseline_count.resize(to_go.len(), 0.0);
-            }
-            for (t, &g) in to_go.iter().enumerate() {
-                baseline_sum[t] += g;
-                baseline_count[t] += 1.0;
-            }
-        }
-        grad.fill(0.0);
-        let scale = 1.0 / config.batch_size as f64;
-        for (trajectory, to_go) in batch.iter().zip(&returns_to_go) {
-            let mut discount_power = 1.0;
-            for (t, step) in trajectory.steps.iter().enumerate() {
-                let advantage = to_go[t] - baseline_sum[t] / baseline_count[t];
-                policy.add_grad_log_prob(
-                    &step.observation,
-                    &step.action,
-                    scale * discount_power * advantage,
-                    &mut grad,
-                    &mut (),
-                );
-                discount_power *= discount;
-            }
-        }
-        let theta: Vec<f64> = policy
-            .theta()
-            .iter()
-            .zip(&grad)
-            .map(|(t, g)| t + config.step_size * g)
-            .collect();
-        policy.set_parameters(&theta).map_err(|e| {
-            fail(format!(
-                "the step after iterate {iteration} gives invalid parameters: {e}"
-            ))
-        })?;
+        let grad = batch.policy_gradient(&policy, discount);
+        take_step(&mut policy, grad, config.step_size, iteration)?;
     }
     Ok(ReinforceRun {
         n_states,
@@ -307,4 +240,145 @@ where
         records,
         converged,
     })
+}
+
+/// A REINFORCE error with its reason.
+fn training_error(reason: String) -> Error {
+    Error::Training {
+        algorithm: "REINFORCE",
+        reason,
+    }
+}
+
+/// ρ(π_θ) of the iterate from the caller's evaluation, which must succeed and be finite.
+fn evaluate_iterate<F, V>(evaluate: &mut F, policy: &SoftmaxTable, iteration: usize) -> Result<f64>
+where
+    F: FnMut(&SoftmaxTable) -> std::result::Result<f64, V>,
+    V: std::fmt::Display,
+{
+    let value = evaluate(policy)
+        .map_err(|e| training_error(format!("evaluating iterate {iteration} failed: {e}")))?;
+    if !value.is_finite() {
+        return Err(training_error(format!(
+            "the evaluation of iterate {iteration} is not finite ({value})"
+        )));
+    }
+    Ok(value)
+}
+
+/// θ ← θ + α · grad.
+fn take_step(
+    policy: &mut SoftmaxTable,
+    grad: &[f64],
+    step_size: f64,
+    iteration: usize,
+) -> Result<()> {
+    let theta: Vec<f64> = policy
+        .theta()
+        .iter()
+        .zip(grad)
+        .map(|(t, g)| t + step_size * g)
+        .collect();
+    policy.set_parameters(&theta).map_err(|e| {
+        training_error(format!(
+            "the step after iterate {iteration} gives invalid parameters: {e}"
+        ))
+    })
+}
+
+/// One iteration's k trajectories and the buffers their gradient is computed in, reused from
+/// one iteration to the next.
+struct Batch {
+    trajectories: Vec<Trajectory<usize, usize>>,
+    /// G_t of every step, per trajectory.
+    returns_to_go: Vec<Vec<f64>>,
+    /// Σ G_t over the trajectories still running at t, and how many they are: b_t is the ratio.
+    baseline_sum: Vec<f64>,
+    baseline_count: Vec<f64>,
+    /// The gradient estimate.
+    grad: Vec<f64>,
+}
+
+impl Batch {
+    fn new(batch_size: usize, n_parameters: usize) -> Self {
+        Self {
+            trajectories: vec![Trajectory::new(); batch_size],
+            returns_to_go: vec![Vec::new(); batch_size],
+            baseline_sum: Vec::new(),
+            baseline_count: Vec::new(),
+            grad: vec![0.0; n_parameters],
+        }
+    }
+
+    /// Samples the trajectories from `policy` in parallel, trajectory j of `iteration` with its
+    /// own generator `rng_for(seed, &[iteration, j])`.
+    fn sample<E>(
+        &mut self,
+        environment: &E,
+        policy: &SoftmaxTable,
+        seed: u64,
+        iteration: usize,
+    ) -> Result<()>
+    where
+        E: Environment<Observation = usize, Action = usize>,
+    {
+        self.trajectories
+            .par_iter_mut()
+            .enumerate()
+            .try_for_each(|(j, trajectory)| {
+                let mut rng = rng_for(seed, &[iteration as u64, j as u64]);
+                rollout_into(environment, policy, &mut rng, &mut (), trajectory)
+            })?;
+        Ok(())
+    }
+
+    /// The mean discounted return of the trajectories.
+    fn mean_return(&self, discount: f64) -> f64 {
+        self.trajectories
+            .iter()
+            .map(|h| h.discounted_return(discount))
+            .sum::<f64>()
+            / self.trajectories.len() as f64
+    }
+
+    /// (1/k) Σ_H Σ_t γ^t (G_t − b_t) ∇θ log π(A_t | S_t) at `policy`, summed in trajectory
+    /// order.
+    fn policy_gradient(&mut self, policy: &SoftmaxTable, discount: f64) -> &[f64] {
+        self.fit_baseline(discount);
+        self.grad.fill(0.0);
+        let scale = 1.0 / self.trajectories.len() as f64;
+        for (trajectory, to_go) in self.trajectories.iter().zip(&self.returns_to_go) {
+            let mut discount_power = 1.0;
+            for (t, step) in trajectory.steps.iter().enumerate() {
+                let advantage = to_go[t] - self.baseline_sum[t] / self.baseline_count[t];
+                policy.add_grad_log_prob(
+                    &step.observation,
+                    &step.action,
+                    scale * discount_power * advantage,
+                    &mut self.grad,
+                    &mut (),
+                );
+                discount_power *= discount;
+            }
+        }
+        &self.grad
+    }
+
+    /// The returns-to-go G_t of every trajectory and the sums and counts of the time-indexed
+    /// baseline b_t.
+    fn fit_baseline(&mut self, discount: f64) {
+        self.baseline_sum.clear();
+        self.baseline_count.clear();
+        for (trajectory, to_go) in self.trajectories.iter().zip(&mut self.returns_to_go) {
+            returns_to_go_into(trajectory, discount, to_go);
+            if self.baseline_sum.len() < to_go.len() {
+                self.baseline_sum.resize(to_go.len(), 0.0);
+                self.baseline_count.resize(to_go.len(), 0.0);
+            }
+            for (t, &g) in to_go.iter().enumerate() {
+                self.baseline_sum[t] += g;
+                self.baseline_count[t] += 1.0;
+            }
+        }
+    }
 }

@@ -26,6 +26,7 @@ use rayon::prelude::*;
 use crate::action::ContinuousAction;
 use crate::training::baseline::{LinearBaselineConfig, LinearFeatureBaseline};
 use crate::training::linalg::{conjugate_gradient, dot};
+use crate::training::returns_to_go_into;
 use crate::{Error, GaussianMlp, MlpConfig, MlpWorkspace, Result};
 
 /// rllab's stopping tolerance of conjugate gradient on the squared residual.
@@ -371,70 +372,18 @@ where
     E::Action: ContinuousAction,
 {
     config.validate()?;
-    let observation_dim = policy.observation_dim();
-    let mut baseline = LinearFeatureBaseline::new(observation_dim, config.baseline.clone());
-    let mut paths: Vec<Trajectory<E::Observation, E::Action>> =
-        vec![Trajectory::new(); config.n_paths];
-    let mut returns: Vec<Vec<f64>> = vec![Vec::new(); config.n_paths];
-    let mut path_observations: Vec<Vec<E::Observation>> = vec![Vec::new(); config.n_paths];
-    let mut predictions = Vec::new();
+    let mut baseline =
+        LinearFeatureBaseline::new(policy.observation_dim(), config.baseline.clone());
+    let mut paths = Paths::new(config.n_paths);
     let mut batch = TrpoBatch::default();
     let mut workspace = MlpWorkspace::default();
     let mut curve = Vec::with_capacity(config.n_iterations);
-    let env_discount = environment.discount();
     for iteration in 0..config.n_iterations {
-        let sampler: &GaussianMlp = policy;
-        paths.par_iter_mut().enumerate().try_for_each_init(
-            MlpWorkspace::default,
-            |ws, (j, path)| {
-                let mut rng = rng_for(config.seed, &[ROLLOUT_STREAM, iteration as u64, j as u64]);
-                rollout_into(environment, sampler, &mut rng, ws, path)
-            },
-        )?;
-        batch.observations.clear();
-        batch.actions.clear();
-        batch.advantages.clear();
-        let mut mean_return = 0.0;
-        for ((path, to_go), observations) in
-            paths.iter().zip(&mut returns).zip(&mut path_observations)
-        {
-            mean_return += path.discounted_return(env_discount);
-            let len = path.len();
-            observations.clear();
-            observations.extend(path.steps.iter().map(|s| s.observation.clone()));
-            to_go.clear();
-            to_go.resize(len, 0.0);
-            let mut running = 0.0;
-            for t in (0..len).rev() {
-                running = path.steps[t].reward + config.discount * running;
-                to_go[t] = running;
-            }
-            predictions.clear();
-            predictions.resize(len, 0.0);
-            baseline.predict(observations, &mut predictions);
-            // GAE: δ_t = r_t + γ b_{t+1} − b_t with b_T = 0, A_t = Σ_k (γλ)^k δ_{t+k}.
-            let start = batch.advantages.len();
-            batch.advantages.resize(start + len, 0.0);
-            let mut running = 0.0;
-            for t in (0..len).rev() {
-                let next = if t + 1 < len { predictions[t + 1] } else { 0.0 };
-                let delta = path.steps[t].reward + config.discount * next - predictions[t];
-                running = delta + config.discount * config.gae_lambda * running;
-                batch.advantages[start + t] = running;
-            }
-            batch.observations.extend_from_slice(observations);
-            batch
-                .actions
-                .extend(path.steps.iter().map(|s| s.action.clone()));
-        }
-        mean_return /= config.n_paths as f64;
+        paths.sample(environment, policy, config.seed, iteration)?;
+        let mean_return = paths.mean_return(environment.discount());
+        paths.fill_batch(&baseline, config, &mut batch);
         standardise(&mut batch.advantages);
-        baseline.fit(
-            path_observations
-                .iter()
-                .zip(&returns)
-                .map(|(o, r)| (o.as_slice(), r.as_slice())),
-        )?;
+        paths.refit(&mut baseline)?;
         let step = trpo_update(policy, &batch, config, &mut workspace);
         let record = TrpoIteration {
             iteration,
@@ -446,6 +395,133 @@ where
         curve.push(record);
     }
     Ok(curve)
+}
+
+/// One iteration's paths and what the baseline reads from them, reused from one iteration to
+/// the next.
+struct Paths<O, A> {
+    paths: Vec<Trajectory<O, A>>,
+    /// Per path, the discounted returns-to-go (with the training γ): the baseline's targets.
+    returns: Vec<Vec<f64>>,
+    /// Per path, its observations: the baseline's inputs.
+    observations: Vec<Vec<O>>,
+    /// One path's baseline predictions.
+    predictions: Vec<f64>,
+}
+
+impl<O, A> Paths<O, A>
+where
+    O: AsRef<[f64]> + Clone + Send,
+    A: ContinuousAction,
+{
+    fn new(n_paths: usize) -> Self {
+        Self {
+            paths: vec![Trajectory::new(); n_paths],
+            returns: vec![Vec::new(); n_paths],
+            observations: vec![Vec::new(); n_paths],
+            predictions: Vec::new(),
+        }
+    }
+
+    /// Samples the paths from `policy` in parallel, path j of `iteration` with its own
+    /// generator `rng_for(seed, &[ROLLOUT_STREAM, iteration, j])`.
+    fn sample<E>(
+        &mut self,
+        environment: &E,
+        policy: &GaussianMlp,
+        seed: u64,
+        iteration: usize,
+    ) -> Result<()>
+    where
+        E: Environment<Observation = O, Action = A>,
+    {
+        self.paths.par_iter_mut().enumerate().try_for_each_init(
+            MlpWorkspace::default,
+            |workspace, (j, path)| {
+                let mut rng = rng_for(seed, &[ROLLOUT_STREAM, iteration as u64, j as u64]);
+                rollout_into(environment, policy, &mut rng, workspace, path)
+            },
+        )?;
+        Ok(())
+    }
+
+    /// The mean return of the paths with the environment's own discount.
+    fn mean_return(&self, discount: f64) -> f64 {
+        let mut total = 0.0;
+        for path in &self.paths {
+            total += path.discounted_return(discount);
+        }
+        total / self.paths.len() as f64
+    }
+
+    /// Flattens the paths into `batch` path by path, with their GAE advantages on the
+    /// baseline's predictions (not yet standardised), and keeps each path's observations and
+    /// returns-to-go for the baseline's refit.
+    fn fill_batch(
+        &mut self,
+        baseline: &LinearFeatureBaseline,
+        config: &TrpoConfig,
+        batch: &mut TrpoBatch<O, A>,
+    ) {
+        batch.observations.clear();
+        batch.actions.clear();
+        batch.advantages.clear();
+        for ((path, to_go), observations) in self
+            .paths
+            .iter()
+            .zip(&mut self.returns)
+            .zip(&mut self.observations)
+        {
+            observations.clear();
+            observations.extend(path.steps.iter().map(|s| s.observation.clone()));
+            returns_to_go_into(path, config.discount, to_go);
+            self.predictions.clear();
+            self.predictions.resize(path.len(), 0.0);
+            baseline.predict(observations, &mut self.predictions);
+            let start = batch.advantages.len();
+            batch.advantages.resize(start + path.len(), 0.0);
+            gae_advantages(
+                path,
+                &self.predictions,
+                config.discount,
+                config.gae_lambda,
+                &mut batch.advantages[start..],
+            );
+            batch.observations.extend_from_slice(observations);
+            batch
+                .actions
+                .extend(path.steps.iter().map(|s| s.action.clone()));
+        }
+    }
+
+    /// Refits the baseline to the paths' returns-to-go.
+    fn refit(&self, baseline: &mut LinearFeatureBaseline) -> Result<()> {
+        baseline.fit(
+            self.observations
+                .iter()
+                .zip(&self.returns)
+                .map(|(o, r)| (o.as_slice(), r.as_slice())),
+        )
+    }
+}
+
+/// GAE: δ_t = r_t + γ b_{t+1} − b_t with b_T = 0, and A_t = Σ_k (γλ)^k δ_{t+k}, computed
+/// backwards into `advantages` (one per step).
+fn gae_advantages<O, A>(
+    path: &Trajectory<O, A>,
+    predictions: &[f64],
+    discount: f64,
+    lambda: f64,
+    advantages: &mut [f64],
+) {
+    let len = path.len();
+    let mut running = 0.0;
+    for t in (0..len).rev() {
+        let next = if t + 1 < len { predictions[t + 1] } else { 0.0 };
+        let delta = path.steps[t].reward + discount * next - predictions[t];
+        running = delta + discount * lambda * running;
+        advantages[t] = running;
+    }
 }
 
 /// x ← (x − mean) / (std + 1e-8), std the population standard deviation (rllab's
