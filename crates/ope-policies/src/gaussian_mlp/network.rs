@@ -8,6 +8,8 @@ use super::{GAUSSIAN_MLP_KIND, GaussianMlpFile, MlpConfig};
 #[cfg(doc)]
 use crate::ContinuousAction;
 use crate::{Error, Result};
+#[cfg(doc)]
+use ope_core::DifferentiablePolicy;
 
 /// ½ ln(2π).
 const HALF_LN_2PI: f64 = 0.918_938_533_204_672_7;
