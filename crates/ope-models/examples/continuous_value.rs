@@ -193,7 +193,7 @@ where
     E::Observation: AsRef<[f64]>,
     E::Action: ope_policies::ContinuousAction,
 {
-    let mut workspace = policy.new_workspace();
+    let mut workspace = ope_policies::MlpWorkspace::default();
     let mut trajectory = Trajectory::new();
     let mut batch = Vec::with_capacity(n as usize);
     for i in 0..n {
@@ -266,7 +266,7 @@ where
             .map(|h| h.discounted_return(discount))
             .collect()
     };
-    let mut workspace = evaluation.new_workspace();
+    let mut workspace = ope_policies::MlpWorkspace::default();
     let per_trajectory = |model: &dyn ValueModel<E::Observation, E::Action>,
                           estimator: Estimator,
                           workspace: &mut _|
@@ -327,7 +327,7 @@ where
     }
 
     // The start state's share: Cov(g, g') over pairs of continuations of one start state.
-    let mut workspace = evaluation.new_workspace();
+    let mut workspace = ope_policies::MlpWorkspace::default();
     let mut trajectory = Trajectory::new();
     let mut pairs = Vec::with_capacity(options.n_paired as usize);
     for i in 0..options.n_paired {

@@ -8,7 +8,7 @@
 //! Statistical checks use fixed seeds, so they cannot flake; each states the confidence its
 //! bound would have for a fresh seed.
 
-use ope_core::estimators::mean_and_std_error;
+use ope_core::stats::Summary;
 use ope_core::{
     Environment, Estimator, OffPolicyData, Step, Trajectory, Transition, ValueModel, rollout,
     seeding::rng_for,
@@ -19,6 +19,12 @@ use ope_models::{
 };
 use ope_policies::{GaussianMlp, MlpConfig};
 use rand::{Rng, RngExt};
+
+/// The mean of `values` and its standard error.
+fn mean_and_std_error(values: &[f64]) -> (f64, Option<f64>) {
+    let summary = Summary::of(values).expect("at least one value");
+    (summary.mean, summary.std_error())
+}
 
 /// A 1-D linear system: x_0 ~ U[−1, 1), x_{t+1} = x_t + a_t, R_t = x_{t+1}; horizon 3,
 /// γ = 0.9.
@@ -86,7 +92,7 @@ const START_VARIANCE: f64 = 0.82625 * 0.82625 / 3.0;
 const RETURN_VARIANCE: f64 = START_VARIANCE + 0.82625 * 0.82625 + 0.6525 * 0.6525 + 0.405 * 0.405;
 
 fn trajectories(policy: &GaussianMlp, seed: u64, n: u64) -> Vec<Trajectory<[f64; 1], [f64; 1]>> {
-    let mut workspace = policy.new_workspace();
+    let mut workspace = ope_policies::MlpWorkspace::default();
     (0..n)
         .map(|i| {
             rollout(
@@ -122,7 +128,7 @@ fn estimates(
     estimator: Estimator,
 ) -> Vec<f64> {
     let evaluation = evaluation_policy();
-    let mut workspace = evaluation.new_workspace();
+    let mut workspace = ope_policies::MlpWorkspace::default();
     let mut data = OffPolicyData::new(DISCOUNT).unwrap();
     for h in batch {
         data.push_logged_with_model(h, &evaluation, model, HORIZON, &mut workspace)
@@ -250,7 +256,7 @@ fn action_value_model_state_value_is_the_mean_of_q_under_the_evaluation_policy()
         let mut model = RidgeActionValueModel::new(config, policy.clone()).unwrap();
         model.add_batch(&batch).unwrap();
         model.refit().unwrap();
-        let mut workspace = policy.new_workspace();
+        let mut workspace = ope_policies::MlpWorkspace::default();
         let (s0, s1) = (policy.std()[0], policy.std()[1]);
         for (i, o) in [[0.1, -0.5, 1.2], [1.9, 0.0, -1.7], [-0.4, 0.8, 0.3]]
             .iter()

@@ -40,7 +40,7 @@ use crate::{Error, LearnedModel, Result};
 /// // A 1-D bandit (horizon 1): reward −(a − 0.5)² for a ∼ πe = N(μ(o), σ²).
 /// let linear = MlpConfig::new(1, 1).with_hidden_sizes(vec![]);
 /// let policy = GaussianMlp::new(linear, &mut rng_for(0, &[]))?;
-/// let mut workspace = policy.new_workspace();
+/// let mut workspace = ope_policies::MlpWorkspace::default();
 /// let mut rng = rng_for(1, &[]);
 /// let batch: Vec<Trajectory<[f64; 1], [f64; 1]>> = (0..2000)
 ///     .map(|i| {
@@ -212,7 +212,7 @@ impl RidgeActionValueModel {
             .flat_map(|h| h.steps.iter().map(|s| &s.observation))
             .collect();
         let mut standardised = vec![0.0; observations.len() * action_dim];
-        let mut workspace = self.policy.new_workspace();
+        let mut workspace = ope_policies::MlpWorkspace::default();
         self.policy
             .mean_batch(&observations, &mut standardised, &mut workspace);
         let actions = trajectories

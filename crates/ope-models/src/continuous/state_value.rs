@@ -46,7 +46,7 @@ use crate::{Error, LearnedModel, Result};
 /// *parameters.last_mut().unwrap() = 0.2;
 /// let behavior = GaussianMlp::from_parameters(evaluation.config().clone(), parameters)?;
 /// let batch = |iteration: u64| -> Result<Vec<_>, ope_core::Error> {
-///     let mut workspace = behavior.new_workspace();
+///     let mut workspace = ope_policies::MlpWorkspace::default();
 ///     (0..200)
 ///         .map(|i| rollout(&cartpole, &behavior, &mut rng_for(2, &[iteration, i]), &mut workspace))
 ///         .collect()
@@ -61,7 +61,7 @@ use crate::{Error, LearnedModel, Result};
 ///
 /// // Iteration 1's estimate uses the model fitted on iteration 0 only.
 /// let mut data = OffPolicyData::new(1.0)?;
-/// let mut workspace = evaluation.new_workspace();
+/// let mut workspace = ope_policies::MlpWorkspace::default();
 /// for h in &batch(1)? {
 ///     data.push_logged_with_model(h, &evaluation, &model, 50, &mut workspace)?;
 /// }
