@@ -60,7 +60,7 @@ fn monte_carlo_needs_only_rewards() {
     // 1-based line of the trajectory.
     let heavy = format!(
         "{{\"steps\": [{STEP}]}}\n{{\"steps\": [{}]}}\n",
-        vec![r#"{"state": 0, "action": 0, "reward": 1, "behavior_log_prob": -400, "target_log_prob": 0}"#; 2].join(", ")
+        [r#"{"state": 0, "action": 0, "reward": 1, "behavior_log_prob": -400, "target_log_prob": 0}"#; 2].join(", ")
     );
     let data = read(&heavy).unwrap();
     assert_eq!(data.estimate(Estimator::Mc, 1.0).unwrap().value, 1.5);
