@@ -107,9 +107,9 @@ fn gaussian_mlp_round_trips_through_binary_and_json() {
     let original = mlp();
     let expected = mlp_log_probs(&original);
     let bytes = checkpoint::to_bytes(&original).unwrap();
-    // Compact: the 20-byte header, 1 314 parameters of 8 bytes, a few bytes of configuration.
+    // Compact: the 24-byte header, 1 314 parameters of 8 bytes, a few bytes of configuration.
     assert!(
-        bytes.len() < 20 + 8 * original.n_parameters() + 64,
+        bytes.len() < 24 + 8 * original.n_parameters() + 64,
         "{} bytes",
         bytes.len()
     );
@@ -164,19 +164,167 @@ fn wrong_magic_and_version_are_errors() {
         checkpoint::from_bytes::<SoftmaxTable>(b"{\"kind\": \"softmax-table\"}"),
         Err(Error::NotACheckpoint { .. })
     ));
-    bytes[8] = 2; // format version 2
+    bytes[8] = 3; // format version 3
     let error = checkpoint::from_bytes::<SoftmaxTable>(&bytes).unwrap_err();
     assert!(
         matches!(
             error,
             Error::UnsupportedVersion {
-                found: 2,
-                supported: 1
+                found: 3,
+                supported: 2
             }
         ),
         "{error}"
     );
-    assert!(error.to_string().contains("version 2"));
+    assert!(error.to_string().contains("version 3"));
+}
+
+/// The version-1 form of a version-2 checkpoint: the same header without the checksum.
+fn as_version_1(bytes: &[u8]) -> Vec<u8> {
+    let mut old = bytes[..20].to_vec();
+    old[8..10].copy_from_slice(&1u16.to_le_bytes());
+    old.extend_from_slice(&bytes[checkpoint::HEADER_LEN..]);
+    old
+}
+
+/// The offset in a Gaussian-MLP checkpoint of the number of hidden layers: the payload starts
+/// with the kind string and then the configuration's observation_dim, action_dim and
+/// hidden_sizes, each a one-byte varint here.
+fn hidden_count_offset(bytes: &[u8]) -> usize {
+    let kind = bytes
+        .windows(12)
+        .position(|w| w == b"gaussian-mlp")
+        .expect("the kind string is in the payload");
+    let offset = kind + 12 + 2;
+    assert_eq!(bytes[offset], 2, "two hidden layers");
+    offset
+}
+
+#[test]
+fn version_1_files_are_still_read() {
+    for bytes in [
+        checkpoint::to_bytes(&table()).unwrap(),
+        checkpoint::to_bytes(&mlp()).unwrap(),
+    ] {
+        let old = as_version_1(&bytes);
+        assert_eq!(old.len(), bytes.len() - 4);
+        if checkpoint::peek_kind(&old).unwrap() == PolicyKind::SoftmaxTable {
+            assert_eq!(
+                checkpoint::from_bytes::<SoftmaxTable>(&old).unwrap(),
+                table()
+            );
+        } else {
+            assert_eq!(checkpoint::from_bytes::<GaussianMlp>(&old).unwrap(), mlp());
+        }
+    }
+    // Version 1 has no checksum: a damaged count of hidden layers is caught by the decoder,
+    // with a message that says what failed.
+    let mut old = as_version_1(&checkpoint::to_bytes(&mlp()).unwrap());
+    let offset = hidden_count_offset(&old);
+    old[offset] = 0;
+    let error = checkpoint::from_bytes::<GaussianMlp>(&old).unwrap_err();
+    assert!(matches!(error, Error::Payload { .. }), "{error}");
+    assert!(
+        error.to_string().starts_with(
+            "corrupt checkpoint payload: the payload does not decode as a gaussian-mlp policy"
+        ),
+        "{error}"
+    );
+}
+
+#[test]
+fn the_checksum_catches_every_changed_byte() {
+    let bytes = checkpoint::to_bytes(&SoftmaxTable::new(2, 3, 1.0, vec![0.1; 6]).unwrap()).unwrap();
+    for i in 0..bytes.len() {
+        for flip in [0x01, 0x80, 0xff] {
+            let mut changed = bytes.clone();
+            changed[i] ^= flip;
+            assert!(
+                checkpoint::from_bytes::<SoftmaxTable>(&changed).is_err(),
+                "byte {i} ^ {flip:#x} gave a policy"
+            );
+        }
+    }
+    // Eight garbage bytes in the weights: a checksum error, not a different policy.
+    let policy = mlp();
+    let mut bytes = checkpoint::to_bytes(&policy).unwrap();
+    let middle = bytes.len() / 2;
+    bytes[middle..middle + 8].copy_from_slice(b"garbage!");
+    let error = checkpoint::from_bytes::<GaussianMlp>(&bytes).unwrap_err();
+    assert!(
+        error.to_string().starts_with(
+            "corrupt checkpoint payload: checksum mismatch (the header records CRC-32 0x"
+        ),
+        "{error}"
+    );
+    // A hidden-layer count edited to 0: the checksum again.
+    let mut bytes = checkpoint::to_bytes(&policy).unwrap();
+    let offset = hidden_count_offset(&bytes);
+    bytes[offset] = 0;
+    let error = checkpoint::from_bytes::<GaussianMlp>(&bytes).unwrap_err();
+    assert!(error.to_string().contains("checksum mismatch"), "{error}");
+    // The checksum matches the CRC-32 of header and payload, computed here bit by bit.
+    let bytes = checkpoint::to_bytes(&policy).unwrap();
+    let mut covered = bytes[..20].to_vec();
+    covered.extend_from_slice(&bytes[24..]);
+    let recorded = u32::from_le_bytes(bytes[20..24].try_into().unwrap());
+    assert_eq!(recorded, crc32_bitwise(&covered));
+}
+
+/// CRC-32 (IEEE 802.3, reflected polynomial 0xEDB88320), one bit at a time.
+fn crc32_bitwise(bytes: &[u8]) -> u32 {
+    let mut crc = !0u32;
+    for &byte in bytes {
+        crc ^= u32::from(byte);
+        for _ in 0..8 {
+            crc = if crc & 1 == 1 {
+                (crc >> 1) ^ 0xEDB8_8320
+            } else {
+                crc >> 1
+            };
+        }
+    }
+    !crc
+}
+
+#[test]
+fn a_valid_file_with_an_empty_hidden_layer_says_so() {
+    let mut file = GaussianMlpFile::from(mlp());
+    file.config.hidden_sizes[0] = 0;
+    let error =
+        checkpoint::from_bytes::<GaussianMlp>(&checkpoint::to_bytes(&file).unwrap()).unwrap_err();
+    assert!(
+        error.to_string().contains("hidden layer 0 has width 0"),
+        "{error}"
+    );
+}
+
+#[test]
+fn empty_short_and_endless_files_are_errors() {
+    let error = checkpoint::from_bytes::<GaussianMlp>(b"").unwrap_err();
+    assert_eq!(
+        error.to_string(),
+        "truncated checkpoint: expected 24 bytes, found 0"
+    );
+    let error = checkpoint::from_bytes::<GaussianMlp>(b"BPSPO").unwrap_err();
+    assert_eq!(
+        error.to_string(),
+        "truncated checkpoint: expected 24 bytes, found 5"
+    );
+    let error = checkpoint::from_bytes::<GaussianMlp>(b"hello").unwrap_err();
+    assert!(matches!(error, Error::NotACheckpoint { .. }), "{error}");
+    // `/dev/zero` ends at the size limit instead of filling the memory.
+    let zero = std::path::Path::new("/dev/zero");
+    if zero.exists() {
+        let error = checkpoint::load::<GaussianMlp>(zero).unwrap_err();
+        assert_eq!(
+            error.to_string(),
+            format!(
+                "cannot read /dev/zero: larger than the limit of {} bytes for a policy file",
+                checkpoint::MAX_FILE_BYTES
+            )
+        );
+    }
 }
 
 /// Every proper prefix of a checkpoint is an error, never a panic or a policy.
