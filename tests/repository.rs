@@ -8,12 +8,14 @@ use std::process::Command;
 /// The layer of each workspace crate: a crate may depend only on crates of a lower layer.
 const LAYERS: &[(&str, u32)] = &[
     ("ope-core", 0),
+    ("ope-data", 1),
     ("ope-envs", 1),
     ("ope-policies", 1),
     ("ope-models", 2),
     ("bps", 3),
-    ("xtask", 4),
-    ("bps-integration-tests", 4),
+    ("bps-cli", 4),
+    ("xtask", 5),
+    ("bps-integration-tests", 5),
 ];
 
 fn workspace_root() -> PathBuf {
@@ -56,7 +58,7 @@ fn no_crate_depends_on_a_crate_above_it() {
                 let dev = dependency["kind"].as_str() == Some("dev");
                 // Dev-dependencies may reach sideways or up only from the top layer's tests.
                 assert!(
-                    dep_layer < layer || (dev && layer >= 4),
+                    dep_layer < layer || (dev && layer >= 5),
                     "{name} (layer {layer}) depends on {dep} (layer {dep_layer}); \
                      see docs/ARCHITECTURE.md"
                 );

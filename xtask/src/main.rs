@@ -1,12 +1,11 @@
-//! `cargo xtask`: the project's command line. One module per subcommand; run
+//! `cargo xtask`: the project's own work (reproduce, merge, bench, train-policies, bpg) and,
+//! forwarded to the same code as the `bps` command line, the user-facing commands (estimate,
+//! ground-truth, exact-mse, best-behavior). One module per subcommand; run
 //! `cargo xtask --help` for the list.
 
 mod bench;
 mod bpg;
 mod domains;
-mod estimate;
-mod exact_mse;
-mod ground_truth;
 mod plot;
 mod progress;
 mod reproduce;
@@ -28,18 +27,13 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
-    /// Estimate a policy's value from logged trajectories (JSON Lines).
-    Estimate(estimate::Args),
+    /// The `bps` command line's commands, by the same names.
+    #[command(flatten)]
+    User(bps_cli::Command),
     /// Measure environment steps per second during BPG against a bare loop.
     Bench(bench::Args),
-    /// The true value of a policy: exact on the gridworlds, Monte Carlo otherwise.
-    GroundTruth(ground_truth::Args),
     /// Train the shipped evaluation policies (REINFORCE, TRPO); --check verifies them.
     TrainPolicies(train_policies::Args),
-    /// The exact per-trajectory MSE of IS, PDIS or DR under a behavior policy (gridworlds).
-    ExactMse(exact_mse::Args),
-    /// The best softmax behavior policy by descent on the exact MSE (gridworlds).
-    BestBehavior(exact_mse::BestArgs),
     /// One behavior policy search run (BPG, PDIS-BPG, DR-BPG, Oracle-CEM or MC).
     Bpg(bpg::Args),
     /// Reproduce the paper's experiments and write a report.
@@ -51,21 +45,12 @@ enum Command {
 fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
-        Command::Estimate(args) => estimate::run(&args),
+        Command::User(command) => command.run(),
         Command::Bench(args) => bench::run(&args),
-        Command::GroundTruth(args) => ground_truth::run(&args),
         Command::TrainPolicies(args) => train_policies::run(&args),
         Command::Bpg(args) => bpg::run(&args),
-        Command::ExactMse(args) => exact_mse::run(&args),
-        Command::BestBehavior(args) => exact_mse::best(&args),
         Command::Reproduce(args) => reproduce::run(&args),
         Command::Merge(args) => reproduce::merge(&args),
     };
-    match result {
-        Ok(()) => ExitCode::SUCCESS,
-        Err(error) => {
-            eprintln!("error: {error:#}");
-            ExitCode::FAILURE
-        }
-    }
+    bps_cli::report(result)
 }

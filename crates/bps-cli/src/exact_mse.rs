@@ -1,6 +1,6 @@
-//! `cargo xtask exact-mse` and `cargo xtask best-behavior`: the exact per-trajectory MSE of IS,
-//! PDIS or DR under a softmax behavior policy on a gridworld, and the best softmax behavior
-//! policy (the exact oracle of `bps::exact`).
+//! `bps exact-mse` and `bps best-behavior`: the exact per-trajectory MSE of IS, PDIS or DR
+//! under a softmax behavior policy on a gridworld, and the best softmax behavior policy (the
+//! exact oracle of `bps::exact`).
 
 use std::path::PathBuf;
 use std::time::Instant;
@@ -11,7 +11,9 @@ use ope_core::Estimator;
 use ope_envs::FiniteHorizonValues;
 use ope_policies::SoftmaxTable;
 
-use crate::domains::{self, Domain, DomainPolicy};
+use crate::args::{ExactEstimatorArg, parse_count};
+use crate::domains::{self, Domain, DomainPolicy, ShippedPolicies};
+use crate::output::NewFile;
 
 /// The DR model for the exact oracle.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
@@ -26,25 +28,26 @@ enum Model {
 #[derive(clap::Args)]
 struct Common {
     /// gridworld or stochastic-gridworld.
-    #[arg(long)]
-    domain: String,
+    #[arg(long, value_enum)]
+    domain: Domain,
     /// The evaluation policy: uniform, pi1, pi2 or a softmax-table JSON file.
     #[arg(long)]
     eval: String,
-    /// is, pdis or dr.
-    #[arg(long, default_value = "is")]
-    estimator: String,
-    /// DR's fixed model.
-    #[arg(long, value_enum, default_value = "exact")]
-    model: Model,
+    /// The estimator whose MSE is computed.
+    #[arg(long, value_enum, default_value = "is")]
+    estimator: ExactEstimatorArg,
+    /// DR's fixed model (default exact); only with --estimator dr.
+    #[arg(long, value_enum)]
+    model: Option<Model>,
     /// Print one JSON object instead of a summary.
     #[arg(long)]
     json: bool,
 }
 
-/// Flags of `cargo xtask exact-mse`.
+/// Flags of `bps exact-mse`.
 #[derive(clap::Args)]
-pub(crate) struct Args {
+#[command(allow_negative_numbers = true)]
+pub struct Args {
     #[command(flatten)]
     common: Common,
     /// The behavior policy: uniform, pi1, pi2 or a softmax-table JSON file.
@@ -52,16 +55,21 @@ pub(crate) struct Args {
     behavior: String,
 }
 
-/// Flags of `cargo xtask best-behavior`.
+/// Flags of `bps best-behavior`.
 #[derive(clap::Args)]
-pub(crate) struct BestArgs {
+#[command(allow_negative_numbers = true)]
+pub struct BestArgs {
     #[command(flatten)]
     common: Common,
-    /// Where to write the best behavior policy (softmax-table JSON, SPEC §4).
+    /// Where to write the best behavior policy (softmax-table JSON, SPEC §4); an existing file
+    /// is refused unless --force is given.
     #[arg(long)]
     out: PathBuf,
+    /// Replace --out if it exists.
+    #[arg(long)]
+    force: bool,
     /// The most L-BFGS iterations.
-    #[arg(long, default_value_t = DescentConfig::default().max_iterations)]
+    #[arg(long, value_parser = parse_count, default_value_t = DescentConfig::default().max_iterations)]
     max_iterations: usize,
 }
 
@@ -75,28 +83,33 @@ struct Setup {
 }
 
 fn table(domain: Domain, name: &str) -> Result<SoftmaxTable> {
-    match domains::resolve_policy(domain, name, &domains::shipped_policies_dir())? {
+    match domains::resolve_policy(domain, name, ShippedPolicies::Embedded)? {
         DomainPolicy::Table(table) => Ok(table),
         DomainPolicy::Gaussian(_) => bail!("{name} is not a softmax table"),
     }
 }
 
 fn setup(common: &Common) -> Result<Setup> {
-    let domain = Domain::from_name(&common.domain)?;
+    let domain = common.domain;
     let Some(gridworld) = domain.gridworld() else {
         bail!(
             "the exact oracle needs a tabular domain (gridworld or stochastic-gridworld), not {}",
             domain.name()
         );
     };
-    let estimator = match common.estimator.as_str() {
-        "is" => Estimator::Is,
-        "pdis" => Estimator::Pdis,
-        "dr" => Estimator::Dr,
-        other => bail!("unknown estimator {other:?}; expected is, pdis or dr"),
-    };
+    let estimator = Estimator::from(common.estimator);
+    if estimator != Estimator::Dr {
+        if let Some(model) = common.model {
+            bail!(
+                "--model {} applies to --estimator dr only: {} uses no model",
+                clap::ValueEnum::to_possible_value(&model)
+                    .map_or_else(String::new, |v| v.get_name().to_owned()),
+                estimator.name()
+            );
+        }
+    }
     let evaluation = table(domain, &common.eval)?;
-    let model = match (estimator, common.model) {
+    let model = match (estimator, common.model.unwrap_or(Model::Exact)) {
         (Estimator::Dr, Model::Exact) => Some(
             gridworld
                 .mdp()
@@ -140,7 +153,8 @@ struct ExactJson<'a> {
     gradient_norm: f64,
 }
 
-pub(crate) fn run(args: &Args) -> Result<()> {
+/// Runs `bps exact-mse`.
+pub fn run(args: &Args) -> Result<()> {
     let setup = setup(&args.common)?;
     let behavior = table(setup.domain, &args.behavior)?;
     behavior.check_shape(setup.evaluation.n_states(), setup.evaluation.n_actions())?;
@@ -149,7 +163,7 @@ pub(crate) fn run(args: &Args) -> Result<()> {
     let gradient_norm = gradient.iter().map(|g| g * g).sum::<f64>().sqrt();
     if args.common.json {
         let output = ExactJson {
-            estimator: &args.common.estimator,
+            estimator: Estimator::from(args.common.estimator).name(),
             value: mse.value,
             second_moment: mse.second_moment,
             mse_per_trajectory: mse.mse_per_trajectory,
@@ -159,7 +173,7 @@ pub(crate) fn run(args: &Args) -> Result<()> {
     } else {
         println!(
             "{} on {} with πe = {}, πb = {}: ρ(πe) = {:.6}, E[OPE²] = {:.6e}, per-trajectory MSE {:.6e} (‖∇θ MSE‖ = {:.3e})",
-            args.common.estimator.to_uppercase(),
+            Estimator::from(args.common.estimator).name().to_uppercase(),
             setup.domain.name(),
             args.common.eval,
             args.behavior,
@@ -189,8 +203,11 @@ struct BestJson<'a> {
     out: String,
 }
 
-pub(crate) fn best(args: &BestArgs) -> Result<()> {
+/// Runs `bps best-behavior`.
+pub fn best(args: &BestArgs) -> Result<()> {
     let setup = setup(&args.common)?;
+    // Refused before the search, so that no work is lost; checked again when written.
+    let out = NewFile::check(&args.out, args.force)?;
     let oracle = setup.oracle()?;
     let started = Instant::now();
     let config = DescentConfig {
@@ -209,7 +226,7 @@ pub(crate) fn best(args: &BestArgs) -> Result<()> {
         setup.evaluation.temperature(),
         best.logits.clone(),
     )?;
-    policy.save_json(&args.out)?;
+    out.write(format!("{}\n", policy.to_json()).as_bytes())?;
     let floor = (setup.estimator == Estimator::Is)
         .then(|| oracle.importance_sampling_floor())
         .flatten();
@@ -218,7 +235,7 @@ pub(crate) fn best(args: &BestArgs) -> Result<()> {
     let ratio = (on_policy > 1e-12 * rho2.max(1.0)).then(|| found / on_policy);
     if args.common.json {
         let output = BestJson {
-            estimator: &args.common.estimator,
+            estimator: Estimator::from(args.common.estimator).name(),
             value: best.mse.value,
             on_policy_mse_per_trajectory: on_policy,
             best_mse_per_trajectory: found,
@@ -233,7 +250,7 @@ pub(crate) fn best(args: &BestArgs) -> Result<()> {
     } else if ratio.is_none() {
         println!(
             "{} on {} with πe = {} already has zero MSE on-policy (to rounding): there is nothing for a behavior policy to reduce; πe written to {}",
-            args.common.estimator.to_uppercase(),
+            Estimator::from(args.common.estimator).name().to_uppercase(),
             setup.domain.name(),
             args.common.eval,
             args.out.display()
@@ -241,7 +258,7 @@ pub(crate) fn best(args: &BestArgs) -> Result<()> {
     } else {
         println!(
             "best softmax behavior policy for {} on {} with πe = {}: per-trajectory MSE {found:.6} against {on_policy:.6} on-policy (ratio {:.4}); {} L-BFGS steps in {seconds:.2}s{}; written to {}",
-            args.common.estimator.to_uppercase(),
+            Estimator::from(args.common.estimator).name().to_uppercase(),
             setup.domain.name(),
             args.common.eval,
             ratio.unwrap_or(1.0),

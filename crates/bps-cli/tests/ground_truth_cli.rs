@@ -1,42 +1,28 @@
-//! `cargo xtask ground-truth` end to end: the JSON of the uniform policy on the 4x4 gridworld
-//! against the value pinned in ope-envs' tests, the shipped policies by name against their
-//! metadata, Monte Carlo against the exact value, and one test per kind of bad input (non-zero
-//! exit, one message naming the problem, nothing on standard output).
+//! `bps ground-truth` end to end, run from a folder outside the checkout: the JSON of the
+//! uniform policy on the 4x4 gridworld against the value pinned in ope-envs' tests, the shipped
+//! policies by name against their metadata, Monte Carlo against the exact value, and one test
+//! per kind of bad input (non-zero exit, one message naming the problem, nothing on standard
+//! output), the bad policy files under `tests/fixtures/policies/`.
 
-use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+mod common;
 
+use std::path::PathBuf;
+use std::process::Output;
+
+use common::{assert_refused, fixture, json, shipped};
 use ope_policies::{GaussianMlpFile, MlpConfig, checkpoint};
 
 fn ground_truth(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_xtask"))
-        .arg("ground-truth")
-        .args(args)
-        .output()
-        .unwrap()
+    let mut all = vec!["ground-truth"];
+    all.extend_from_slice(args);
+    common::bps(&all)
 }
 
-fn json(output: &Output) -> serde_json::Value {
-    assert!(
-        output.status.success(),
-        "{}",
-        String::from_utf8_lossy(&output.stderr)
-    );
-    let stdout = String::from_utf8(output.stdout.clone()).unwrap();
-    assert_eq!(stdout.lines().count(), 1, "exactly one line: {stdout}");
-    serde_json::from_str(&stdout).unwrap()
-}
-
-fn scratch(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("bps-ground-truth-cli-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
-    dir.join(name)
-}
-
-fn shipped(name: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("../data/policies")
-        .join(name)
+/// A scratch file in a folder that lives as long as the returned guard.
+fn scratch(name: &str) -> (tempfile::TempDir, PathBuf) {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join(name);
+    (dir, path)
 }
 
 #[test]
@@ -124,21 +110,32 @@ fn monte_carlo_on_a_gridworld_agrees_with_the_exact_value() {
     assert!((v - -126.0408212141468).abs() < 5.0 * se, "{v} ± {se}");
 }
 
-/// A failed run: non-zero exit, nothing on stdout, one `error:` message containing `needle`.
+/// A failed run: non-zero exit, nothing on stdout, one `error:` line containing `needle`.
 fn assert_fails(args: &[&str], needle: &str) {
+    assert_refused(&ground_truth(args), &[needle]);
+}
+
+/// A value clap refuses: non-zero exit, nothing on stdout, a message containing `needle`.
+fn assert_flag_refused(args: &[&str], needle: &str) {
     let output = ground_truth(args);
     let stderr = String::from_utf8_lossy(&output.stderr);
-    assert!(!output.status.success(), "{args:?} succeeded");
-    assert!(output.stdout.is_empty(), "stdout: {:?}", output.stdout);
+    assert!(
+        !output.status.success() && output.stdout.is_empty(),
+        "{args:?}: {stderr}"
+    );
     assert!(stderr.contains(needle), "{args:?}: {stderr}");
     assert_eq!(stderr.matches("error:").count(), 1, "one message: {stderr}");
 }
 
 #[test]
 fn unknown_domain() {
-    assert_fails(
+    assert_flag_refused(
         &["mountain-car", "--policy", "uniform"],
-        "unknown domain \"mountain-car\"",
+        "invalid value 'mountain-car' for '<DOMAIN>'",
+    );
+    assert_flag_refused(
+        &["mountain-car", "--policy", "uniform"],
+        "[possible values: gridworld, stochastic-gridworld, cartpole-swingup, acrobot]",
     );
 }
 
@@ -186,7 +183,7 @@ fn policy_file_of_the_wrong_kind() {
         &["gridworld", "--policy", mlp.to_str().unwrap()],
         "holds a gaussian-mlp policy, but gridworld needs a softmax-table policy",
     );
-    let other = scratch("not-a-policy.json");
+    let (_dir, other) = scratch("not-a-policy.json");
     std::fs::write(&other, r#"{"kind": "decision-tree"}"#).unwrap();
     assert_fails(
         &["gridworld", "--policy", other.to_str().unwrap()],
@@ -210,7 +207,7 @@ fn non_finite_parameter() {
             }
         })
         .collect();
-    let table = scratch("infinite.json");
+    let (_table_dir, table) = scratch("infinite.json");
     std::fs::write(
         &table,
         format!(
@@ -233,7 +230,7 @@ fn non_finite_parameter() {
         config,
         parameters,
     };
-    let path = scratch("nan.bin");
+    let (_dir, path) = scratch("nan.bin");
     std::fs::write(&path, checkpoint::to_bytes(&file).unwrap()).unwrap();
     assert_fails(
         &[
@@ -252,5 +249,144 @@ fn too_few_rollouts() {
     assert_fails(
         &["gridworld", "--policy", "uniform", "--rollouts", "1"],
         "--rollouts must be at least 2",
+    );
+}
+
+#[test]
+fn the_seed_of_an_exact_value_is_refused() {
+    assert_fails(
+        &["gridworld", "--policy", "pi1", "--seed", "3"],
+        "--seed applies to Monte Carlo roll-outs, and the value of a policy on gridworld is exact \
+         without --rollouts",
+    );
+    // With --rollouts it is used.
+    let value = json(&ground_truth(&[
+        "gridworld",
+        "--policy",
+        "uniform",
+        "--rollouts",
+        "100",
+        "--seed",
+        "3",
+        "--json",
+    ]));
+    assert_eq!(value["method"], "monte-carlo");
+}
+
+#[test]
+fn counts_and_seeds_are_parsed_as_a_user_writes_them() {
+    let value = json(&ground_truth(&[
+        "gridworld",
+        "--policy",
+        "uniform",
+        "--rollouts",
+        "2e2",
+        "--json",
+    ]));
+    assert_eq!(value["n_rollouts"], 200);
+    assert_flag_refused(
+        &["gridworld", "--policy", "uniform", "--rollouts", "1.5e2x"],
+        "expected a whole number such as 1000000 or 1e6, got \"1.5e2x\"",
+    );
+    // A negative value reaches the parser (clap would otherwise say "unexpected argument").
+    assert_flag_refused(
+        &["gridworld", "--policy", "uniform", "--rollouts", "-5"],
+        "expected a whole number such as 1000000 or 1e6, got \"-5\"",
+    );
+    assert_flag_refused(
+        &[
+            "gridworld",
+            "--policy",
+            "uniform",
+            "--rollouts",
+            "10",
+            "--seed",
+            "-1",
+        ],
+        "expected a whole number from 0 to 18446744073709551615, got \"-1\"",
+    );
+}
+
+#[test]
+fn bad_policy_files_say_what_is_wrong() {
+    let cases = [
+        (
+            "policies/empty.bin",
+            "cartpole-swingup",
+            "is empty: a policy file is a softmax-table or gaussian-mlp JSON file, or a checkpoint",
+        ),
+        ("policies/empty.json", "gridworld", "is empty"),
+        (
+            "policies/five-bytes.bin",
+            "cartpole-swingup",
+            "truncated checkpoint: expected 24 bytes, found 5",
+        ),
+        (
+            "policies/garbage.bin",
+            "acrobot",
+            "not a bps policy checkpoint: the file does not start with the magic bytes \"BPSPOLCY\"",
+        ),
+        (
+            "policies/not-utf8.json",
+            "gridworld",
+            "is neither a policy checkpoint (it does not start with the magic bytes BPSPOLCY) nor a JSON policy file (it is not UTF-8 text)",
+        ),
+    ];
+    for (file, domain, expected) in cases {
+        let path = fixture(file);
+        assert_fails(&[domain, "--policy", &path, "--rollouts", "10"], expected);
+        assert_fails(&[domain, "--policy", &path, "--rollouts", "10"], &path);
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let shown = format!("{}/", dir.path().display());
+    assert_fails(&["gridworld", "--policy", &shown], "it is a directory");
+    if std::path::Path::new("/dev/zero").exists() {
+        assert_fails(
+            &["acrobot", "--policy", "/dev/zero", "--rollouts", "10"],
+            "cannot read policy file /dev/zero: larger than the limit of 67108864 bytes for a policy file",
+        );
+    }
+}
+
+#[test]
+fn corrupt_checkpoints_say_what_is_wrong() {
+    let original = std::fs::read(shipped("cartpole-swingup-pie.bin")).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let write = |name: &str, bytes: &[u8]| {
+        let path = dir.path().join(name);
+        std::fs::write(&path, bytes).unwrap();
+        path.display().to_string()
+    };
+    // Eight garbage bytes in the weights.
+    let mut garbage = original.clone();
+    let middle = garbage.len() / 2;
+    garbage[middle..middle + 8].copy_from_slice(&[0xde, 0xad, 0xbe, 0xef, 0, 1, 2, 3]);
+    let path = write("garbage-weights.bin", &garbage);
+    assert_fails(
+        &["cartpole-swingup", "--policy", &path, "--rollouts", "10"],
+        "corrupt checkpoint payload: checksum mismatch",
+    );
+    // The number of hidden layers set to 0 (the byte after the kind string and two dims).
+    let mut hidden = original.clone();
+    let kind = hidden
+        .windows(12)
+        .position(|w| w == b"gaussian-mlp")
+        .unwrap();
+    assert_eq!(hidden[kind + 14], 2, "two hidden layers");
+    hidden[kind + 14] = 0;
+    let path = write("no-hidden-layers.bin", &hidden);
+    assert_fails(
+        &["cartpole-swingup", "--policy", &path, "--rollouts", "10"],
+        "checksum mismatch",
+    );
+    // Cut short.
+    let path = write("truncated.bin", &original[..original.len() - 100]);
+    assert_fails(
+        &["cartpole-swingup", "--policy", &path, "--rollouts", "10"],
+        &format!(
+            "truncated checkpoint: expected {} bytes, found {}",
+            original.len(),
+            original.len() - 100
+        ),
     );
 }

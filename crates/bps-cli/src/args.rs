@@ -1,0 +1,134 @@
+//! Flag values shared by the commands: counts that may be written `1e6`, seeds, and the
+//! estimators as clap value enums.
+
+use ope_core::Estimator;
+
+/// A count such as `--rollouts`: a whole number, written `1000000`, `1_000_000` or `1e6`.
+pub fn parse_count(text: &str) -> Result<usize, String> {
+    let plain = text.replace('_', "");
+    if let Ok(n) = plain.parse::<usize>() {
+        return Ok(n);
+    }
+    let not_a_count = || format!("expected a whole number such as 1000000 or 1e6, got {text:?}");
+    let x: f64 = plain.parse().map_err(|_| not_a_count())?;
+    // Every integer up to 2^53 is exact in f64: `1e6` is exactly 1000000.
+    const EXACT: f64 = 9_007_199_254_740_992.0;
+    if !(x.is_finite() && x >= 0.0 && x.fract() == 0.0 && x <= EXACT) {
+        return Err(not_a_count());
+    }
+    Ok(x as usize)
+}
+
+/// A seed: a whole number from 0 to 2^64 − 1.
+pub fn parse_seed(text: &str) -> Result<u64, String> {
+    text.replace('_', "").parse::<u64>().map_err(|_| {
+        format!("expected a whole number from 0 to 18446744073709551615, got {text:?}")
+    })
+}
+
+/// The estimators of `bps estimate`, by their command-line names.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum EstimatorArg {
+    /// On-policy Monte Carlo: the mean return; reads only rewards.
+    Mc,
+    /// Importance sampling.
+    Is,
+    /// Per-decision importance sampling.
+    Pdis,
+    /// Weighted importance sampling (biased, consistent).
+    Wis,
+    /// Weighted per-decision importance sampling (biased, consistent).
+    Wpdis,
+    /// Doubly robust; reads v_hat and q_hat.
+    Dr,
+    /// Weighted doubly robust (biased, consistent); reads v_hat and q_hat.
+    Wdr,
+}
+
+impl From<EstimatorArg> for Estimator {
+    fn from(arg: EstimatorArg) -> Self {
+        match arg {
+            EstimatorArg::Mc => Estimator::Mc,
+            EstimatorArg::Is => Estimator::Is,
+            EstimatorArg::Pdis => Estimator::Pdis,
+            EstimatorArg::Wis => Estimator::Wis,
+            EstimatorArg::Wpdis => Estimator::Wpdis,
+            EstimatorArg::Dr => Estimator::Dr,
+            EstimatorArg::Wdr => Estimator::Wdr,
+        }
+    }
+}
+
+/// The unbiased estimators the exact MSE oracle knows.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum ExactEstimatorArg {
+    /// Importance sampling.
+    Is,
+    /// Per-decision importance sampling.
+    Pdis,
+    /// Doubly robust, with the model of `--model`.
+    Dr,
+}
+
+impl From<ExactEstimatorArg> for Estimator {
+    fn from(arg: ExactEstimatorArg) -> Self {
+        match arg {
+            ExactEstimatorArg::Is => Estimator::Is,
+            ExactEstimatorArg::Pdis => Estimator::Pdis,
+            ExactEstimatorArg::Dr => Estimator::Dr,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use clap::ValueEnum;
+
+    use super::*;
+
+    #[test]
+    fn counts_accept_scientific_notation_only_for_whole_numbers() {
+        assert_eq!(parse_count("1e6"), Ok(1_000_000));
+        assert_eq!(parse_count("1_000_000"), Ok(1_000_000));
+        assert_eq!(parse_count("2.5e1"), Ok(25));
+        assert_eq!(parse_count("20000"), Ok(20_000));
+        for bad in ["1.5", "-1", "1e300", "abc", "", "NaN", "inf"] {
+            let error = parse_count(bad).unwrap_err();
+            assert!(
+                error.contains("expected a whole number such as 1000000 or 1e6"),
+                "{bad}: {error}"
+            );
+        }
+    }
+
+    #[test]
+    fn seeds_are_whole_numbers() {
+        assert_eq!(parse_seed("18446744073709551615"), Ok(u64::MAX));
+        assert!(parse_seed("-1").unwrap_err().contains("from 0 to"));
+        assert!(parse_seed("18446744073709551616").is_err());
+    }
+
+    #[test]
+    fn every_estimator_has_its_library_name() {
+        let names: Vec<_> = EstimatorArg::value_variants()
+            .iter()
+            .map(|arg| {
+                let estimator = Estimator::from(*arg);
+                let value = arg.to_possible_value().unwrap();
+                assert_eq!(value.get_name(), estimator.name());
+                estimator
+            })
+            .collect();
+        for estimator in Estimator::ALL {
+            assert!(
+                names.contains(&estimator),
+                "{} has no flag value",
+                estimator.name()
+            );
+        }
+        for arg in ExactEstimatorArg::value_variants() {
+            let value = arg.to_possible_value().unwrap();
+            assert_eq!(value.get_name(), Estimator::from(*arg).name());
+        }
+    }
+}

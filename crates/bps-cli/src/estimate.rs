@@ -1,0 +1,81 @@
+//! `bps estimate`: off-policy estimates from logged trajectories in JSON Lines, the format of
+//! [`ope_data`] (one trajectory per line:
+//! `{"steps": [{"state": s, "action": a, "reward": r, "behavior_prob": p, "target_prob": q}, ...]}`).
+//! MC reads only rewards; the importance-sampling estimators also the probabilities; DR and WDR
+//! also `v_hat` and `q_hat`.
+
+use std::path::PathBuf;
+
+use anyhow::Result;
+use ope_core::Estimator;
+use ope_data::LoggedData;
+
+use crate::args::EstimatorArg;
+
+/// Flags of `bps estimate`.
+#[derive(clap::Args)]
+#[command(allow_negative_numbers = true)]
+pub struct Args {
+    /// Logged trajectories, one JSON object per line (see the README or `cargo doc -p ope-data`).
+    #[arg(long)]
+    data: PathBuf,
+    /// The estimator.
+    #[arg(long, value_enum)]
+    estimator: EstimatorArg,
+    /// Discount γ in [0, 1].
+    #[arg(long, default_value_t = 1.0)]
+    gamma: f64,
+    /// Print one JSON object instead of a summary.
+    #[arg(long)]
+    json: bool,
+}
+
+/// The `--json` output, fields in the documented order. `std_error` and `ci95` are `null` only
+/// where they do not apply (self-normalised estimators, a single trajectory); one that overflows
+/// is an error instead.
+#[derive(serde::Serialize)]
+struct JsonOutput {
+    estimator: &'static str,
+    estimate: f64,
+    std_error: Option<f64>,
+    ci95: Option<[f64; 2]>,
+    n_trajectories: usize,
+}
+
+/// Runs `bps estimate`.
+pub fn run(args: &Args) -> Result<()> {
+    let estimator = Estimator::from(args.estimator);
+    if !(0.0..=1.0).contains(&args.gamma) {
+        anyhow::bail!("--gamma must lie in [0, 1], got {}", args.gamma);
+    }
+    let data = LoggedData::load(&args.data)?;
+    let estimate = data.estimate(estimator, args.gamma)?;
+    if args.json {
+        let output = JsonOutput {
+            estimator: estimator.name(),
+            estimate: estimate.value,
+            std_error: estimate.std_error,
+            ci95: estimate.ci95,
+            n_trajectories: estimate.n_trajectories,
+        };
+        println!("{}", serde_json::to_string(&output)?);
+    } else {
+        let n = estimate.n_trajectories;
+        println!(
+            "{} estimate over {n} {}: {:.6}",
+            estimator.name().to_uppercase(),
+            if n == 1 { "trajectory" } else { "trajectories" },
+            estimate.value
+        );
+        match (estimate.std_error, estimate.ci95) {
+            (Some(se), Some([lo, hi])) => {
+                println!("standard error {se:.6}, 95% interval [{lo:.6}, {hi:.6}]")
+            }
+            _ if !estimator.is_unbiased() => {
+                println!("(self-normalised: biased, so no standard error is given)")
+            }
+            _ => println!("(one trajectory: no standard error)"),
+        }
+    }
+    Ok(())
+}

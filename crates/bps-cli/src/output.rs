@@ -1,0 +1,70 @@
+//! Output files: a command that writes a file refuses one that exists unless told `--force`,
+//! checks that before its work starts, and replaces a file only by renaming a complete one
+//! over it.
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result, bail};
+
+/// A file a command is going to write, checked up front.
+#[derive(Debug)]
+pub struct NewFile {
+    path: PathBuf,
+    force: bool,
+}
+
+impl NewFile {
+    /// Checks that `path` can be written: not a directory, in a folder that exists, and not an
+    /// existing file unless `force`.
+    pub fn check(path: &Path, force: bool) -> Result<Self> {
+        let shown = path.display();
+        if path.is_dir() {
+            bail!("{shown} is a directory: give the path of a file to write");
+        }
+        let parent = path.parent().filter(|p| !p.as_os_str().is_empty());
+        if let Some(parent) = parent {
+            if !parent.is_dir() {
+                bail!(
+                    "cannot write {shown}: the folder {} does not exist",
+                    parent.display()
+                );
+            }
+        }
+        if !force && (path.exists() || path.is_symlink()) {
+            bail!("{shown} already exists: pass --force to replace it");
+        }
+        Ok(Self {
+            path: path.to_owned(),
+            force,
+        })
+    }
+
+    /// Writes `bytes`: into a new file, or with `force` by renaming a complete temporary file
+    /// over the old one, so that an interrupted write never leaves half a file.
+    pub fn write(&self, bytes: &[u8]) -> Result<()> {
+        let shown = self.path.display();
+        if !self.force {
+            let mut file = std::fs::File::create_new(&self.path).map_err(|e| {
+                if e.kind() == std::io::ErrorKind::AlreadyExists {
+                    anyhow::anyhow!("{shown} already exists: pass --force to replace it")
+                } else {
+                    anyhow::anyhow!("cannot create {shown}: {e}")
+                }
+            })?;
+            return file
+                .write_all(bytes)
+                .with_context(|| format!("cannot write {shown}"));
+        }
+        let name = self.path.file_name().unwrap_or_default().to_string_lossy();
+        let temporary = self
+            .path
+            .with_file_name(format!(".{name}.{}.tmp", std::process::id()));
+        std::fs::write(&temporary, bytes)
+            .with_context(|| format!("cannot write {}", temporary.display()))?;
+        std::fs::rename(&temporary, &self.path).map_err(|e| {
+            let _ = std::fs::remove_file(&temporary);
+            anyhow::anyhow!("cannot replace {shown}: {e}")
+        })
+    }
+}
