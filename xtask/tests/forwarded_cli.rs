@@ -34,15 +34,7 @@ fn the_user_commands_are_forwarded() {
     assert!((dr["estimate"].as_f64().unwrap() - 10.870021188908543).abs() < 1e-9);
     let truth = xtask(&["ground-truth", "gridworld", "--policy", "pi1", "--json"]);
     assert_eq!(truth["value"], 10.870021188908543);
-    let mse = xtask(&[
-        "exact-mse",
-        "--domain",
-        "gridworld",
-        "--eval",
-        "pi1",
-        "--behavior",
-        "pi1",
-        "--json",
-    ]);
+    let command = "exact-mse --domain gridworld --eval pi1 --behavior pi1 --json";
+    let mse = xtask(&command.split_whitespace().collect::<Vec<_>>());
     assert_eq!(mse["value"], truth["value"]);
 }

@@ -26,36 +26,43 @@ pub fn parse_seed(text: &str) -> Result<u64, String> {
     })
 }
 
-/// The estimators of `bps estimate`, by their command-line names.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
-pub enum EstimatorArg {
-    /// On-policy Monte Carlo: the mean return; reads only rewards.
-    Mc,
-    /// Importance sampling.
-    Is,
-    /// Per-decision importance sampling.
-    Pdis,
-    /// Weighted importance sampling (biased, consistent).
-    Wis,
-    /// Weighted per-decision importance sampling (biased, consistent).
-    Wpdis,
-    /// Doubly robust; reads v_hat and q_hat.
-    Dr,
-    /// Weighted doubly robust (biased, consistent); reads v_hat and q_hat.
-    Wdr,
+/// An estimator of `bps estimate`, by its library name ([`Estimator::name`]): every one of
+/// [`Estimator::ALL`], so a new estimator is a new flag value.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct EstimatorArg(pub Estimator);
+
+/// [`Estimator::ALL`] as flag values.
+const ESTIMATOR_ARGS: [EstimatorArg; Estimator::ALL.len()] = {
+    let mut args = [EstimatorArg(Estimator::Mc); Estimator::ALL.len()];
+    let mut i = 0;
+    while i < args.len() {
+        args[i] = EstimatorArg(Estimator::ALL[i]);
+        i += 1;
+    }
+    args
+};
+
+impl clap::ValueEnum for EstimatorArg {
+    fn value_variants<'a>() -> &'a [Self] {
+        &ESTIMATOR_ARGS
+    }
+
+    fn to_possible_value(&self) -> Option<clap::builder::PossibleValue> {
+        let estimator = self.0;
+        let help = match (estimator, estimator.is_unbiased(), estimator.uses_model()) {
+            (Estimator::Mc, _, _) => "the mean return (on-policy data); reads only rewards",
+            (_, true, false) => "unbiased; reads both probabilities",
+            (_, true, true) => "unbiased; reads both probabilities, v_hat and q_hat",
+            (_, false, false) => "self-normalised: biased, consistent; reads both probabilities",
+            (_, false, true) => "self-normalised: biased, consistent; also reads v_hat and q_hat",
+        };
+        Some(clap::builder::PossibleValue::new(estimator.name()).help(help))
+    }
 }
 
 impl From<EstimatorArg> for Estimator {
     fn from(arg: EstimatorArg) -> Self {
-        match arg {
-            EstimatorArg::Mc => Estimator::Mc,
-            EstimatorArg::Is => Estimator::Is,
-            EstimatorArg::Pdis => Estimator::Pdis,
-            EstimatorArg::Wis => Estimator::Wis,
-            EstimatorArg::Wpdis => Estimator::Wpdis,
-            EstimatorArg::Dr => Estimator::Dr,
-            EstimatorArg::Wdr => Estimator::Wdr,
-        }
+        arg.0
     }
 }
 
@@ -109,22 +116,14 @@ mod tests {
     }
 
     #[test]
-    fn every_estimator_has_its_library_name() {
-        let names: Vec<_> = EstimatorArg::value_variants()
-            .iter()
-            .map(|arg| {
-                let estimator = Estimator::from(*arg);
-                let value = arg.to_possible_value().unwrap();
-                assert_eq!(value.get_name(), estimator.name());
-                estimator
-            })
-            .collect();
-        for estimator in Estimator::ALL {
-            assert!(
-                names.contains(&estimator),
-                "{} has no flag value",
-                estimator.name()
-            );
+    fn every_estimator_is_a_flag_value_by_its_library_name() {
+        let variants = EstimatorArg::value_variants();
+        assert_eq!(variants.len(), Estimator::ALL.len());
+        for (arg, estimator) in variants.iter().zip(Estimator::ALL) {
+            assert_eq!(arg.0, estimator);
+            let value = arg.to_possible_value().unwrap();
+            assert_eq!(value.get_name(), estimator.name());
+            assert_eq!(EstimatorArg::from_str(estimator.name(), false), Ok(*arg));
         }
         for arg in ExactEstimatorArg::value_variants() {
             let value = arg.to_possible_value().unwrap();

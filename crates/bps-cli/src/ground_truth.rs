@@ -66,7 +66,7 @@ pub fn run(args: &Args) -> Result<()> {
             if n < 2 {
                 bail!("--rollouts must be at least 2 (a standard error needs two), got {n}");
             }
-            let label = format!("{} {}", domain.name(), args.policy);
+            let label = format!("{} {} roll-outs", domain.name(), args.policy);
             let estimate = with_progress(&label, n as u64, PROGRESS_MIN_ROLLOUTS, |progress| {
                 domains::monte_carlo(domain, &policy, n, seed, progress)
             })?;

@@ -1,5 +1,6 @@
-//! Progress reports for long computations: an indicatif bar when stderr is a terminal, plain
-//! lines at every tenth otherwise (logs and CI), nothing for short runs.
+//! Progress reports for long computations that count their work in an `AtomicU64` (ope-envs'
+//! Monte Carlo ground truth): a reporter thread shows an indicatif bar when stderr is a
+//! terminal, plain lines at every tenth otherwise (logs and CI), nothing for short runs.
 
 use std::io::IsTerminal;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
@@ -55,8 +56,9 @@ fn report(label: &str, total: u64, counter: &AtomicU64, done: &AtomicBool) {
             let finished = counter.load(Ordering::Relaxed).min(total);
             let tenth = finished * 10 / total.max(1);
             if tenth > last_tenth && start.elapsed() > Duration::from_secs(2) {
+                // The label says what is counted (roll-outs, iterations).
                 eprintln!(
-                    "{label}: {finished}/{total} roll-outs ({}%)",
+                    "{label}: {finished}/{total} ({}%)",
                     finished * 100 / total.max(1)
                 );
                 last_tenth = tenth;

@@ -324,7 +324,7 @@ fn flags_are_checked() {
     let message = String::from_utf8_lossy(&out.stderr);
     assert!(
         message.contains("invalid value 'magic' for '--estimator <ESTIMATOR>'")
-            && message.contains("[possible values: mc, is, pdis, wis, wpdis, dr, wdr]"),
+            && message.contains("[possible values: mc, is, pdis, dr, wis, wpdis, wdr]"),
         "{message}"
     );
 }

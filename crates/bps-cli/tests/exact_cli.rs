@@ -3,31 +3,20 @@
 
 mod common;
 
-use std::process::Output;
+use common::{assert_refused, bps_line, json};
 
-use common::{assert_refused, bps as xtask};
-
-fn json(output: Output) -> serde_json::Value {
-    common::json(&output)
+/// `exact-mse` of `eval` under `behavior` on the 4x4 gridworld, with `extra` flags.
+fn exact_mse(eval: &str, behavior: &str, extra: &str) -> serde_json::Value {
+    let command = format!("exact-mse --domain gridworld --eval {eval} --json {extra}");
+    json(&bps_line(&command, &["--behavior", behavior]))
 }
 
 #[test]
 fn on_policy_exact_mse_is_the_variance_of_the_return_for_is_and_pdis() {
-    let run = |estimator| {
-        json(xtask(&[
-            "exact-mse",
-            "--domain",
-            "gridworld",
-            "--eval",
-            "pi1",
-            "--behavior",
-            "pi1",
-            "--estimator",
-            estimator,
-            "--json",
-        ]))
-    };
-    let (is, pdis) = (run("is"), run("pdis"));
+    let (is, pdis) = (
+        exact_mse("pi1", "pi1", "--estimator is"),
+        exact_mse("pi1", "pi1", "--estimator pdis"),
+    );
     // ρ(π1) is pinned in data/policies/gridworld-pi1.meta.json.
     assert!((is["value"].as_f64().unwrap() - 10.870021188908543).abs() < 1e-9);
     let m = |j: &serde_json::Value| j["mse_per_trajectory"].as_f64().unwrap();
@@ -54,32 +43,15 @@ fn on_policy_exact_mse_is_the_variance_of_the_return_for_is_and_pdis() {
 #[test]
 fn best_behavior_beats_the_evaluation_policy_and_writes_a_loadable_table() {
     let scratch = tempfile::tempdir().unwrap();
-    let dir = scratch.path();
     for eval in ["pi1", "pi2"] {
-        let out = dir.join(format!("{eval}.json"));
-        let best = json(xtask(&[
-            "best-behavior",
-            "--domain",
-            "gridworld",
-            "--eval",
-            eval,
-            "--out",
-            out.to_str().unwrap(),
-            "--json",
-        ]));
+        let out = scratch.path().join(format!("{eval}.json"));
+        let out = out.to_str().unwrap();
+        let command = format!("best-behavior --domain gridworld --eval {eval} --json");
+        let best = json(&bps_line(&command, &["--out", out]));
         let ratio = best["ratio"].as_f64().unwrap();
         assert!(ratio < 1.0, "{eval}: best/on-policy = {ratio}");
         // The written policy is a valid behavior policy whose exact MSE is the one reported.
-        let check = json(xtask(&[
-            "exact-mse",
-            "--domain",
-            "gridworld",
-            "--eval",
-            eval,
-            "--behavior",
-            out.to_str().unwrap(),
-            "--json",
-        ]));
+        let check = exact_mse(eval, out, "");
         let reported = best["best_mse_per_trajectory"].as_f64().unwrap();
         assert!(
             (check["mse_per_trajectory"].as_f64().unwrap() - reported).abs() <= 1e-9 * reported
@@ -89,8 +61,8 @@ fn best_behavior_beats_the_evaluation_policy_and_writes_a_loadable_table() {
 
 #[test]
 fn bad_input_is_rejected() {
-    let fail = |args: &[&str], message: &str| {
-        let output = xtask(args);
+    let fail = |command: &str, message: &str| {
+        let output = bps_line(command, &[]);
         assert!(!output.status.success());
         assert!(output.stdout.is_empty());
         let stderr = String::from_utf8_lossy(&output.stderr);
@@ -101,41 +73,15 @@ fn bad_input_is_rejected() {
         assert_eq!(stderr.matches("error:").count(), 1, "{stderr}");
     };
     fail(
-        &[
-            "exact-mse",
-            "--domain",
-            "acrobot",
-            "--eval",
-            "pie",
-            "--behavior",
-            "pie",
-        ],
+        "exact-mse --domain acrobot --eval pie --behavior pie",
         "needs a tabular domain",
     );
     fail(
-        &[
-            "exact-mse",
-            "--domain",
-            "gridworld",
-            "--eval",
-            "pi1",
-            "--behavior",
-            "pi1",
-            "--estimator",
-            "wis",
-        ],
+        "exact-mse --domain gridworld --eval pi1 --behavior pi1 --estimator wis",
         "invalid value 'wis' for '--estimator <ESTIMATOR>'",
     );
     fail(
-        &[
-            "exact-mse",
-            "--domain",
-            "gridworld",
-            "--eval",
-            "pi3",
-            "--behavior",
-            "pi1",
-        ],
+        "exact-mse --domain gridworld --eval pi3 --behavior pi1",
         "unknown policy \"pi3\"",
     );
 }
@@ -143,44 +89,24 @@ fn bad_input_is_rejected() {
 #[test]
 fn a_model_is_refused_where_the_estimator_uses_none() {
     for estimator in ["is", "pdis"] {
+        let command = format!(
+            "exact-mse --domain gridworld --eval pi1 --behavior uniform --estimator {estimator} \
+             --model zero"
+        );
         assert_refused(
-            &xtask(&[
-                "exact-mse",
-                "--domain",
-                "gridworld",
-                "--eval",
-                "pi1",
-                "--behavior",
-                "uniform",
-                "--estimator",
-                estimator,
-                "--model",
-                "zero",
-            ]),
+            &bps_line(&command, &[]),
             &[&format!(
                 "--model zero applies to --estimator dr only: {estimator} uses no model"
             )],
         );
     }
     // DR with the zero model is PDIS, trajectory by trajectory: the same exact MSE.
-    let run = |extra: &[&str]| {
-        let mut args = vec![
-            "exact-mse",
-            "--domain",
-            "gridworld",
-            "--eval",
-            "pi1",
-            "--behavior",
-            "uniform",
-            "--json",
-        ];
-        args.extend_from_slice(extra);
-        json(xtask(&args))["mse_per_trajectory"].as_f64().unwrap()
+    let mse = |extra| {
+        exact_mse("pi1", "uniform", extra)["mse_per_trajectory"]
+            .as_f64()
+            .unwrap()
     };
-    let (dr_zero, pdis) = (
-        run(&["--estimator", "dr", "--model", "zero"]),
-        run(&["--estimator", "pdis"]),
-    );
+    let (dr_zero, pdis) = (mse("--estimator dr --model zero"), mse("--estimator pdis"));
     assert!(
         (dr_zero - pdis).abs() <= 1e-12 * pdis,
         "{dr_zero} vs {pdis}"
@@ -193,28 +119,16 @@ fn best_behavior_never_replaces_a_file_unasked() {
     let out = scratch.path().join("best.json");
     let shown = out.display().to_string();
     std::fs::write(&out, "precious").unwrap();
-    let args = [
-        "best-behavior",
-        "--domain",
-        "gridworld",
-        "--eval",
-        "pi1",
-        "--max-iterations",
-        "3",
-        "--out",
-        &shown,
-    ];
+    let command = "best-behavior --domain gridworld --eval pi1 --max-iterations 3";
     assert_refused(
-        &xtask(&args),
+        &bps_line(command, &["--out", &shown]),
         &[&format!(
             "{shown} already exists: pass --force to replace it"
         )],
     );
     assert_eq!(std::fs::read_to_string(&out).unwrap(), "precious");
     // --force replaces it with a loadable table, leaving no temporary file behind.
-    let mut forced = args.to_vec();
-    forced.push("--force");
-    let output = xtask(&forced);
+    let output = bps_line(command, &["--out", &shown, "--force"]);
     assert!(
         output.status.success(),
         "{}",
@@ -224,29 +138,14 @@ fn best_behavior_never_replaces_a_file_unasked() {
     let files: Vec<_> = std::fs::read_dir(scratch.path()).unwrap().collect();
     assert_eq!(files.len(), 1, "{files:?}");
     // A directory or a missing folder is refused before the search, each said once.
+    let folder = scratch.path().display().to_string();
     let message = assert_refused(
-        &xtask(&[
-            "best-behavior",
-            "--domain",
-            "gridworld",
-            "--eval",
-            "pi1",
-            "--out",
-            &scratch.path().display().to_string(),
-        ]),
+        &bps_line(command, &["--out", &folder]),
         &["is a directory: give the path of a file to write"],
     );
     assert_eq!(message.matches("directory").count(), 1, "{message}");
     assert_refused(
-        &xtask(&[
-            "best-behavior",
-            "--domain",
-            "gridworld",
-            "--eval",
-            "pi1",
-            "--out",
-            "no/such/folder/best.json",
-        ]),
+        &bps_line(command, &["--out", "no/such/folder/best.json"]),
         &["cannot write no/such/folder/best.json: the folder no/such/folder does not exist"],
     );
 }
@@ -255,17 +154,7 @@ fn best_behavior_never_replaces_a_file_unasked() {
 fn max_iterations_are_counts() {
     let scratch = tempfile::tempdir().unwrap();
     let out = scratch.path().join("best.json").display().to_string();
-    let best = json(xtask(&[
-        "best-behavior",
-        "--domain",
-        "gridworld",
-        "--eval",
-        "pi1",
-        "--max-iterations",
-        "2e0",
-        "--out",
-        &out,
-        "--json",
-    ]));
+    let command = "best-behavior --domain gridworld --eval pi1 --max-iterations 2e0 --json";
+    let best = json(&bps_line(command, &["--out", &out]));
     assert!(best["iterations"].as_u64().unwrap() <= 2, "{best}");
 }

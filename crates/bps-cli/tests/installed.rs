@@ -41,16 +41,8 @@ fn a_copy_of_the_binary_run_elsewhere_knows_the_shipped_policies() {
     ]));
     assert!(value["value"].as_f64().unwrap().is_finite());
     // exact-mse reads the shipped tables too.
-    let mse = json(&run(&[
-        "exact-mse",
-        "--domain",
-        "gridworld",
-        "--eval",
-        "pi1",
-        "--behavior",
-        "pi2",
-        "--json",
-    ]));
+    let command = "exact-mse --domain gridworld --eval pi1 --behavior pi2 --json";
+    let mse = json(&run(&command.split_whitespace().collect::<Vec<_>>()));
     assert!(mse["mse_per_trajectory"].as_f64().unwrap() > 0.0);
 }
 

@@ -70,3 +70,11 @@ pub(crate) fn assert_refused(output: &Output, expected: &[&str]) -> String {
     }
     stderr
 }
+
+/// Runs `bps` with the words of `command` (a command line without quoting) followed by
+/// `extra` (paths, which may hold spaces).
+pub(crate) fn bps_line(command: &str, extra: &[&str]) -> Output {
+    let mut args: Vec<&str> = command.split_whitespace().collect();
+    args.extend_from_slice(extra);
+    bps(&args)
+}
