@@ -1,6 +1,6 @@
-//! Output files: a command that writes a file refuses one that exists unless told `--force`,
-//! checks that before its work starts, and replaces a file only by renaming a complete one
-//! over it.
+//! Output files: a command that writes a file refuses one that exists, or one in the folder of
+//! the shipped policies, unless told `--force`; it checks that before its work starts, and
+//! replaces a file only by renaming a complete one over it.
 
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -15,8 +15,9 @@ pub struct NewFile {
 }
 
 impl NewFile {
-    /// Checks that `path` can be written: not a directory, in a folder that exists, and not an
-    /// existing file unless `force`.
+    /// Checks that `path` can be written: not a directory, in a folder that exists, and,
+    /// unless `force`, neither an existing file nor in a folder that holds the shipped
+    /// policies.
     pub fn check(path: &Path, force: bool) -> Result<Self> {
         let shown = path.display();
         if path.is_dir() {
@@ -33,6 +34,15 @@ impl NewFile {
         }
         if !force && (path.exists() || path.is_symlink()) {
             bail!("{shown} already exists: pass --force to replace it");
+        }
+        // A folder holding the shipped policies is a checkout's data/policies/ (or a copy).
+        let folder = parent.unwrap_or(Path::new("."));
+        if !force && crate::shipped::embedded_names().any(|name| folder.join(name).exists()) {
+            bail!(
+                "{} holds the shipped policies (data/policies/): pass --force to write {shown} \
+                 there",
+                folder.display()
+            );
         }
         Ok(Self {
             path: path.to_owned(),

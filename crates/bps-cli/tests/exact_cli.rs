@@ -151,6 +151,33 @@ fn best_behavior_never_replaces_a_file_unasked() {
 }
 
 #[test]
+fn best_behavior_never_writes_into_the_shipped_policies_unasked() {
+    let policies = common::shipped("");
+    let command = "best-behavior --domain gridworld --eval pi1 --max-iterations 3";
+    let shipped = policies.join("gridworld-pi1.json").display().to_string();
+    assert_refused(
+        &bps_line(command, &["--out", &shipped]),
+        &[&format!(
+            "{shipped} already exists: pass --force to replace it"
+        )],
+    );
+    // A new file in the checkout's data/policies/, or in any folder holding its files.
+    let new = policies.join("best.json").display().to_string();
+    assert_refused(
+        &bps_line(command, &["--out", &new]),
+        &["holds the shipped policies (data/policies/): pass --force to write"],
+    );
+    assert!(!policies.join("best.json").exists());
+    let copy = tempfile::tempdir().unwrap();
+    std::fs::write(copy.path().join("acrobot-pie.meta.json"), "{}").unwrap();
+    let out = copy.path().join("best.json").display().to_string();
+    assert_refused(
+        &bps_line(command, &["--out", &out]),
+        &["holds the shipped policies"],
+    );
+}
+
+#[test]
 fn max_iterations_are_counts() {
     let scratch = tempfile::tempdir().unwrap();
     let out = scratch.path().join("best.json").display().to_string();
