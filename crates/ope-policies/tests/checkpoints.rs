@@ -440,3 +440,25 @@ fn bad_values_in_files_are_errors() {
         "{error}"
     );
 }
+
+/// The documented example, byte for byte: the table θ = [[0.5, −0.25]] (one state, two
+/// actions, τ = 1). The checksum was computed apart from this crate, with Python's
+/// `zlib.crc32` over the first 20 bytes and the payload.
+#[test]
+fn the_checkpoint_of_a_small_table_has_the_documented_bytes() {
+    let dump = "
+        42 50 53 50 4f 4c 43 59  02 00  01 00  2a 00 00 00 00 00 00 00  8d ab a7 5e
+        0d 73 6f 66 74 6d 61 78 2d 74 61 62 6c 65  01  02  00 00 00 00 00 00 f0 3f
+        01 02  00 00 00 00 00 00 e0 3f  00 00 00 00 00 00 d0 bf";
+    let expected: Vec<u8> = dump
+        .split_whitespace()
+        .map(|pair| u8::from_str_radix(pair, 16).unwrap())
+        .collect();
+    assert_eq!(expected.len(), 66);
+    let table = SoftmaxTable::new(1, 2, 1.0, vec![0.5, -0.25]).unwrap();
+    assert_eq!(checkpoint::to_bytes(&table).unwrap(), expected);
+    assert_eq!(
+        checkpoint::from_bytes::<SoftmaxTable>(&expected).unwrap(),
+        table
+    );
+}
