@@ -25,9 +25,9 @@
 //! | field | of | required | meaning |
 //! |---|---|---|---|
 //! | `steps` | line | yes | the decisions, in order; `[]` is an episode that began in a terminal state (return 0, weight 1) |
-//! | `final_state` | line | no | S_T, the state after the last action |
+//! | `final_state` (or `final_observation`) | line | no | S_T, the state after the last action; `null` is no state |
 //! | `terminated` | line | no (`false`) | whether S_T is terminal |
-//! | `state`, `action` | step | no | a non-negative integer (discrete) or a non-empty array of finite numbers (continuous) |
+//! | `state` (or `observation`), `action` | step | no | a non-negative integer (discrete) or a non-empty array of finite numbers (continuous) |
 //! | `reward` | step | yes | R_t, a finite number |
 //! | `behavior_prob` or `behavior_log_prob` | step | for IS, PDIS, WIS, WPDIS, DR, WDR | πb(A_t\|S_t) in (0, 1], or its logarithm (a log-density for continuous actions) |
 //! | `target_prob` or `target_log_prob` | step | as above | πe(A_t\|S_t) in \[0, 1\] (0: πe never takes A_t, weight 0), or its logarithm |
@@ -51,6 +51,11 @@
 //! whose cumulative log importance weight passes [`ope_core::estimators::MAX_LOG_WEIGHT`] is
 //! refused ([`Error::WeightOverflow`], naming its line and step); so is an estimate or standard
 //! error that overflows `f64` ([`Error::NotFinite`]), instead of an infinite value.
+//!
+//! The other names are those of [`ope_core::Trajectory`]'s serde form, so a file with one
+//! `serde_json::to_string(&trajectory)` per line is logged data too (for MC as it is; the
+//! other estimators also need the target policy's probabilities, which
+//! [`LoggedData::from_dataset`] adds).
 //!
 //! [`LoggedData::write`] writes log-probabilities (`behavior_log_prob`, `target_log_prob`,
 //! shortest round-trip decimal, so the bits survive) and `target_prob: 0.0` for a target

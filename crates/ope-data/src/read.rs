@@ -17,12 +17,14 @@ use crate::value::LoggedValue;
 /// `/dev/zero`, are refused after reading this much.
 pub const MAX_LINE_BYTES: usize = 16 * 1024 * 1024;
 
-/// The fields of a line.
-const TRAJECTORY_FIELDS: [&str; 3] = ["steps", "final_state", "terminated"];
+/// The fields of a line (`final_observation` is `ope_core::Trajectory`'s name for
+/// `final_state`).
+const TRAJECTORY_FIELDS: [&str; 4] = ["steps", "final_state", "final_observation", "terminated"];
 
-/// The fields of a step.
-const STEP_FIELDS: [&str; 9] = [
+/// The fields of a step (`observation` is `ope_core::Step`'s name for `state`).
+const STEP_FIELDS: [&str; 10] = [
     "state",
+    "observation",
     "action",
     "reward",
     "behavior_prob",
@@ -142,9 +144,10 @@ fn parse_line(text: &str, line: usize) -> Result<LoggedTrajectory> {
         .enumerate()
         .map(|(t, step)| parse_step(step, Location::step(line, t)))
         .collect::<Result<Vec<_>>>()?;
-    let final_state = object
-        .get("final_state")
-        .map(|value| parse_value(value, at, "final_state"))
+    // `null` is how serde writes a Trajectory without a final observation.
+    let final_state = either(&object, "final_state", "final_observation", at)?
+        .filter(|(_, value)| !value.is_null())
+        .map(|(field, value)| parse_value(value, at, field))
         .transpose()?;
     let terminated = match object.get("terminated") {
         None => false,
@@ -178,9 +181,8 @@ fn parse_step(value: &Value, at: Location) -> Result<LoggedStep> {
             .transpose()
     };
     Ok(LoggedStep {
-        state: step
-            .get("state")
-            .map(|v| parse_value(v, at, "state"))
+        state: either(step, "state", "observation", at)?
+            .map(|(field, value)| parse_value(value, at, field))
             .transpose()?,
         action: step
             .get("action")
@@ -195,6 +197,25 @@ fn parse_step(value: &Value, at: Location) -> Result<LoggedStep> {
         v_hat: optional("v_hat")?,
         q_hat: optional("q_hat")?,
     })
+}
+
+/// The value of `field` or of its other name `alias`, if either is given (both is an error).
+fn either<'a>(
+    object: &'a Map<String, Value>,
+    field: &'static str,
+    alias: &'static str,
+    at: Location,
+) -> Result<Option<(&'static str, &'a Value)>> {
+    match (object.get(field), object.get(alias)) {
+        (Some(_), Some(_)) => Err(field_error(
+            at,
+            field,
+            format!("and \"{alias}\" (its other name) are both given: give one"),
+        )),
+        (Some(value), None) => Ok(Some((field, value))),
+        (None, Some(value)) => Ok(Some((alias, value))),
+        (None, None) => Ok(None),
+    }
 }
 
 /// Refuses a key that is not one of `known`.

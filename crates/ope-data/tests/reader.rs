@@ -265,7 +265,7 @@ fn bad_input_names_the_line_step_and_field() {
             format!("{{\"steps\": [{STEP}], \"id\": 7}}\n"),
             Estimator::Mc,
             "line 1: unknown field \"id\" (a line holds only \"steps\", \"final_state\", \
-             \"terminated\")",
+             \"final_observation\", \"terminated\")",
         ),
         (
             "terminated not a boolean",

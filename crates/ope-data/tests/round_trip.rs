@@ -267,3 +267,38 @@ fn save_never_replaces_a_file() {
     );
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+#[test]
+fn the_serde_form_of_library_trajectories_is_a_line_of_the_format() {
+    // One `serde_json::to_string(&trajectory)` per line: `observation` and
+    // `final_observation` (null or not) are the format's `state` and `final_state`.
+    let dataset = tabular_dataset();
+    let text: String = dataset
+        .trajectories
+        .iter()
+        .map(|t| serde_json::to_string(t).unwrap() + "\n")
+        .collect();
+    assert!(text.contains("\"final_observation\":null"), "{text}");
+    let read = LoggedData::read(text.as_bytes()).unwrap();
+    assert_eq!(read.to_dataset::<usize, usize>().unwrap(), dataset);
+    // MC needs nothing more: ((−1 + 0.3 + 10) + 5 + 0) / 3.
+    let mc = read.estimate(Estimator::Mc, 1.0).unwrap().value;
+    assert!(
+        (mc - (-1.0 + (0.1 + 0.2) + 10.0 + 5.0) / 3.0).abs() < 1e-12,
+        "{mc}"
+    );
+    // IS needs the target policy's probabilities, which a Trajectory does not hold.
+    let error = read.estimate(Estimator::Is, 1.0).unwrap_err();
+    assert!(
+        error
+            .to_string()
+            .starts_with("line 1, steps[0]: field \"target_prob\" is missing"),
+        "{error}"
+    );
+    let both = r#"{"steps": [{"state": 1, "observation": 1, "reward": 0}]}"#;
+    let error = LoggedData::read(both.as_bytes()).unwrap_err();
+    assert_eq!(
+        error.to_string(),
+        "line 1, steps[0]: field \"state\" and \"observation\" (its other name) are both given: give one"
+    );
+}
