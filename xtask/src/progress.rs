@@ -8,7 +8,7 @@
 
 use std::io::IsTerminal;
 use std::sync::Mutex;
-use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 
 use indicatif::{MultiProgress, ProgressBar, ProgressStyle};
@@ -91,62 +91,5 @@ impl Progress {
     }
 }
 
-/// Runs `work` while a reporter thread shows how far the counter it is given has got towards
-/// `total`. Nothing is shown when `total < min_total`.
-pub(crate) fn with_progress<T: Send>(
-    label: &str,
-    total: u64,
-    min_total: u64,
-    work: impl FnOnce(&AtomicU64) -> T + Send,
-) -> T {
-    let counter = AtomicU64::new(0);
-    if total < min_total {
-        return work(&counter);
-    }
-    let done = AtomicBool::new(false);
-    std::thread::scope(|scope| {
-        let reporter = scope.spawn(|| report(label, total, &counter, &done));
-        let result = work(&counter);
-        done.store(true, Ordering::Release);
-        reporter
-            .join()
-            .expect("the progress reporter does not panic");
-        result
-    })
-}
-
-fn report(label: &str, total: u64, counter: &AtomicU64, done: &AtomicBool) {
-    if std::io::stderr().is_terminal() {
-        let bar = ProgressBar::new(total);
-        bar.set_style(
-            ProgressStyle::with_template(
-                "{msg} [{bar:40}] {pos}/{len} ({percent}%, {elapsed} elapsed, {eta} left)",
-            )
-            .expect("a valid template")
-            .progress_chars("=> "),
-        );
-        bar.set_message(label.to_owned());
-        while !done.load(Ordering::Acquire) {
-            bar.set_position(counter.load(Ordering::Relaxed).min(total));
-            std::thread::sleep(Duration::from_millis(100));
-        }
-        bar.finish_and_clear();
-    } else {
-        // Plain lines, and only for a run that lasts: one per tenth once 2 s have passed.
-        let start = std::time::Instant::now();
-        let mut last_tenth = 0;
-        while !done.load(Ordering::Acquire) {
-            let finished = counter.load(Ordering::Relaxed).min(total);
-            let tenth = finished * 10 / total.max(1);
-            if tenth > last_tenth && start.elapsed() > Duration::from_secs(2) {
-                // The label says what is counted (roll-outs, iterations).
-                eprintln!(
-                    "{label}: {finished}/{total} ({}%)",
-                    finished * 100 / total.max(1)
-                );
-                last_tenth = tenth;
-            }
-            std::thread::sleep(Duration::from_millis(200));
-        }
-    }
-}
+/// One counter's progress, for single runs (`bpg`, `ground-truth`): the CLI's own.
+pub(crate) use bps_cli::progress::with_progress;

@@ -43,12 +43,9 @@ const TRIAL_SOURCES: [&str; 3] = [
 /// finished trials, so changing them keeps finished trials valid. A test checks that every file
 /// of `xtask/src` is in exactly one of the two lists.
 #[cfg_attr(not(test), allow(dead_code))]
-const OTHER_SOURCES: [&str; 15] = [
+const OTHER_SOURCES: [&str; 12] = [
     "src/bench.rs",
     "src/bpg.rs",
-    "src/estimate.rs",
-    "src/exact_mse.rs",
-    "src/ground_truth.rs",
     "src/main.rs",
     "src/plot.rs",
     "src/progress.rs",
