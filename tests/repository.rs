@@ -446,7 +446,7 @@ fn the_file_format_examples_of_the_spec_are_what_the_code_reads_and_writes() {
                 .collect::<Vec<_>>()
         })
         .collect();
-    assert_eq!(bytes.len(), 62);
+    assert_eq!(bytes.len(), 66);
     let one_state = SoftmaxTable::new(1, 2, 1.0, vec![0.5, -0.25]).unwrap();
     assert_eq!(checkpoint::to_bytes(&one_state).unwrap(), bytes);
     assert_eq!(
