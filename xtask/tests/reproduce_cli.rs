@@ -185,7 +185,7 @@ fn two_merged_shards_equal_one_run() {
     // As docs/CLUSTER.md does it: the first folder is named again among the others.
     let stdout = succeed(merge(&[&first, &first, &second])).stdout;
     assert!(
-        String::from_utf8_lossy(&stdout).starts_with("merged 8 trial files from 2 folders"),
+        String::from_utf8_lossy(&stdout).starts_with("merged 10 trial files from 2 folders"),
         "{}",
         String::from_utf8_lossy(&stdout)
     );
@@ -309,7 +309,7 @@ fn pi1(extra: &[&'static str]) -> Vec<&'static str> {
     [&["--only", "gridworld-pi1"][..], &TINY[..], extra].concat()
 }
 
-/// A folder with a finished tiny run of gridworld-pi1: 3 methods × 3 trials of 2 iterations.
+/// A folder with a finished tiny run of gridworld-pi1: 4 methods × 3 trials of 2 iterations.
 fn finished_pi1(scratch: &TempDir) -> PathBuf {
     let out = scratch.path().join("finished");
     reproduce(&out, &pi1(&[]));
@@ -398,7 +398,7 @@ fn another_configuration_in_the_same_folder_is_refused_and_left_as_it_is() {
         let folder = out.join("gridworld-pi1");
         for line in [
             &format!(
-                "{} holds 9 trial files of another configuration:",
+                "{} holds 12 trial files of another configuration:",
                 folder.display()
             ),
             expected,
@@ -459,7 +459,7 @@ fn an_unreadable_or_another_commit_keeps_the_finished_trials() {
         let stderr =
             String::from_utf8_lossy(&succeed(command.output().unwrap()).stderr).into_owned();
         assert!(
-            stderr.contains("all 9 runs (method × trial) already finished"),
+            stderr.contains("all 12 runs (method × trial) already finished"),
             "{what}: {stderr}"
         );
         assert!(trials() == before, "{what}: finished trials were rewritten");
@@ -583,7 +583,7 @@ fn trial_files_that_do_not_match_their_configuration_are_named_and_kept() {
     let before = snapshot(&out.join("gridworld-pi1/trials"));
     let stderr = String::from_utf8_lossy(&reproduce(&out, &pi1(&[])).stderr).into_owned();
     assert!(
-        stderr.contains("all 9 runs (method × trial) already finished"),
+        stderr.contains("all 12 runs (method × trial) already finished"),
         "{stderr}"
     );
     assert!(snapshot(&out.join("gridworld-pi1/trials")) == before);
@@ -761,7 +761,7 @@ fn the_report_covers_every_experiment_in_the_folder() {
     assert!(one.is_some() && two.is_some() && one < two, "{report}");
     assert!(!report.contains("## stochastic-gridworld\n"));
     for note in [
-        "stochastic-gridworld is not in this report: 5 of its 15 runs are missing",
+        "stochastic-gridworld is not in this report: 6 of its 18 runs are missing",
         "acrobot is not in this report: ",
         "acrobot/config.json is not an experiment configuration",
         "step-size-gridworld is not in this report: the policy: unknown policy \"pi9\"",
@@ -783,14 +783,14 @@ fn more_trials_extend_a_finished_run_and_fewer_report_the_first_ones() {
     let two = std::fs::read(out.join("gridworld-pi1/results.json")).unwrap();
     let stderr = String::from_utf8_lossy(&reproduce(&out, &with("3")).stderr).into_owned();
     assert!(
-        stderr.contains("resuming: 6 of 9 runs (method × trial)"),
+        stderr.contains("resuming: 8 of 12 runs (method × trial)"),
         "{stderr}"
     );
     let results = |d: &Path| std::fs::read(d.join("gridworld-pi1/results.json")).unwrap();
     assert!(results(&out) == results(&finished_pi1(&scratch)));
     let stderr = String::from_utf8_lossy(&reproduce(&out, &with("2")).stderr).into_owned();
     assert!(
-        stderr.contains("all 6 runs (method × trial) already finished"),
+        stderr.contains("all 8 runs (method × trial) already finished"),
         "{stderr}"
     );
     assert!(results(&out) == two);
@@ -891,7 +891,7 @@ fn progress_counts_runs_and_too_many_threads_are_capped() {
     );
     assert!(stdout.starts_with("1 experiment in "), "{stdout}");
     assert!(
-        stderr.contains("gridworld-pi1: 9/9 runs (3 methods × 3 trials)"),
+        stderr.contains("gridworld-pi1: 12/12 runs (4 methods × 3 trials)"),
         "{stderr}"
     );
     let cpus = std::thread::available_parallelism().unwrap().get();
@@ -904,7 +904,7 @@ fn progress_counts_runs_and_too_many_threads_are_capped() {
     let stderr =
         String::from_utf8_lossy(&reproduce(&shard, &pi1(&["--shard", "0/2"])).stderr).into_owned();
     assert!(
-        stderr.contains("gridworld-pi1: 6/6 runs (3 methods × 2 trials)")
+        stderr.contains("gridworld-pi1: 8/8 runs (4 methods × 2 trials)")
             && stderr.contains("shard 0/2 done in"),
         "{stderr}"
     );
