@@ -310,9 +310,7 @@ fn print_summary(
     );
     let diagnostics = &report.diagnostics;
     if !diagnostics.reliable {
-        println!(
-            "WARNING: this run is not reliable; do not trust its estimate or its interval:"
-        );
+        println!("WARNING: this run is not reliable; do not trust its estimate or its interval:");
     }
     for warning in &diagnostics.warnings {
         println!("  - {warning}");

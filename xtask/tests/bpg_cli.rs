@@ -177,7 +177,10 @@ fn a_collapsed_run_says_so_and_a_healthy_one_does_not() {
     );
     let text = bpg(&[&policy[..], &["--step-size", "0.1"]].concat(), "2");
     let stdout = String::from_utf8_lossy(&text.stdout);
-    assert!(stdout.contains("WARNING: this run is not reliable"), "{stdout}");
+    assert!(
+        stdout.contains("WARNING: this run is not reliable"),
+        "{stdout}"
+    );
     let healthy = json_of(&[&policy[..], &["--json"]].concat());
     assert_eq!(healthy["diagnostics"]["reliable"], true, "{healthy}");
     assert!(
@@ -226,9 +229,18 @@ fn bad_flags_are_rejected() {
         (&["--update", "sgd", "--kl-radius", "1e-4"], "natural's"),
         (&["--update", "adam"], "invalid value 'adam'"),
         (&["--kappa", "0"], "--kappa must be finite and positive"),
-        (&["--kl-radius", "-1"], "--kl-radius must be finite and positive"),
-        (&["--method", "mc", "--step-size", "1e-4"], "no effect on --method mc"),
-        (&["--method", "oracle-cem", "--update", "sgd"], "no effect on --method oracle-cem"),
+        (
+            &["--kl-radius", "-1"],
+            "--kl-radius must be finite and positive",
+        ),
+        (
+            &["--method", "mc", "--step-size", "1e-4"],
+            "no effect on --method mc",
+        ),
+        (
+            &["--method", "oracle-cem", "--update", "sgd"],
+            "no effect on --method oracle-cem",
+        ),
         (&["--threads", "0"], "--threads must be at least 1"),
     ] {
         assert_rejected(&[&SMALL[..], flags].concat(), message);

@@ -301,7 +301,9 @@ where
             states,
             batch: BatchSummary::new(&self.coefficients.values, n_steps),
         };
-        let workspace = self.workspace.get_or_insert_with(|| self.behavior.workspace());
+        let workspace = self
+            .workspace
+            .get_or_insert_with(|| self.behavior.workspace());
         self.previous_parameters.clear();
         self.previous_parameters
             .extend_from_slice(self.behavior.parameters());
@@ -404,7 +406,7 @@ enum OnPolicyEstimator {
     Dr,
 }
 
-/// The on-policy baselines: the behavior policy stays πe. With [`OnPolicyEstimator::Mc`] this
+/// The on-policy baselines: the behavior policy stays πe. With [`OnPolicy::monte_carlo`] this
 /// is plain Monte Carlo, the method behavior policy search must beat.
 pub struct OnPolicy<O, A, P> {
     estimator: OnPolicyEstimator,

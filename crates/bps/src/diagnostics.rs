@@ -205,7 +205,10 @@ impl Diagnostics {
             WarningKind::LargeStep,
             records
                 .iter()
-                .find(|r| r.kl_step.is_some_and(|kl| kl.is_nan() || kl > criteria.max_step_kl))
+                .find(|r| {
+                    r.kl_step
+                        .is_some_and(|kl| kl.is_nan() || kl > criteria.max_step_kl)
+                })
                 .map(|r| {
                     (
                         r.iteration,
@@ -264,10 +267,7 @@ impl Diagnostics {
                 .iter()
                 .map(|r| r.max_weight_share)
                 .fold(0.0, f64::max),
-            max_step_kl: records
-                .iter()
-                .filter_map(|r| r.kl_step)
-                .reduce(f64::max),
+            max_step_kl: records.iter().filter_map(|r| r.kl_step).reduce(f64::max),
             refused_steps: refused.len(),
             warnings,
         }

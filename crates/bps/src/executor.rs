@@ -165,8 +165,8 @@ impl RunReport {
         for record in &self.records {
             let k = record.n_trajectories - previous;
             previous = record.n_trajectories;
-            let batch = record.uncentered_variance - 2.0 * truth * record.batch_mean
-                + truth * truth;
+            let batch =
+                record.uncentered_variance - 2.0 * truth * record.batch_mean + truth * truth;
             total += k as f64 * batch;
             n += k;
         }

@@ -6,11 +6,11 @@
 
 use bps::update::{BatchSummary, NaturalGradient, UpdateInput, UpdateRule};
 use bps::{
-    Bpg, BpgConfig, Executor, NaturalConfig, OnPolicy, Problem, RunReport, SgdConfig,
-    TrustRadius, Update, UpdateConfig, WarningKind,
+    Bpg, BpgConfig, Executor, NaturalConfig, OnPolicy, Problem, RunReport, SgdConfig, TrustRadius,
+    Update, UpdateConfig, WarningKind,
 };
-use ope_core::seeding::rng_for;
 use ope_core::DifferentiablePolicy;
+use ope_core::seeding::rng_for;
 use ope_envs::Gridworld;
 use ope_policies::{GaussianMlp, MlpConfig, SoftmaxTable};
 use rand::RngExt;
@@ -105,7 +105,12 @@ fn the_softmax_fisher_product_is_the_hessian_of_the_kl() {
 #[test]
 fn the_mlp_fisher_product_is_the_hessian_of_the_kl() {
     let observations: Vec<Vec<f64>> = (0..7)
-        .map(|i| random_vector(3, 100 + i).into_iter().map(|x| 2.0 * x).collect())
+        .map(|i| {
+            random_vector(3, 100 + i)
+                .into_iter()
+                .map(|x| 2.0 * x)
+                .collect()
+        })
         .collect();
     check_fisher::<Vec<f64>, Vec<f64>, _>(&mlp(), &observations, 3);
 }
@@ -149,7 +154,10 @@ where
         UpdateRule::<O, A, P>::step(&mut rule, &mut moved, &input, &mut workspace).unwrap();
     assert_eq!(report.refusal, None);
     assert_eq!(report.radius, Some(radius));
-    assert_eq!(report.backtracks, 0, "a small step is within the tolerance at once");
+    assert_eq!(
+        report.backtracks, 0,
+        "a small step is within the tolerance at once"
+    );
     // The reported KL is the closed-form KL between the two policies.
     let kl = policy
         .kl_divergence_sum(&moved, observations, &mut workspace)
@@ -165,10 +173,16 @@ fn a_natural_step_moves_the_policy_by_its_radius_in_kl() {
     // sample KL of δ up to the cubic term (relative size ~√δ): within 1% at δ = 1e-6.
     for radius in [1e-6, 1e-7] {
         let (kl, _) = natural_step::<usize, usize, _>(&table(), &[0usize, 1, 2, 2], radius);
-        assert!((kl - radius).abs() <= 0.01 * radius, "table: {kl} vs {radius}");
+        assert!(
+            (kl - radius).abs() <= 0.01 * radius,
+            "table: {kl} vs {radius}"
+        );
         let observations: Vec<Vec<f64>> = (0..9).map(|i| random_vector(3, 200 + i)).collect();
         let (kl, _) = natural_step::<Vec<f64>, Vec<f64>, _>(&mlp(), &observations, radius);
-        assert!((kl - radius).abs() <= 0.01 * radius, "MLP: {kl} vs {radius}");
+        assert!(
+            (kl - radius).abs() <= 0.01 * radius,
+            "MLP: {kl} vs {radius}"
+        );
     }
 }
 
@@ -244,7 +258,12 @@ fn bad_update_settings_are_errors_that_name_the_setting() {
     }
 }
 
-fn gridworld_run(update: UpdateConfig, iterations: usize, batch_size: usize, seed: u64) -> RunReport {
+fn gridworld_run(
+    update: UpdateConfig,
+    iterations: usize,
+    batch_size: usize,
+    seed: u64,
+) -> RunReport {
     let gridworld = Gridworld::deterministic();
     let evaluation = SoftmaxTable::uniform(16, 4).unwrap();
     let problem = Problem {

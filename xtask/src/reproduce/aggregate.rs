@@ -9,7 +9,6 @@ use serde::{Deserialize, Serialize};
 use super::config::{Experiment, Purpose};
 use super::run::{ExactBaselines, TrialRecord, Truth};
 
-
 /// Per-iteration results of one method over its trials.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub(crate) struct MethodResults {
@@ -473,7 +472,11 @@ mod tests {
         let results = aggregate(&experiment, truth, None, &trials).unwrap();
         let close = |a: f64, b: f64| (a - b).abs() < 1e-12;
         let (mc, bpg) = (&results.methods["mc"], &results.methods["bpg"]);
-        assert!(close(mc.per_trajectory_mse, 1.5), "{}", mc.per_trajectory_mse);
+        assert!(
+            close(mc.per_trajectory_mse, 1.5),
+            "{}",
+            mc.per_trajectory_mse
+        );
         assert!(close(bpg.per_trajectory_mse, 0.75));
         // Over trials: 1.0 and 0.5 have sample variance 0.125, standard error 0.25.
         assert!(close(bpg.per_trajectory_mse_ci95[0], 0.75 - Z_95 * 0.25));

@@ -227,11 +227,12 @@ fn sweep_methods(domain: Domain) -> Vec<Method> {
             .iter()
             .map(|&alpha| bpg(format!("sgd@{alpha:e}"), UpdateConfig::sgd(alpha))),
     );
-    methods.extend(
-        kl_radii(domain)
-            .iter()
-            .map(|&kl| bpg(format!("natural-delta@{kl:e}"), UpdateConfig::natural_fixed(kl))),
-    );
+    methods.extend(kl_radii(domain).iter().map(|&kl| {
+        bpg(
+            format!("natural-delta@{kl:e}"),
+            UpdateConfig::natural_fixed(kl),
+        )
+    }));
     methods.extend(KAPPAS.iter().map(|&kappa| {
         bpg(
             format!("natural-kappa@{kappa}"),
@@ -274,8 +275,8 @@ fn comparison_methods(domain: Domain, policy: &str) -> Vec<Method> {
 
 /// Every experiment of `profile`, in report order.
 pub(crate) fn experiments(profile: Profile, seed: u64) -> Vec<Experiment> {
-    let experiment = |name: String, purpose, domain: Domain, methods, budget: (usize, usize)| {
-        Experiment {
+    let experiment =
+        |name: String, purpose, domain: Domain, methods, budget: (usize, usize)| Experiment {
             name,
             purpose,
             domain,
@@ -285,8 +286,7 @@ pub(crate) fn experiments(profile: Profile, seed: u64) -> Vec<Experiment> {
             iterations: budget.1,
             batch_size: batch_size(domain),
             seed,
-        }
-    };
+        };
     let comparison = |name: &str, domain: Domain, policy: &str| Experiment {
         policy: policy.into(),
         ..experiment(

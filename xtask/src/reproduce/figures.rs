@@ -286,8 +286,14 @@ impl Sweep {
     fn describe(self) -> (&'static str, &'static str) {
         match self {
             Sweep::StepSize => ("sgd", "step size α"),
-            Sweep::KlRadius => ("natural, fixed radius", "trust-region radius δ (KL per state)"),
-            Sweep::Kappa => ("natural, automatic radius", "κ (share of the variance per step)"),
+            Sweep::KlRadius => (
+                "natural, fixed radius",
+                "trust-region radius δ (KL per state)",
+            ),
+            Sweep::Kappa => (
+                "natural, automatic radius",
+                "κ (share of the variance per step)",
+            ),
         }
     }
 }
@@ -395,7 +401,10 @@ where
             .chain([0.5, 1.5]),
     )
     .unwrap_or(0.1..10.0);
-    let caption = format!("{}: each batch's MSE per trajectory / MC's", results.experiment);
+    let caption = format!(
+        "{}: each batch's MSE per trajectory / MC's",
+        results.experiment
+    );
     let mut chart = log_chart(
         &root,
         caption,
@@ -449,9 +458,9 @@ where
             ))
         })
         .collect::<Result<_, ope_core::Error>>()?;
-    let (x_lo, x_hi) = bars
-        .iter()
-        .fold((f64::INFINITY, 0.0f64), |(lo, hi), b| (lo.min(b.0), hi.max(b.0)));
+    let (x_lo, x_hi) = bars.iter().fold((f64::INFINITY, 0.0f64), |(lo, hi), b| {
+        (lo.min(b.0), hi.max(b.0))
+    });
     let (y_lo, y_hi) = bars.iter().fold((truth, truth), |(lo, hi), b| {
         (lo.min(b.1 - b.2), hi.max(b.1 + b.2))
     });

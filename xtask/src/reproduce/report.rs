@@ -112,7 +112,7 @@ fn rule(kind: &MethodKind) -> String {
 
 /// Whether a method's per-trajectory MSE was measured on healthy runs only: the measure is
 /// refused for a method some of whose trials collapsed (their samples miss the weight that
-/// carries E[OPE²]).
+/// carries E\[OPE²\]).
 fn measured(m: &MethodResults) -> bool {
     m.unreliable_trials == 0
 }
@@ -173,12 +173,7 @@ pub(crate) fn final_table(results: &Results) -> String {
     let mut table = String::from(
         "| method | update rule | trials | trajectories | per-trajectory MSE / MC [95% CI] | final MSE [95% CI] | final MSE / MC [95% CI] | collapsed | ended |\n|---|---|---|---|---|---|---|---|---|\n",
     );
-    for (key, kind) in results
-        .config
-        .methods
-        .iter()
-        .map(|m| (&m.key, &m.kind))
-    {
+    for (key, kind) in results.config.methods.iter().map(|m| (&m.key, &m.kind)) {
         let m = &results.methods[key];
         let last = m.mse.len() - 1;
         let per_trajectory = ratio_cell(
@@ -311,7 +306,10 @@ fn step_size_section(results: &Results, text: &mut String) {
     let config = &results.config;
     for (stem, what) in [
         ("step_size", "sgd's per-trajectory MSE against α"),
-        ("kl_radius", "natural's per-trajectory MSE against a fixed radius δ"),
+        (
+            "kl_radius",
+            "natural's per-trajectory MSE against a fixed radius δ",
+        ),
         ("kappa", "natural's per-trajectory MSE against κ"),
     ] {
         let _ = writeln!(text, "![{what}]({}/{stem}.png)\n", results.experiment);
