@@ -41,6 +41,7 @@ mod environment;
 mod error;
 pub mod estimators;
 pub mod gradient;
+pub mod linalg;
 mod policy;
 pub mod seeding;
 pub mod stats;

@@ -1,6 +1,7 @@
 //! The experiments of SPEC §7 as configurations: one documented struct per experiment, the two
 //! profiles, and seeding in one place ([`trial_seed`]).
 
+use bps::UpdateConfig;
 use serde::{Deserialize, Serialize};
 
 use crate::domains::Domain;
@@ -24,12 +25,12 @@ pub(crate) enum MethodKind {
     Mc,
     /// On-policy DR with the maximum-likelihood model of earlier batches.
     Dr,
-    /// BPG with IS at step size α.
-    Bpg { step_size: f64 },
+    /// BPG with IS and an update rule.
+    Bpg { update: UpdateConfig },
     /// BPG with PDIS.
-    PdisBpg { step_size: f64 },
+    PdisBpg { update: UpdateConfig },
     /// BPG with DR and the maximum-likelihood model of earlier batches.
-    DrBpg { step_size: f64 },
+    DrBpg { update: UpdateConfig },
     /// Oracle-CEM with the default settings of `bps::OracleCemConfig`.
     OracleCem,
 }
@@ -117,7 +118,7 @@ impl Profile {
             (Profile::Quick, true) => (20, 50),
             (Profile::Quick, false) => (4, 15),
             (Profile::Full, true) => (100, 200),
-            (Profile::Full, false) => (20, 100),
+            (Profile::Full, false) => (10, 100),
         }
     }
 
@@ -164,6 +165,35 @@ pub(crate) fn default_step_size(domain: Domain, policy: &str, per_decision: bool
     }
 }
 
+/// BPG's update rule for an evaluation policy of a domain, in the comparison experiments and
+/// as `cargo xtask bpg`'s default, chosen per policy class by measurement (SPEC §3.4): the
+/// natural rule with κ = [`bps::update::DEFAULT_KAPPA`] for the Gaussian MLPs of the continuous
+/// domains, where every step size of plain descent either collapses the behavior policy or
+/// barely moves it; `sgd` at [`default_step_size`] for the softmax tables of the gridworlds,
+/// where the natural rule is better for π1 but fails on the nearly deterministic π2.
+pub(crate) fn default_update(domain: Domain, policy: &str, per_decision: bool) -> UpdateConfig {
+    if domain.is_tabular() {
+        UpdateConfig::sgd(default_step_size(domain, policy, per_decision))
+    } else {
+        UpdateConfig::Natural(bps::NaturalConfig::default())
+    }
+}
+
+/// The rule of the other class, run beside the default in the comparisons: the natural rule's
+/// default on the gridworlds, today's tuned plain descent on the continuous domains.
+fn other_update(domain: Domain, policy: &str) -> (&'static str, UpdateConfig) {
+    match default_update(domain, policy, false) {
+        UpdateConfig::Sgd(_) => (
+            "bpg-natural",
+            UpdateConfig::Natural(bps::NaturalConfig::default()),
+        ),
+        UpdateConfig::Natural(_) => (
+            "bpg-sgd",
+            UpdateConfig::sgd(default_step_size(domain, policy, false)),
+        ),
+    }
+}
+
 /// The experiment groups `--only` accepts; each expands to one or more experiments.
 pub(crate) const GROUPS: [&str; 7] = [
     "gridworld-pi1",
@@ -175,101 +205,128 @@ pub(crate) const GROUPS: [&str; 7] = [
     "unbiasedness",
 ];
 
+/// The fixed trust-region radii δ of the natural rule's sweep on a domain.
+pub(crate) fn kl_radii(domain: Domain) -> &'static [f64] {
+    if domain.is_tabular() {
+        &[1e-2, 1e-3, 1e-4, 1e-5]
+    } else {
+        &[1e-3, 1e-4, 1e-5, 1e-6, 1e-7]
+    }
+}
+
+/// The κ of the natural rule's automatic radius swept on every domain.
+pub(crate) const KAPPAS: [f64; 5] = [0.001, 0.003, 0.01, 0.03, 0.1];
+
+/// The methods of a step-size experiment: MC, then sgd at every α of [`step_sizes`], the
+/// natural rule at every δ of [`kl_radii`] and at every κ of [`KAPPAS`].
+fn sweep_methods(domain: Domain) -> Vec<Method> {
+    let bpg = |key: String, update| Method::new(key, MethodKind::Bpg { update });
+    let mut methods = vec![Method::new("mc", MethodKind::Mc)];
+    methods.extend(
+        step_sizes(domain)
+            .iter()
+            .map(|&alpha| bpg(format!("sgd@{alpha:e}"), UpdateConfig::sgd(alpha))),
+    );
+    methods.extend(kl_radii(domain).iter().map(|&kl| {
+        bpg(
+            format!("natural-delta@{kl:e}"),
+            UpdateConfig::natural_fixed(kl),
+        )
+    }));
+    methods.extend(KAPPAS.iter().map(|&kappa| {
+        bpg(
+            format!("natural-kappa@{kappa}"),
+            UpdateConfig::natural_automatic(kappa),
+        )
+    }));
+    methods
+}
+
+/// The methods of a comparison experiment on `domain` with `policy`: MC, BPG with the default
+/// rule, BPG with the other rule ([`other_update`]), and the domain's other methods
+/// (Oracle-CEM on the 4x4 gridworld; on-policy DR, DR-BPG and PDIS-BPG on the stochastic
+/// gridworld).
+fn comparison_methods(domain: Domain, policy: &str) -> Vec<Method> {
+    let mut methods = vec![
+        Method::new("mc", MethodKind::Mc),
+        Method::new(
+            "bpg",
+            MethodKind::Bpg {
+                update: default_update(domain, policy, false),
+            },
+        ),
+    ];
+    let (key, update) = other_update(domain, policy);
+    methods.push(Method::new(key, MethodKind::Bpg { update }));
+    match domain {
+        Domain::Gridworld => methods.push(Method::new("oracle-cem", MethodKind::OracleCem)),
+        Domain::StochasticGridworld => {
+            let update = default_update(domain, policy, true);
+            methods.extend([
+                Method::new("dr", MethodKind::Dr),
+                Method::new("dr-bpg", MethodKind::DrBpg { update }),
+                Method::new("pdis-bpg", MethodKind::PdisBpg { update }),
+            ]);
+        }
+        Domain::CartPoleSwingUp | Domain::Acrobot => {}
+    }
+    methods
+}
+
 /// Every experiment of `profile`, in report order.
 pub(crate) fn experiments(profile: Profile, seed: u64) -> Vec<Experiment> {
-    let comparison = |name: &str, domain: Domain, policy: &str, methods: Vec<Method>| {
-        let (trials, iterations) = profile.comparison_budget(domain);
-        Experiment {
-            name: name.into(),
-            purpose: Purpose::Comparison,
+    let experiment =
+        |name: String, purpose, domain: Domain, methods, budget: (usize, usize)| Experiment {
+            name,
+            purpose,
             domain,
-            policy: policy.into(),
+            policy: default_policy(domain).into(),
             methods,
-            trials,
-            iterations,
+            trials: budget.0,
+            iterations: budget.1,
             batch_size: batch_size(domain),
             seed,
-        }
+        };
+    let comparison = |name: &str, domain: Domain, policy: &str| Experiment {
+        policy: policy.into(),
+        ..experiment(
+            name.into(),
+            Purpose::Comparison,
+            domain,
+            comparison_methods(domain, policy),
+            profile.comparison_budget(domain),
+        )
     };
-    let bpg = |domain: Domain, policy: &str| MethodKind::Bpg {
-        step_size: default_step_size(domain, policy, false),
-    };
-    let gridworld_methods = |policy: &str| {
-        vec![
-            Method::new("mc", MethodKind::Mc),
-            Method::new("bpg", bpg(Domain::Gridworld, policy)),
-            Method::new("oracle-cem", MethodKind::OracleCem),
-        ]
-    };
-    let alpha = default_step_size(Domain::StochasticGridworld, "pi1", true);
     let mut list = vec![
-        comparison(
-            "gridworld-pi1",
-            Domain::Gridworld,
-            "pi1",
-            gridworld_methods("pi1"),
-        ),
-        comparison(
-            "gridworld-pi2",
-            Domain::Gridworld,
-            "pi2",
-            gridworld_methods("pi2"),
-        ),
+        comparison("gridworld-pi1", Domain::Gridworld, "pi1"),
+        comparison("gridworld-pi2", Domain::Gridworld, "pi2"),
         comparison(
             "stochastic-gridworld",
             Domain::StochasticGridworld,
             default_policy(Domain::StochasticGridworld),
-            vec![
-                Method::new("mc", MethodKind::Mc),
-                Method::new("bpg", bpg(Domain::StochasticGridworld, "pi1")),
-                Method::new("dr", MethodKind::Dr),
-                Method::new("dr-bpg", MethodKind::DrBpg { step_size: alpha }),
-                Method::new("pdis-bpg", MethodKind::PdisBpg { step_size: alpha }),
-            ],
         ),
     ];
     for domain in [Domain::CartPoleSwingUp, Domain::Acrobot] {
-        list.push(comparison(
-            domain.name(),
+        list.push(comparison(domain.name(), domain, default_policy(domain)));
+    }
+    for domain in Domain::ALL {
+        list.push(experiment(
+            format!("step-size-{}", domain.name()),
+            Purpose::StepSize,
             domain,
-            default_policy(domain),
-            vec![
-                Method::new("mc", MethodKind::Mc),
-                Method::new("bpg", bpg(domain, "pie")),
-            ],
+            sweep_methods(domain),
+            profile.step_size_budget(domain),
         ));
     }
     for domain in Domain::ALL {
-        let (trials, iterations) = profile.step_size_budget(domain);
-        let mut methods = vec![Method::new("mc", MethodKind::Mc)];
-        methods.extend(step_sizes(domain).iter().map(|&step_size| {
-            Method::new(format!("bpg@{step_size:e}"), MethodKind::Bpg { step_size })
-        }));
-        list.push(Experiment {
-            name: format!("step-size-{}", domain.name()),
-            purpose: Purpose::StepSize,
+        let update = default_update(domain, default_policy(domain), false);
+        list.push(experiment(
+            format!("unbiasedness-{}", domain.name()),
+            Purpose::Unbiasedness,
             domain,
-            policy: default_policy(domain).into(),
-            methods,
-            trials,
-            iterations,
-            batch_size: batch_size(domain),
-            seed,
-        });
-    }
-    for domain in Domain::ALL {
-        let (trials, iterations) = profile.unbiasedness_budget(domain);
-        list.push(Experiment {
-            name: format!("unbiasedness-{}", domain.name()),
-            purpose: Purpose::Unbiasedness,
-            domain,
-            policy: default_policy(domain).into(),
-            methods: vec![Method::new("bpg", bpg(domain, default_policy(domain)))],
-            trials,
-            iterations,
-            batch_size: batch_size(domain),
-            seed,
-        });
+            vec![Method::new("bpg", MethodKind::Bpg { update })],
+            profile.unbiasedness_budget(domain),
+        ));
     }
     list
 }

@@ -46,6 +46,17 @@ pub(crate) struct TrialRecord {
     /// Whether that exact MSE is infinite or exceeds the range of f64 (the behavior policy
     /// gives some actions of πe zero or vanishing probability).
     pub(crate) final_behavior_exact_mse_overflows: bool,
+    /// The mean of OPE over each iteration's batch: with the uncentered variance, each batch's
+    /// mean of (OPE − ρ)², the per-trajectory (martingale) measure of the MSE.
+    pub(crate) batch_means: Vec<f64>,
+    /// Mean KL(πe ‖ πb) over visited states at each iteration, when the policy class has it.
+    pub(crate) kl_divergence: Vec<Option<f64>>,
+    /// `bps::Diagnostics::reliable`: false when the behavior policy collapsed.
+    pub(crate) reliable: bool,
+    /// Updates refused (the behavior policy was kept).
+    pub(crate) refused_steps: usize,
+    /// The diagnostics' warnings, in words.
+    pub(crate) warnings: Vec<String>,
 }
 
 /// The ground truth ρ(πe) with its standard error (0 when exact).
@@ -209,6 +220,16 @@ pub(crate) fn run_trial(
         n_extra_trajectories: report.last().n_extra_trajectories,
         final_behavior_exact_mse,
         final_behavior_exact_mse_overflows,
+        batch_means: report.records.iter().map(|r| r.batch_mean).collect(),
+        kl_divergence: report.records.iter().map(|r| r.kl_divergence).collect(),
+        reliable: report.diagnostics.reliable,
+        refused_steps: report.diagnostics.refused_steps,
+        warnings: report
+            .diagnostics
+            .warnings
+            .iter()
+            .map(|w| w.message.clone())
+            .collect(),
     })
 }
 
@@ -231,23 +252,21 @@ where
     E::Action: 'static,
     P: DifferentiablePolicy<E::Observation, E::Action> + Clone + 'static,
 {
-    let bpg = |estimator, step_size| BpgConfig {
+    let bpg = |estimator, update| BpgConfig {
         estimator,
-        step_size,
+        update,
         ..BpgConfig::default()
     };
     let search: Box<dyn BehaviorSearch<E, P>> = match spec.kind {
         MethodKind::Mc => Box::new(OnPolicy::monte_carlo(policy)),
         MethodKind::Dr => Box::new(OnPolicy::doubly_robust(policy, model()?)),
-        MethodKind::Bpg { step_size } => {
-            Box::new(Bpg::new(policy, bpg(BpgEstimator::Is, step_size))?)
+        MethodKind::Bpg { update } => Box::new(Bpg::new(policy, bpg(BpgEstimator::Is, update))?),
+        MethodKind::PdisBpg { update } => {
+            Box::new(Bpg::new(policy, bpg(BpgEstimator::Pdis, update))?)
         }
-        MethodKind::PdisBpg { step_size } => {
-            Box::new(Bpg::new(policy, bpg(BpgEstimator::Pdis, step_size))?)
-        }
-        MethodKind::DrBpg { step_size } => Box::new(Bpg::with_model(
+        MethodKind::DrBpg { update } => Box::new(Bpg::with_model(
             policy,
-            bpg(BpgEstimator::Dr, step_size),
+            bpg(BpgEstimator::Dr, update),
             model()?,
         )?),
         MethodKind::OracleCem => Box::new(OracleCem::new(policy, OracleCemConfig::default())?),
