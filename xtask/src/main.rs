@@ -1,10 +1,9 @@
-//! `cargo xtask`: the project's own work (reproduce, merge, bench, train-policies, bpg) and,
+//! `cargo xtask`: the project's own work (reproduce, merge, bench, train-policies) and,
 //! forwarded to the same code as the `bps` command line, the user-facing commands (estimate,
-//! ground-truth, exact-mse, best-behavior). One module per subcommand; run
+//! ground-truth, bpg, exact-mse, best-behavior). One module per subcommand; run
 //! `cargo xtask --help` for the list.
 
 mod bench;
-mod bpg;
 mod domains;
 mod plot;
 mod progress;
@@ -34,8 +33,6 @@ enum Command {
     Bench(bench::Args),
     /// Train the shipped evaluation policies (REINFORCE, TRPO); --check verifies them.
     TrainPolicies(train_policies::Args),
-    /// One behavior policy search run (BPG, PDIS-BPG, DR-BPG, Oracle-CEM or MC).
-    Bpg(bpg::Args),
     /// Reproduce the paper's experiments and write a report.
     Reproduce(reproduce::Args),
     /// Combine the output folders of sharded `reproduce --shard I/N` runs.
@@ -48,7 +45,6 @@ fn main() -> ExitCode {
         Command::User(command) => command.run(),
         Command::Bench(args) => bench::run(&args),
         Command::TrainPolicies(args) => train_policies::run(&args),
-        Command::Bpg(args) => bpg::run(&args),
         Command::Reproduce(args) => reproduce::run(&args),
         Command::Merge(args) => reproduce::merge(&args),
     };

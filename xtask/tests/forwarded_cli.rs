@@ -1,5 +1,6 @@
-//! `cargo xtask estimate`, `ground-truth`, `exact-mse` and `best-behavior` still work: they are
-//! forwarded to the `bps` command line's code (crates/bps-cli, where their own tests live).
+//! `cargo xtask estimate`, `ground-truth`, `bpg`, `exact-mse` and `best-behavior` still work:
+//! they are forwarded to the `bps` command line's code (crates/bps-cli, where their own tests
+//! live).
 
 use std::path::Path;
 use std::process::Command;
@@ -37,4 +38,11 @@ fn the_user_commands_are_forwarded() {
     let command = "exact-mse --domain gridworld --eval pi1 --behavior pi1 --json";
     let mse = xtask(&command.split_whitespace().collect::<Vec<_>>());
     assert_eq!(mse["value"], truth["value"]);
+    // MC's first batch of 10 from the documented generators: its estimate is a plain mean of
+    // returns, the same through either command line.
+    let command =
+        "bpg --domain gridworld --policy pi1 --method mc --iterations 1 --batch 10 --json";
+    let run = xtask(&command.split_whitespace().collect::<Vec<_>>());
+    assert_eq!(run["method"], "mc");
+    assert_eq!(run["n_trajectories"], 10);
 }

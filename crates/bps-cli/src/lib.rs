@@ -14,12 +14,14 @@
 //! - [`report`]: prints an error as one line, each cause once.
 
 pub mod args;
+pub mod bpg;
 pub mod domains;
 pub mod estimate;
 pub mod exact_mse;
 pub mod ground_truth;
 pub mod output;
 pub mod progress;
+pub mod search;
 pub mod shipped;
 
 use std::process::ExitCode;
@@ -35,6 +37,8 @@ pub enum Command {
     ExactMse(exact_mse::Args),
     /// The best softmax behavior policy by descent on the exact MSE (gridworlds).
     BestBehavior(exact_mse::BestArgs),
+    /// One behavior policy search run (BPG, PDIS-BPG, DR-BPG, Oracle-CEM or MC).
+    Bpg(bpg::Args),
 }
 
 impl Command {
@@ -45,6 +49,7 @@ impl Command {
             Self::GroundTruth(args) => ground_truth::run(args),
             Self::ExactMse(args) => exact_mse::run(args),
             Self::BestBehavior(args) => exact_mse::best(args),
+            Self::Bpg(args) => bpg::run(args),
         }
     }
 }

@@ -2,14 +2,10 @@
 //! profiles, and seeding in one place ([`trial_seed`]).
 
 use bps::UpdateConfig;
+pub(crate) use bps_cli::search::{MethodKind, batch_size, default_step_size, default_update};
 use serde::{Deserialize, Serialize};
 
 use crate::domains::Domain;
-
-/// SPEC §4: k = 100 trajectories per iteration on the gridworlds, 500 on the continuous tasks.
-pub(crate) fn batch_size(domain: Domain) -> usize {
-    if domain.is_tabular() { 100 } else { 500 }
-}
 
 /// The shipped evaluation policy a domain's sweep and unbiasedness check use (SPEC §6: the
 /// stochastic gridworld's experiments use its π1).
@@ -17,28 +13,10 @@ fn default_policy(domain: Domain) -> &'static str {
     if domain.is_tabular() { "pi1" } else { "pie" }
 }
 
-/// How a method is run.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-#[serde(tag = "kind", rename_all = "kebab-case")]
-pub(crate) enum MethodKind {
-    /// On-policy Monte Carlo.
-    Mc,
-    /// On-policy DR with the maximum-likelihood model of earlier batches.
-    Dr,
-    /// BPG with IS and an update rule.
-    Bpg { update: UpdateConfig },
-    /// BPG with PDIS.
-    PdisBpg { update: UpdateConfig },
-    /// BPG with DR and the maximum-likelihood model of earlier batches.
-    DrBpg { update: UpdateConfig },
-    /// Oracle-CEM with the default settings of `bps::OracleCemConfig`.
-    OracleCem,
-}
-
 /// A method of an experiment: its key in the results and how it runs.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub(crate) struct Method {
-    /// The key in `results.json` (as `cargo xtask bpg --method`, plus `dr`; `bpg@1e-3` in the
+    /// The key in `results.json` (as `bps bpg --method`, plus `dr`; `bpg@1e-3` in the
     /// step-size sweep).
     pub(crate) key: String,
     /// How it runs.
@@ -142,40 +120,6 @@ pub(crate) fn step_sizes(domain: Domain) -> &'static [f64] {
         &[1e-2, 1e-3, 1e-4, 1e-5, 1e-6]
     } else {
         &[1e-2, 1e-3, 1e-4, 1e-5, 1e-6, 1e-7, 1e-8, 1e-9, 1e-10]
-    }
-}
-
-/// BPG's step size α for an evaluation policy of a domain, in the comparison experiments and
-/// as `cargo xtask bpg`'s default; `per_decision` for PDIS-BPG and DR-BPG, whose coefficients
-/// are smaller than IS's. Chosen with the `step-size` sweep (IS-BPG, full profile: 100 trials ×
-/// 200 iterations) and the exact oracle: on the 4x4 gridworld π1 is best at 1e-4 and diverges in
-/// some trials at 1e-3, while π2 (nearly deterministic, so its scores are small) is best at
-/// 1e-3. On the stochastic gridworld IS-BPG at 1e-4 loses support in some trials and diverges
-/// in others within 300 iterations (a few large IS² coefficients), so it runs at 1e-5, the
-/// sweep's best; PDIS-BPG and DR-BPG are stable at 1e-4 there. On cart-pole 1e-8 is the largest
-/// that does not collapse the behavior policy; on acrobot even 1e-9 collapses it within 100
-/// iterations, so it runs at 1e-10.
-pub(crate) fn default_step_size(domain: Domain, policy: &str, per_decision: bool) -> f64 {
-    match (domain, policy, per_decision) {
-        (Domain::Gridworld, "pi2", _) => 1e-3,
-        (Domain::StochasticGridworld, _, false) => 1e-5,
-        (Domain::CartPoleSwingUp, _, _) => 1e-8,
-        (Domain::Acrobot, _, _) => 1e-10,
-        _ => 1e-4,
-    }
-}
-
-/// BPG's update rule for an evaluation policy of a domain, in the comparison experiments and
-/// as `cargo xtask bpg`'s default, chosen per policy class by measurement (SPEC §3.4): the
-/// natural rule with κ = [`bps::update::DEFAULT_KAPPA`] for the Gaussian MLPs of the continuous
-/// domains, where every step size of plain descent either collapses the behavior policy or
-/// barely moves it; `sgd` at [`default_step_size`] for the softmax tables of the gridworlds,
-/// where the natural rule is better for π1 but fails on the nearly deterministic π2.
-pub(crate) fn default_update(domain: Domain, policy: &str, per_decision: bool) -> UpdateConfig {
-    if domain.is_tabular() {
-        UpdateConfig::sgd(default_step_size(domain, policy, per_decision))
-    } else {
-        UpdateConfig::Natural(bps::NaturalConfig::default())
     }
 }
 

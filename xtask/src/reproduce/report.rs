@@ -99,7 +99,7 @@ fn terminations(m: &MethodResults) -> String {
         .join(", ")
 }
 
-/// The update rule of a method, as in `cargo xtask bpg` (`sgd(α=1e-4)`, `natural(κ=0.01)`), or
+/// The update rule of a method, as in `bps bpg` (`sgd(α=1e-4)`, `natural(κ=0.01)`), or
 /// "—" for a method without one.
 fn rule(kind: &MethodKind) -> String {
     match kind {

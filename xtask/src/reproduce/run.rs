@@ -1,14 +1,10 @@
 //! Running one trial of one method of an experiment, and the record it leaves.
 
-use anyhow::{Context, Result, bail};
+use anyhow::{Context, Result};
 use bps::exact::ExactOracle;
-use bps::{
-    BehaviorSearch, Bpg, BpgConfig, BpgEstimator, Executor, OnPolicy, OracleCem, OracleCemConfig,
-    Problem,
-};
-use ope_core::{DifferentiablePolicy, Environment, Estimator};
+use bps_cli::search::{RunSpec, run_search};
+use ope_core::Estimator;
 use ope_envs::Gridworld;
-use ope_models::{MaximumLikelihoodConfig, MaximumLikelihoodModel};
 use ope_policies::SoftmaxTable;
 use serde::{Deserialize, Serialize};
 
@@ -128,48 +124,6 @@ pub(crate) fn exact_baselines(loaded: &Loaded) -> Result<Option<ExactBaselines>>
     }))
 }
 
-/// One run of a method: what `cargo xtask bpg` and every trial of `reproduce` execute.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub(crate) struct RunSpec {
-    /// The method and its step size.
-    pub(crate) kind: MethodKind,
-    /// Iterations.
-    pub(crate) iterations: usize,
-    /// k, trajectories per iteration.
-    pub(crate) batch_size: usize,
-    /// The run's seed.
-    pub(crate) seed: u64,
-}
-
-/// Runs `spec` on `loaded`, showing every iteration's record to `observer`.
-pub(crate) fn run_search(
-    loaded: &Loaded,
-    spec: &RunSpec,
-    observer: &mut (dyn FnMut(&bps::IterationRecord) + Send),
-) -> Result<bps::RunReport> {
-    match loaded {
-        Loaded::Tabular { gridworld, policy } => {
-            let model = || {
-                MaximumLikelihoodModel::with_policy(
-                    MaximumLikelihoodConfig::for_mdp(gridworld.mdp()),
-                    policy,
-                )
-                .map(|m| Box::new(m) as _)
-                .map_err(Into::into)
-            };
-            run_generic(gridworld, policy, spec, model, observer)
-        }
-        Loaded::CartPole {
-            environment,
-            policy,
-        } => run_generic(environment, policy, spec, no_model, observer),
-        Loaded::Acrobot {
-            environment,
-            policy,
-        } => run_generic(environment, policy, spec, no_model, observer),
-    }
-}
-
 /// Runs trial `trial` of `method`.
 pub(crate) fn run_trial(
     loaded: &Loaded,
@@ -231,55 +185,6 @@ pub(crate) fn run_trial(
             .map(|w| w.message.clone())
             .collect(),
     })
-}
-
-type BoxedModel<O, A> = Box<dyn ope_models::LearnedModel<O, A>>;
-
-fn no_model<O, A>() -> Result<BoxedModel<O, A>> {
-    bail!("DR methods need a tabular domain (a model of the MDP)")
-}
-
-fn run_generic<E, P>(
-    environment: &E,
-    policy: &P,
-    spec: &RunSpec,
-    model: impl Fn() -> Result<BoxedModel<E::Observation, E::Action>>,
-    observer: &mut (dyn FnMut(&bps::IterationRecord) + Send),
-) -> Result<bps::RunReport>
-where
-    E: Environment,
-    E::Observation: 'static,
-    E::Action: 'static,
-    P: DifferentiablePolicy<E::Observation, E::Action> + Clone + 'static,
-{
-    let bpg = |estimator, update| BpgConfig {
-        estimator,
-        update,
-        ..BpgConfig::default()
-    };
-    let search: Box<dyn BehaviorSearch<E, P>> = match spec.kind {
-        MethodKind::Mc => Box::new(OnPolicy::monte_carlo(policy)),
-        MethodKind::Dr => Box::new(OnPolicy::doubly_robust(policy, model()?)),
-        MethodKind::Bpg { update } => Box::new(Bpg::new(policy, bpg(BpgEstimator::Is, update))?),
-        MethodKind::PdisBpg { update } => {
-            Box::new(Bpg::new(policy, bpg(BpgEstimator::Pdis, update))?)
-        }
-        MethodKind::DrBpg { update } => Box::new(Bpg::with_model(
-            policy,
-            bpg(BpgEstimator::Dr, update),
-            model()?,
-        )?),
-        MethodKind::OracleCem => Box::new(OracleCem::new(policy, OracleCemConfig::default())?),
-    };
-    let problem = Problem {
-        environment,
-        evaluation_policy: policy,
-        batch_size: spec.batch_size,
-        seed: spec.seed,
-    };
-    Ok(Executor::new(problem, search, spec.iterations)
-        .with_observer(observer)
-        .run()?)
 }
 
 /// The exact per-trajectory MSE of the behavior policy a tabular run ended with.

@@ -43,9 +43,8 @@ const TRIAL_SOURCES: [&str; 3] = [
 /// finished trials, so changing them keeps finished trials valid. A test checks that every file
 /// of `xtask/src` is in exactly one of the two lists.
 #[cfg_attr(not(test), allow(dead_code))]
-const OTHER_SOURCES: [&str; 12] = [
+const OTHER_SOURCES: [&str; 11] = [
     "src/bench.rs",
-    "src/bpg.rs",
     "src/main.rs",
     "src/plot.rs",
     "src/progress.rs",

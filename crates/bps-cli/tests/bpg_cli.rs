@@ -1,14 +1,17 @@
-//! `cargo xtask bpg` end to end: every method runs on the shipped gridworld π1 and prints the
-//! documented JSON; the output does not depend on the number of threads; bad flags are one
-//! clear message and no output.
+//! `bps bpg` end to end, run from a folder outside the checkout: every method runs on the
+//! shipped gridworld π1 and prints the documented JSON; the output does not depend on the
+//! number of threads; the update flags choose the rule; a collapsed run says so; bad flags are
+//! one clear message and no output.
 
 use std::process::{Command, Output};
 
 fn bpg(args: &[&str], threads: &str) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_xtask"))
+    let dir = tempfile::tempdir().unwrap();
+    Command::new(env!("CARGO_BIN_EXE_bps"))
         .arg("bpg")
         .args(args)
         .env("RAYON_NUM_THREADS", threads)
+        .current_dir(dir.path())
         .output()
         .unwrap()
 }
@@ -197,7 +200,7 @@ fn a_collapsed_run_says_so_and_a_healthy_one_does_not() {
 fn bad_flags_are_rejected() {
     assert_rejected(
         &[&SMALL[..], &["--method", "magic"]].concat(),
-        "unknown method \"magic\"",
+        "invalid value 'magic' for '--method <METHOD>'",
     );
     for alpha in ["0", "-1e-3", "NaN", "inf"] {
         assert_rejected(
@@ -217,7 +220,7 @@ fn bad_flags_are_rejected() {
     );
     assert_rejected(
         &["--domain", "mars", "--policy", "pi1"],
-        "unknown domain \"mars\"",
+        "invalid value 'mars' for '--domain <DOMAIN>'",
     );
     for (flags, message) in [
         (

@@ -1,4 +1,4 @@
-//! `cargo xtask bpg --domain D --policy P --method M [--iterations N] [--batch K]
+//! `bps bpg --domain D --policy P --method M [--iterations N] [--batch K]
 //! [--update sgd|natural] [--step-size A] [--kl-radius D] [--kappa K] [--seed S] [--threads T]
 //! [--json]`: one behavior-policy-search run, with its final estimate, how the uncentered
 //! variance moved, and whether the run can be trusted.
@@ -6,35 +6,79 @@
 use anyhow::{Context, Result, bail};
 use bps::{NaturalConfig, SgdConfig, TrustRadius, UpdateConfig};
 
-use crate::domains::{self, Domain, Loaded};
+use crate::args::{parse_count, parse_seed};
+use crate::domains::{self, Domain, Loaded, ShippedPolicies};
 use crate::progress::with_progress;
-use crate::reproduce::config::{MethodKind, batch_size, default_update};
-use crate::reproduce::run::{RunSpec, run_search};
+use crate::search::{
+    MethodKind, RunSpec, batch_size, default_step_size, default_update, run_search,
+};
 
-/// Flags of `cargo xtask bpg`.
+/// A behavior-search method, as on the command line.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum Method {
+    /// On-policy Monte Carlo.
+    Mc,
+    /// BPG with importance sampling.
+    Bpg,
+    /// BPG with per-decision importance sampling.
+    PdisBpg,
+    /// BPG with doubly robust estimates and a model of earlier batches (gridworlds).
+    DrBpg,
+    /// The cross-entropy method scored by uncounted trajectories.
+    OracleCem,
+}
+
+impl Method {
+    /// The name on the command line and in the JSON output.
+    pub fn name(self) -> &'static str {
+        match self {
+            Method::Mc => "mc",
+            Method::Bpg => "bpg",
+            Method::PdisBpg => "pdis-bpg",
+            Method::DrBpg => "dr-bpg",
+            Method::OracleCem => "oracle-cem",
+        }
+    }
+
+    fn has_update_rule(self) -> bool {
+        matches!(self, Method::Bpg | Method::PdisBpg | Method::DrBpg)
+    }
+}
+
+/// An update rule, as on the command line.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum Rule {
+    /// θ − αĝ.
+    Sgd,
+    /// A natural-gradient trust-region step.
+    Natural,
+}
+
+/// Flags of `bps bpg`.
 #[derive(clap::Args)]
-pub(crate) struct Args {
-    /// gridworld, stochastic-gridworld, cartpole-swingup or acrobot.
-    #[arg(long)]
-    domain: String,
+#[command(allow_negative_numbers = true)]
+pub struct Args {
+    /// The domain.
+    #[arg(long, value_enum)]
+    domain: Domain,
     /// uniform, pi1 or pi2 (gridworlds), pie (continuous domains), or a policy file.
     #[arg(long)]
     policy: String,
-    /// mc, bpg (IS), pdis-bpg, dr-bpg (gridworlds) or oracle-cem.
-    #[arg(long, default_value = "bpg")]
-    method: String,
+    /// The method.
+    #[arg(long, value_enum, default_value_t = Method::Bpg)]
+    method: Method,
     /// Iterations (default 100 on the gridworlds, 50 on the continuous domains).
-    #[arg(long)]
+    #[arg(long, value_parser = parse_count)]
     iterations: Option<usize>,
     /// k, trajectories per iteration (default SPEC §4's: 100 on the gridworlds, 500 otherwise).
-    #[arg(long)]
+    #[arg(long, value_parser = parse_count)]
     batch: Option<usize>,
     /// The update rule: sgd (θ − αĝ) or natural (a natural-gradient trust-region step).
     /// Default: the rule the reproduce experiments use for this domain (natural with κ = 0.005
     /// on the continuous domains, sgd on the gridworlds); --step-size alone means sgd, and
     /// --kl-radius or --kappa alone mean natural.
-    #[arg(long, value_parser = ["sgd", "natural"])]
-    update: Option<String>,
+    #[arg(long, value_enum)]
+    update: Option<Rule>,
     /// sgd's α (default: the step size the reproduce experiments use for this domain, policy
     /// and method).
     #[arg(long, allow_hyphen_values = true)]
@@ -47,10 +91,10 @@ pub(crate) struct Args {
     #[arg(long, allow_hyphen_values = true)]
     kappa: Option<f64>,
     /// The run's seed.
-    #[arg(long, default_value_t = 0)]
+    #[arg(long, default_value_t = 0, value_parser = parse_seed)]
     seed: u64,
     /// Worker threads (default: all cores). The output does not depend on it.
-    #[arg(long)]
+    #[arg(long, value_parser = parse_count)]
     threads: Option<usize>,
     /// Print one JSON object instead of a summary.
     #[arg(long)]
@@ -108,11 +152,11 @@ fn update_rule(
     .flatten()
     .collect();
     if !has_rule {
-        if let Some(flag) = args.update.as_ref().map(|_| "--update".to_string()) {
-            bail!("{flag} has no effect on --method {}", args.method);
+        if args.update.is_some() {
+            bail!("--update has no effect on --method {}", args.method.name());
         }
         if let Some((flag, _)) = flags.first() {
-            bail!("{flag} has no effect on --method {}", args.method);
+            bail!("{flag} has no effect on --method {}", args.method.name());
         }
         return Ok(None);
     }
@@ -121,14 +165,14 @@ fn update_rule(
             bail!("{flag} must be finite and positive, got {value}");
         }
     }
-    let rule = match (&args.update, args.step_size, args.kl_radius, args.kappa) {
+    let rule = match (args.update, args.step_size, args.kl_radius, args.kappa) {
         (_, _, Some(_), Some(_)) => {
             bail!("--kl-radius (a fixed radius) and --kappa (an automatic one) exclude each other")
         }
-        (Some(rule), Some(_), _, _) if rule == "natural" => {
+        (Some(Rule::Natural), Some(_), _, _) => {
             bail!("--step-size is sgd's; natural takes --kl-radius or --kappa")
         }
-        (Some(rule), _, kl, kappa) if rule == "sgd" && (kl.is_some() || kappa.is_some()) => {
+        (Some(Rule::Sgd), _, kl, kappa) if kl.is_some() || kappa.is_some() => {
             bail!("--kl-radius and --kappa are natural's; sgd takes --step-size")
         }
         (None, Some(alpha), None, None) | (Some(_), Some(alpha), None, None) => {
@@ -147,19 +191,15 @@ fn update_rule(
         }),
         (None, None, None, None) => default_update(domain, &args.policy, per_decision),
         (Some(rule), None, None, None) => {
-            let default = default_update(domain, &args.policy, per_decision);
-            match (rule.as_str(), default) {
-                ("sgd", UpdateConfig::Sgd(_)) | ("natural", UpdateConfig::Natural(_)) => default,
-                ("sgd", _) => {
-                    // The continuous domains' sgd default is the step size the sweep found
-                    // largest without collapse.
-                    UpdateConfig::sgd(crate::reproduce::config::default_step_size(
-                        domain,
-                        &args.policy,
-                        per_decision,
-                    ))
+            match (rule, default_update(domain, &args.policy, per_decision)) {
+                (Rule::Sgd, default @ UpdateConfig::Sgd(_))
+                | (Rule::Natural, default @ UpdateConfig::Natural(_)) => default,
+                // The continuous domains' sgd default is the step size the sweep found largest
+                // without collapse.
+                (Rule::Sgd, _) => {
+                    UpdateConfig::sgd(default_step_size(domain, &args.policy, per_decision))
                 }
-                _ => UpdateConfig::Natural(NaturalConfig::default()),
+                (Rule::Natural, _) => UpdateConfig::Natural(NaturalConfig::default()),
             }
         }
         _ => unreachable!("every combination of the flags is covered above"),
@@ -167,26 +207,23 @@ fn update_rule(
     Ok(Some(rule))
 }
 
-fn method_kind(method: &str, update: Option<UpdateConfig>) -> Result<MethodKind> {
+fn method_kind(method: Method, update: Option<UpdateConfig>) -> MethodKind {
     let rule = || update.expect("BPG methods have an update rule");
-    Ok(match method {
-        "mc" => MethodKind::Mc,
-        "bpg" => MethodKind::Bpg { update: rule() },
-        "pdis-bpg" => MethodKind::PdisBpg { update: rule() },
-        "dr-bpg" => MethodKind::DrBpg { update: rule() },
-        "oracle-cem" => MethodKind::OracleCem,
-        other => {
-            bail!("unknown method {other:?}; expected one of mc, bpg, pdis-bpg, dr-bpg, oracle-cem")
-        }
-    })
+    match method {
+        Method::Mc => MethodKind::Mc,
+        Method::Bpg => MethodKind::Bpg { update: rule() },
+        Method::PdisBpg => MethodKind::PdisBpg { update: rule() },
+        Method::DrBpg => MethodKind::DrBpg { update: rule() },
+        Method::OracleCem => MethodKind::OracleCem,
+    }
 }
 
-pub(crate) fn run(args: &Args) -> Result<()> {
-    let domain = Domain::from_name(&args.domain)?;
-    let per_decision = matches!(args.method.as_str(), "pdis-bpg" | "dr-bpg");
-    let has_rule = matches!(args.method.as_str(), "bpg" | "pdis-bpg" | "dr-bpg");
-    let update = update_rule(args, domain, per_decision, has_rule)?;
-    let kind = method_kind(&args.method, update)?;
+/// Runs `bps bpg`.
+pub fn run(args: &Args) -> Result<()> {
+    let domain = args.domain;
+    let per_decision = matches!(args.method, Method::PdisBpg | Method::DrBpg);
+    let update = update_rule(args, domain, per_decision, args.method.has_update_rule())?;
+    let kind = method_kind(args.method, update);
     if matches!(kind, MethodKind::DrBpg { .. }) && !domain.is_tabular() {
         bail!("dr-bpg needs a model of the MDP, which only the gridworlds have");
     }
@@ -209,7 +246,7 @@ pub(crate) fn run(args: &Args) -> Result<()> {
         None => {}
     }
     let pool = pool.build().context("cannot start the worker threads")?;
-    let policy = domains::resolve_policy(domain, &args.policy, &domains::shipped_policies_dir())?;
+    let policy = domains::resolve_policy(domain, &args.policy, ShippedPolicies::Embedded)?;
     let loaded = Loaded::new(domain, policy)?;
     let spec = RunSpec {
         kind,
@@ -217,7 +254,12 @@ pub(crate) fn run(args: &Args) -> Result<()> {
         batch_size: batch,
         seed: args.seed,
     };
-    let label = format!("{} {} {}", args.method, domain.name(), args.policy);
+    let label = format!(
+        "{} {} {} iterations",
+        args.method.name(),
+        domain.name(),
+        args.policy
+    );
     let report = pool.install(|| {
         with_progress(&label, iterations as u64, 2, |progress| {
             run_search(&loaded, &spec, &mut |_| {
@@ -230,7 +272,7 @@ pub(crate) fn run(args: &Args) -> Result<()> {
     let ci95 = [last.estimate - half, last.estimate + half];
     if args.json {
         let output = JsonOutput {
-            method: &args.method,
+            method: args.method.name(),
             domain: domain.name(),
             policy: &args.policy,
             update,
@@ -277,7 +319,7 @@ fn print_summary(
     let rule = update.map(|u| format!(", update {u}")).unwrap_or_default();
     println!(
         "{} on {} with πe = {}{rule}: estimate {:.6}, 95% interval [{lo:.6}, {hi:.6}] (naive: the terms are unbiased but not independent)",
-        args.method,
+        args.method.name(),
         domain.name(),
         args.policy,
         last.estimate

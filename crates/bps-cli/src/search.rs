@@ -1,0 +1,171 @@
+//! One run of a behavior-search method on a domain: the methods as data ([`MethodKind`]),
+//! their default settings per domain, and [`run_search`], which `bps bpg` and every trial of
+//! the workspace's `cargo xtask reproduce` execute.
+
+use anyhow::{Result, bail};
+use bps::{
+    BehaviorSearch, Bpg, BpgConfig, BpgEstimator, Executor, OnPolicy, OracleCem, OracleCemConfig,
+    Problem, UpdateConfig,
+};
+use ope_core::{DifferentiablePolicy, Environment};
+use ope_models::{MaximumLikelihoodConfig, MaximumLikelihoodModel};
+use serde::{Deserialize, Serialize};
+
+use crate::domains::{Domain, Loaded};
+
+/// SPEC §4: k = 100 trajectories per iteration on the gridworlds, 500 on the continuous tasks.
+pub fn batch_size(domain: Domain) -> usize {
+    if domain.is_tabular() { 100 } else { 500 }
+}
+
+/// How a method is run.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "kebab-case")]
+pub enum MethodKind {
+    /// On-policy Monte Carlo.
+    Mc,
+    /// On-policy DR with the maximum-likelihood model of earlier batches.
+    Dr,
+    /// BPG with IS.
+    Bpg {
+        /// The update rule and its settings.
+        update: UpdateConfig,
+    },
+    /// BPG with PDIS.
+    PdisBpg {
+        /// The update rule and its settings.
+        update: UpdateConfig,
+    },
+    /// BPG with DR and the maximum-likelihood model of earlier batches.
+    DrBpg {
+        /// The update rule and its settings.
+        update: UpdateConfig,
+    },
+    /// Oracle-CEM with the default settings of `bps::OracleCemConfig`.
+    OracleCem,
+}
+
+/// BPG's step size α for an evaluation policy of a domain, in the comparison experiments and
+/// as `bps bpg`'s default; `per_decision` for PDIS-BPG and DR-BPG, whose coefficients
+/// are smaller than IS's. Chosen with the `step-size` sweep (IS-BPG, full profile: 100 trials ×
+/// 200 iterations) and the exact oracle: on the 4x4 gridworld π1 is best at 1e-4 and diverges in
+/// some trials at 1e-3, while π2 (nearly deterministic, so its scores are small) is best at
+/// 1e-3. On the stochastic gridworld IS-BPG at 1e-4 loses support in some trials and diverges
+/// in others within 300 iterations (a few large IS² coefficients), so it runs at 1e-5, the
+/// sweep's best; PDIS-BPG and DR-BPG are stable at 1e-4 there. On cart-pole 1e-8 is the largest
+/// that does not collapse the behavior policy; on acrobot even 1e-9 collapses it within 100
+/// iterations, so it runs at 1e-10.
+pub fn default_step_size(domain: Domain, policy: &str, per_decision: bool) -> f64 {
+    match (domain, policy, per_decision) {
+        (Domain::Gridworld, "pi2", _) => 1e-3,
+        (Domain::StochasticGridworld, _, false) => 1e-5,
+        (Domain::CartPoleSwingUp, _, _) => 1e-8,
+        (Domain::Acrobot, _, _) => 1e-10,
+        _ => 1e-4,
+    }
+}
+
+/// BPG's update rule for an evaluation policy of a domain, in the comparison experiments and
+/// as `bps bpg`'s default, chosen per policy class by measurement (SPEC §3.4): the
+/// natural rule with κ = [`bps::update::DEFAULT_KAPPA`] for the Gaussian MLPs of the continuous
+/// domains, where every step size of plain descent either collapses the behavior policy or
+/// barely moves it; `sgd` at [`default_step_size`] for the softmax tables of the gridworlds,
+/// where the natural rule is better for π1 but fails on the nearly deterministic π2.
+pub fn default_update(domain: Domain, policy: &str, per_decision: bool) -> UpdateConfig {
+    if domain.is_tabular() {
+        UpdateConfig::sgd(default_step_size(domain, policy, per_decision))
+    } else {
+        UpdateConfig::Natural(bps::NaturalConfig::default())
+    }
+}
+
+/// One run of a method: what `bps bpg` and every trial of `cargo xtask reproduce` execute.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RunSpec {
+    /// The method and its step size.
+    pub kind: MethodKind,
+    /// Iterations.
+    pub iterations: usize,
+    /// k, trajectories per iteration.
+    pub batch_size: usize,
+    /// The run's seed.
+    pub seed: u64,
+}
+
+/// Runs `spec` on `loaded`, showing every iteration's record to `observer`.
+pub fn run_search(
+    loaded: &Loaded,
+    spec: &RunSpec,
+    observer: &mut (dyn FnMut(&bps::IterationRecord) + Send),
+) -> Result<bps::RunReport> {
+    match loaded {
+        Loaded::Tabular { gridworld, policy } => {
+            let model = || {
+                MaximumLikelihoodModel::with_policy(
+                    MaximumLikelihoodConfig::for_mdp(gridworld.mdp()),
+                    policy,
+                )
+                .map(|m| Box::new(m) as _)
+                .map_err(Into::into)
+            };
+            run_generic(gridworld, policy, spec, model, observer)
+        }
+        Loaded::CartPole {
+            environment,
+            policy,
+        } => run_generic(environment, policy, spec, no_model, observer),
+        Loaded::Acrobot {
+            environment,
+            policy,
+        } => run_generic(environment, policy, spec, no_model, observer),
+    }
+}
+
+type BoxedModel<O, A> = Box<dyn ope_models::LearnedModel<O, A>>;
+
+fn no_model<O, A>() -> Result<BoxedModel<O, A>> {
+    bail!("DR methods need a tabular domain (a model of the MDP)")
+}
+
+fn run_generic<E, P>(
+    environment: &E,
+    policy: &P,
+    spec: &RunSpec,
+    model: impl Fn() -> Result<BoxedModel<E::Observation, E::Action>>,
+    observer: &mut (dyn FnMut(&bps::IterationRecord) + Send),
+) -> Result<bps::RunReport>
+where
+    E: Environment,
+    E::Observation: 'static,
+    E::Action: 'static,
+    P: DifferentiablePolicy<E::Observation, E::Action> + Clone + 'static,
+{
+    let bpg = |estimator, update| BpgConfig {
+        estimator,
+        update,
+        ..BpgConfig::default()
+    };
+    let search: Box<dyn BehaviorSearch<E, P>> = match spec.kind {
+        MethodKind::Mc => Box::new(OnPolicy::monte_carlo(policy)),
+        MethodKind::Dr => Box::new(OnPolicy::doubly_robust(policy, model()?)),
+        MethodKind::Bpg { update } => Box::new(Bpg::new(policy, bpg(BpgEstimator::Is, update))?),
+        MethodKind::PdisBpg { update } => {
+            Box::new(Bpg::new(policy, bpg(BpgEstimator::Pdis, update))?)
+        }
+        MethodKind::DrBpg { update } => Box::new(Bpg::with_model(
+            policy,
+            bpg(BpgEstimator::Dr, update),
+            model()?,
+        )?),
+        MethodKind::OracleCem => Box::new(OracleCem::new(policy, OracleCemConfig::default())?),
+    };
+    let problem = Problem {
+        environment,
+        evaluation_policy: policy,
+        batch_size: spec.batch_size,
+        seed: spec.seed,
+    };
+    Ok(Executor::new(problem, search, spec.iterations)
+        .with_observer(observer)
+        .run()?)
+}
