@@ -19,40 +19,10 @@
 use std::error::Error;
 
 use ope_core::stats::RunningMoments;
-use ope_core::{Policy, Trajectory, ValueModel, rollout_into, seeding::rng_for};
+use ope_core::testing::TablePolicy;
+use ope_core::{Trajectory, ValueModel, rollout_into, seeding::rng_for};
 use ope_envs::Gridworld;
 use ope_models::{MaximumLikelihoodConfig, MaximumLikelihoodModel, UnvisitedPairs};
-use rand::{Rng, RngExt};
-
-/// π(a | s) = `probabilities[s·A + a]`.
-struct TablePolicy {
-    n_actions: usize,
-    probabilities: Vec<f64>,
-}
-
-impl Policy<usize, usize> for TablePolicy {
-    type Workspace = ();
-    fn workspace(&self) {}
-    fn log_prob(&self, state: &usize, action: &usize, _ws: &mut ()) -> f64 {
-        self.probabilities[state * self.n_actions + action].ln()
-    }
-    fn sample<R: Rng + ?Sized>(&self, state: &usize, rng: &mut R, _ws: &mut ()) -> (usize, f64) {
-        let row = &self.probabilities[state * self.n_actions..(state + 1) * self.n_actions];
-        let u: f64 = rng.random();
-        let mut cumulative = 0.0;
-        let mut last_positive = 0;
-        for (action, &p) in row.iter().enumerate() {
-            if p > 0.0 {
-                last_positive = action;
-            }
-            cumulative += p;
-            if u < cumulative {
-                return (action, p.ln());
-            }
-        }
-        (last_positive, row[last_positive].ln())
-    }
-}
 
 struct Options {
     policy_file: Option<String>,
@@ -129,14 +99,11 @@ fn main() -> Result<(), Box<dyn Error>> {
         Some(path) => read_table(path)?,
         None => vec![1.0 / n_actions as f64; mdp.n_states() * n_actions],
     };
-    let policy = TablePolicy {
-        n_actions,
-        probabilities,
-    };
     // Checks the table (length, rows summing to 1) before anything is rolled out.
-    let exact = mdp.evaluate_table(&policy.probabilities)?;
+    let policy = TablePolicy::new(n_actions, probabilities)?;
+    let exact = mdp.evaluate_table(policy.probabilities())?;
     let config = MaximumLikelihoodConfig::for_mdp(mdp).with_unvisited(options.unvisited);
-    let mut model = MaximumLikelihoodModel::new(config, policy.probabilities.clone())?;
+    let mut model = MaximumLikelihoodModel::new(config, policy.probabilities().to_vec())?;
     let start = gridworld.state_index(0, 0);
     let horizon = mdp.horizon();
 

@@ -38,7 +38,7 @@ fn uniform_model(
 ) -> (MaximumLikelihoodModel, TablePolicy) {
     let policy = TablePolicy::uniform(gridworld.n_states(), Gridworld::N_ACTIONS);
     let config = MaximumLikelihoodConfig::for_mdp(gridworld.mdp()).with_unvisited(unvisited);
-    let model = MaximumLikelihoodModel::new(config, policy.probabilities.clone()).unwrap();
+    let model = MaximumLikelihoodModel::new(config, policy.probabilities().to_vec()).unwrap();
     (model, policy)
 }
 
@@ -100,7 +100,7 @@ fn the_maximum_likelihood_model_converges_to_the_true_mdp_and_its_value() {
     let gridworld = Gridworld::stochastic();
     let truth = gridworld.mdp();
     let (mut model, policy) = uniform_model(&gridworld, UnvisitedPairs::Zero);
-    let exact = ExactModel::new(truth.clone(), policy.probabilities.clone()).unwrap();
+    let exact = ExactModel::new(truth.clone(), policy.probabilities().to_vec()).unwrap();
     let start = gridworld.state_index(0, 0);
     let horizon = truth.horizon();
     let exact_value = exact.state_value(&start, horizon);
@@ -250,11 +250,12 @@ fn with_the_exact_model_dr_has_lower_variance_than_pdis() {
     let gridworld = Gridworld::stochastic();
     let start = gridworld.state_index(0, 0);
     let evaluation = TablePolicy::uniform(gridworld.n_states(), 4);
-    let exact = ExactModel::new(gridworld.mdp().clone(), evaluation.probabilities.clone()).unwrap();
+    let exact =
+        ExactModel::new(gridworld.mdp().clone(), evaluation.probabilities().to_vec()).unwrap();
 
     // On-policy, exactly: PDIS is MC there, and DR keeps only the transition noise
     // (Var DR ≈ 187.8 against Var MC ≈ 882.9).
-    let (mc, dr) = exact_on_policy_variances(gridworld.mdp(), &evaluation.probabilities, start);
+    let (mc, dr) = exact_on_policy_variances(gridworld.mdp(), evaluation.probabilities(), start);
     assert!(dr < 0.5 * mc, "exact variances: DR {dr}, MC {mc}");
     // The same from 2,000 fixed-seed trajectories, each sample variance within 5 of its
     // standard errors of the exact one: DR's values come from ExactModel through ope-core, so
@@ -272,7 +273,7 @@ fn with_the_exact_model_dr_has_lower_variance_than_pdis() {
     // Off-policy (behavior favouring north and east, πb = 0.285 or 0.215 per action), by a
     // fixed-seed estimate: DR's sample variance is below half of PDIS's. With this seed the
     // ratio is about 0.04 (851 against 20,300), so the factor-2 margin leaves 12× to spare.
-    let behavior = TablePolicy::softmax(gridworld.n_states(), &[0.3, 0.0, 0.0, 0.3]);
+    let behavior = common::softmax(gridworld.n_states(), &[0.3, 0.0, 0.0, 0.3]);
     let off_policy = trajectories(&gridworld, &behavior, 22, 0, 2_000);
     let (dr_values, pdis_values) = dr_and_pdis_values(&off_policy, &evaluation, &exact);
     let (dr_variance, _) = sample_variance(&dr_values);
@@ -287,7 +288,7 @@ fn with_the_exact_model_dr_has_lower_variance_than_pdis() {
 fn dr_with_the_zero_model_is_pdis() {
     let gridworld = Gridworld::stochastic();
     let evaluation = TablePolicy::uniform(gridworld.n_states(), 4);
-    let behavior = TablePolicy::softmax(gridworld.n_states(), &[0.3, 0.0, 0.0, 0.3]);
+    let behavior = common::softmax(gridworld.n_states(), &[0.3, 0.0, 0.0, 0.3]);
     let data = trajectories(&gridworld, &behavior, 31, 0, 500);
     let zero = ZeroModel;
     let (dr_values, pdis_values) = dr_and_pdis_values(
@@ -304,7 +305,7 @@ fn dr_with_the_zero_model_is_pdis() {
 #[test]
 fn incremental_updates_equal_a_fit_from_scratch() {
     let gridworld = Gridworld::stochastic();
-    let behavior = TablePolicy::softmax(gridworld.n_states(), &[0.3, 0.0, 0.0, 0.3]);
+    let behavior = common::softmax(gridworld.n_states(), &[0.3, 0.0, 0.0, 0.3]);
     let data = trajectories(&gridworld, &behavior, 41, 0, 300);
     for unvisited in [
         UnvisitedPairs::Zero,
@@ -347,7 +348,7 @@ fn incremental_updates_equal_a_fit_from_scratch() {
 fn the_fitted_values_satisfy_the_identity_dr_needs() {
     // v̂_k(s) = Σ_a πe(a|s) q̂_k(s, a) at every state and k, for every treatment.
     let gridworld = Gridworld::stochastic();
-    let evaluation = TablePolicy::softmax(gridworld.n_states(), &[0.4, -0.1, 0.0, 0.2]);
+    let evaluation = common::softmax(gridworld.n_states(), &[0.4, -0.1, 0.0, 0.2]);
     let data = trajectories(&gridworld, &evaluation, 51, 0, 30);
     for unvisited in [
         UnvisitedPairs::Zero,
@@ -364,7 +365,7 @@ fn the_fitted_values_satisfy_the_identity_dr_needs() {
         for k in 0..=100 {
             for s in 0..gridworld.n_states() {
                 let expected: f64 = (0..4)
-                    .map(|a| evaluation.probabilities[s * 4 + a] * model.action_value(&s, &a, k))
+                    .map(|a| evaluation.probabilities()[s * 4 + a] * model.action_value(&s, &a, k))
                     .sum();
                 let v = model.state_value(&s, k);
                 assert!(

@@ -12,7 +12,7 @@ use plotters::prelude::*;
 
 use bps::{TrustRadius, UpdateConfig};
 
-use super::aggregate::Results;
+use super::aggregate::{MethodResults, Results};
 use super::config::MethodKind;
 
 const WIDTH: u32 = 900;
@@ -201,7 +201,36 @@ fn y_lower(mse: &[f64]) -> f64 {
         / 10.0
 }
 
-fn relative_chart<DB: DrawingBackend>(root: DrawingArea<DB, Shift>, results: &Results) -> Result<()>
+/// A ratio to MC against trajectories, one line per method other than MC.
+#[derive(Clone, Copy)]
+struct RatioChart {
+    /// After the experiment's name in the caption.
+    caption: &'static str,
+    /// The y axis's description.
+    y_label: &'static str,
+    /// The ratio at each iteration (`None` where there is none).
+    series: fn(&MethodResults) -> &[Option<f64>],
+}
+
+/// The final estimates' MSE relative to MC's at each iteration.
+const RELATIVE_MSE: RatioChart = RatioChart {
+    caption: "MSE relative to Monte Carlo",
+    y_label: "MSE / MSE of MC",
+    series: |m| &m.relative_mse,
+};
+
+/// Each batch's MSE per trajectory relative to MC's at each iteration (paired trials): how the
+/// behavior policy's own MSE moved.
+const BATCH_MSE: RatioChart = RatioChart {
+    caption: "each batch's MSE per trajectory / MC's",
+    y_label: "batch MSE / MC",
+    series: |m| &m.relative_batch_mse,
+};
+
+fn ratio_chart<DB: DrawingBackend>(
+    root: DrawingArea<DB, Shift>,
+    (results, ratio): (&Results, RatioChart),
+) -> Result<()>
 where
     DB::ErrorType: 'static,
 {
@@ -220,16 +249,16 @@ where
     let y_range = log_range(
         methods
             .iter()
-            .flat_map(|(_, m)| m.relative_mse.iter().flatten().copied())
+            .flat_map(|(_, m)| (ratio.series)(m).iter().flatten().copied())
             .chain([0.5, 2.0]),
     )
     .unwrap_or(0.1..10.0);
-    let caption = format!("{}: MSE relative to Monte Carlo", results.experiment);
+    let caption = format!("{}: {}", results.experiment, ratio.caption);
     let mut chart = log_chart(
         &root,
         caption,
         (x_range.clone(), "trajectories"),
-        (y_range, "MSE / MSE of MC"),
+        (y_range, ratio.y_label),
     )?;
     draw_line(
         &mut chart,
@@ -238,14 +267,13 @@ where
         None,
     )?;
     for (i, (key, m)) in methods.iter().enumerate() {
-        let colour = colour(i + 1);
         draw_line(
             &mut chart,
             m.n_trajectories
                 .iter()
-                .zip(&m.relative_mse)
+                .zip((ratio.series)(m))
                 .filter_map(|(&n, r)| r.map(|r| (n as f64, r))),
-            colour.stroke_width(2),
+            colour(i + 1).stroke_width(2),
             Some(key.as_str()),
         )?;
     }
@@ -374,63 +402,6 @@ where
     finish(chart, &root)
 }
 
-/// Per iteration, each method's batch MSE per trajectory relative to MC's (paired trials).
-fn batch_mse_chart<DB: DrawingBackend>(
-    root: DrawingArea<DB, Shift>,
-    results: &Results,
-) -> Result<()>
-where
-    DB::ErrorType: 'static,
-{
-    let methods: Vec<_> = results
-        .method_order
-        .iter()
-        .filter(|k| *k != "mc")
-        .map(|k| (k, &results.methods[k]))
-        .collect();
-    let x_range = log_range(
-        methods
-            .iter()
-            .flat_map(|(_, m)| m.n_trajectories.iter().map(|&n| n as f64)),
-    )
-    .ok_or_else(|| anyhow!("no trajectories"))?;
-    let y_range = log_range(
-        methods
-            .iter()
-            .flat_map(|(_, m)| m.relative_batch_mse.iter().flatten().copied())
-            .chain([0.5, 1.5]),
-    )
-    .unwrap_or(0.1..10.0);
-    let caption = format!(
-        "{}: each batch's MSE per trajectory / MC's",
-        results.experiment
-    );
-    let mut chart = log_chart(
-        &root,
-        caption,
-        (x_range.clone(), "trajectories"),
-        (y_range, "batch MSE / MC"),
-    )?;
-    draw_line(
-        &mut chart,
-        [(x_range.start, 1.0), (x_range.end, 1.0)],
-        BLACK.stroke_width(1),
-        None,
-    )?;
-    for (i, (key, m)) in methods.iter().enumerate() {
-        draw_line(
-            &mut chart,
-            m.n_trajectories
-                .iter()
-                .zip(&m.relative_batch_mse)
-                .filter_map(|(&n, r)| r.map(|r| (n as f64, r))),
-            colour(i + 1).stroke_width(2),
-            Some(key.as_str()),
-        )?;
-    }
-    finish(chart, &root)
-}
-
 /// The mean estimate over trials at every iteration with its 95% interval (Student's t, the
 /// check's own), against the truth.
 fn unbiasedness_chart<DB: DrawingBackend>(
@@ -522,8 +493,8 @@ pub(crate) fn draw(dir: &Path, results: &Results) -> Result<()> {
         Purpose::Comparison => {
             both!(dir, "mse", mse_chart, results);
             if results.methods.contains_key("mc") {
-                both!(dir, "relative_mse", relative_chart, results);
-                both!(dir, "batch_mse", batch_mse_chart, results);
+                both!(dir, "relative_mse", ratio_chart, (results, RELATIVE_MSE));
+                both!(dir, "batch_mse", ratio_chart, (results, BATCH_MSE));
             }
         }
         Purpose::StepSize => {

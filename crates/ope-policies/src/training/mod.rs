@@ -28,19 +28,3 @@ pub use trpo::{
     INITIALISATION_STREAM, ROLLOUT_STREAM, TrpoBatch, TrpoConfig, TrpoIteration, TrpoStep,
     initial_policy, trpo, trpo_update,
 };
-
-/// out\[t\] = G_t = Σ_{j≥t} γ^{j−t} r_j for every step t of `trajectory`, computed backwards as
-/// G_t = r_t + γ G_{t+1}: REINFORCE's returns and the TRPO baseline's targets.
-pub(crate) fn returns_to_go_into<O, A>(
-    trajectory: &ope_core::Trajectory<O, A>,
-    discount: f64,
-    out: &mut Vec<f64>,
-) {
-    out.clear();
-    out.resize(trajectory.len(), 0.0);
-    let mut running = 0.0;
-    for (g, step) in out.iter_mut().zip(&trajectory.steps).rev() {
-        running = step.reward + discount * running;
-        *g = running;
-    }
-}

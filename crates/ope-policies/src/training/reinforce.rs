@@ -14,7 +14,6 @@
 use ope_core::{DifferentiablePolicy, Environment, Trajectory, rollout_into, seeding::rng_for};
 use rayon::prelude::*;
 
-use crate::training::returns_to_go_into;
 use crate::{Error, Result, SoftmaxTable};
 
 /// The settings of [`reinforce`]. The defaults are the ones the shipped gridworld policies
@@ -370,7 +369,7 @@ impl Batch {
         self.baseline_sum.clear();
         self.baseline_count.clear();
         for (trajectory, to_go) in self.trajectories.iter().zip(&mut self.returns_to_go) {
-            returns_to_go_into(trajectory, discount, to_go);
+            trajectory.returns_to_go_into(discount, to_go);
             if self.baseline_sum.len() < to_go.len() {
                 self.baseline_sum.resize(to_go.len(), 0.0);
                 self.baseline_count.resize(to_go.len(), 0.0);

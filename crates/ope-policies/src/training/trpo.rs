@@ -26,7 +26,6 @@ use rayon::prelude::*;
 use crate::action::ContinuousAction;
 use crate::training::baseline::{LinearBaselineConfig, LinearFeatureBaseline};
 use crate::training::linalg::{conjugate_gradient, dot};
-use crate::training::returns_to_go_into;
 use crate::{Error, GaussianMlp, MlpConfig, MlpWorkspace, Result};
 
 /// rllab's stopping tolerance of conjugate gradient on the squared residual.
@@ -474,7 +473,7 @@ where
         {
             observations.clear();
             observations.extend(path.steps.iter().map(|s| s.observation.clone()));
-            returns_to_go_into(path, config.discount, to_go);
+            path.returns_to_go_into(config.discount, to_go);
             self.predictions.clear();
             self.predictions.resize(path.len(), 0.0);
             baseline.predict(observations, &mut self.predictions);
