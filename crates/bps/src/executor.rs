@@ -1,6 +1,7 @@
 //! The executor: owns the iteration loop of a [`BehaviorSearch`] method, the stopping rules,
 //! the observers and the accounting, and turns what happened into a [`RunReport`].
 
+use ope_core::space::check_compatible;
 use ope_core::stats::RunningMoments;
 use ope_core::{DifferentiablePolicy, Environment};
 use serde::{Deserialize, Serialize};
@@ -249,6 +250,18 @@ where
                 reason: "need at least one iteration".into(),
             });
         }
+        // Shapes once, here, so that a policy of the wrong size is an error and never an index
+        // out of range inside a worker.
+        check_compatible(
+            self.problem.environment,
+            self.problem.evaluation_policy,
+            "evaluation policy",
+        )?;
+        check_compatible(
+            self.problem.environment,
+            self.method.behavior_policy(),
+            "behavior policy",
+        )?;
         Ok(())
     }
 
@@ -259,7 +272,8 @@ where
     /// behavior policy collapsed.
     ///
     /// # Errors
-    /// A bad configuration (k < 2, no iterations), an environment or model error, or a
+    /// A bad configuration (k < 2, no iterations, a policy whose observations or actions do
+    /// not fit the environment: [`ope_core::Error::ShapeMismatch`]), an environment or model error, or a
     /// numerical overflow in the very first iteration (when there is no estimate to report).
     pub fn run(mut self) -> Result<RunReport> {
         self.validate()?;

@@ -6,6 +6,7 @@
 
 use rand::Rng;
 
+use crate::space::{Space, check_compatible};
 use crate::{Policy, Result, Step, Trajectory};
 
 /// What one action did: the reward received and whether the new state is terminal.
@@ -50,6 +51,18 @@ pub trait Environment: Send + Sync {
         action: &Self::Action,
         rng: &mut R,
     ) -> Result<Transition>;
+
+    /// The set observations live in, so that a policy of another shape is refused before a run
+    /// ([`crate::space::check_compatible`]). `None` (the default) means not declared: not
+    /// checked.
+    fn observation_space(&self) -> Option<Space> {
+        None
+    }
+
+    /// The set of actions the environment executes; `None` (the default): not declared.
+    fn action_space(&self) -> Option<Space> {
+        None
+    }
 }
 
 /// Runs one episode of `policy` in `environment`, replacing the contents of `trajectory` (its
@@ -93,6 +106,10 @@ pub trait Environment: Send + Sync {
 /// assert_eq!(h.discounted_return(1.0), 1.0);
 /// assert!(h.terminated);
 /// ```
+///
+/// # Errors
+/// [`crate::Error::ShapeMismatch`] if the policy does not fit the environment (checked before
+/// the episode starts), and the environment's errors.
 pub fn rollout_into<E, P, R>(
     environment: &E,
     policy: &P,
@@ -106,6 +123,7 @@ where
     R: Rng + ?Sized,
 {
     trajectory.clear();
+    check_compatible(environment, policy, "policy")?;
     let mut state = environment.reset(rng);
     for _ in 0..environment.horizon() {
         let observation = environment.observe(&state);

@@ -59,6 +59,20 @@ pub enum Error {
         reason: String,
     },
 
+    /// A policy does not fit an environment: it reads observations or gives actions of another
+    /// kind or size (see [`crate::space::check_compatible`]).
+    #[error("the {role}'s {what} are {policy}, but the environment's are {environment}")]
+    ShapeMismatch {
+        /// Which policy (`"behavior policy"`, `"evaluation policy"`).
+        role: &'static str,
+        /// `"observations"` or `"actions"`.
+        what: &'static str,
+        /// The policy's space.
+        policy: crate::space::Space,
+        /// The environment's space.
+        environment: crate::space::Space,
+    },
+
     /// An environment was given an action it cannot execute.
     #[error("invalid action: {reason}")]
     InvalidAction {

@@ -44,6 +44,7 @@ pub mod gradient;
 pub mod linalg;
 mod policy;
 pub mod seeding;
+pub mod space;
 pub mod stats;
 #[cfg(feature = "testing")]
 pub mod testing;

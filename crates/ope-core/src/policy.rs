@@ -162,6 +162,18 @@ pub trait Policy<O, A>: Send + Sync {
     {
         false
     }
+
+    /// The observations this policy is defined on (a table's states, a network's input size),
+    /// so that a mismatch with an environment is an error before a run
+    /// ([`crate::space::check_compatible`]). `None` (the default): not declared, not checked.
+    fn observation_space(&self) -> Option<crate::space::Space> {
+        None
+    }
+
+    /// The actions this policy gives; `None` (the default): not declared.
+    fn action_space(&self) -> Option<crate::space::Space> {
+        None
+    }
 }
 
 /// A policy πθ with a flat real parameter vector θ and the gradient of its log-probability.

@@ -35,6 +35,10 @@ impl Policy<usize, usize> for UniformPolicy {
 
     fn workspace(&self) {}
 
+    fn action_space(&self) -> Option<crate::space::Space> {
+        Some(crate::space::Space::Discrete(self.n_actions))
+    }
+
     fn log_prob(&self, _state: &usize, action: &usize, _workspace: &mut ()) -> f64 {
         if *action < self.n_actions {
             -(self.n_actions as f64).ln()
@@ -164,6 +168,16 @@ impl Policy<usize, usize> for TablePolicy {
 
     fn workspace(&self) {}
 
+    fn observation_space(&self) -> Option<crate::space::Space> {
+        Some(crate::space::Space::Discrete(
+            self.probabilities.len() / self.n_actions,
+        ))
+    }
+
+    fn action_space(&self) -> Option<crate::space::Space> {
+        Some(crate::space::Space::Discrete(self.n_actions))
+    }
+
     /// log π(a | s); −∞ for a state or action outside the table.
     fn log_prob(&self, state: &usize, action: &usize, _workspace: &mut ()) -> f64 {
         if *action >= self.n_actions {
@@ -217,6 +231,10 @@ impl<O> Policy<O, [f64; 1]> for GaussianPolicy {
     type Workspace = ();
 
     fn workspace(&self) {}
+
+    fn action_space(&self) -> Option<crate::space::Space> {
+        Some(crate::space::Space::Continuous(1))
+    }
 
     fn log_prob(&self, _observation: &O, action: &[f64; 1], _workspace: &mut ()) -> f64 {
         let z = (action[0] - self.mean) / self.std;

@@ -41,6 +41,7 @@
 //! the 50 actions, so a strong policy's roll-outs would end in NaN. A substep that stays
 //! under the limit is computed exactly as without it.
 
+use ope_core::space::Space;
 use ope_core::{Environment, Transition};
 use rand::{Rng, RngExt};
 use rand_distr::StandardNormal;
@@ -301,6 +302,14 @@ impl Environment for Acrobot {
     type Observation = [f64; 6];
     type Action = [f64; 1];
     type State = [f64; 4];
+
+    fn observation_space(&self) -> Option<Space> {
+        Some(Space::Continuous(6))
+    }
+
+    fn action_space(&self) -> Option<Space> {
+        Some(Space::Continuous(1))
+    }
 
     fn horizon(&self) -> usize {
         self.config.horizon

@@ -14,6 +14,7 @@
 //! accelerations taken at the old state), then x += h ẋ, θ += h θ̇ with the new velocities.
 //! Their conserved energy (for F = 0) is [`CartPoleSwingUp::mechanical_energy`].
 
+use ope_core::space::Space;
 use ope_core::{Environment, Transition};
 use rand::{Rng, RngExt};
 use serde::{Deserialize, Serialize};
@@ -206,6 +207,14 @@ impl Environment for CartPoleSwingUp {
     type Observation = [f64; 4];
     type Action = [f64; 1];
     type State = [f64; 4];
+
+    fn observation_space(&self) -> Option<Space> {
+        Some(Space::Continuous(4))
+    }
+
+    fn action_space(&self) -> Option<Space> {
+        Some(Space::Continuous(1))
+    }
 
     fn horizon(&self) -> usize {
         self.config.horizon

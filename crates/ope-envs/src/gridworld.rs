@@ -4,6 +4,7 @@
 //! [`TabularMdp`] built once from the configuration, which both samples episodes and feeds exact
 //! dynamic programming, so there is a single definition of the dynamics.
 
+use ope_core::space::Space;
 use ope_core::{Environment, Transition};
 use rand::Rng;
 use serde::{Deserialize, Serialize};
@@ -361,6 +362,14 @@ impl Environment for Gridworld {
     type Observation = usize;
     type Action = usize;
     type State = usize;
+
+    fn observation_space(&self) -> Option<Space> {
+        Some(Space::Discrete(self.n_states()))
+    }
+
+    fn action_space(&self) -> Option<Space> {
+        Some(Space::Discrete(self.mdp.n_actions()))
+    }
 
     fn horizon(&self) -> usize {
         self.mdp.horizon()

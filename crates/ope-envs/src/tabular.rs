@@ -5,6 +5,7 @@
 //! one and sample from it, dynamic programming ([`TabularMdp::evaluate_policy`]) reads it, and
 //! other crates (models for DR) build their own with [`TabularMdp::builder`].
 
+use ope_core::space::Space;
 use ope_core::{Environment, Transition};
 use rand::{Rng, RngExt};
 use serde::{Deserialize, Serialize};
@@ -314,6 +315,14 @@ impl Environment for TabularMdp {
     type Observation = usize;
     type Action = usize;
     type State = usize;
+
+    fn observation_space(&self) -> Option<Space> {
+        Some(Space::Discrete(self.n_states))
+    }
+
+    fn action_space(&self) -> Option<Space> {
+        Some(Space::Discrete(self.n_actions))
+    }
 
     fn horizon(&self) -> usize {
         self.horizon

@@ -6,6 +6,7 @@
 
 use std::path::Path;
 
+use ope_core::space::Space;
 use ope_core::{DifferentiablePolicy, Policy};
 use rand::{Rng, RngExt};
 use serde::{Deserialize, Serialize};
@@ -397,6 +398,14 @@ impl Policy<usize, usize> for SoftmaxTable {
     type Workspace = ();
 
     fn workspace(&self) -> Self::Workspace {}
+
+    fn observation_space(&self) -> Option<Space> {
+        Some(Space::Discrete(self.n_states))
+    }
+
+    fn action_space(&self) -> Option<Space> {
+        Some(Space::Discrete(self.n_actions))
+    }
 
     /// log π(a|s) from the cached table; `-inf` for an action or state out of range.
     #[inline]

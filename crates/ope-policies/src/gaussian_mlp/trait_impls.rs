@@ -2,6 +2,7 @@
 //! observation `O: AsRef<[f64]>` and action [`ContinuousAction`]: thin adapters over the
 //! batched forward and backward passes.
 
+use ope_core::space::Space;
 use ope_core::{DifferentiablePolicy, Policy};
 use rand::{Rng, RngExt};
 use rand_distr::StandardNormal;
@@ -18,6 +19,14 @@ where
 
     fn workspace(&self) -> MlpWorkspace {
         MlpWorkspace::default()
+    }
+
+    fn observation_space(&self) -> Option<Space> {
+        Some(Space::Continuous(self.config.observation_dim))
+    }
+
+    fn action_space(&self) -> Option<Space> {
+        Some(Space::Continuous(self.config.action_dim))
     }
 
     /// A batch of observations shares each layer's matrix product.
