@@ -152,98 +152,13 @@ impl Diagnostics {
         batch_size: usize,
         criteria: &CollapseCriteria,
     ) -> Self {
-        let mut warnings = Vec::new();
-        let mut first = |kind: WarningKind, found: Option<(usize, String)>| {
-            if let Some((iteration, message)) = found {
-                warnings.push(Warning {
-                    kind,
-                    iteration: Some(iteration),
-                    message,
-                });
-            }
-        };
-        let k = batch_size as f64;
-        first(
-            WarningKind::LowEffectiveSampleSize,
-            records
-                .iter()
-                .find(|r| r.effective_sample_size < criteria.min_ess_fraction * k)
-                .map(|r| {
-                    (
-                        r.iteration,
-                        format!(
-                            "iteration {}: the effective sample size of the batch is {:.2} of \
-                             {batch_size} trajectories: the behavior policy has collapsed onto \
-                             trajectories the evaluation policy rarely takes",
-                            r.iteration, r.effective_sample_size
-                        ),
-                    )
-                }),
-        );
-        first(
-            WarningKind::DominantWeight,
-            records
-                .iter()
-                .find(|r| r.max_weight_share > criteria.max_weight_share)
-                .map(|r| {
-                    (
-                        r.iteration,
-                        format!(
-                            "iteration {}: one trajectory carries {:.0}% of the batch's \
-                             importance weight",
-                            r.iteration,
-                            100.0 * r.max_weight_share
-                        ),
-                    )
-                }),
-        );
-        first(
-            WarningKind::VarianceCollapse,
-            variance_collapse(records, criteria),
-        );
-        first(
-            WarningKind::LargeStep,
-            records
-                .iter()
-                .find(|r| {
-                    r.kl_step
-                        .is_some_and(|kl| kl.is_nan() || kl > criteria.max_step_kl)
-                })
-                .map(|r| {
-                    (
-                        r.iteration,
-                        format!(
-                            "iteration {}: an update moved the behavior policy by a KL of {:.3} \
-                             per state (over {})",
-                            r.iteration,
-                            r.kl_step.unwrap_or(f64::NAN),
-                            criteria.max_step_kl
-                        ),
-                    )
-                }),
-        );
+        let mut warnings = collapse_warnings(records, batch_size, criteria);
         let unreliable = !warnings.is_empty();
-        let refused: Vec<&IterationRecord> = records
+        let refused_steps = records
             .iter()
             .filter(|r| matches!(r.update, Update::Refused { .. }))
-            .collect();
-        if let Some(first_refused) = refused.first() {
-            let reason = match first_refused.update {
-                Update::Refused { reason } => reason.to_string(),
-                _ => unreachable!("filtered on refusals"),
-            };
-            warnings.push(Warning {
-                kind: WarningKind::RefusedSteps,
-                iteration: Some(first_refused.iteration),
-                message: format!(
-                    "{} of {} updates were refused and the behavior policy kept (first at \
-                     iteration {}: {reason})",
-                    refused.len(),
-                    records.len(),
-                    first_refused.iteration
-                ),
-            });
-        }
+            .count();
+        warnings.extend(refusal_warning(records, refused_steps));
         let overflow = matches!(termination, Termination::NumericalOverflow { .. });
         if let Termination::NumericalOverflow { iteration, message } = termination {
             warnings.push(Warning {
@@ -268,10 +183,108 @@ impl Diagnostics {
                 .map(|r| r.max_weight_share)
                 .fold(0.0, f64::max),
             max_step_kl: records.iter().filter_map(|r| r.kl_step).reduce(f64::max),
-            refused_steps: refused.len(),
+            refused_steps,
             warnings,
         }
     }
+}
+
+/// The first batch that breaks each collapse criterion (effective sample size, dominant
+/// weight, variance collapse, step KL), as warnings.
+fn collapse_warnings(
+    records: &[IterationRecord],
+    batch_size: usize,
+    criteria: &CollapseCriteria,
+) -> Vec<Warning> {
+    let mut warnings = Vec::new();
+    let mut first = |kind: WarningKind, found: Option<(usize, String)>| {
+        if let Some((iteration, message)) = found {
+            warnings.push(Warning {
+                kind,
+                iteration: Some(iteration),
+                message,
+            });
+        }
+    };
+    let k = batch_size as f64;
+    first(
+        WarningKind::LowEffectiveSampleSize,
+        records
+            .iter()
+            .find(|r| r.effective_sample_size < criteria.min_ess_fraction * k)
+            .map(|r| {
+                (
+                    r.iteration,
+                    format!(
+                        "iteration {}: the effective sample size of the batch is {:.2} of \
+                         {batch_size} trajectories: the behavior policy has collapsed onto \
+                         trajectories the evaluation policy rarely takes",
+                        r.iteration, r.effective_sample_size
+                    ),
+                )
+            }),
+    );
+    first(
+        WarningKind::DominantWeight,
+        records
+            .iter()
+            .find(|r| r.max_weight_share > criteria.max_weight_share)
+            .map(|r| {
+                (
+                    r.iteration,
+                    format!(
+                        "iteration {}: one trajectory carries {:.0}% of the batch's \
+                         importance weight",
+                        r.iteration,
+                        100.0 * r.max_weight_share
+                    ),
+                )
+            }),
+    );
+    first(
+        WarningKind::VarianceCollapse,
+        variance_collapse(records, criteria),
+    );
+    first(
+        WarningKind::LargeStep,
+        records
+            .iter()
+            .find(|r| {
+                r.kl_step
+                    .is_some_and(|kl| kl.is_nan() || kl > criteria.max_step_kl)
+            })
+            .map(|r| {
+                (
+                    r.iteration,
+                    format!(
+                        "iteration {}: an update moved the behavior policy by a KL of {:.3} \
+                         per state (over {})",
+                        r.iteration,
+                        r.kl_step.unwrap_or(f64::NAN),
+                        criteria.max_step_kl
+                    ),
+                )
+            }),
+    );
+    warnings
+}
+
+/// One warning for all refused updates, dated at the first.
+fn refusal_warning(records: &[IterationRecord], refused_steps: usize) -> Option<Warning> {
+    let first_refused = records.iter().find_map(|r| match r.update {
+        Update::Refused { reason } => Some((r.iteration, reason)),
+        _ => None,
+    })?;
+    let (iteration, reason) = first_refused;
+    Some(Warning {
+        kind: WarningKind::RefusedSteps,
+        iteration: Some(iteration),
+        message: format!(
+            "{refused_steps} of {} updates were refused and the behavior policy kept (first at \
+             iteration {iteration}: {reason})",
+            records.len(),
+        ),
+    })
 }
 
 /// The first batch whose uncentered variance is below the criterion's fraction of the first

@@ -5,11 +5,12 @@ use std::sync::atomic::{AtomicU64, Ordering};
 
 use ope_core::stats::Summary;
 use ope_core::testing::{GaussianPolicy, UniformPolicy};
-use ope_core::{Environment, rollout, seeding::rng_for};
+use ope_core::{Environment, Policy, rollout, seeding::rng_for};
 use ope_envs::{
     Acrobot, CartPoleSwingUp, Error, Gridworld, MonteCarloValue, monte_carlo_value,
     monte_carlo_value_with_progress,
 };
+use rand::Rng;
 
 const GAUSSIAN: GaussianPolicy = GaussianPolicy {
     mean: 0.0,
@@ -97,6 +98,20 @@ fn progress_counts_every_rollout() {
     assert_eq!(progress.load(Ordering::Relaxed), 2_050);
 }
 
+/// A policy that does not declare its spaces, so nothing is checked before it acts.
+struct Undeclared(UniformPolicy);
+
+impl Policy<usize, usize> for Undeclared {
+    type Workspace = ();
+    fn workspace(&self) {}
+    fn log_prob(&self, state: &usize, action: &usize, workspace: &mut ()) -> f64 {
+        self.0.log_prob(state, action, workspace)
+    }
+    fn sample<R: Rng + ?Sized>(&self, state: &usize, rng: &mut R, ws: &mut ()) -> (usize, f64) {
+        self.0.sample(state, rng, ws)
+    }
+}
+
 #[test]
 fn too_few_rollouts_and_failing_rollouts_are_errors() {
     let gridworld = Gridworld::deterministic();
@@ -110,8 +125,25 @@ fn too_few_rollouts_and_failing_rollouts_are_errors() {
             })
         ));
     }
-    // A policy choosing a fifth action fails every roll-out: the lowest index is reported.
-    let bad_policy = UniformPolicy { n_actions: 5 };
+    // A policy that declares five actions is refused before any roll-out, naming both sizes.
+    let five_actions = UniformPolicy { n_actions: 5 };
+    let error = monte_carlo_value(&gridworld, &five_actions, 10, 1).unwrap_err();
+    assert!(
+        matches!(
+            error,
+            Error::Rollout {
+                rollout: 0,
+                source: ope_core::Error::ShapeMismatch {
+                    what: "actions",
+                    ..
+                },
+            }
+        ),
+        "{error}"
+    );
+    // One that does not declare its actions and sometimes chooses a fifth fails those
+    // roll-outs: the lowest index is reported.
+    let bad_policy = Undeclared(five_actions);
     let error = on_threads(3, || {
         monte_carlo_value(&gridworld, &bad_policy, 10_000, 1).unwrap_err()
     });
