@@ -2,9 +2,8 @@
 //! lines otherwise (logs and CI).
 //!
 //! [`Progress`] is advanced by the workers themselves, each calling
-//! [`Progress::finish_one`] when it finishes a unit of work. [`with_progress`] serves library
-//! calls that report only through an `AtomicU64` counter (ope-envs' Monte Carlo ground truth):
-//! for those a reporter thread reads the counter.
+//! [`Progress::finish_one`] when it finishes a unit of work; [`with_progress`] (the command
+//! line's) does the same for one counted computation, such as the Monte Carlo ground truth.
 
 use std::io::IsTerminal;
 use std::sync::Mutex;

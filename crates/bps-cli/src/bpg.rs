@@ -263,7 +263,7 @@ pub fn run(args: &Args) -> Result<()> {
     let report = pool.install(|| {
         with_progress(&label, iterations as u64, 2, |progress| {
             run_search(&loaded, &spec, &mut |_| {
-                progress.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                progress.advance(1);
             })
         })
     })?;

@@ -4,8 +4,8 @@
 //! resolves them here, and evaluates a resolved policy (exactly, or by Monte Carlo) through
 //! [`exact_value`] and [`monte_carlo`].
 
+use crate::progress::Progress;
 use std::path::Path;
-use std::sync::atomic::AtomicU64;
 
 use anyhow::{Context, Result, bail};
 use ope_envs::{Acrobot, CartPoleSwingUp, Gridworld, MonteCarloValue};
@@ -387,14 +387,15 @@ pub fn exact_value(domain: Domain, table: &SoftmaxTable) -> Result<f64> {
 }
 
 /// The Monte Carlo value of `policy` on `domain` from `n_rollouts` roll-outs seeded by `seed`,
-/// adding finished roll-outs to `progress`.
+/// advancing `progress` by the roll-outs each worker finishes.
 pub fn monte_carlo(
     domain: Domain,
     policy: &DomainPolicy,
     n_rollouts: usize,
     seed: u64,
-    progress: &AtomicU64,
+    progress: &Progress,
 ) -> Result<MonteCarloValue> {
+    let progress = &|n| progress.advance(n);
     use ope_envs::monte_carlo_value_with_progress as mc;
     // ope-envs' roll-out error already quotes its source: flatten it so that the message is
     // not repeated by the error chain.

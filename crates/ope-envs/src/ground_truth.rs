@@ -7,8 +7,6 @@
 //! et al.'s pairwise formula). Which thread runs which chunk therefore cannot change a bit of
 //! the result.
 
-use std::sync::atomic::{AtomicU64, Ordering};
-
 use ope_core::stats::RunningMoments;
 use ope_core::{Environment, Policy, Trajectory, rollout_into, seeding::rng_for};
 use rayon::prelude::*;
@@ -65,11 +63,12 @@ where
     E: Environment,
     P: Policy<E::Observation, E::Action>,
 {
-    monte_carlo_value_with_progress(environment, policy, n_rollouts, seed, &AtomicU64::new(0))
+    monte_carlo_value_with_progress(environment, policy, n_rollouts, seed, &|_| {})
 }
 
-/// As [`monte_carlo_value`], also adding the number of finished roll-outs to `progress` after
-/// every chunk of [`CHUNK_SIZE`], so another thread can draw a progress bar.
+/// As [`monte_carlo_value`], also calling `on_progress(n)` from the worker that has just
+/// finished a chunk of n roll-outs (at most [`CHUNK_SIZE`]), so a progress bar can be advanced
+/// by the workers themselves.
 ///
 /// # Errors
 /// As [`monte_carlo_value`].
@@ -78,7 +77,7 @@ pub fn monte_carlo_value_with_progress<E, P>(
     policy: &P,
     n_rollouts: usize,
     seed: u64,
-    progress: &AtomicU64,
+    on_progress: &(dyn Fn(u64) + Sync),
 ) -> Result<MonteCarloValue>
 where
     E: Environment,
@@ -122,7 +121,7 @@ where
                 }
                 moments.push(discounted_return);
             }
-            progress.fetch_add((last - first) as u64, Ordering::Relaxed);
+            on_progress((last - first) as u64);
             Ok(moments)
         })
         .collect();

@@ -94,7 +94,10 @@ fn progress_counts_every_rollout() {
     let progress = AtomicU64::new(0);
     let gridworld = Gridworld::deterministic();
     let uniform = UniformPolicy { n_actions: 4 };
-    monte_carlo_value_with_progress(&gridworld, &uniform, 2_050, 0, &progress).unwrap();
+    monte_carlo_value_with_progress(&gridworld, &uniform, 2_050, 0, &|n| {
+        progress.fetch_add(n, Ordering::Relaxed);
+    })
+    .unwrap();
     assert_eq!(progress.load(Ordering::Relaxed), 2_050);
 }
 
