@@ -420,15 +420,12 @@ fn the_file_format_examples_of_the_spec_are_what_the_code_reads_and_writes() {
 
     // §8.2: μ(o) = 0.25 + 2 tanh(o) + tanh(0.5 − o), σ = e^−0.5, at o = 0.3 and a = 1.
     let mlp: GaussianMlp = serde_json::from_str(example("gaussian-mlp")).unwrap();
-    assert_eq!(
-        ope_core::DifferentiablePolicy::<[f64; 1], [f64; 1]>::n_parameters(&mlp),
-        8
-    );
+    assert_eq!(mlp.n_parameters(), 8);
     let mean = 0.25 + 2.0 * 0.3f64.tanh() + 0.2f64.tanh();
     let sigma = (-0.5f64).exp();
     let z = (1.0 - mean) / sigma;
     let expected = -0.5 * z * z - sigma.ln() - 0.5 * (2.0 * std::f64::consts::PI).ln();
-    let mut workspace = Policy::<[f64; 1], [f64; 1]>::workspace(&mlp);
+    let mut workspace = ope_policies::MlpWorkspace::default();
     let log_prob = mlp.log_prob(&[0.3], &[1.0], &mut workspace);
     // The MLP's tanh is within a few ulp of the standard library's.
     assert!(

@@ -11,6 +11,7 @@ use bps::{
 };
 use ope_core::DifferentiablePolicy;
 use ope_core::seeding::rng_for;
+use ope_core::stats::Summary;
 use ope_envs::Gridworld;
 use ope_policies::{GaussianMlp, MlpConfig, SoftmaxTable};
 use rand::RngExt;
@@ -37,7 +38,7 @@ fn mlp() -> GaussianMlp {
     let n = parameters.len();
     parameters[n - 2] = -0.3;
     parameters[n - 1] = 0.2;
-    DifferentiablePolicy::<Vec<f64>, Vec<f64>>::set_parameters(&mut policy, &parameters).unwrap();
+    policy.set_parameters(&parameters).unwrap();
     policy
 }
 
@@ -395,15 +396,14 @@ fn the_martingale_form_estimates_the_final_estimates_mse() {
             )
         })
         .collect();
-    let m = pairs.len() as f64;
     let differences: Vec<f64> = pairs.iter().map(|(a, b)| a - b).collect();
-    let mean = differences.iter().sum::<f64>() / m;
-    let variance = differences.iter().map(|d| (d - mean).powi(2)).sum::<f64>() / (m - 1.0);
-    let final_mse = pairs.iter().map(|p| p.0).sum::<f64>() / m;
+    let difference = Summary::of(&differences).unwrap();
+    let std_error = difference.std_error().unwrap();
+    let final_mse = ope_core::stats::mean(&pairs.iter().map(|p| p.0).collect::<Vec<_>>()).unwrap();
     assert!(
-        mean.abs() <= 4.0 * (variance / m).sqrt(),
-        "final-estimate MSE {final_mse}, difference {mean} ± {}",
-        (variance / m).sqrt()
+        difference.mean.abs() <= 4.0 * std_error,
+        "final-estimate MSE {final_mse}, difference {} ± {std_error}",
+        difference.mean
     );
     // The behavior policy did move: this is off-policy data.
     let moved = gridworld_run(UpdateConfig::sgd(2e-4), 4, 10, 5000);

@@ -138,9 +138,7 @@ fn estimates(
 }
 
 fn variance(values: &[f64]) -> f64 {
-    let n = values.len() as f64;
-    let mean = values.iter().sum::<f64>() / n;
-    values.iter().map(|v| (v - mean) * (v - mean)).sum::<f64>() / (n - 1.0)
+    ope_core::stats::sample_variance(values).expect("at least two values")
 }
 
 /// A model that breaks v̂ = E_πe q̂ by adding 1 to every q̂.
