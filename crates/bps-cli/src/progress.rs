@@ -25,6 +25,9 @@ pub fn with_progress<T: Send>(
         let reporter = scope.spawn(|| report(label, total, &counter, &done));
         let result = work(&counter);
         done.store(true, Ordering::Release);
+        // The reporter waits with `park_timeout`: wake it now rather than after its interval,
+        // which would add up to 200 ms to every run.
+        reporter.thread().unpark();
         reporter
             .join()
             .expect("the progress reporter does not panic");
@@ -45,7 +48,7 @@ fn report(label: &str, total: u64, counter: &AtomicU64, done: &AtomicBool) {
         bar.set_message(label.to_owned());
         while !done.load(Ordering::Acquire) {
             bar.set_position(counter.load(Ordering::Relaxed).min(total));
-            std::thread::sleep(Duration::from_millis(100));
+            std::thread::park_timeout(Duration::from_millis(100));
         }
         bar.finish_and_clear();
     } else {
@@ -63,7 +66,7 @@ fn report(label: &str, total: u64, counter: &AtomicU64, done: &AtomicBool) {
                 );
                 last_tenth = tenth;
             }
-            std::thread::sleep(Duration::from_millis(200));
+            std::thread::park_timeout(Duration::from_millis(200));
         }
     }
 }
