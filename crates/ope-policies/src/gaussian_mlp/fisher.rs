@@ -1,6 +1,7 @@
 //! The Fisher-vector product F·v TRPO's conjugate gradient runs on: one forward-mode pass
 //! (J v, the tangents of every layer) and one backward pass (Jᵀ M J v).
 
+use super::tape::same_bits;
 use super::workspace::reserve;
 use super::{GaussianMlp, MlpWorkspace};
 use crate::kernels;
@@ -31,7 +32,9 @@ impl GaussianMlp {
         if n == 0 {
             return;
         }
-        self.forward(observations, workspace);
+        if !self.holds_forward(observations, workspace) {
+            self.forward(observations, workspace);
+        }
         self.forward_tangents(n, vector, workspace);
         self.mean_tangents_to_upstream(n, workspace);
         // The log σ block: (1/n) Σ_i 2 v_logσ = 2 v_logσ.
@@ -39,6 +42,21 @@ impl GaussianMlp {
             out[self.log_std_offset + j] = 2.0 * vector[self.log_std_offset + j];
         }
         self.backward(n, workspace, out);
+    }
+
+    /// Whether the workspace's `input` and `hidden` are this policy's full forward pass over
+    /// exactly `observations` (its `mean` may have been overwritten since: the product does not
+    /// read it).
+    fn holds_forward<O: AsRef<[f64]>>(&self, observations: &[O], workspace: &MlpWorkspace) -> bool {
+        let (held, d_obs) = (&workspace.held, self.config.observation_dim);
+        held.rows == observations.len()
+            && held.activation == self.config.activation
+            && held.hidden_sizes == self.config.hidden_sizes
+            && same_bits(&held.parameters, &self.parameters)
+            && workspace.input[..held.rows * d_obs]
+                .chunks_exact(d_obs)
+                .zip(observations)
+                .all(|(row, observation)| same_bits(row, observation.as_ref()))
     }
 
     /// Forward mode, after [`Self::forward`] on the n rows: `workspace.tangent[l]` becomes the

@@ -79,6 +79,11 @@ impl GaussianMlp {
         }
         reserve(&mut workspace.input, n * d_obs);
         self.copy_observations(observations, &mut workspace.input[..n * d_obs]);
+        let held = &mut workspace.held;
+        held.rows = n;
+        held.parameters.clone_from(&self.parameters);
+        held.hidden_sizes.clone_from(&self.config.hidden_sizes);
+        held.activation = self.config.activation;
         let MlpWorkspace {
             input,
             hidden,

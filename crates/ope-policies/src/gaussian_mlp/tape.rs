@@ -71,7 +71,7 @@ impl Tape {
 }
 
 /// Whether two slices hold the same numbers bit for bit.
-fn same_bits(a: &[f64], b: &[f64]) -> bool {
+pub(super) fn same_bits(a: &[f64], b: &[f64]) -> bool {
     a.len() == b.len() && a.iter().zip(b).all(|(x, y)| x.to_bits() == y.to_bits())
 }
 

@@ -2,7 +2,7 @@
 //! buffers for a batch.
 
 use super::tape::Tape;
-use super::{GaussianMlp, ROW_TILE};
+use super::{Activation, GaussianMlp, ROW_TILE};
 #[cfg(doc)]
 use ope_core::{DifferentiablePolicy, Policy};
 
@@ -39,6 +39,20 @@ pub struct MlpWorkspace {
     /// The forward passes recorded for the gradient pass (see
     /// [`DifferentiablePolicy::start_recording`]).
     pub(super) tape: Tape,
+    /// Which full forward pass `input` and `hidden` hold.
+    pub(super) held: HeldForward,
+}
+
+/// The policy and row count of the full forward pass a workspace's `input` and `hidden` hold,
+/// so that the Fisher-vector products of one conjugate-gradient solve (same rows, same θ) run
+/// the layers once: the same bits as running them again.
+#[derive(Debug, Clone, Default)]
+pub(super) struct HeldForward {
+    /// n; 0 when no pass is held.
+    pub(super) rows: usize,
+    pub(super) parameters: Vec<f64>,
+    pub(super) hidden_sizes: Vec<usize>,
+    pub(super) activation: Activation,
 }
 
 /// Makes `buffer` at least `len` long, allocating only when it must grow.
