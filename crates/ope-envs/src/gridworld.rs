@@ -378,6 +378,7 @@ impl Environment for Gridworld {
         *state
     }
 
+    #[inline]
     fn step<R: Rng + ?Sized>(
         &self,
         state: &mut usize,

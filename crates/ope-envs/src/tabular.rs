@@ -79,6 +79,7 @@ fn sampler(probabilities: impl Iterator<Item = f64>, thresholds: &mut Vec<f64>) 
 }
 
 /// Picks an index from `thresholds` (see [`sampler`]) with one uniform draw, or none.
+#[inline]
 fn draw<R: Rng + ?Sized>(how: Draw, thresholds: &[f64], rng: &mut R) -> usize {
     match how {
         Draw::Fixed(index) => index,
@@ -227,6 +228,30 @@ impl TabularMdp {
     }
 
     /// Samples the outcome of `action` in the non-terminal `state`.
+    /// The error of a step from `state` with `action`, one of which is out of range; kept out
+    /// of line so that the step itself inlines into the roll-out loop.
+    #[cold]
+    #[inline(never)]
+    fn out_of_range(&self, state: usize, action: usize) -> ope_core::Error {
+        if action >= self.n_actions {
+            ope_core::Error::InvalidAction {
+                reason: format!(
+                    "action {action} is out of range: this MDP has {} actions",
+                    self.n_actions
+                ),
+            }
+        } else {
+            ope_core::Error::InvalidParameter {
+                name: "state",
+                reason: format!(
+                    "state {state} is out of range: this MDP has {} states",
+                    self.n_states
+                ),
+            }
+        }
+    }
+
+    #[inline]
     fn sample_outcome<R: Rng + ?Sized>(&self, state: usize, action: usize, rng: &mut R) -> Outcome {
         let pair = state * self.n_actions + action;
         let range = self.offsets[pair]..self.offsets[pair + 1];
@@ -331,28 +356,15 @@ impl Environment for TabularMdp {
         *state
     }
 
+    #[inline]
     fn step<R: Rng + ?Sized>(
         &self,
         state: &mut usize,
         action: &usize,
         rng: &mut R,
     ) -> ope_core::Result<Transition> {
-        if *action >= self.n_actions {
-            return Err(ope_core::Error::InvalidAction {
-                reason: format!(
-                    "action {action} is out of range: this MDP has {} actions",
-                    self.n_actions
-                ),
-            });
-        }
-        if *state >= self.n_states {
-            return Err(ope_core::Error::InvalidParameter {
-                name: "state",
-                reason: format!(
-                    "state {state} is out of range: this MDP has {} states",
-                    self.n_states
-                ),
-            });
+        if *action >= self.n_actions || *state >= self.n_states {
+            return Err(self.out_of_range(*state, *action));
         }
         if self.terminal[*state] {
             return Ok(Transition {
