@@ -328,3 +328,62 @@ fn fisher_vector_product_matches_finite_differences_of_the_kl_gradient() {
         assert!(quadratic >= 0.0);
     }
 }
+
+/// A workspace reused across Fisher-vector products (as conjugate gradient does) gives the bits
+/// of a fresh one: when it holds the same rows and θ (its forward pass is then reused), after
+/// θ changes, after other rows of the same count, and after another pass overwrote its means.
+#[test]
+fn fisher_vector_products_on_a_reused_workspace_equal_fresh_ones() {
+    let mut rng = rng_for(26, &[]);
+    let policy = random_mlp(&mut rng, configs()[0].clone());
+    let (observations, actions, _) = random_batch(&mut rng, &policy, 19);
+    let (other_rows, _, _) = random_batch(&mut rng, &policy, 19);
+    let mut moved = policy.clone();
+    let theta: Vec<f64> = policy.parameters().iter().map(|t| t + 0.01).collect();
+    moved.set_parameters(&theta).unwrap();
+    let n = policy.n_parameters();
+    let fresh = |policy: &GaussianMlp, rows: &[Vec<f64>], v: &[f64]| {
+        let mut out = vec![0.0; n];
+        policy.fisher_vector_product(rows, v, &mut out, &mut MlpWorkspace::default());
+        out
+    };
+    let mut workspace = MlpWorkspace::default();
+    let reused =
+        |workspace: &mut MlpWorkspace, policy: &GaussianMlp, rows: &[Vec<f64>], v: &[f64]| {
+            let mut out = vec![0.0; n];
+            policy.fisher_vector_product(rows, v, &mut out, workspace);
+            out
+        };
+    let bits = |x: Vec<f64>| x.into_iter().map(f64::to_bits).collect::<Vec<_>>();
+    let (v, w) = (
+        random_vector(&mut rng, n, 1.0),
+        random_vector(&mut rng, n, 1.0),
+    );
+    assert_eq!(
+        bits(reused(&mut workspace, &policy, &observations, &v)),
+        bits(fresh(&policy, &observations, &v))
+    );
+    assert_eq!(
+        bits(reused(&mut workspace, &policy, &observations, &w)),
+        bits(fresh(&policy, &observations, &w))
+    );
+    assert_eq!(
+        bits(reused(&mut workspace, &moved, &observations, &w)),
+        bits(fresh(&moved, &observations, &w))
+    );
+    assert_eq!(
+        bits(reused(&mut workspace, &moved, &other_rows, &v)),
+        bits(fresh(&moved, &other_rows, &v))
+    );
+    let mut log_probs = vec![0.0; 19];
+    policy.log_prob_batch(&other_rows, &actions, &mut log_probs, &mut workspace);
+    assert_eq!(
+        bits(reused(&mut workspace, &moved, &other_rows, &w)),
+        bits(fresh(&moved, &other_rows, &w))
+    );
+    // The products differ between θ and the moved θ, so the comparisons above can fail.
+    assert_ne!(
+        bits(fresh(&policy, &observations, &w)),
+        bits(fresh(&moved, &observations, &w))
+    );
+}
