@@ -29,7 +29,7 @@ enum Command {
     /// The `bps` command line's commands, by the same names.
     #[command(flatten)]
     User(bps_cli::Command),
-    /// Measure environment steps per second during BPG against the minimal loop, and the whole process.
+    /// Measure BPG's environment steps per second against the minimal loop, in and out of process.
     Bench(bench::Args),
     /// Train the shipped evaluation policies (REINFORCE, TRPO); --check verifies them.
     TrainPolicies(train_policies::Args),
