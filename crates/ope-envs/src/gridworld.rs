@@ -387,6 +387,7 @@ impl Environment for Gridworld {
         *state
     }
 
+    #[inline]
     fn step<R: Rng + ?Sized>(
         &self,
         state: &mut usize,
