@@ -1,6 +1,6 @@
 //! `bps bpg --domain D --policy P --method M [--iterations N] [--batch K]
-//! [--update sgd|natural] [--step-size A] [--kl-radius D] [--kappa K] [--seed S] [--threads T]
-//! [--json]`: one behavior-policy-search run, with its final estimate, how the uncentered
+//! [--update sgd|natural] [--step-size A] [--kl-radius D] [--kappa K] [--initial-state-draws M]
+//! [--seed S] [--threads T] [--json]`: one behavior-policy-search run, with its final estimate, how the uncentered
 //! variance moved, and whether the run can be trusted.
 
 use anyhow::{Context, Result, bail};
@@ -10,7 +10,8 @@ use crate::args::{parse_count, parse_seed};
 use crate::domains::{self, Domain, Loaded, ShippedPolicies};
 use crate::progress::with_progress;
 use crate::search::{
-    MethodKind, RunSpec, batch_size, default_step_size, default_update, run_search,
+    MethodKind, RunSpec, batch_size, default_initial_state_draws, default_step_size,
+    default_update, run_search,
 };
 
 /// A behavior-search method, as on the command line.
@@ -18,11 +19,13 @@ use crate::search::{
 pub enum Method {
     /// On-policy Monte Carlo.
     Mc,
+    /// On-policy doubly robust estimates with a model of earlier batches.
+    Dr,
     /// BPG with importance sampling.
     Bpg,
     /// BPG with per-decision importance sampling.
     PdisBpg,
-    /// BPG with doubly robust estimates and a model of earlier batches (gridworlds).
+    /// BPG with doubly robust estimates and a model of earlier batches.
     DrBpg,
     /// The cross-entropy method scored by uncounted trajectories.
     OracleCem,
@@ -33,6 +36,7 @@ impl Method {
     pub fn name(self) -> &'static str {
         match self {
             Method::Mc => "mc",
+            Method::Dr => "dr",
             Method::Bpg => "bpg",
             Method::PdisBpg => "pdis-bpg",
             Method::DrBpg => "dr-bpg",
@@ -90,6 +94,13 @@ pub struct Args {
     /// batch's variance one step may cost (default 0.005).
     #[arg(long, allow_hyphen_values = true)]
     kappa: Option<f64>,
+    /// dr and dr-bpg: M, initial states drawn per trajectory from the domain's reset (no
+    /// policy runs, no environment step) for the start-state control variate
+    /// DR − v̂(S₀) + (1/M) Σ_m v̂(S₀^m); 0 turns it off. It assumes the initial-state
+    /// distribution can be sampled on its own, as a simulator's reset can. Default: 32 on the
+    /// continuous domains, 0 on the gridworlds (one start cell: it would change nothing).
+    #[arg(long)]
+    initial_state_draws: Option<usize>,
     /// The run's seed.
     #[arg(long, default_value_t = 0, value_parser = parse_seed)]
     seed: u64,
@@ -122,6 +133,7 @@ struct JsonOutput<'a> {
     domain: &'a str,
     policy: &'a str,
     update: Option<UpdateConfig>,
+    initial_state_draws: Option<usize>,
     seed: u64,
     batch_size: usize,
     estimate: f64,
@@ -207,13 +219,40 @@ fn update_rule(
     Ok(Some(rule))
 }
 
-fn method_kind(method: Method, update: Option<UpdateConfig>) -> MethodKind {
+/// M of the start-state control variate for a DR method (the flag, or the domain's
+/// default); `None` for the other methods, which refuse the flag.
+fn initial_state_draws(args: &Args, domain: Domain) -> Result<Option<usize>> {
+    match (args.method, args.initial_state_draws) {
+        (Method::Dr | Method::DrBpg, draws) => Ok(Some(
+            draws.unwrap_or_else(|| default_initial_state_draws(domain)),
+        )),
+        (_, Some(_)) => bail!(
+            "--initial-state-draws has no effect on --method {}: it is a control variate of dr \
+             and dr-bpg",
+            args.method.name()
+        ),
+        (_, None) => Ok(None),
+    }
+}
+
+fn method_kind(
+    method: Method,
+    update: Option<UpdateConfig>,
+    initial_state_draws: Option<usize>,
+) -> MethodKind {
     let rule = || update.expect("BPG methods have an update rule");
+    let initial_state_draws = initial_state_draws.unwrap_or(0);
     match method {
         Method::Mc => MethodKind::Mc,
+        Method::Dr => MethodKind::Dr {
+            initial_state_draws,
+        },
         Method::Bpg => MethodKind::Bpg { update: rule() },
         Method::PdisBpg => MethodKind::PdisBpg { update: rule() },
-        Method::DrBpg => MethodKind::DrBpg { update: rule() },
+        Method::DrBpg => MethodKind::DrBpg {
+            update: rule(),
+            initial_state_draws,
+        },
         Method::OracleCem => MethodKind::OracleCem,
     }
 }
@@ -223,10 +262,8 @@ pub fn run(args: &Args) -> Result<()> {
     let domain = args.domain;
     let per_decision = matches!(args.method, Method::PdisBpg | Method::DrBpg);
     let update = update_rule(args, domain, per_decision, args.method.has_update_rule())?;
-    let kind = method_kind(args.method, update);
-    if matches!(kind, MethodKind::DrBpg { .. }) && !domain.is_tabular() {
-        bail!("dr-bpg needs a model of the MDP, which only the gridworlds have");
-    }
+    let draws = initial_state_draws(args, domain)?;
+    let kind = method_kind(args.method, update, draws);
     let batch = args.batch.unwrap_or_else(|| batch_size(domain));
     if batch < 2 {
         bail!(
@@ -276,6 +313,7 @@ pub fn run(args: &Args) -> Result<()> {
             domain: domain.name(),
             policy: &args.policy,
             update,
+            initial_state_draws: draws,
             seed: args.seed,
             batch_size: batch,
             estimate: last.estimate,
@@ -304,7 +342,7 @@ pub fn run(args: &Args) -> Result<()> {
         println!("{}", serde_json::to_string(&output)?);
         return Ok(());
     }
-    print_summary(args, domain, update, &report, ci95);
+    print_summary(args, domain, update, draws, &report, ci95);
     Ok(())
 }
 
@@ -312,11 +350,19 @@ fn print_summary(
     args: &Args,
     domain: Domain,
     update: Option<UpdateConfig>,
+    initial_state_draws: Option<usize>,
     report: &bps::RunReport,
     [lo, hi]: [f64; 2],
 ) {
     let last = report.last();
-    let rule = update.map(|u| format!(", update {u}")).unwrap_or_default();
+    let mut rule = update.map(|u| format!(", update {u}")).unwrap_or_default();
+    match initial_state_draws {
+        Some(0) => rule.push_str(", no start-state control variate"),
+        Some(m) => rule.push_str(&format!(
+            ", start-state control variate over {m} initial states per trajectory"
+        )),
+        None => {}
+    }
     println!(
         "{} on {} with πe = {}{rule}: estimate {:.6}, 95% interval [{lo:.6}, {hi:.6}] (naive: the terms are unbiased but not independent)",
         args.method.name(),

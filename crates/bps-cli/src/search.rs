@@ -2,13 +2,16 @@
 //! their default settings per domain, and [`run_search`], which `bps bpg` and every trial of
 //! the workspace's `cargo xtask reproduce` execute.
 
-use anyhow::{Result, bail};
+use anyhow::Result;
 use bps::{
     BehaviorSearch, Bpg, BpgConfig, BpgEstimator, Executor, OnPolicy, OracleCem, OracleCemConfig,
     Problem, UpdateConfig,
 };
 use ope_core::{DifferentiablePolicy, Environment};
-use ope_models::{MaximumLikelihoodConfig, MaximumLikelihoodModel};
+use ope_models::{
+    MaximumLikelihoodConfig, MaximumLikelihoodModel, RidgeStateValueModel, ValueRegressionConfig,
+};
+use ope_policies::GaussianMlp;
 use serde::{Deserialize, Serialize};
 
 use crate::domains::{Domain, Loaded};
@@ -24,8 +27,13 @@ pub fn batch_size(domain: Domain) -> usize {
 pub enum MethodKind {
     /// On-policy Monte Carlo.
     Mc,
-    /// On-policy DR with the maximum-likelihood model of earlier batches.
-    Dr,
+    /// On-policy DR with the model of earlier batches ([`run_search`]).
+    Dr {
+        /// M, initial states drawn per trajectory for the start-state control variate
+        /// ([`bps::collect::InitialStateDraws`]); 0 = off.
+        #[serde(default, skip_serializing_if = "is_zero")]
+        initial_state_draws: usize,
+    },
     /// BPG with IS.
     Bpg {
         /// The update rule and its settings.
@@ -36,13 +44,32 @@ pub enum MethodKind {
         /// The update rule and its settings.
         update: UpdateConfig,
     },
-    /// BPG with DR and the maximum-likelihood model of earlier batches.
+    /// BPG with DR and the model of earlier batches ([`run_search`]).
     DrBpg {
         /// The update rule and its settings.
         update: UpdateConfig,
+        /// M, initial states drawn per trajectory for the start-state control variate
+        /// ([`bps::collect::InitialStateDraws`]); 0 = off.
+        #[serde(default, skip_serializing_if = "is_zero")]
+        initial_state_draws: usize,
     },
     /// Oracle-CEM with the default settings of `bps::OracleCemConfig`.
     OracleCem,
+}
+
+// Serde's `skip_serializing_if` takes a reference.
+#[allow(clippy::trivially_copy_pass_by_ref)]
+fn is_zero(n: &usize) -> bool {
+    *n == 0
+}
+
+/// M, the initial states DR draws per trajectory for its start-state control variate by
+/// default (SPEC §3.12): 0 on the gridworlds, whose episodes all start in one cell (v̂(S₀) is
+/// then a constant and the control variate changes nothing), 32 on the continuous domains,
+/// where it adds Var(v̂(S₀))/32, about 2% of Monte Carlo's variance on cart-pole, for one v̂
+/// evaluation per draw and no environment step.
+pub fn default_initial_state_draws(domain: Domain) -> usize {
+    if domain.is_tabular() { 0 } else { 32 }
 }
 
 /// BPG's step size α for an evaluation policy of a domain, in the comparison experiments and
@@ -113,18 +140,53 @@ pub fn run_search(
         Loaded::CartPole {
             environment,
             policy,
-        } => run_generic(environment, policy, spec, no_model, observer),
+        } => run_generic(
+            environment,
+            policy,
+            spec,
+            || boxed_continuous_model(environment, policy),
+            observer,
+        ),
         Loaded::Acrobot {
             environment,
             policy,
-        } => run_generic(environment, policy, spec, no_model, observer),
+        } => run_generic(
+            environment,
+            policy,
+            spec,
+            || boxed_continuous_model(environment, policy),
+            observer,
+        ),
     }
 }
 
 type BoxedModel<O, A> = Box<dyn ope_models::LearnedModel<O, A>>;
 
-fn no_model<O, A>() -> Result<BoxedModel<O, A>> {
-    bail!("DR methods need a tabular domain (a model of the MDP)")
+/// DR's model on a continuous domain (SPEC §3.12): the time-indexed ridge state-value model
+/// v̂_k of `ope_models`, with its default features for the domain's observation size, horizon
+/// and discount, and q̂ := v̂, which makes DR the state-only estimator.
+pub fn continuous_value_model<E: Environment>(
+    environment: &E,
+    policy: &GaussianMlp,
+) -> Result<RidgeStateValueModel> {
+    let config = ValueRegressionConfig::new(
+        policy.observation_dim(),
+        environment.horizon(),
+        environment.discount(),
+    );
+    Ok(RidgeStateValueModel::new(config)?)
+}
+
+fn boxed_continuous_model<E>(
+    environment: &E,
+    policy: &GaussianMlp,
+) -> Result<BoxedModel<E::Observation, E::Action>>
+where
+    E: Environment,
+    E::Observation: AsRef<[f64]> + 'static,
+    E::Action: 'static,
+{
+    Ok(Box::new(continuous_value_model(environment, policy)?))
 }
 
 fn run_generic<E, P>(
@@ -147,14 +209,24 @@ where
     };
     let search: Box<dyn BehaviorSearch<E, P>> = match spec.kind {
         MethodKind::Mc => Box::new(OnPolicy::monte_carlo(policy)),
-        MethodKind::Dr => Box::new(OnPolicy::doubly_robust(policy, model()?)),
+        MethodKind::Dr {
+            initial_state_draws,
+        } => Box::new(
+            OnPolicy::doubly_robust(policy, model()?).with_initial_state_draws(initial_state_draws),
+        ),
         MethodKind::Bpg { update } => Box::new(Bpg::new(policy, bpg(BpgEstimator::Is, update))?),
         MethodKind::PdisBpg { update } => {
             Box::new(Bpg::new(policy, bpg(BpgEstimator::Pdis, update))?)
         }
-        MethodKind::DrBpg { update } => Box::new(Bpg::with_model(
+        MethodKind::DrBpg {
+            update,
+            initial_state_draws,
+        } => Box::new(Bpg::with_model(
             policy,
-            bpg(BpgEstimator::Dr, update),
+            BpgConfig {
+                initial_state_draws,
+                ..bpg(BpgEstimator::Dr, update)
+            },
             model()?,
         )?),
         MethodKind::OracleCem => Box::new(OracleCem::new(policy, OracleCemConfig::default())?),

@@ -6,7 +6,7 @@ use serde::{Deserialize, Serialize};
 
 use ope_models::LearnedModel;
 
-use crate::collect::{BatchSpec, GradientRequest};
+use crate::collect::{BatchSpec, GradientRequest, InitialStateDraws};
 use crate::method::{BehaviorSearch, Context, IterationOutcome, Update, stream};
 use crate::update::{
     BatchSummary, NaturalConfig, Refusal, StepReport, UpdateConfig, UpdateInput, UpdateRule,
@@ -66,6 +66,12 @@ pub struct BpgConfig {
     /// and the support check (evenly spaced through the batch). Policies that can enumerate
     /// their table (softmax tables) are checked for support over the whole table instead.
     pub monitored_states: usize,
+    /// M, the initial states drawn per trajectory for DR's start-state control variate (SPEC
+    /// §3.12, [`crate::collect::InitialStateDraws`]); 0, the default, turns it off. Used by
+    /// DR only, and only where the environment's reset can be called without running a policy
+    /// (a simulator).
+    #[serde(default)]
+    pub initial_state_draws: usize,
 }
 
 impl Default for BpgConfig {
@@ -82,6 +88,7 @@ impl Default for BpgConfig {
             update: UpdateConfig::Natural(NaturalConfig::default()),
             baseline: BaselineRule::PreviousBatchMean,
             monitored_states: 256,
+            initial_state_draws: 0,
         }
     }
 }
@@ -92,6 +99,15 @@ impl BpgConfig {
     /// # Errors
     /// [`Error::InvalidConfig`] naming the bad setting.
     pub fn validate(&self) -> Result<()> {
+        if self.initial_state_draws > 0 && self.estimator != BpgEstimator::Dr {
+            return Err(Error::InvalidConfig {
+                name: "initial_state_draws",
+                reason: format!(
+                    "{} initial-state draws are a control variate of DR, not of {:?}",
+                    self.initial_state_draws, self.estimator
+                ),
+            });
+        }
         self.update.validate()
     }
 }
@@ -134,6 +150,7 @@ where
                 reason: "DR-BPG needs a model: use Bpg::with_model".into(),
             });
         }
+        config.validate()?;
         let update = config.update.build()?;
         Ok(Self::build(evaluation_policy, config, update, None))
     }
@@ -148,6 +165,7 @@ where
         config: BpgConfig,
         model: Box<dyn LearnedModel<O, A>>,
     ) -> Result<Self> {
+        config.validate()?;
         let update = config.update.build()?;
         Ok(Self::build(evaluation_policy, config, update, Some(model)))
     }
@@ -233,11 +251,18 @@ where
         };
         match constant_baseline {
             Some(beta) if !self.frozen => {
+                let initial_state_stream = [stream::INITIAL_STATES, iteration as u64];
                 let spec = BatchSpec {
                     environment: context.environment,
                     behavior: &self.behavior,
                     evaluation: context.evaluation_policy,
                     model,
+                    initial_states: (self.config.initial_state_draws > 0).then_some(
+                        InitialStateDraws {
+                            draws: self.config.initial_state_draws,
+                            stream: &initial_state_stream,
+                        },
+                    ),
                     n_trajectories: context.batch_size,
                     seed: context.seed,
                     stream: &[stream::BATCH, iteration as u64],
@@ -257,7 +282,12 @@ where
                 Ok(true)
             }
             _ => {
-                context.collect_batch(&self.behavior, model, iteration)?;
+                context.collect_batch(
+                    &self.behavior,
+                    model,
+                    self.config.initial_state_draws,
+                    iteration,
+                )?;
                 batch_gradient_coefficients(
                     estimator,
                     &context.batch.data,
@@ -412,6 +442,7 @@ pub struct OnPolicy<O, A, P> {
     estimator: OnPolicyEstimator,
     behavior: P,
     model: Option<Box<dyn LearnedModel<O, A>>>,
+    initial_state_draws: usize,
 }
 
 impl<O, A, P: Clone> OnPolicy<O, A, P> {
@@ -421,6 +452,7 @@ impl<O, A, P: Clone> OnPolicy<O, A, P> {
             estimator: OnPolicyEstimator::Mc,
             behavior: evaluation_policy.clone(),
             model: None,
+            initial_state_draws: 0,
         }
     }
 
@@ -430,6 +462,19 @@ impl<O, A, P: Clone> OnPolicy<O, A, P> {
             estimator: OnPolicyEstimator::Dr,
             behavior: evaluation_policy.clone(),
             model: Some(model),
+            initial_state_draws: 0,
+        }
+    }
+
+    /// The same method with DR's start-state control variate over `draws` initial states per
+    /// trajectory (SPEC §3.12, [`crate::collect::InitialStateDraws`]); 0 turns it off. With a
+    /// state-only model, on-policy DR without it is exactly Monte Carlo (every ratio is 1 and
+    /// the v̂ terms telescope), so on the continuous domains this is where on-policy DR's gain
+    /// comes from. Ignored by Monte Carlo.
+    pub fn with_initial_state_draws(self, draws: usize) -> Self {
+        Self {
+            initial_state_draws: draws,
+            ..self
         }
     }
 }
@@ -452,7 +497,7 @@ where
         iteration: usize,
     ) -> Result<IterationOutcome> {
         let model = self.model.as_ref().map(|m| m.value_model());
-        context.collect_batch(&self.behavior, model, iteration)?;
+        context.collect_batch(&self.behavior, model, self.initial_state_draws, iteration)?;
         let estimator = match self.estimator {
             OnPolicyEstimator::Mc => Estimator::Mc,
             OnPolicyEstimator::Dr => Estimator::Dr,

@@ -123,7 +123,7 @@ where
         context: &mut Context<'_, E, P>,
         iteration: usize,
     ) -> Result<IterationOutcome> {
-        context.collect_batch(&self.behavior, None, iteration)?;
+        context.collect_batch(&self.behavior, None, 0, iteration)?;
         let values = Estimator::Is.per_trajectory_values(&context.batch.data)?;
         let kl_divergence = context.collector.mean_kl_divergence(
             context.evaluation_policy,
@@ -165,6 +165,7 @@ where
                 behavior: &self.candidate,
                 evaluation: context.evaluation_policy,
                 model: None,
+                initial_states: None,
                 n_trajectories: self.config.scoring_trajectories,
                 seed: context.seed,
                 stream: &[stream::CEM_SCORE, iteration as u64],

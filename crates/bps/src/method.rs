@@ -6,7 +6,7 @@ use ope_core::{DifferentiablePolicy, Environment, ValueModel};
 use serde::{Deserialize, Serialize};
 
 use crate::Result;
-use crate::collect::{Batch, BatchSpec, Collector};
+use crate::collect::{Batch, BatchSpec, Collector, InitialStateDraws};
 use crate::update::{Refusal, StepReport};
 
 /// What a method needs to run an iteration: the problem and the shared collection buffers.
@@ -35,6 +35,9 @@ pub(crate) mod stream {
     /// Oracle-CEM's scoring trajectories, the same for every candidate of an iteration:
     /// `[CEM_SCORE, iteration, trajectory]`.
     pub(crate) const CEM_SCORE: u64 = 2;
+    /// DR's start-state control variate, the initial states drawn for trajectory j of an
+    /// iteration: `[INITIAL_STATES, iteration, trajectory]`.
+    pub(crate) const INITIAL_STATES: u64 = 3;
 }
 
 impl<'a, E, P> Context<'a, E, P>
@@ -42,18 +45,26 @@ where
     E: Environment,
     P: DifferentiablePolicy<E::Observation, E::Action>,
 {
-    /// Collects the counted batch of `iteration` with `behavior` into `self.batch`.
+    /// Collects the counted batch of `iteration` with `behavior` into `self.batch`, with DR's
+    /// start-state control variate over `initial_state_draws` initial states per trajectory
+    /// when it is positive and a model is given ([`InitialStateDraws`]).
     pub fn collect_batch(
         &mut self,
         behavior: &P,
         model: Option<&dyn ValueModel<E::Observation, E::Action>>,
+        initial_state_draws: usize,
         iteration: usize,
     ) -> Result<()> {
+        let initial_state_stream = [stream::INITIAL_STATES, iteration as u64];
         let spec = BatchSpec {
             environment: self.environment,
             behavior,
             evaluation: self.evaluation_policy,
             model,
+            initial_states: (initial_state_draws > 0).then_some(InitialStateDraws {
+                draws: initial_state_draws,
+                stream: &initial_state_stream,
+            }),
             n_trajectories: self.batch_size,
             seed: self.seed,
             stream: &[stream::BATCH, iteration as u64],

@@ -128,6 +128,7 @@ fn collect(behavior: &LogTable, evaluation: &LogTable, on_overflow: OnOverflow) 
         behavior,
         evaluation,
         model: None,
+        initial_states: None,
         n_trajectories: K,
         seed: 3,
         stream: &[0, 0],

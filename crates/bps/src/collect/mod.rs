@@ -72,11 +72,33 @@ pub struct BatchSpec<'a, E: Environment, P> {
     pub evaluation: &'a P,
     /// v̂, q̂ for DR, or `None` (both 0).
     pub model: Option<&'a dyn ValueModel<E::Observation, E::Action>>,
+    /// DR's start-state control variate, or `None`: see [`InitialStateDraws`].
+    pub initial_states: Option<InitialStateDraws<'a>>,
     /// k, the number of trajectories.
     pub n_trajectories: usize,
     /// The run's seed.
     pub seed: u64,
     /// The generator path of the batch: trajectory j uses `[stream.., j]`.
+    pub stream: &'a [u64],
+}
+
+/// The start-state control variate of DR (SPEC §3.12): the leading term v̂(S₀) of trajectory
+/// j's DR value is replaced by the mean of v̂ over `draws` initial states drawn from the
+/// environment's reset distribution with the generator `rng_for(seed, &[stream.., j])`, a stream
+/// independent of the roll-outs. No policy acts and no environment step is taken for them.
+///
+/// With v̂ fixed before the batch, E[(1/M) Σ_m v̂(S₀^m)] = E[v̂(S₀)], so the DR value
+/// DR − v̂(S₀) + (1/M) Σ_m v̂(S₀^m) stays unbiased; it no longer has E[· | S₀] = v^πe(S₀), which
+/// is what lets it go below the floor Var(v^πe(S₀)) of every S₀-conditionally unbiased
+/// estimator. Each trajectory draws its own states, so the values of a batch stay independent
+/// given the earlier batches. It needs a simulator whose reset can be called on its own, and
+/// episodes that take at least one step (a trajectory that began in a terminal state is an
+/// error, since its DR value has no v̂(S₀) term to replace).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct InitialStateDraws<'a> {
+    /// M ≥ 1, the initial states drawn per trajectory.
+    pub draws: usize,
+    /// The generator path of the draws: trajectory j uses `[stream.., j]`.
     pub stream: &'a [u64],
 }
 

@@ -4,7 +4,7 @@ use ope_core::gradient::BatchCoefficients;
 use ope_core::seeding::{SeedRng, rng_for};
 use ope_core::{
     DifferentiablePolicy, Environment, OffPolicyData, OffPolicyStep, Policy, Step, Trajectory,
-    rollout_into,
+    ValueModel, rollout_into,
 };
 
 use super::BatchSpec;
@@ -183,7 +183,29 @@ where
     chunk.data.clear();
     let horizon = spec.environment.horizon();
     let mut offset = 0;
-    for trajectory in trajectories {
+    for (c, trajectory) in trajectories.iter().enumerate() {
+        let start_value = match (spec.model, spec.initial_states) {
+            (Some(model), Some(draws)) if draws.draws > 0 => {
+                if trajectory.steps.is_empty() {
+                    return Err(Error::InvalidConfig {
+                        name: "initial_state_draws",
+                        reason: format!(
+                            "trajectory {} began in a terminal state: the start-state control \
+                             variate needs every episode to take a step",
+                            first_index + c
+                        ),
+                    });
+                }
+                Some(initial_state_mean(
+                    spec.environment,
+                    model,
+                    draws,
+                    spec.seed,
+                    first_index + c,
+                ))
+            }
+            _ => None,
+        };
         let (targets, rows, in_order) = (
             &chunk.row_target_log_probs,
             &chunk.rows,
@@ -197,7 +219,12 @@ where
             };
             let (v_hat, q_hat) = match spec.model {
                 Some(model) => (
-                    model.state_value(&step.observation, horizon - t),
+                    // v̂ of step 0 is used only as DR's leading term, which the control variate
+                    // replaces.
+                    match start_value {
+                        Some(mean) if t == 0 => mean,
+                        _ => model.state_value(&step.observation, horizon - t),
+                    },
                     model.action_value(&step.observation, &step.action, horizon - t),
                 ),
                 None => (0.0, 0.0),
@@ -216,6 +243,26 @@ where
         offset += trajectory.len();
     }
     Ok(())
+}
+
+/// (1/M) Σ_m v̂_L(S₀^m) over the M initial states trajectory `index` draws for the control
+/// variate ([`InitialStateDraws`](super::InitialStateDraws)).
+fn initial_state_mean<E: Environment>(
+    environment: &E,
+    model: &dyn ValueModel<E::Observation, E::Action>,
+    draws: super::InitialStateDraws<'_>,
+    seed: u64,
+    index: usize,
+) -> f64 {
+    let mut path = Vec::with_capacity(draws.stream.len() + 1);
+    path.extend_from_slice(draws.stream);
+    path.push(index as u64);
+    let mut rng = rng_for(seed, &path);
+    let horizon = environment.horizon();
+    let sum: f64 = (0..draws.draws)
+        .map(|_| model.state_value(&environment.observe(&environment.reset(&mut rng)), horizon))
+        .sum();
+    sum / draws.draws as f64
 }
 
 /// Fills `chunk.rows` from `chunk.row_trajectories`: the rows of each trajectory, in the order
