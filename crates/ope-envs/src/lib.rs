@@ -55,6 +55,7 @@ mod dynamic_programming;
 mod error;
 mod gridworld;
 mod ground_truth;
+mod initial_state;
 mod tabular;
 
 pub use acrobot::{Acrobot, AcrobotConfig};
@@ -66,4 +67,5 @@ pub use ground_truth::{
     CHUNK_SIZE, DEFAULT_N_ROLLOUTS, MonteCarloValue, monte_carlo_value,
     monte_carlo_value_with_progress,
 };
+pub use initial_state::{InitialStateShare, initial_state_share};
 pub use tabular::{Outcome, PROBABILITY_TOLERANCE, TabularMdp, TabularMdpBuilder};

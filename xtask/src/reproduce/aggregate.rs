@@ -74,8 +74,14 @@ pub(crate) struct Results {
     /// Tabular domains: the exact per-trajectory MSEs of MC and of the best softmax behavior
     /// policies.
     pub(crate) exact: Option<ExactBaselines>,
-    /// Unbiasedness experiments: the test at every iteration.
+    /// Unbiasedness experiments: the test at every iteration, of the first method.
     pub(crate) unbiasedness: Option<bps::UnbiasednessCheck>,
+    /// Unbiasedness experiments: the same test of every other method, by key.
+    #[serde(default)]
+    pub(crate) other_unbiasedness: BTreeMap<String, bps::UnbiasednessCheck>,
+    /// Continuous comparisons: the initial state's share of Var(g) by nested Monte Carlo.
+    #[serde(default)]
+    pub(crate) initial_state: Option<ope_envs::InitialStateShare>,
 }
 
 /// The mean and sample variance (0 for one value) of `values`.
@@ -125,6 +131,7 @@ pub(crate) fn aggregate(
     experiment: &Experiment,
     truth: Truth,
     exact: Option<ExactBaselines>,
+    initial_state: Option<ope_envs::InitialStateShare>,
     trials: &BTreeMap<String, Vec<TrialRecord>>,
 ) -> anyhow::Result<Results> {
     let iterations = experiment.iterations;
@@ -221,16 +228,22 @@ pub(crate) fn aggregate(
         }
         methods.insert(method.key.clone(), results);
     }
-    let unbiasedness = if experiment.purpose == Purpose::Unbiasedness {
-        let records = &trials[&experiment.methods[0].key];
-        let estimates: Vec<Vec<f64>> = records.iter().map(|r| r.estimates.clone()).collect();
-        Some(bps::check_estimates(
+    let check = |key: &str| -> anyhow::Result<bps::UnbiasednessCheck> {
+        let estimates: Vec<Vec<f64>> = trials[key].iter().map(|r| r.estimates.clone()).collect();
+        Ok(bps::check_estimates(
             &estimates,
             &n_trajectories,
             truth.value,
             truth.std_error,
             0.99,
         )?)
+    };
+    let mut other_unbiasedness = BTreeMap::new();
+    let unbiasedness = if experiment.purpose == Purpose::Unbiasedness {
+        for method in &experiment.methods[1..] {
+            other_unbiasedness.insert(method.key.clone(), check(&method.key)?);
+        }
+        Some(check(&experiment.methods[0].key)?)
     } else {
         None
     };
@@ -242,6 +255,8 @@ pub(crate) fn aggregate(
         methods,
         exact,
         unbiasedness,
+        other_unbiasedness,
+        initial_state,
     })
 }
 
@@ -391,7 +406,7 @@ mod tests {
             value: 1.0,
             std_error: 0.0,
         };
-        let results = aggregate(&experiment, truth, None, &trials).unwrap();
+        let results = aggregate(&experiment, truth, None, None, &trials).unwrap();
         let close = |a: f64, b: f64| (a - b).abs() < 1e-12;
         let mc = &results.methods["mc"];
         // Iteration 0: squared errors 0.25, 0.25, 0 → MSE 1/6; sample variance 1/48, standard
@@ -469,7 +484,7 @@ mod tests {
             value: 2.0,
             std_error: 0.5,
         };
-        let results = aggregate(&experiment, truth, None, &trials).unwrap();
+        let results = aggregate(&experiment, truth, None, None, &trials).unwrap();
         let close = |a: f64, b: f64| (a - b).abs() < 1e-12;
         let (mc, bpg) = (&results.methods["mc"], &results.methods["bpg"]);
         assert!(

@@ -2,7 +2,9 @@
 //! profiles, and seeding in one place ([`trial_seed`]).
 
 use bps::UpdateConfig;
-pub(crate) use bps_cli::search::{MethodKind, batch_size, default_step_size, default_update};
+pub(crate) use bps_cli::search::{
+    MethodKind, batch_size, default_initial_state_draws, default_step_size, default_update,
+};
 use serde::{Deserialize, Serialize};
 
 use crate::domains::Domain;
@@ -67,6 +69,10 @@ pub(crate) struct Experiment {
     pub(crate) batch_size: usize,
     /// The run seed every trial seed derives from.
     pub(crate) seed: u64,
+    /// Continuous comparisons: (N initial states, n returns from each) of the nested Monte
+    /// Carlo that measures the initial state's share of Var(g) (SPEC §3.12).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub(crate) initial_state_share: Option<[usize; 2]>,
 }
 
 /// The budget of a profile for one kind of experiment: (trials, iterations).
@@ -87,6 +93,15 @@ impl Profile {
             (Profile::Quick, false) => (10, 30),
             (Profile::Full, true) => (200, 300),
             (Profile::Full, false) => (50, 150),
+        }
+    }
+
+    /// (N, n) of the nested Monte Carlo of the initial state's share on a continuous domain:
+    /// N initial states, n returns from each (quick: 2,400 roll-outs, under a second).
+    fn initial_state_budget(self) -> [usize; 2] {
+        match self {
+            Profile::Quick => [400, 6],
+            Profile::Full => [2000, 8],
         }
     }
 
@@ -186,10 +201,21 @@ fn sweep_methods(domain: Domain) -> Vec<Method> {
     methods
 }
 
+/// DR-BPG with the domain's default rule for per-decision estimators and `initial_state_draws`
+/// initial states per trajectory for the start-state control variate (0 = off).
+fn dr_bpg(domain: Domain, policy: &str, initial_state_draws: usize) -> MethodKind {
+    MethodKind::DrBpg {
+        update: default_update(domain, policy, true),
+        initial_state_draws,
+    }
+}
+
 /// The methods of a comparison experiment on `domain` with `policy`: MC, BPG with the default
 /// rule, BPG with the other rule ([`other_update`]), and the domain's other methods
 /// (Oracle-CEM on the 4x4 gridworld; on-policy DR, DR-BPG and PDIS-BPG on the stochastic
-/// gridworld).
+/// gridworld; on the continuous domains on-policy DR and DR-BPG with the start-state control
+/// variate (SPEC §3.12) and DR-BPG without it, `dr-bpg-plain`, whose MSE cannot go below the
+/// initial state's share; on-policy DR without it is Monte Carlo to rounding and is not run).
 fn comparison_methods(domain: Domain, policy: &str) -> Vec<Method> {
     let mut methods = vec![
         Method::new("mc", MethodKind::Mc),
@@ -207,12 +233,29 @@ fn comparison_methods(domain: Domain, policy: &str) -> Vec<Method> {
         Domain::StochasticGridworld => {
             let update = default_update(domain, policy, true);
             methods.extend([
-                Method::new("dr", MethodKind::Dr),
-                Method::new("dr-bpg", MethodKind::DrBpg { update }),
+                Method::new(
+                    "dr",
+                    MethodKind::Dr {
+                        initial_state_draws: 0,
+                    },
+                ),
+                Method::new("dr-bpg", dr_bpg(domain, policy, 0)),
                 Method::new("pdis-bpg", MethodKind::PdisBpg { update }),
             ]);
         }
-        Domain::CartPoleSwingUp | Domain::Acrobot => {}
+        Domain::CartPoleSwingUp | Domain::Acrobot => {
+            let draws = default_initial_state_draws(domain);
+            methods.extend([
+                Method::new(
+                    "dr",
+                    MethodKind::Dr {
+                        initial_state_draws: draws,
+                    },
+                ),
+                Method::new("dr-bpg", dr_bpg(domain, policy, draws)),
+                Method::new("dr-bpg-plain", dr_bpg(domain, policy, 0)),
+            ]);
+        }
     }
     methods
 }
@@ -230,6 +273,7 @@ pub(crate) fn experiments(profile: Profile, seed: u64) -> Vec<Experiment> {
             iterations: budget.1,
             batch_size: batch_size(domain),
             seed,
+            initial_state_share: None,
         };
     let comparison = |name: &str, domain: Domain, policy: &str| Experiment {
         policy: policy.into(),
@@ -251,7 +295,10 @@ pub(crate) fn experiments(profile: Profile, seed: u64) -> Vec<Experiment> {
         ),
     ];
     for domain in [Domain::CartPoleSwingUp, Domain::Acrobot] {
-        list.push(comparison(domain.name(), domain, default_policy(domain)));
+        list.push(Experiment {
+            initial_state_share: Some(profile.initial_state_budget()),
+            ..comparison(domain.name(), domain, default_policy(domain))
+        });
     }
     for domain in Domain::ALL {
         list.push(experiment(
@@ -263,12 +310,19 @@ pub(crate) fn experiments(profile: Profile, seed: u64) -> Vec<Experiment> {
         ));
     }
     for domain in Domain::ALL {
-        let update = default_update(domain, default_policy(domain), false);
+        let policy = default_policy(domain);
+        let update = default_update(domain, policy, false);
+        let mut methods = vec![Method::new("bpg", MethodKind::Bpg { update })];
+        // DR-BPG's model and control variate must not bias it either (SPEC §3.12).
+        if !domain.is_tabular() {
+            let draws = default_initial_state_draws(domain);
+            methods.push(Method::new("dr-bpg", dr_bpg(domain, policy, draws)));
+        }
         list.push(experiment(
             format!("unbiasedness-{}", domain.name()),
             Purpose::Unbiasedness,
             domain,
-            vec![Method::new("bpg", MethodKind::Bpg { update })],
+            methods,
             profile.unbiasedness_budget(domain),
         ));
     }

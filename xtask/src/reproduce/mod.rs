@@ -155,6 +155,7 @@ struct Prepared {
     hashes: Vec<u64>,
     truth: Truth,
     exact: Option<ExactBaselines>,
+    initial_state: Option<ope_envs::InitialStateShare>,
 }
 
 /// Loads `experiment`'s policy and ground truth (and, with `with_exact`, the exact MSEs of the
@@ -180,6 +181,12 @@ fn prepare(
     } else {
         None
     };
+    let initial_state = if with_exact {
+        run::initial_state_share(&setup, &experiment)
+            .with_context(|| format!("{name}: the initial state's share of the variance"))?
+    } else {
+        None
+    };
     Ok(Prepared {
         stored: StoredConfig {
             experiment: experiment.clone(),
@@ -193,6 +200,7 @@ fn prepare(
         hashes,
         truth,
         exact,
+        initial_state,
     })
 }
 
@@ -638,7 +646,7 @@ fn finish(
             let key = &experiment.methods[m].key;
             trials.entry(key.clone()).or_default().push(record);
         }
-        let results = aggregate::aggregate(experiment, p.truth, p.exact, &trials)?;
+        let results = aggregate::aggregate(experiment, p.truth, p.exact, p.initial_state, &trials)?;
         let dir = store::experiment_dir(out, &experiment.name);
         report::write_tables(&dir, &results)?;
         figures::draw(&dir, &results)?;

@@ -102,10 +102,22 @@ fn terminations(m: &MethodResults) -> String {
 /// The update rule of a method, as in `bps bpg` (`sgd(α=1e-4)`, `natural(κ=0.01)`), or
 /// "—" for a method without one.
 fn rule(kind: &MethodKind) -> String {
-    match kind {
-        MethodKind::Bpg { update }
-        | MethodKind::PdisBpg { update }
-        | MethodKind::DrBpg { update } => update.to_string(),
+    let control = |draws: usize| {
+        if draws > 0 {
+            format!(", start-state CV M={draws}")
+        } else {
+            String::new()
+        }
+    };
+    match *kind {
+        MethodKind::Bpg { update } | MethodKind::PdisBpg { update } => update.to_string(),
+        MethodKind::DrBpg {
+            update,
+            initial_state_draws,
+        } => format!("{update}{}", control(initial_state_draws)),
+        MethodKind::Dr {
+            initial_state_draws,
+        } if initial_state_draws > 0 => format!("—{}", control(initial_state_draws)),
         _ => "—".into(),
     }
 }
@@ -277,6 +289,10 @@ fn comparison_section(results: &Results, text: &mut String) {
         }
     }
     truth_error_note(results, text);
+    if let Some(share) = &results.initial_state {
+        text.push('\n');
+        text.push_str(&initial_state_paragraph(results, share));
+    }
     if let Some(exact) = &results.exact {
         text.push('\n');
         text.push_str(&exact_paragraph(results, exact));
@@ -372,13 +388,31 @@ fn unbiasedness_section(results: &Results, text: &mut String) {
     let Some(check) = &results.unbiasedness else {
         return;
     };
-    let method = &results.config.methods[0];
-    let m = &results.methods[&method.key];
     let _ = writeln!(
         text,
         "![Mean estimate against the truth]({}/unbiasedness.png)\n",
         results.experiment
     );
+    for (i, method) in results.config.methods.iter().enumerate() {
+        let check = if i == 0 {
+            Some(check)
+        } else {
+            results.other_unbiasedness.get(&method.key)
+        };
+        if let Some(check) = check {
+            method_unbiasedness(results, method, check, text);
+        }
+    }
+}
+
+/// The unbiasedness test of one method: a table of iterations and the verdict.
+fn method_unbiasedness(
+    results: &Results,
+    method: &super::config::Method,
+    check: &bps::UnbiasednessCheck,
+    text: &mut String,
+) {
+    let m = &results.methods[&method.key];
     let _ = writeln!(
         text,
         "Method `{}` with update rule {}, as in the comparison experiments.\n",
@@ -439,6 +473,40 @@ fn unbiasedness_section(results: &Results, text: &mut String) {
             m.unreliable_trials, m.n_trials
         );
     }
+}
+
+/// The initial state's share of Var(g), the floor it sets, and how much of MC's variance each
+/// method removed (SPEC §3.12).
+fn initial_state_paragraph(results: &Results, share: &ope_envs::InitialStateShare) -> String {
+    let mut text = format!(
+        "**The initial state's share of the variance.** Var(E[g | S₀]) / Var(g) = {} ± {} (standard error) under πe, by nested Monte Carlo ({} initial states × {} returns each; between-start variance {} less the within-start variance {} / {}). Every estimator with E[· | S₀] = v(S₀) — IS, PDIS, and DR with any fixed model, under any behavior policy — has a per-trajectory MSE of at least this share of MC's; only the start-state control variate (`start-state CV`, which draws M further initial states from the simulator's reset per trajectory, SPEC §3.12) can go below it.\n\nShare of MC's per-trajectory MSE each method removed (1 − ratio, 95% interval):",
+        sig(share.share),
+        sig(share.share_std_error),
+        share.n_starts,
+        share.n_returns,
+        sig(share.between_variance + share.within_variance / share.n_returns as f64),
+        sig(share.within_variance),
+        share.n_returns,
+    );
+    for key in results.method_order.iter().filter(|k| *k != "mc") {
+        let m = &results.methods[key];
+        if let (Some(r), Some([lo, hi])) = (
+            m.relative_per_trajectory_mse,
+            m.relative_per_trajectory_mse_ci95,
+        ) {
+            let _ = write!(
+                text,
+                " {key} {} [{}, {}]{};",
+                sig(1.0 - r),
+                sig(1.0 - hi),
+                sig(1.0 - lo),
+                if measured(m) { "" } else { " (collapsed)" }
+            );
+        }
+    }
+    text.pop();
+    text.push_str(".\n");
+    text
 }
 
 fn exact_paragraph(results: &Results, exact: &super::run::ExactBaselines) -> String {

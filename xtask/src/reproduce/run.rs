@@ -100,6 +100,35 @@ pub(crate) fn truth(loaded: &Loaded, experiment: &Experiment) -> Result<Truth> {
     }
 }
 
+/// The initial state's share of Var(g) under πe by nested Monte Carlo, for an experiment that
+/// asks for it (SPEC §3.12); seeded from the experiment's seed and name.
+pub(crate) fn initial_state_share(
+    loaded: &Loaded,
+    experiment: &Experiment,
+) -> Result<Option<ope_envs::InitialStateShare>> {
+    let Some([n_starts, n_returns]) = experiment.initial_state_share else {
+        return Ok(None);
+    };
+    let seed = ope_core::seeding::derive_seed(
+        experiment.seed,
+        &[super::config::fnv1a(experiment.name.as_bytes()), u64::MAX],
+    );
+    let share = match loaded {
+        Loaded::Tabular { gridworld, policy } => {
+            ope_envs::initial_state_share(gridworld, policy, n_starts, n_returns, seed)
+        }
+        Loaded::CartPole {
+            environment,
+            policy,
+        } => ope_envs::initial_state_share(environment, policy, n_starts, n_returns, seed),
+        Loaded::Acrobot {
+            environment,
+            policy,
+        } => ope_envs::initial_state_share(environment, policy, n_starts, n_returns, seed),
+    };
+    Ok(Some(share?))
+}
+
 /// The exact per-trajectory MSEs of MC and of the best softmax behavior policies.
 pub(crate) fn exact_baselines(loaded: &Loaded) -> Result<Option<ExactBaselines>> {
     let Loaded::Tabular { gridworld, policy } = loaded else {
@@ -197,7 +226,7 @@ fn final_behavior_mse(
     let estimator = match method.kind {
         MethodKind::Mc | MethodKind::Bpg { .. } | MethodKind::OracleCem => Estimator::Is,
         MethodKind::PdisBpg { .. } => Estimator::Pdis,
-        MethodKind::Dr | MethodKind::DrBpg { .. } => return Ok(None),
+        MethodKind::Dr { .. } | MethodKind::DrBpg { .. } => return Ok(None),
     };
     let oracle = ExactOracle::new(
         gridworld.mdp(),
