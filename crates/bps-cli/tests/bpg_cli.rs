@@ -214,9 +214,11 @@ fn bad_flags_are_rejected() {
     );
     assert_rejected(
         &[
-            "--domain", "acrobot", "--policy", "pie", "--method", "dr-bpg",
-        ],
-        "only the gridworlds",
+            &SMALL[..],
+            &["--method", "bpg", "--initial-state-draws", "8"],
+        ]
+        .concat(),
+        "--initial-state-draws has no effect on --method bpg",
     );
     assert_rejected(
         &["--domain", "mars", "--policy", "pi1"],
@@ -248,4 +250,55 @@ fn bad_flags_are_rejected() {
     ] {
         assert_rejected(&[&SMALL[..], flags].concat(), message);
     }
+}
+
+/// The JSON of a small continuous run: 2 iterations of 30 trajectories.
+fn cartpole(method: &str, extra: &[&str]) -> serde_json::Value {
+    let small = [
+        "--domain",
+        "cartpole-swingup",
+        "--policy",
+        "pie",
+        "--iterations",
+        "2",
+        "--batch",
+        "30",
+        "--json",
+        "--method",
+        method,
+    ];
+    let output = bpg(&[&small[..], extra].concat(), "2");
+    assert!(
+        output.status.success(),
+        "{method}: {}",
+        String::from_utf8_lossy(&output.stderr)
+    );
+    serde_json::from_slice(&output.stdout).unwrap()
+}
+
+fn batch_mean(json: &serde_json::Value, iteration: usize) -> f64 {
+    json["iterations"][iteration]["batch_mean"]
+        .as_f64()
+        .unwrap()
+}
+
+#[test]
+fn dr_bpg_runs_on_cartpole_with_a_model_of_earlier_batches_only() {
+    let dr_bpg = cartpole("dr-bpg", &[]);
+    assert_eq!(dr_bpg["method"], "dr-bpg");
+    assert_eq!(dr_bpg["initial_state_draws"], 32);
+    assert_eq!(dr_bpg["n_trajectories"], 60);
+    assert!(dr_bpg["estimate"].as_f64().unwrap().is_finite());
+    let mc = cartpole("mc", &[]);
+    assert_eq!(mc["initial_state_draws"], serde_json::Value::Null);
+    // The first batch is on-policy with v̂ = 0 (no earlier batch to fit on), so its DR values
+    // are the returns and, with v̂ = 0, the control variate adds 0: the same batch mean as MC
+    // on the same seed, to rounding.
+    assert!((batch_mean(&dr_bpg, 0) - batch_mean(&mc, 0)).abs() < 1e-9);
+    // From the second batch on, the model fitted on the first is used: the estimates move.
+    assert!((batch_mean(&dr_bpg, 1) - batch_mean(&mc, 1)).abs() > 1e-6);
+    let plain = cartpole("dr-bpg", &["--initial-state-draws", "0"]);
+    assert_eq!(plain["initial_state_draws"], 0);
+    assert!((batch_mean(&plain, 0) - batch_mean(&mc, 0)).abs() < 1e-9);
+    assert!((batch_mean(&plain, 1) - batch_mean(&dr_bpg, 1)).abs() > 1e-6);
 }
