@@ -120,6 +120,7 @@ fn every_experiment_runs_and_writes_parseable_outputs() {
         "unbiasedness-cartpole-swingup",
         "unbiasedness-acrobot",
     ];
+    assert!(report.contains("The initial state's share of the variance."));
     for name in experiments {
         assert!(
             report.contains(&format!("## {name}\n")),
@@ -131,6 +132,20 @@ fn every_experiment_runs_and_writes_parseable_outputs() {
                 .unwrap();
         assert_eq!(results["experiment"], name);
         assert!(results["truth"]["value"].as_f64().unwrap().is_finite());
+        if matches!(name, "cartpole-swingup" | "acrobot") {
+            // The DR methods and the initial state's share (SPEC §3.12).
+            for key in ["dr", "dr-bpg", "dr-bpg-plain"] {
+                assert!(results["methods"][key].is_object(), "{name}/{key}");
+            }
+            let share = results["initial_state"]["share"].as_f64().unwrap();
+            assert!(share.is_finite(), "{name}: share {share}");
+        }
+        if matches!(
+            name,
+            "unbiasedness-cartpole-swingup" | "unbiasedness-acrobot"
+        ) {
+            assert!(results["other_unbiasedness"]["dr-bpg"]["passed"].is_boolean());
+        }
         for (key, method) in results["methods"].as_object().unwrap() {
             for field in [
                 "n_trajectories",

@@ -19,7 +19,10 @@
 //! weights add). On-policy, variance is removed only by action terms: DR with q̂ equals
 //! g − Σ_t γ^t (q̂_k(S_t, A_t) − v̂_k(S_t)), the return minus its fitted dependence on the
 //! actions. No DR estimate removes the variance of the start state: E[DR | S_0] = v(S_0) for any
-//! fixed model, so Var(DR) ≥ Var(v(S_0)).
+//! fixed model, so Var(DR) ≥ Var(v(S_0)). Only a control variate on S_0 itself passes that
+//! floor: bps' start-state control variate (`bps::collect::InitialStateDraws`, SPEC §3.12)
+//! replaces v̂(S_0) by its mean over initial states drawn independently from a simulator's
+//! reset.
 
 mod action_value;
 mod features;
