@@ -383,6 +383,7 @@ mod tests {
             iterations: 2,
             batch_size: 10,
             seed: 0,
+            initial_state_share: None,
         };
         let mut trials = BTreeMap::new();
         trials.insert(
@@ -459,6 +460,7 @@ mod tests {
             iterations: 2,
             batch_size: 10,
             seed: 0,
+            initial_state_share: None,
         };
         let with = |method: &str, trial, means: [f64; 2], u: [f64; 2]| TrialRecord {
             batch_means: means.to_vec(),
