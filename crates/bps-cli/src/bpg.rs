@@ -40,7 +40,8 @@ impl Method {
         }
     }
 
-    fn has_update_rule(self) -> bool {
+    /// Whether the method takes an update rule (the BPG methods).
+    pub fn has_update_rule(self) -> bool {
         matches!(self, Method::Bpg | Method::PdisBpg | Method::DrBpg)
     }
 }
@@ -52,6 +53,28 @@ pub enum Rule {
     Sgd,
     /// A natural-gradient trust-region step.
     Natural,
+}
+
+/// The update-rule flags of `bps bpg` (keyword arguments of the Python module's `search`).
+#[derive(clap::Args, Debug, Clone, Copy, Default)]
+pub struct UpdateFlags {
+    /// The update rule: sgd (θ − αĝ) or natural (a natural-gradient trust-region step).
+    /// Default: the rule the reproduce experiments use for this domain (natural with κ = 0.005
+    /// on the continuous domains, sgd on the gridworlds); --step-size alone means sgd, and
+    /// --kl-radius or --kappa alone mean natural.
+    #[arg(long, value_enum)]
+    pub update: Option<Rule>,
+    /// sgd's α (default: the step size the reproduce experiments use for this domain, policy
+    /// and method).
+    #[arg(long, allow_hyphen_values = true)]
+    pub step_size: Option<f64>,
+    /// natural's fixed trust-region radius δ (a mean per-state KL).
+    #[arg(long, allow_hyphen_values = true)]
+    pub kl_radius: Option<f64>,
+    /// natural's automatic radius δ = κ·Var̂(OPE)/(2·mean(OPE²)·T̄): the share κ of the
+    /// batch's variance one step may cost (default 0.005).
+    #[arg(long, allow_hyphen_values = true)]
+    pub kappa: Option<f64>,
 }
 
 /// Flags of `bps bpg`.
@@ -73,23 +96,9 @@ pub struct Args {
     /// k, trajectories per iteration (default SPEC §4's: 100 on the gridworlds, 500 otherwise).
     #[arg(long, value_parser = parse_count)]
     batch: Option<usize>,
-    /// The update rule: sgd (θ − αĝ) or natural (a natural-gradient trust-region step).
-    /// Default: the rule the reproduce experiments use for this domain (natural with κ = 0.005
-    /// on the continuous domains, sgd on the gridworlds); --step-size alone means sgd, and
-    /// --kl-radius or --kappa alone mean natural.
-    #[arg(long, value_enum)]
-    update: Option<Rule>,
-    /// sgd's α (default: the step size the reproduce experiments use for this domain, policy
-    /// and method).
-    #[arg(long, allow_hyphen_values = true)]
-    step_size: Option<f64>,
-    /// natural's fixed trust-region radius δ (a mean per-state KL).
-    #[arg(long, allow_hyphen_values = true)]
-    kl_radius: Option<f64>,
-    /// natural's automatic radius δ = κ·Var̂(OPE)/(2·mean(OPE²)·T̄): the share κ of the
-    /// batch's variance one step may cost (default 0.005).
-    #[arg(long, allow_hyphen_values = true)]
-    kappa: Option<f64>,
+    /// The update rule and its settings.
+    #[command(flatten)]
+    update: UpdateFlags,
     /// The run's seed.
     #[arg(long, default_value_t = 0, value_parser = parse_seed)]
     seed: u64,
@@ -135,12 +144,13 @@ struct JsonOutput<'a> {
 }
 
 /// The update rule the flags ask for, for a BPG method; `None` for a method without one (the
-/// flags are then refused).
-fn update_rule(
-    args: &Args,
-    domain: Domain,
-    per_decision: bool,
-    has_rule: bool,
+/// flags are then refused). `default` is the rule when no flag is given, `default_sgd` sgd's
+/// step size when only `--update sgd` is.
+pub fn update_rule(
+    args: &UpdateFlags,
+    method: Method,
+    default: UpdateConfig,
+    default_sgd: f64,
 ) -> Result<Option<UpdateConfig>> {
     let given = |flag: &str, value: Option<f64>| value.map(|v| (flag.to_string(), v));
     let flags: Vec<(String, f64)> = [
@@ -151,12 +161,12 @@ fn update_rule(
     .into_iter()
     .flatten()
     .collect();
-    if !has_rule {
+    if !method.has_update_rule() {
         if args.update.is_some() {
-            bail!("--update has no effect on --method {}", args.method.name());
+            bail!("--update has no effect on --method {}", method.name());
         }
         if let Some((flag, _)) = flags.first() {
-            bail!("{flag} has no effect on --method {}", args.method.name());
+            bail!("{flag} has no effect on --method {}", method.name());
         }
         return Ok(None);
     }
@@ -189,25 +199,35 @@ fn update_rule(
             radius: TrustRadius::Automatic { kappa },
             ..NaturalConfig::default()
         }),
-        (None, None, None, None) => default_update(domain, &args.policy, per_decision),
-        (Some(rule), None, None, None) => {
-            match (rule, default_update(domain, &args.policy, per_decision)) {
-                (Rule::Sgd, default @ UpdateConfig::Sgd(_))
-                | (Rule::Natural, default @ UpdateConfig::Natural(_)) => default,
-                // The continuous domains' sgd default is the step size the sweep found largest
-                // without collapse.
-                (Rule::Sgd, _) => {
-                    UpdateConfig::sgd(default_step_size(domain, &args.policy, per_decision))
-                }
-                (Rule::Natural, _) => UpdateConfig::Natural(NaturalConfig::default()),
-            }
-        }
+        (None, None, None, None) => default,
+        (Some(rule), None, None, None) => match (rule, default) {
+            (Rule::Sgd, default @ UpdateConfig::Sgd(_))
+            | (Rule::Natural, default @ UpdateConfig::Natural(_)) => default,
+            // The continuous domains' sgd default is the step size the sweep found largest
+            // without collapse.
+            (Rule::Sgd, _) => UpdateConfig::sgd(default_sgd),
+            (Rule::Natural, _) => UpdateConfig::Natural(NaturalConfig::default()),
+        },
         _ => unreachable!("every combination of the flags is covered above"),
     };
     Ok(Some(rule))
 }
 
-fn method_kind(method: Method, update: Option<UpdateConfig>) -> MethodKind {
+/// Refuses a batch of fewer than 2 trajectories and a run of no iteration.
+pub fn check_counts(batch: usize, iterations: usize) -> Result<()> {
+    if batch < 2 {
+        bail!(
+            "--batch must be at least 2 (the baseline and the standard error need two), got {batch}"
+        );
+    }
+    if iterations == 0 {
+        bail!("--iterations must be at least 1");
+    }
+    Ok(())
+}
+
+/// The method as data, with its update rule (which a BPG method must have).
+pub fn method_kind(method: Method, update: Option<UpdateConfig>) -> MethodKind {
     let rule = || update.expect("BPG methods have an update rule");
     match method {
         Method::Mc => MethodKind::Mc,
@@ -222,23 +242,21 @@ fn method_kind(method: Method, update: Option<UpdateConfig>) -> MethodKind {
 pub fn run(args: &Args) -> Result<()> {
     let domain = args.domain;
     let per_decision = matches!(args.method, Method::PdisBpg | Method::DrBpg);
-    let update = update_rule(args, domain, per_decision, args.method.has_update_rule())?;
+    let update = update_rule(
+        &args.update,
+        args.method,
+        default_update(domain, &args.policy, per_decision),
+        default_step_size(domain, &args.policy, per_decision),
+    )?;
     let kind = method_kind(args.method, update);
     if matches!(kind, MethodKind::DrBpg { .. }) && !domain.is_tabular() {
         bail!("dr-bpg needs a model of the MDP, which only the gridworlds have");
     }
     let batch = args.batch.unwrap_or_else(|| batch_size(domain));
-    if batch < 2 {
-        bail!(
-            "--batch must be at least 2 (the baseline and the standard error need two), got {batch}"
-        );
-    }
     let iterations = args
         .iterations
         .unwrap_or(if domain.is_tabular() { 100 } else { 50 });
-    if iterations == 0 {
-        bail!("--iterations must be at least 1");
-    }
+    check_counts(batch, iterations)?;
     let mut pool = rayon::ThreadPoolBuilder::new();
     match args.threads {
         Some(0) => bail!("--threads must be at least 1"),
@@ -267,45 +285,86 @@ pub fn run(args: &Args) -> Result<()> {
             })
         })
     })?;
-    let last = report.last();
-    let half = ope_core::stats::Z_95 * last.std_error;
-    let ci95 = [last.estimate - half, last.estimate + half];
     if args.json {
-        let output = JsonOutput {
+        let labels = RunLabels {
             method: args.method.name(),
             domain: domain.name(),
             policy: &args.policy,
             update,
             seed: args.seed,
             batch_size: batch,
-            estimate: last.estimate,
-            std_error: last.std_error,
-            ci95,
-            n_trajectories: last.n_trajectories,
-            n_steps: last.n_steps,
-            termination: report.termination.name(),
-            diagnostics: &report.diagnostics,
-            iterations: report
-                .records
-                .iter()
-                .map(|r| JsonIteration {
-                    iteration: r.iteration,
-                    n_trajectories: r.n_trajectories,
-                    estimate: r.estimate,
-                    batch_mean: r.batch_mean,
-                    uncentered_variance: r.uncentered_variance,
-                    kl_step: r.kl_step,
-                    trust_radius: r.trust_radius,
-                    effective_sample_size: r.effective_sample_size,
-                    update: r.update,
-                })
-                .collect(),
         };
-        println!("{}", serde_json::to_string(&output)?);
+        println!("{}", to_json(&labels, &report)?);
         return Ok(());
     }
-    print_summary(args, domain, update, &report, ci95);
+    print_summary(args, domain, update, &report, ci95(report.last()));
     Ok(())
+}
+
+/// The naive 95% interval of a run's last estimate (its terms are not independent).
+fn ci95(last: &bps::IterationRecord) -> [f64; 2] {
+    let half = ope_core::stats::Z_95 * last.std_error;
+    [last.estimate - half, last.estimate + half]
+}
+
+/// What a run was, as the `--json` output names it.
+#[derive(Debug, Clone, Copy)]
+pub struct RunLabels<'a> {
+    /// The method's name ([`Method::name`]).
+    pub method: &'a str,
+    /// The domain's name (or, from Python, the environment's class).
+    pub domain: &'a str,
+    /// The evaluation policy as given.
+    pub policy: &'a str,
+    /// The update rule of a BPG method.
+    pub update: Option<UpdateConfig>,
+    /// The run's seed.
+    pub seed: u64,
+    /// k, trajectories per iteration.
+    pub batch_size: usize,
+}
+
+/// One iteration's record as in the `--json` output's `iterations`.
+pub fn iteration_json(record: &bps::IterationRecord) -> Result<String> {
+    Ok(serde_json::to_string(&JsonIteration::from(record))?)
+}
+
+impl From<&bps::IterationRecord> for JsonIteration {
+    fn from(r: &bps::IterationRecord) -> Self {
+        JsonIteration {
+            iteration: r.iteration,
+            n_trajectories: r.n_trajectories,
+            estimate: r.estimate,
+            batch_mean: r.batch_mean,
+            uncentered_variance: r.uncentered_variance,
+            kl_step: r.kl_step,
+            trust_radius: r.trust_radius,
+            effective_sample_size: r.effective_sample_size,
+            update: r.update,
+        }
+    }
+}
+
+/// The `--json` output of a run: one JSON object, fields in the documented order.
+pub fn to_json(labels: &RunLabels<'_>, report: &bps::RunReport) -> Result<String> {
+    let last = report.last();
+    let output = JsonOutput {
+        method: labels.method,
+        domain: labels.domain,
+        policy: labels.policy,
+        update: labels.update,
+        seed: labels.seed,
+        batch_size: labels.batch_size,
+        estimate: last.estimate,
+        std_error: last.std_error,
+        ci95: ci95(last),
+        n_trajectories: last.n_trajectories,
+        n_steps: last.n_steps,
+        termination: report.termination.name(),
+        diagnostics: &report.diagnostics,
+        iterations: report.records.iter().map(JsonIteration::from).collect(),
+    };
+    Ok(serde_json::to_string(&output)?)
 }
 
 fn print_summary(

@@ -263,6 +263,15 @@ fn looks_like_a_path(policy: &str) -> bool {
 
 /// Reads a policy file (at most [`checkpoint::MAX_FILE_BYTES`]) and checks it fits `domain`.
 pub fn load_policy_file(domain: Domain, path: &Path) -> Result<DomainPolicy> {
+    let policy = read_policy_file(path)?;
+    check_fits(domain, &policy)
+        .with_context(|| format!("{} does not fit {}", path.display(), domain.name()))?;
+    Ok(policy)
+}
+
+/// Reads a policy file (at most [`checkpoint::MAX_FILE_BYTES`]) of any domain: a softmax
+/// table or a Gaussian MLP, as JSON or checkpoint.
+pub fn read_policy_file(path: &Path) -> Result<DomainPolicy> {
     let shown = path.display().to_string();
     if path.is_dir() {
         bail!("cannot read policy file {shown}: it is a directory");
@@ -272,12 +281,20 @@ pub fn load_policy_file(domain: Domain, path: &Path) -> Result<DomainPolicy> {
     let name = path
         .file_name()
         .map_or_else(String::new, |n| n.to_string_lossy().into_owned());
-    parse_policy(domain, &bytes, &shown, &name)
+    parse_any_policy(&bytes, &shown, &name)
+}
+
+/// A policy from a file's bytes, checked to fit `domain`.
+fn parse_policy(domain: Domain, bytes: &[u8], shown: &str, name: &str) -> Result<DomainPolicy> {
+    let policy = parse_any_policy(bytes, shown, name)?;
+    check_fits(domain, &policy)
+        .with_context(|| format!("{shown} does not fit {}", domain.name()))?;
+    Ok(policy)
 }
 
 /// A policy from a file's bytes: a checkpoint when it starts like one or is named `*.bin`,
 /// JSON otherwise; `shown` names it in messages.
-fn parse_policy(domain: Domain, bytes: &[u8], shown: &str, name: &str) -> Result<DomainPolicy> {
+fn parse_any_policy(bytes: &[u8], shown: &str, name: &str) -> Result<DomainPolicy> {
     if bytes.is_empty() {
         bail!(
             "{shown} is empty: a policy file is a softmax-table or gaussian-mlp JSON file, or a \
@@ -312,8 +329,6 @@ fn parse_policy(domain: Domain, bytes: &[u8], shown: &str, name: &str) -> Result
         let text = text.strip_prefix('\u{feff}').unwrap_or(text);
         parse_json_policy(text).with_context(|| shown.to_owned())?
     };
-    check_fits(domain, &policy)
-        .with_context(|| format!("{shown} does not fit {}", domain.name()))?;
     Ok(policy)
 }
 
@@ -348,7 +363,7 @@ fn parse_json_policy(text: &str) -> Result<DomainPolicy> {
 }
 
 /// Checks that a policy is of the domain's kind and shape.
-fn check_fits(domain: Domain, policy: &DomainPolicy) -> Result<()> {
+pub fn check_fits(domain: Domain, policy: &DomainPolicy) -> Result<()> {
     match (policy, domain.n_states(), domain.observation_dim()) {
         (DomainPolicy::Table(table), Some(n_states), _) => {
             table.check_shape(n_states, Gridworld::N_ACTIONS)?;

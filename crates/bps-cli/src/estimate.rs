@@ -7,7 +7,7 @@
 use std::path::PathBuf;
 
 use anyhow::Result;
-use ope_core::Estimator;
+use ope_core::{Estimate, Estimator};
 use ope_data::LoggedData;
 
 use crate::args::EstimatorArg;
@@ -42,23 +42,41 @@ struct JsonOutput {
     n_trajectories: usize,
 }
 
+/// The estimate of `estimator` from `data` with discount `gamma` in [0, 1].
+pub fn estimate(data: &LoggedData, estimator: Estimator, gamma: f64) -> Result<Estimate> {
+    check_gamma(gamma)?;
+    Ok(data.estimate(estimator, gamma)?)
+}
+
+/// Refuses a discount outside [0, 1] (before any data is read).
+pub fn check_gamma(gamma: f64) -> Result<()> {
+    if !(0.0..=1.0).contains(&gamma) {
+        anyhow::bail!("--gamma must lie in [0, 1], got {gamma}");
+    }
+    Ok(())
+}
+
+/// The `--json` output of an estimate: one JSON object with the keys estimator, estimate,
+/// std_error, ci95 and n_trajectories, in that order (the Python module returns the same).
+pub fn to_json(estimate: &Estimate) -> Result<String> {
+    let output = JsonOutput {
+        estimator: estimate.estimator.name(),
+        estimate: estimate.value,
+        std_error: estimate.std_error,
+        ci95: estimate.ci95,
+        n_trajectories: estimate.n_trajectories,
+    };
+    Ok(serde_json::to_string(&output)?)
+}
+
 /// Runs `bps estimate`.
 pub fn run(args: &Args) -> Result<()> {
     let estimator = Estimator::from(args.estimator);
-    if !(0.0..=1.0).contains(&args.gamma) {
-        anyhow::bail!("--gamma must lie in [0, 1], got {}", args.gamma);
-    }
+    check_gamma(args.gamma)?;
     let data = LoggedData::load(&args.data)?;
-    let estimate = data.estimate(estimator, args.gamma)?;
+    let estimate = estimate(&data, estimator, args.gamma)?;
     if args.json {
-        let output = JsonOutput {
-            estimator: estimator.name(),
-            estimate: estimate.value,
-            std_error: estimate.std_error,
-            ci95: estimate.ci95,
-            n_trajectories: estimate.n_trajectories,
-        };
-        println!("{}", serde_json::to_string(&output)?);
+        println!("{}", to_json(&estimate)?);
     } else {
         let n = estimate.n_trajectories;
         println!(

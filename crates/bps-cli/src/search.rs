@@ -121,13 +121,17 @@ pub fn run_search(
     }
 }
 
-type BoxedModel<O, A> = Box<dyn ope_models::LearnedModel<O, A>>;
+/// A learned model of an environment, for the DR methods.
+pub type BoxedModel<O, A> = Box<dyn ope_models::LearnedModel<O, A>>;
 
-fn no_model<O, A>() -> Result<BoxedModel<O, A>> {
+/// The model factory of an environment without one: DR methods are refused.
+pub fn no_model<O, A>() -> Result<BoxedModel<O, A>> {
     bail!("DR methods need a tabular domain (a model of the MDP)")
 }
 
-fn run_generic<E, P>(
+/// Runs `spec` on any environment and evaluation policy (the Python module's environments);
+/// `model` makes the DR methods' model when one is asked for.
+pub fn run_generic<E, P>(
     environment: &E,
     policy: &P,
     spec: &RunSpec,
