@@ -1,0 +1,292 @@
+//! A Python object with gymnasium's API as an [`Environment`]: Rust drives the episode and calls
+//! `reset(seed=...)` and `step(action)` one at a time, attaching to the interpreter (taking the
+//! GIL) only for the call.
+//!
+//! `reset` cannot fail in the [`Environment`] trait, and `step` fails with a Rust error: the
+//! Python exception is kept here, with its traceback, and raised by the caller when the run
+//! stops ([`PyEnv::take_error`]). Once an exception is kept, every further step fails at once,
+//! so the run stops at the next step.
+
+use std::marker::PhantomData;
+use std::sync::Mutex;
+
+use ope_core::{Environment, Transition};
+use pyo3::exceptions::{PyTypeError, PyValueError};
+use pyo3::prelude::*;
+use pyo3::sync::PyOnceLock;
+use pyo3::types::{PyDict, PyFloat, PyInt, PyList};
+use rand::{Rng, RngExt};
+
+/// An observation or action as it crosses to Python: a state index (softmax tables) or a
+/// vector of floats (Gaussian MLPs).
+pub(crate) trait PyValue: Clone + Default + Send + Sync + Sized {
+    /// Reads a value from Python; `size` is the number of states (an index) or the length (a
+    /// vector); `what` names it in messages.
+    fn extract(value: &Bound<'_, PyAny>, size: usize, what: &str) -> PyResult<Self>;
+    /// The value for Python.
+    fn to_python<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyAny>>;
+    /// A stand-in observation for an episode whose `reset` raised (it is never stepped).
+    fn placeholder(size: usize) -> Self;
+}
+
+impl PyValue for usize {
+    fn extract(value: &Bound<'_, PyAny>, size: usize, what: &str) -> PyResult<Self> {
+        // Python floats and bools are refused: a table is indexed by integer states.
+        if value.is_instance_of::<PyFloat>() || value.is_instance_of::<pyo3::types::PyBool>() {
+            return Err(PyTypeError::new_err(format!(
+                "{what} must be an integer state index for a SoftmaxTable policy, got {}",
+                type_name(value)
+            )));
+        }
+        let index: i64 = value.extract().map_err(|_| {
+            PyTypeError::new_err(format!(
+                "{what} must be an integer state index for a SoftmaxTable policy, got {}",
+                type_name(value)
+            ))
+        })?;
+        if index < 0 || index as u64 >= size as u64 {
+            return Err(PyValueError::new_err(format!(
+                "{what} {index} is outside the policy's states 0..{size}"
+            )));
+        }
+        Ok(index as usize)
+    }
+
+    fn to_python<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyAny>> {
+        Ok(PyInt::new(py, *self).into_any())
+    }
+
+    fn placeholder(_size: usize) -> Self {
+        0
+    }
+}
+
+impl PyValue for Vec<f64> {
+    fn extract(value: &Bound<'_, PyAny>, size: usize, what: &str) -> PyResult<Self> {
+        let vector = float_vector(value, what)?;
+        if vector.len() != size {
+            return Err(PyValueError::new_err(format!(
+                "{what} has {} components, but the policy expects {size}",
+                vector.len()
+            )));
+        }
+        Ok(vector)
+    }
+
+    fn to_python<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyAny>> {
+        numpy_array(py, self)
+    }
+
+    fn placeholder(size: usize) -> Self {
+        vec![0.0; size]
+    }
+}
+
+/// The name of a Python object's type, for messages.
+pub(crate) fn type_name(value: &Bound<'_, PyAny>) -> String {
+    value
+        .get_type()
+        .name()
+        .map_or_else(|_| "an object".to_string(), |n| n.to_string())
+}
+
+/// A 1-D array-like of finite floats (a NumPy array of any float dtype, a list).
+pub(crate) fn float_vector(value: &Bound<'_, PyAny>, what: &str) -> PyResult<Vec<f64>> {
+    let wrong = || {
+        PyTypeError::new_err(format!(
+            "{what} must be a 1-D array of floats, got {}",
+            type_name(value)
+        ))
+    };
+    if value.is_instance_of::<PyInt>() || value.is_instance_of::<PyFloat>() {
+        return Err(wrong());
+    }
+    // `tolist` turns a NumPy array into Python floats in one call (much faster than iterating).
+    let list = match value.getattr("tolist") {
+        Ok(tolist) => tolist.call0()?,
+        Err(_) => value.clone(),
+    };
+    let vector: Vec<f64> = list.extract().map_err(|_| wrong())?;
+    if let Some(bad) = vector.iter().find(|v| !v.is_finite()) {
+        return Err(PyValueError::new_err(format!("{what} is not finite: {bad}")));
+    }
+    Ok(vector)
+}
+
+/// A float64 NumPy array holding `values`.
+pub(crate) fn numpy_array<'py>(py: Python<'py>, values: &[f64]) -> PyResult<Bound<'py, PyAny>> {
+    static ARRAY: PyOnceLock<Py<PyAny>> = PyOnceLock::new();
+    let array = ARRAY.get_or_try_init(py, || -> PyResult<_> {
+        Ok(py.import("numpy")?.getattr("array")?.unbind())
+    })?;
+    array.bind(py).call1((PyList::new(py, values)?, "float64"))
+}
+
+/// One episode's state: the last observation, or a failed `reset`.
+#[derive(Debug, Clone)]
+pub(crate) struct EpisodeState<O> {
+    observation: O,
+    failed: bool,
+}
+
+/// A Python environment with gymnasium's API, for a policy whose observations and actions are
+/// `O` and `A`.
+pub(crate) struct PyEnv<O, A> {
+    env: Py<PyAny>,
+    horizon: usize,
+    discount: f64,
+    observation_size: usize,
+    /// The first Python exception of the run.
+    error: Mutex<Option<PyErr>>,
+    values: PhantomData<fn() -> (O, A)>,
+}
+
+impl<O: PyValue, A: PyValue> PyEnv<O, A> {
+    /// `env` capped at `horizon` steps, with discount γ, for observations of `observation_size`
+    /// (states of a table, the length of a vector).
+    pub(crate) fn new(env: Py<PyAny>, horizon: usize, discount: f64, observation_size: usize) -> Self {
+        Self {
+            env,
+            horizon,
+            discount,
+            observation_size,
+            error: Mutex::new(None),
+            values: PhantomData,
+        }
+    }
+
+    /// The Python exception that stopped the run, if one did.
+    pub(crate) fn take_error(&self) -> Option<PyErr> {
+        self.error.lock().map_or(None, |mut e| e.take())
+    }
+
+    fn failed(&self) -> bool {
+        self.error.lock().map_or(true, |e| e.is_some())
+    }
+
+    fn keep(&self, error: PyErr) {
+        if let Ok(mut kept) = self.error.lock() {
+            kept.get_or_insert(error);
+        }
+    }
+
+    fn call_reset(&self, seed: u64) -> PyResult<O> {
+        Python::attach(|py| {
+            let kwargs = PyDict::new(py);
+            kwargs.set_item("seed", seed)?;
+            let result = self.env.bind(py).call_method("reset", (), Some(&kwargs))?;
+            let (observation, _info): (Bound<'_, PyAny>, Bound<'_, PyAny>) =
+                result.extract().map_err(|_| {
+                    PyTypeError::new_err(format!(
+                        "reset(seed=...) must return (observation, info), got {}",
+                        type_name(&result)
+                    ))
+                })?;
+            O::extract(&observation, self.observation_size, "the observation from reset")
+        })
+    }
+
+    fn call_step(&self, action: &A) -> PyResult<(O, Transition)> {
+        Python::attach(|py| {
+            let result = self
+                .env
+                .bind(py)
+                .call_method1("step", (action.to_python(py)?,))?;
+            type StepResult<'py> = (
+                Bound<'py, PyAny>,
+                f64,
+                bool,
+                bool,
+                Bound<'py, PyAny>,
+            );
+            let (observation, reward, terminated, truncated, _info): StepResult<'_> =
+                result.extract().map_err(|_| {
+                    PyTypeError::new_err(format!(
+                        "step(action) must return (observation, reward, terminated, truncated, \
+                         info) with a float reward and bool flags, got {}",
+                        type_name(&result)
+                    ))
+                })?;
+            if !reward.is_finite() {
+                return Err(PyValueError::new_err(format!(
+                    "step(action) returned a reward that is not finite: {reward}"
+                )));
+            }
+            let observation =
+                O::extract(&observation, self.observation_size, "the observation from step")?;
+            // A truncated episode (gymnasium's time limit) ends like a terminal one.
+            let transition = Transition {
+                reward,
+                terminated: terminated || truncated,
+            };
+            Ok((observation, transition))
+        })
+    }
+}
+
+impl<O: PyValue, A: PyValue> Environment for PyEnv<O, A> {
+    type Observation = O;
+    type Action = A;
+    type State = EpisodeState<O>;
+
+    fn horizon(&self) -> usize {
+        self.horizon
+    }
+
+    fn discount(&self) -> f64 {
+        self.discount
+    }
+
+    /// Calls `reset(seed=s)` with s drawn from the trajectory's own generator, so that a run is
+    /// deterministic for its seed.
+    fn reset<R: Rng + ?Sized>(&self, rng: &mut R) -> Self::State {
+        let seed = rng.random::<u64>() >> 1;
+        if self.failed() {
+            return EpisodeState {
+                observation: O::placeholder(self.observation_size),
+                failed: true,
+            };
+        }
+        match self.call_reset(seed) {
+            Ok(observation) => EpisodeState {
+                observation,
+                failed: false,
+            },
+            Err(error) => {
+                self.keep(error);
+                EpisodeState {
+                    observation: O::placeholder(self.observation_size),
+                    failed: true,
+                }
+            }
+        }
+    }
+
+    fn observe(&self, state: &Self::State) -> Self::Observation {
+        state.observation.clone()
+    }
+
+    fn step<R: Rng + ?Sized>(
+        &self,
+        state: &mut Self::State,
+        action: &Self::Action,
+        _rng: &mut R,
+    ) -> ope_core::Result<Transition> {
+        let python_failed = || ope_core::Error::InvalidAction {
+            reason: "the Python environment raised an exception".to_string(),
+        };
+        if state.failed || self.failed() {
+            return Err(python_failed());
+        }
+        match self.call_step(action) {
+            Ok((observation, transition)) => {
+                state.observation = observation;
+                Ok(transition)
+            }
+            Err(error) => {
+                self.keep(error);
+                Err(python_failed())
+            }
+        }
+    }
+}

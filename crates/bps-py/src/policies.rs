@@ -1,0 +1,355 @@
+//! The policy classes `SoftmaxTable` and `GaussianMlp`, thin wrappers of `ope_policies`' types
+//! that check every input before it reaches them (a wrong index or length is a Python
+//! exception, never a panic).
+
+use ope_core::Policy;
+use ope_policies::{Activation, GaussianMlp, MlpConfig, MlpWorkspace, SoftmaxTable};
+use pyo3::exceptions::{PyKeyError, PyValueError};
+use pyo3::prelude::*;
+use pyo3::types::PyDict;
+
+use crate::envs::{float_vector, numpy_array, type_name};
+use crate::rust_error;
+
+/// A softmax policy over a finite state and action space: π(a|s) = softmax(θ_s / τ)_a.
+#[pyclass(name = "SoftmaxTable", module = "bps", from_py_object)]
+#[derive(Debug, Clone)]
+pub(crate) struct PySoftmaxTable {
+    pub(crate) inner: SoftmaxTable,
+}
+
+fn check_index(index: usize, size: usize, what: &str) -> PyResult<()> {
+    if index >= size {
+        return Err(PyValueError::new_err(format!(
+            "{what} {index} is outside 0..{size}"
+        )));
+    }
+    Ok(())
+}
+
+#[pymethods]
+impl PySoftmaxTable {
+    /// A table from its logits θ, a 2-D array of shape (n_states, n_actions), and a temperature
+    /// τ > 0.
+    #[new]
+    #[pyo3(signature = (theta, temperature = 1.0))]
+    fn new(theta: &Bound<'_, PyAny>, temperature: f64) -> PyResult<Self> {
+        let rows: Vec<Bound<'_, PyAny>> = theta
+            .try_iter()
+            .map_err(|_| {
+                pyo3::exceptions::PyTypeError::new_err(format!(
+                    "theta must be a 2-D array of shape (n_states, n_actions), got {}",
+                    type_name(theta)
+                ))
+            })?
+            .collect::<PyResult<_>>()?;
+        let mut flat = Vec::new();
+        let mut n_actions = None;
+        for (s, row) in rows.iter().enumerate() {
+            let row = float_vector(row, &format!("theta[{s}]"))?;
+            match n_actions {
+                None => n_actions = Some(row.len()),
+                Some(n) if n != row.len() => {
+                    return Err(PyValueError::new_err(format!(
+                        "theta must be a 2-D array: row 0 has {n} actions, row {s} has {}",
+                        row.len()
+                    )));
+                }
+                Some(_) => {}
+            }
+            flat.extend(row);
+        }
+        let inner = SoftmaxTable::new(rows.len(), n_actions.unwrap_or(0), temperature, flat)
+            .map_err(rust_error)?;
+        Ok(Self { inner })
+    }
+
+    /// The number of states.
+    #[getter]
+    fn n_states(&self) -> usize {
+        self.inner.n_states()
+    }
+
+    /// The number of actions.
+    #[getter]
+    fn n_actions(&self) -> usize {
+        self.inner.n_actions()
+    }
+
+    /// The temperature τ.
+    #[getter]
+    fn temperature(&self) -> f64 {
+        self.inner.temperature()
+    }
+
+    /// π(a|s).
+    fn prob(&self, state: usize, action: usize) -> PyResult<f64> {
+        check_index(state, self.inner.n_states(), "state")?;
+        check_index(action, self.inner.n_actions(), "action")?;
+        Ok(self.inner.probabilities(state)[action])
+    }
+
+    /// log π(a|s).
+    fn log_prob(&self, state: usize, action: usize) -> PyResult<f64> {
+        check_index(state, self.inner.n_states(), "state")?;
+        check_index(action, self.inner.n_actions(), "action")?;
+        Ok(self.inner.log_probabilities(state)[action])
+    }
+
+    /// π(·|s), a NumPy array of n_actions probabilities.
+    fn probs<'py>(&self, py: Python<'py>, state: usize) -> PyResult<Bound<'py, PyAny>> {
+        check_index(state, self.inner.n_states(), "state")?;
+        numpy_array(py, self.inner.probabilities(state))
+    }
+
+    /// θ flattened state-major (θ[s·n_actions + a]), a NumPy array.
+    fn get_params<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyAny>> {
+        numpy_array(py, self.inner.theta())
+    }
+
+    /// Replaces θ by a flat array of n_states·n_actions logits (the layout of `get_params`).
+    fn set_params(&mut self, params: &Bound<'_, PyAny>) -> PyResult<()> {
+        let theta = float_vector(params, "params")?;
+        let table = SoftmaxTable::new(
+            self.inner.n_states(),
+            self.inner.n_actions(),
+            self.inner.temperature(),
+            theta,
+        )
+        .map_err(rust_error)?;
+        self.inner = table;
+        Ok(())
+    }
+
+    /// The table as the JSON of a policy file (`bps.load_policy` reads it back).
+    fn to_json(&self) -> String {
+        self.inner.to_json()
+    }
+
+    fn __repr__(&self) -> String {
+        format!(
+            "SoftmaxTable(n_states={}, n_actions={}, temperature={})",
+            self.inner.n_states(),
+            self.inner.n_actions(),
+            self.inner.temperature()
+        )
+    }
+}
+
+/// A Gaussian policy whose mean is a multilayer perceptron: a ~ N(μ(o), diag(σ²)), log σ a
+/// learned vector independent of the observation.
+#[pyclass(name = "GaussianMlp", module = "bps", from_py_object)]
+#[derive(Debug, Clone)]
+pub(crate) struct PyGaussianMlp {
+    pub(crate) inner: GaussianMlp,
+}
+
+fn activation(name: &str) -> PyResult<Activation> {
+    match name {
+        "tanh" => Ok(Activation::Tanh),
+        "relu" => Ok(Activation::Relu),
+        _ => Err(PyValueError::new_err(format!(
+            "unknown activation {name:?}: expected \"tanh\" or \"relu\""
+        ))),
+    }
+}
+
+impl PyGaussianMlp {
+    fn observation(&self, observation: &Bound<'_, PyAny>) -> PyResult<Vec<f64>> {
+        let o = float_vector(observation, "obs")?;
+        let dim = self.inner.observation_dim();
+        if o.len() != dim {
+            return Err(PyValueError::new_err(format!(
+                "obs has {} components, but the policy expects {dim}",
+                o.len()
+            )));
+        }
+        Ok(o)
+    }
+
+    fn action(&self, action: &Bound<'_, PyAny>) -> PyResult<Vec<f64>> {
+        let a = float_vector(action, "action")?;
+        let dim = self.inner.action_dim();
+        if a.len() != dim {
+            return Err(PyValueError::new_err(format!(
+                "action has {} components, but the policy expects {dim}",
+                a.len()
+            )));
+        }
+        Ok(a)
+    }
+}
+
+#[pymethods]
+impl PyGaussianMlp {
+    /// A network with Glorot-uniform weights drawn from `seed`, zero biases and log σ =
+    /// `log_std`.
+    #[new]
+    #[pyo3(signature = (obs_dim, action_dim, hidden = vec![32, 32], seed = 0, activation = "tanh", log_std = 0.0))]
+    fn new(
+        obs_dim: usize,
+        action_dim: usize,
+        hidden: Vec<usize>,
+        seed: u64,
+        activation: &str,
+        log_std: f64,
+    ) -> PyResult<Self> {
+        let config = MlpConfig::new(obs_dim, action_dim)
+            .with_hidden_sizes(hidden)
+            .with_activation(self::activation(activation)?)
+            .with_initial_log_std(log_std);
+        let mut rng = ope_core::seeding::rng_for(seed, &[]);
+        let inner = GaussianMlp::new(config, &mut rng).map_err(rust_error)?;
+        Ok(Self { inner })
+    }
+
+    /// A network from a dict of arrays named like the `state_dict()` of a PyTorch module with
+    /// `layers = nn.ModuleList([nn.Linear, ...])` and `log_std = nn.Parameter`:
+    /// `"layers.{l}.weight"` of shape (out, in) and `"layers.{l}.bias"` of shape (out,) for
+    /// l = 0, 1, ... from the observation side, and `"log_std"` of shape (action_dim,). The
+    /// hidden sizes are read from the shapes; the hidden layers use `activation`.
+    #[staticmethod]
+    #[pyo3(signature = (state_dict, activation = "tanh"))]
+    fn from_state_dict(state_dict: &Bound<'_, PyDict>, activation: &str) -> PyResult<Self> {
+        let get = |key: &str| -> PyResult<Bound<'_, PyAny>> {
+            state_dict
+                .get_item(key)?
+                .ok_or_else(|| PyKeyError::new_err(format!("state_dict has no {key:?}")))
+        };
+        let mut sizes: Vec<usize> = Vec::new();
+        let mut parameters = Vec::new();
+        let mut l = 0;
+        while state_dict.contains(format!("layers.{l}.weight"))? {
+            let key = format!("layers.{l}.weight");
+            let weight: Vec<Vec<f64>> = get(&key)?
+                .try_iter()?
+                .enumerate()
+                .map(|(j, row)| float_vector(&row?, &format!("{key}[{j}]")))
+                .collect::<PyResult<_>>()?;
+            let d_out = weight.len();
+            let d_in = weight.first().map_or(0, Vec::len);
+            if weight.iter().any(|row| row.len() != d_in) || d_out == 0 || d_in == 0 {
+                return Err(PyValueError::new_err(format!(
+                    "{key} must be a non-empty 2-D array of shape (out, in)"
+                )));
+            }
+            match sizes.last() {
+                None => sizes.push(d_in),
+                Some(&previous) if previous != d_in => {
+                    return Err(PyValueError::new_err(format!(
+                        "{key} has {d_in} inputs, but layer {} has {previous} outputs",
+                        l - 1
+                    )));
+                }
+                Some(_) => {}
+            }
+            sizes.push(d_out);
+            // Our layout is input-major: W[i·out + j] is PyTorch's weight[j][i].
+            for i in 0..d_in {
+                parameters.extend(weight.iter().map(|row| row[i]));
+            }
+            let bias_key = format!("layers.{l}.bias");
+            let bias = float_vector(&get(&bias_key)?, &bias_key)?;
+            if bias.len() != d_out {
+                return Err(PyValueError::new_err(format!(
+                    "{bias_key} has {} values, but {key} has {d_out} outputs",
+                    bias.len()
+                )));
+            }
+            parameters.extend(bias);
+            l += 1;
+        }
+        if sizes.is_empty() {
+            return Err(PyKeyError::new_err(
+                "state_dict has no \"layers.0.weight\": expected layers.{l}.weight, \
+                 layers.{l}.bias and log_std",
+            ));
+        }
+        let log_std = float_vector(&get("log_std")?, "log_std")?;
+        let action_dim = *sizes.last().expect("at least one layer");
+        if log_std.len() != action_dim {
+            return Err(PyValueError::new_err(format!(
+                "log_std has {} values, but the last layer has {action_dim} outputs",
+                log_std.len()
+            )));
+        }
+        parameters.extend(log_std);
+        let hidden = sizes[1..sizes.len() - 1].to_vec();
+        let config = MlpConfig::new(sizes[0], action_dim)
+            .with_hidden_sizes(hidden)
+            .with_activation(self::activation(activation)?);
+        let inner = GaussianMlp::from_parameters(config, parameters).map_err(rust_error)?;
+        Ok(Self { inner })
+    }
+
+    /// The length of an observation.
+    #[getter]
+    fn obs_dim(&self) -> usize {
+        self.inner.observation_dim()
+    }
+
+    /// The length of an action.
+    #[getter]
+    fn action_dim(&self) -> usize {
+        self.inner.action_dim()
+    }
+
+    /// The hidden layers' widths.
+    #[getter]
+    fn hidden(&self) -> Vec<usize> {
+        self.inner.config().hidden_sizes.clone()
+    }
+
+    /// The number of parameters.
+    #[getter]
+    fn n_params(&self) -> usize {
+        self.inner.n_parameters()
+    }
+
+    /// θ = [W_0, b_0, W_1, b_1, ..., log σ] as a flat NumPy array; W_l is input-major
+    /// (W_l[i·out + j] is the weight from input i to output j).
+    fn get_params<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyAny>> {
+        numpy_array(py, self.inner.parameters())
+    }
+
+    /// Replaces θ by a flat array in the layout of `get_params`.
+    fn set_params(&mut self, params: &Bound<'_, PyAny>) -> PyResult<()> {
+        let theta = float_vector(params, "params")?;
+        self.inner.set_parameters(&theta).map_err(rust_error)
+    }
+
+    /// μ(o), a NumPy array of action_dim values.
+    fn mean<'py>(&self, py: Python<'py>, obs: &Bound<'py, PyAny>) -> PyResult<Bound<'py, PyAny>> {
+        let o = self.observation(obs)?;
+        let mut mean = vec![0.0; self.inner.action_dim()];
+        self.inner
+            .mean_batch(&[o], &mut mean, &mut MlpWorkspace::default());
+        numpy_array(py, &mean)
+    }
+
+    /// log π(a|o), the log-density Σ_j [−½((a_j − μ_j)/σ_j)² − log σ_j − ½ ln 2π].
+    fn log_prob(&self, obs: &Bound<'_, PyAny>, action: &Bound<'_, PyAny>) -> PyResult<f64> {
+        let o = self.observation(obs)?;
+        let a = self.action(action)?;
+        Ok(Policy::<Vec<f64>, Vec<f64>>::log_prob(
+            &self.inner,
+            &o,
+            &a,
+            &mut MlpWorkspace::default(),
+        ))
+    }
+
+    /// π(a|o), the density exp(log_prob).
+    fn prob(&self, obs: &Bound<'_, PyAny>, action: &Bound<'_, PyAny>) -> PyResult<f64> {
+        Ok(self.log_prob(obs, action)?.exp())
+    }
+
+    fn __repr__(&self) -> String {
+        format!(
+            "GaussianMlp(obs_dim={}, action_dim={}, hidden={:?})",
+            self.inner.observation_dim(),
+            self.inner.action_dim(),
+            self.inner.config().hidden_sizes
+        )
+    }
+}
