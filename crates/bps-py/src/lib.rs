@@ -66,11 +66,19 @@ pub(crate) fn domain_policy(
     policy: &Bound<'_, PyAny>,
     domain: Option<Domain>,
 ) -> PyResult<DomainPolicy> {
-    if let Ok(table) = policy.extract::<PySoftmaxTable>() {
-        return Ok(DomainPolicy::Table(table.inner));
-    }
-    if let Ok(mlp) = policy.extract::<PyGaussianMlp>() {
-        return Ok(DomainPolicy::Gaussian(mlp.inner));
+    let object = if let Ok(table) = policy.extract::<PySoftmaxTable>() {
+        Some(DomainPolicy::Table(table.inner))
+    } else if let Ok(mlp) = policy.extract::<PyGaussianMlp>() {
+        Some(DomainPolicy::Gaussian(mlp.inner))
+    } else {
+        None
+    };
+    if let Some(object) = object {
+        if let Some(domain) = domain {
+            domains::check_fits(domain, &object)
+                .map_err(|e| rust_error(e.context(format!("the policy does not fit {}", domain.name()))))?;
+        }
+        return Ok(object);
     }
     match (policy.extract::<String>(), domain) {
         (Ok(name), Some(domain)) => {

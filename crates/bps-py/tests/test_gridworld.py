@@ -1,0 +1,62 @@
+"""A pure-Python copy of the 4x4 gridworld agrees with the built-in one within Monte Carlo
+error, for MC and BPG. Each check is a z-test at |z| < 4.5 (two-sided p ≈ 7e-6), with fixed
+seeds, against ρ(π1) computed exactly by dynamic programming (bps.exact_mse)."""
+
+import math
+
+import pytest
+
+import bps
+from conftest import PyGridworld
+
+Z = 4.5
+
+
+@pytest.fixture(scope="module")
+def pi1():
+    return bps.load_policy("pi1", domain="gridworld")
+
+
+@pytest.fixture(scope="module")
+def truth(pi1):
+    return bps.exact_mse("gridworld", pi1, pi1)["value"]
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_monte_carlo_on_the_python_gridworld_finds_the_exact_value(pi1, truth, seed):
+    result = bps.search(PyGridworld(), pi1, method="mc", iterations=1, batch=2000, seed=seed, horizon=100)
+    assert result["n_trajectories"] == 2000
+    assert abs(result["estimate"] - truth) < Z * result["std_error"]
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_bpg_on_the_python_gridworld_agrees_with_the_built_in_one(pi1, truth, seed):
+    python = bps.search(PyGridworld(), pi1, method="bpg", iterations=10, batch=100, seed=seed, horizon=100)
+    built_in = bps.search("gridworld", pi1, method="bpg", iterations=10, batch=100, seed=seed)
+    assert python.keys() == built_in.keys()
+    assert python["update"] == built_in["update"]
+    assert python["n_trajectories"] == built_in["n_trajectories"] == 1000
+    for run in (python, built_in):
+        assert abs(run["estimate"] - truth) < Z * run["std_error"]
+    spread = math.hypot(python["std_error"], built_in["std_error"])
+    assert abs(python["estimate"] - built_in["estimate"]) < Z * spread
+
+
+def test_a_python_run_is_deterministic_for_its_seed_and_seeds_each_reset(pi1):
+    records = []
+    env = PyGridworld()
+    first = bps.search(env, pi1, iterations=3, batch=20, seed=7, horizon=100, callback=records.append)
+    again = bps.search(PyGridworld(), pi1, iterations=3, batch=20, seed=7, horizon=100)
+    other = bps.search(PyGridworld(), pi1, iterations=3, batch=20, seed=8, horizon=100)
+    assert first == again
+    assert first["estimate"] != other["estimate"]
+    assert records == first["iterations"]
+    assert len(env.seeds) == 60 and len(set(env.seeds)) == 60
+    assert all(isinstance(s, int) and s >= 0 for s in env.seeds)
+
+
+def test_horizon_caps_the_episodes(pi1):
+    # With at most 2 steps no episode reaches the terminal cell (6 moves away).
+    result = bps.search(PyGridworld(), pi1, method="mc", iterations=1, batch=50, horizon=2)
+    assert result["n_steps"] == 100
+    assert result["estimate"] <= -2.0 + 1e-12 or result["estimate"] < 0
