@@ -254,10 +254,17 @@ impl PythonRun<'_> {
             .map_err(rust_error)?;
         let callback = self.callback;
         let spec = self.spec;
+        // The worker attaches once and detaches for the run, so that it keeps its Python
+        // thread state: each step's attach then only takes the GIL (an attach from a thread
+        // without one creates and destroys a thread state, several times the cost of a step).
         let report = py.detach(|| {
             pool.install(|| {
-                bps_cli::search::run_generic(&environment, &policy, &spec, no_model, &mut |r| {
-                    callback.call(r)
+                Python::attach(|py| {
+                    py.detach(|| {
+                        bps_cli::search::run_generic(&environment, &policy, &spec, no_model, &mut |r| {
+                            callback.call(r)
+                        })
+                    })
                 })
             })
         });
