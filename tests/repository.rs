@@ -16,6 +16,7 @@ const LAYERS: &[(&str, u32)] = &[
     ("bps-cli", 4),
     ("xtask", 5),
     ("bps-integration-tests", 5),
+    ("bps-py", 5),
 ];
 
 fn workspace_root() -> PathBuf {
