@@ -179,9 +179,9 @@ pub struct ExactJson {
     pub estimator: &'static str,
     /// ρ(πe).
     pub value: f64,
-    /// E[OPE²] under the behavior policy.
+    /// E\[OPE²\] under the behavior policy.
     pub second_moment: f64,
-    /// E[OPE²] − ρ², the MSE of one trajectory's estimate.
+    /// E\[OPE²\] − ρ², the MSE of one trajectory's estimate.
     pub mse_per_trajectory: f64,
     /// ‖∇θ MSE‖ at the behavior policy's logits.
     pub gradient_norm: f64,

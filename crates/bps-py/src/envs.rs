@@ -108,7 +108,9 @@ pub(crate) fn float_vector(value: &Bound<'_, PyAny>, what: &str) -> PyResult<Vec
     };
     let vector: Vec<f64> = list.extract().map_err(|_| wrong())?;
     if let Some(bad) = vector.iter().find(|v| !v.is_finite()) {
-        return Err(PyValueError::new_err(format!("{what} is not finite: {bad}")));
+        return Err(PyValueError::new_err(format!(
+            "{what} is not finite: {bad}"
+        )));
     }
     Ok(vector)
 }
@@ -144,7 +146,12 @@ pub(crate) struct PyEnv<O, A> {
 impl<O: PyValue, A: PyValue> PyEnv<O, A> {
     /// `env` capped at `horizon` steps, with discount γ, for observations of `observation_size`
     /// (states of a table, the length of a vector).
-    pub(crate) fn new(env: Py<PyAny>, horizon: usize, discount: f64, observation_size: usize) -> Self {
+    pub(crate) fn new(
+        env: Py<PyAny>,
+        horizon: usize,
+        discount: f64,
+        observation_size: usize,
+    ) -> Self {
         Self {
             env,
             horizon,
@@ -182,7 +189,11 @@ impl<O: PyValue, A: PyValue> PyEnv<O, A> {
                         type_name(&result)
                     ))
                 })?;
-            O::extract(&observation, self.observation_size, "the observation from reset")
+            O::extract(
+                &observation,
+                self.observation_size,
+                "the observation from reset",
+            )
         })
     }
 
@@ -192,13 +203,7 @@ impl<O: PyValue, A: PyValue> PyEnv<O, A> {
                 .env
                 .bind(py)
                 .call_method1("step", (action.to_python(py)?,))?;
-            type StepResult<'py> = (
-                Bound<'py, PyAny>,
-                f64,
-                bool,
-                bool,
-                Bound<'py, PyAny>,
-            );
+            type StepResult<'py> = (Bound<'py, PyAny>, f64, bool, bool, Bound<'py, PyAny>);
             let (observation, reward, terminated, truncated, _info): StepResult<'_> =
                 result.extract().map_err(|_| {
                     PyTypeError::new_err(format!(
@@ -212,8 +217,11 @@ impl<O: PyValue, A: PyValue> PyEnv<O, A> {
                     "step(action) returned a reward that is not finite: {reward}"
                 )));
             }
-            let observation =
-                O::extract(&observation, self.observation_size, "the observation from step")?;
+            let observation = O::extract(
+                &observation,
+                self.observation_size,
+                "the observation from step",
+            )?;
             // A truncated episode (gymnasium's time limit) ends like a terminal one.
             let transition = Transition {
                 reward,

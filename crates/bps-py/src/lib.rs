@@ -17,9 +17,9 @@ mod sequential;
 
 use std::io::Cursor;
 
+use bps_cli::args::ExactEstimatorArg;
 use bps_cli::domains::{self, Domain, DomainPolicy, ShippedPolicies};
 use bps_cli::exact_mse::{ExactQuery, Model};
-use bps_cli::args::ExactEstimatorArg;
 use ope_core::Estimator;
 use ope_data::LoggedData;
 use pyo3::create_exception;
@@ -75,8 +75,9 @@ pub(crate) fn domain_policy(
     };
     if let Some(object) = object {
         if let Some(domain) = domain {
-            domains::check_fits(domain, &object)
-                .map_err(|e| rust_error(e.context(format!("the policy does not fit {}", domain.name()))))?;
+            domains::check_fits(domain, &object).map_err(|e| {
+                rust_error(e.context(format!("the policy does not fit {}", domain.name())))
+            })?;
         }
         return Ok(object);
     }
@@ -168,7 +169,10 @@ fn estimate<'py>(
     let estimate = py
         .detach(|| bps_cli::estimate::estimate(&data, estimator, gamma))
         .map_err(rust_error)?;
-    json_to_python(py, &bps_cli::estimate::to_json(&estimate).map_err(rust_error)?)
+    json_to_python(
+        py,
+        &bps_cli::estimate::to_json(&estimate).map_err(rust_error)?,
+    )
 }
 
 /// Command-line flag names in a message, as the Python keyword arguments.
@@ -194,7 +198,10 @@ impl RenameFlags for PyErr {
                 "model",
                 "estimator",
             ] {
-                renamed = renamed.replace(&format!("--{flag}"), &format!("{}=", flag.replace('-', "_")));
+                renamed = renamed.replace(
+                    &format!("--{flag}"),
+                    &format!("{}=", flag.replace('-', "_")),
+                );
             }
             if renamed == message {
                 self
@@ -209,7 +216,11 @@ impl RenameFlags for PyErr {
 /// `domain`, also a shipped policy by name (uniform, pi1, pi2, pie), checked to fit it.
 #[pyfunction]
 #[pyo3(signature = (path, domain = None))]
-fn load_policy(py: Python<'_>, path: &Bound<'_, PyAny>, domain: Option<&str>) -> PyResult<Py<PyAny>> {
+fn load_policy(
+    py: Python<'_>,
+    path: &Bound<'_, PyAny>,
+    domain: Option<&str>,
+) -> PyResult<Py<PyAny>> {
     let path: String = py
         .import("os")?
         .call_method1("fspath", (path,))?
@@ -241,7 +252,9 @@ fn exact_query(
         domain,
         evaluation,
         estimator: parse_choice::<ExactEstimatorArg>(estimator, "estimator")?,
-        model: model.map(|m| parse_choice::<Model>(m, "model")).transpose()?,
+        model: model
+            .map(|m| parse_choice::<Model>(m, "model"))
+            .transpose()?,
     })
 }
 

@@ -73,7 +73,9 @@ pub(crate) fn search<'py>(
 ) -> PyResult<Bound<'py, PyAny>> {
     let method: Method = parse_choice(method, "method")?;
     let flags = UpdateFlags {
-        update: update.map(|u| parse_choice::<Rule>(u, "update")).transpose()?,
+        update: update
+            .map(|u| parse_choice::<Rule>(u, "update"))
+            .transpose()?,
         step_size,
         kl_radius,
         kappa,
@@ -115,8 +117,8 @@ pub(crate) fn search<'py>(
         }
         let batch = batch.unwrap_or_else(|| bps_cli::search::batch_size(domain));
         bpg::check_counts(batch, iterations).map_err(|e| rust_error(e).rename_flags())?;
-        let loaded = Loaded::new(domain, domain_policy(policy, Some(domain))?)
-            .map_err(rust_error)?;
+        let loaded =
+            Loaded::new(domain, domain_policy(policy, Some(domain))?).map_err(rust_error)?;
         let spec = RunSpec {
             kind,
             iterations,
@@ -124,9 +126,7 @@ pub(crate) fn search<'py>(
             seed,
         };
         let report = py
-            .detach(|| {
-                bps_cli::search::run_search(&loaded, &spec, &mut |r| callback.call(r))
-            })
+            .detach(|| bps_cli::search::run_search(&loaded, &spec, &mut |r| callback.call(r)))
             .map_err(rust_error);
         if let Some(error) = callback.take_error() {
             return Err(error);
@@ -240,7 +240,12 @@ struct PythonRun<'a> {
 impl PythonRun<'_> {
     /// Runs on one worker thread (one Python object holds one episode at a time), with the
     /// interpreter released except inside each call to Python.
-    fn run<O, A, P>(self, py: Python<'_>, policy: P, observation_size: usize) -> PyResult<bps::RunReport>
+    fn run<O, A, P>(
+        self,
+        py: Python<'_>,
+        policy: P,
+        observation_size: usize,
+    ) -> PyResult<bps::RunReport>
     where
         O: PyValue + 'static,
         A: PyValue + 'static,
@@ -261,9 +266,13 @@ impl PythonRun<'_> {
             pool.install(|| {
                 Python::attach(|py| {
                     py.detach(|| {
-                        bps_cli::search::run_generic(&environment, &policy, &spec, no_model, &mut |r| {
-                            callback.call(r)
-                        })
+                        bps_cli::search::run_generic(
+                            &environment,
+                            &policy,
+                            &spec,
+                            no_model,
+                            &mut |r| callback.call(r),
+                        )
                     })
                 })
             })
