@@ -104,7 +104,19 @@ pub fn table(domain: Domain, name: &str) -> Result<SoftmaxTable> {
     }
 }
 
+/// The gridworld of a tabular domain; the exact oracle has no other.
+fn require_gridworld(domain: Domain) -> Result<ope_envs::Gridworld> {
+    let Some(gridworld) = domain.gridworld() else {
+        bail!(
+            "the exact oracle needs a tabular domain (gridworld or stochastic-gridworld), not {}",
+            domain.name()
+        );
+    };
+    Ok(gridworld)
+}
+
 fn query(common: &Common) -> Result<ExactQuery> {
+    require_gridworld(common.domain)?;
     Ok(ExactQuery {
         domain: common.domain,
         evaluation: table(common.domain, &common.eval)?,
@@ -115,12 +127,7 @@ fn query(common: &Common) -> Result<ExactQuery> {
 
 fn setup(query: &ExactQuery) -> Result<Setup> {
     let domain = query.domain;
-    let Some(gridworld) = domain.gridworld() else {
-        bail!(
-            "the exact oracle needs a tabular domain (gridworld or stochastic-gridworld), not {}",
-            domain.name()
-        );
-    };
+    let gridworld = require_gridworld(domain)?;
     let estimator = Estimator::from(query.estimator);
     if estimator != Estimator::Dr {
         if let Some(model) = query.model {
