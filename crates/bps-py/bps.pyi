@@ -140,7 +140,9 @@ def search(
     from that trajectory's own random stream. ``horizon`` caps an episode (default
     ``env.spec.max_episode_steps``), ``gamma`` is the discount (default 1); a truncated episode
     ends like a terminated one. ``batch`` defaults to 100 (500 on the continuous built-in
-    domains). ``callback`` receives each iteration's record (an element of "iterations").
+    domains). ``callback`` receives each iteration's record (an element of "iterations"); an
+    exception it raises is raised when the run ends, and it is not called again. An exception
+    raised by the environment stops the run at that step and propagates with its traceback.
 
     The update rule of the BPG methods: ``update="sgd"`` with ``step_size`` (α), or
     ``update="natural"`` with ``kl_radius`` (a fixed δ) or ``kappa`` (the automatic radius);

@@ -56,7 +56,8 @@ def test_a_python_run_is_deterministic_for_its_seed_and_seeds_each_reset(pi1):
 
 
 def test_horizon_caps_the_episodes(pi1):
-    # With at most 2 steps no episode reaches the terminal cell (6 moves away).
+    # Two moves from (0, 0) never reach the terminal cell (6 moves away): each pays -1, or -10
+    # for entering (1, 1), so every return is -2 or -11.
     result = bps.search(PyGridworld(), pi1, method="mc", iterations=1, batch=50, horizon=2)
     assert result["n_steps"] == 100
-    assert result["estimate"] <= -2.0 + 1e-12 or result["estimate"] < 0
+    assert -11.0 <= result["estimate"] <= -2.0
