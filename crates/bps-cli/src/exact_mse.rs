@@ -105,7 +105,7 @@ pub fn table(domain: Domain, name: &str) -> Result<SoftmaxTable> {
 }
 
 /// The gridworld of a tabular domain; the exact oracle has no other.
-fn require_gridworld(domain: Domain) -> Result<ope_envs::Gridworld> {
+pub fn require_gridworld(domain: Domain) -> Result<ope_envs::Gridworld> {
     let Some(gridworld) = domain.gridworld() else {
         bail!(
             "the exact oracle needs a tabular domain (gridworld or stochastic-gridworld), not {}",

@@ -243,6 +243,7 @@ fn exact_query(
     model: Option<&str>,
 ) -> PyResult<ExactQuery> {
     let domain = Domain::from_name(domain).map_err(rust_error)?;
+    bps_cli::exact_mse::require_gridworld(domain).map_err(rust_error)?;
     let DomainPolicy::Table(evaluation) = domain_policy(evaluation, Some(domain))? else {
         return Err(PyTypeError::new_err(
             "the exact oracle needs a SoftmaxTable evaluation policy",

@@ -99,6 +99,8 @@ def test_bad_settings():
         bps.search(PyGridworld(), bps.SoftmaxTable(np.zeros((16, 4))))
     with pytest.raises(ValueError, match="horizon= applies to Python environments only"):
         bps.search("gridworld", "pi1", horizon=5)
+    with pytest.raises(bps.BpsError, match="needs a tabular domain"):
+        bps.best_behavior("cartpole-swingup", "pie")
     with pytest.raises(bps.BpsError, match="unknown domain"):
         bps.exact_mse("mountains", "pi1", "pi1")
     with pytest.raises(bps.BpsError, match="policy file"):
