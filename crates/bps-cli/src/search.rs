@@ -160,7 +160,8 @@ pub fn run_search(
     }
 }
 
-type BoxedModel<O, A> = Box<dyn ope_models::LearnedModel<O, A>>;
+/// A learned model of an environment, for the DR methods.
+pub type BoxedModel<O, A> = Box<dyn ope_models::LearnedModel<O, A>>;
 
 /// DR's model on a continuous domain (SPEC §3.12): the time-indexed ridge state-value model
 /// v̂_k of `ope_models`, with its default features for the domain's observation size, horizon
@@ -189,7 +190,14 @@ where
     Ok(Box::new(continuous_value_model(environment, policy)?))
 }
 
-fn run_generic<E, P>(
+/// The model factory of an environment without one: DR methods are refused.
+pub fn no_model<O, A>() -> Result<BoxedModel<O, A>> {
+    anyhow::bail!("DR methods need a tabular domain (a model of the MDP)")
+}
+
+/// Runs `spec` on any environment and evaluation policy (the Python module's environments);
+/// `model` makes the DR methods' model when one is asked for.
+pub fn run_generic<E, P>(
     environment: &E,
     policy: &P,
     spec: &RunSpec,
