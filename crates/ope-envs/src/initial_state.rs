@@ -16,6 +16,7 @@
 //! for any number of threads.
 
 use ope_core::seeding::rng_for;
+use ope_core::space::Space;
 use ope_core::{Environment, Policy, Result as CoreResult, Trajectory, Transition, rollout_into};
 use rand::Rng;
 use rayon::prelude::*;
@@ -74,6 +75,15 @@ impl<E: Environment> Environment for FromState<'_, E> {
         rng: &mut R,
     ) -> CoreResult<Transition> {
         self.environment.step(state, action, rng)
+    }
+
+    // Forwarded so that the shape check of `rollout_into` still sees the real environment.
+    fn observation_space(&self) -> Option<Space> {
+        self.environment.observation_space()
+    }
+
+    fn action_space(&self) -> Option<Space> {
+        self.environment.action_space()
     }
 }
 

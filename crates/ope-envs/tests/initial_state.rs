@@ -84,3 +84,23 @@ fn too_few_starts_or_returns_are_refused() {
         );
     }
 }
+
+#[test]
+fn a_policy_of_the_wrong_shape_is_refused_with_both_shapes() {
+    // The nested roll-outs start from fixed states through a wrapper environment, which must
+    // still declare the real environment's spaces: five actions against the grid's four.
+    let five_actions = ope_core::testing::UniformPolicy { n_actions: 5 };
+    let error = initial_state_share(
+        &ope_envs::Gridworld::deterministic(),
+        &five_actions,
+        10,
+        2,
+        1,
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(
+        error.contains("5 discrete values") && error.contains("4 discrete values"),
+        "{error}"
+    );
+}
