@@ -5,14 +5,16 @@
 //! ## The recursion
 //! Every estimator here is unbiased, so MSE = E_{H~πb}[OPE(H)²] − ρ(πe)². The second moment is
 //! computed exactly by propagating, per state and time step, three probability-weighted moments
-//! of the trajectory prefixes that end there. With b = πb(a|s), e = πe(a|s), u = e²/b, a
-//! transition (s, a, s') of probability P and per-step term x:
+//! of the trajectory prefixes that end there. With b = πb_t(a|s) (a behavior may depend on the
+//! time step: [`ExactOracle::mse_time_dependent`]), e = πe(a|s), u = e²/b, a transition
+//! (s, a, s') of probability P and per-step term x with mean x̄ and second moment x̄₂ (x̄₂ = x̄²
+//! for a fixed reward; a random reward adds γ^{2t} Var(R)):
 //!
 //! - **IS** (x = γ^t R_t; moments of W², W²G, W²G² with W the weight and G the partial return):
-//!   m0' += uP m0,  m1' += uP (m1 + x m0),  m2' += uP (m2 + 2x m1 + x² m0);
+//!   m0' += uP m0,  m1' += uP (m1 + x̄ m0),  m2' += uP (m2 + 2x̄ m1 + x̄₂ m0);
 //! - **PDIS** (x = γ^t R_t) and **DR** (x = γ^t δ_t, δ_t = R_t − q̂(s,a) + γ v̂(s'); the prefix
 //!   starts at v̂(S_0)): moments of W², WQ, Q² with Q the partial estimate:
-//!   n0' += uP n0,  n1' += P (e n1 + x u n0),  n2' += P (b n2 + 2x e n1 + x² u n0).
+//!   n0' += uP n0,  n1' += P (e n1 + x̄ u n0),  n2' += P (b n2 + 2x̄ e n1 + x̄₂ u n0).
 //!
 //! Terminal states keep their mass. E\[OPE²\] is the sum of the last moment after L steps. The
 //! map from one time step to the next is linear in the moments, and the gradient with respect
@@ -48,9 +50,10 @@ pub struct ExactOracle<'a> {
     evaluation: Vec<f64>,
     value: f64,
     kind: Kind,
-    /// x_t for each (t, s, a, outcome) is γ^t (R − q̂_t(s,a) + γ v̂_{t+1}(s')) for DR, γ^t R
-    /// otherwise, flattened as [t][s·A + a][outcome index].
-    terms: Vec<Vec<f64>>,
+    /// (x̄, x̄₂) for each (t, s, a, outcome): the mean and second moment of x_t, which is
+    /// γ^t (R − q̂_t(s,a) + γ v̂_{t+1}(s')) for DR, γ^t R otherwise, flattened as
+    /// [t][s·A + a][outcome index].
+    terms: Vec<Vec<[f64; 2]>>,
     /// v̂(S_0) for each start state (DR only).
     initial_estimate: Vec<f64>,
 }
@@ -109,8 +112,42 @@ impl<'a> ExactOracle<'a> {
     /// error if the second moment overflows or the table is not a probability table.
     pub fn mse(&self, behavior: &[f64]) -> Result<ExactMse> {
         self.mdp.evaluate_table(behavior)?;
-        let moments = self.forward(behavior)?;
+        self.mse_time_dependent(behavior)
+    }
+
+    /// The exact MSE under a time-dependent behavior policy: `layers` holds n ≥ 1 row-major S×A
+    /// probability tables one after the other (πb_t(a|s) at (t·S + s)·A + a), and step t uses
+    /// table min(t, n − 1), as [`ope_policies::TimeDependentTable`] does. One table is a
+    /// stationary behavior ([`ExactOracle::mse`]).
+    ///
+    /// # Errors
+    /// As [`ExactOracle::mse`], for any table used at some step; a length that is not a
+    /// positive multiple of S·A.
+    pub fn mse_time_dependent(&self, layers: &[f64]) -> Result<ExactMse> {
+        let n_layers = self.check_layers(layers)?;
+        let moments = self.forward(layers, n_layers)?;
         self.finish(&moments)
+    }
+
+    /// The number of S×A tables in `layers`, each checked to be a probability table.
+    fn check_layers(&self, layers: &[f64]) -> Result<usize> {
+        let size = self.mdp.n_states() * self.mdp.n_actions();
+        if layers.is_empty() || layers.len() % size != 0 {
+            return Err(Error::InvalidConfig {
+                name: "behavior",
+                reason: format!(
+                    "a behavior of {} probabilities is not one or more tables of {} states × \
+                     {} actions",
+                    layers.len(),
+                    self.mdp.n_states(),
+                    self.mdp.n_actions()
+                ),
+            });
+        }
+        for table in layers.chunks_exact(size) {
+            self.mdp.evaluate_table(table)?;
+        }
+        Ok(layers.len() / size)
     }
 
     /// The exact MSE and its gradient with respect to the logits θ of a softmax behavior policy
@@ -121,7 +158,18 @@ impl<'a> ExactOracle<'a> {
         temperature: f64,
     ) -> Result<(ExactMse, Vec<f64>)> {
         let behavior = softmax_table(logits, self.mdp.n_actions(), temperature)?;
-        let moments = self.forward(&behavior)?;
+        if behavior.len() != self.mdp.n_states() * self.mdp.n_actions() {
+            return Err(Error::InvalidConfig {
+                name: "logits",
+                reason: format!(
+                    "the gradient is for a stationary softmax table of {} × {} logits, got {}",
+                    self.mdp.n_states(),
+                    self.mdp.n_actions(),
+                    logits.len()
+                ),
+            });
+        }
+        let moments = self.forward(&behavior, 1)?;
         let mse = self.finish(&moments)?;
         let d_behavior = self.backward(&behavior, &moments);
         // Chain rule through the softmax: ∂F/∂θ_sc = (b_c/τ)(g_c − Σ_a b_a g_a).
@@ -159,25 +207,26 @@ impl<'a> ExactOracle<'a> {
         })
     }
 
-    /// The moments at every time step, flattened as [t][s] for t = 0..=L.
-    fn forward(&self, behavior: &[f64]) -> Result<Vec<[f64; 3]>> {
+    /// The moments at every time step, flattened as [t][s] for t = 0..=L, under the behavior
+    /// whose step-t table is `layers[min(t, n_layers − 1)]`.
+    fn forward(&self, layers: &[f64], n_layers: usize) -> Result<Vec<[f64; 3]>> {
         let (n_states, n_actions, horizon) = (
             self.mdp.n_states(),
             self.mdp.n_actions(),
             self.mdp.horizon(),
         );
-        for s in 0..n_states {
-            for a in 0..n_actions {
-                let (e, b) = (
-                    self.evaluation[s * n_actions + a],
-                    behavior[s * n_actions + a],
-                );
-                if e > 0.0 && b <= 0.0 && !self.mdp.is_terminal(s) {
-                    return Err(Error::InfiniteSecondMoment {
-                        state: s,
-                        action: a,
-                        evaluation_probability: e,
-                    });
+        let size = n_states * n_actions;
+        for table in layers.chunks_exact(size).take(horizon.max(1)) {
+            for s in 0..n_states {
+                for a in 0..n_actions {
+                    let (e, b) = (self.evaluation[s * n_actions + a], table[s * n_actions + a]);
+                    if e > 0.0 && b <= 0.0 && !self.mdp.is_terminal(s) {
+                        return Err(Error::InfiniteSecondMoment {
+                            state: s,
+                            action: a,
+                            evaluation_probability: e,
+                        });
+                    }
                 }
             }
         }
@@ -194,6 +243,8 @@ impl<'a> ExactOracle<'a> {
             let current = &current[t * n_states..];
             let next = &mut next[..n_states];
             let terms = &self.terms[t];
+            let layer = t.min(n_layers - 1);
+            let behavior = &layers[layer * size..(layer + 1) * size];
             let mut k = 0;
             for s in 0..n_states {
                 let m = current[s];
@@ -210,7 +261,7 @@ impl<'a> ExactOracle<'a> {
                     );
                     let u = if e > 0.0 { e * e / b } else { 0.0 };
                     for outcome in self.mdp.outcomes(s, a) {
-                        let (p, x) = (outcome.probability, terms[k]);
+                        let (p, [x, x2]) = (outcome.probability, terms[k]);
                         k += 1;
                         let n = &mut next[outcome.next_state];
                         match self.kind {
@@ -218,12 +269,12 @@ impl<'a> ExactOracle<'a> {
                                 let f = u * p;
                                 n[0] += f * m[0];
                                 n[1] += f * (m[1] + x * m[0]);
-                                n[2] += f * (m[2] + 2.0 * x * m[1] + x * x * m[0]);
+                                n[2] += f * (m[2] + 2.0 * x * m[1] + x2 * m[0]);
                             }
                             Kind::PerDecision => {
                                 n[0] += p * u * m[0];
                                 n[1] += p * (e * m[1] + x * u * m[0]);
-                                n[2] += p * (b * m[2] + 2.0 * x * e * m[1] + x * x * u * m[0]);
+                                n[2] += p * (b * m[2] + 2.0 * x * e * m[1] + x2 * u * m[0]);
                             }
                         }
                     }
@@ -261,13 +312,13 @@ impl<'a> ExactOracle<'a> {
                     let u = if e > 0.0 { e * e / b } else { 0.0 };
                     let mut d_b = 0.0;
                     for outcome in self.mdp.outcomes(s, a) {
-                        let (p, x) = (outcome.probability, terms[k]);
+                        let (p, [x, x2]) = (outcome.probability, terms[k]);
                         k += 1;
                         let l = adjoint_next[outcome.next_state];
                         match self.kind {
                             Kind::ImportanceSampling => {
                                 let f = u * p;
-                                lambda[0] += f * (l[0] + x * l[1] + x * x * l[2]);
+                                lambda[0] += f * (l[0] + x * l[1] + x2 * l[2]);
                                 lambda[1] += f * (l[1] + 2.0 * x * l[2]);
                                 lambda[2] += f * l[2];
                                 // Every term is proportional to u = e²/b: ∂/∂b = −term/b.
@@ -275,19 +326,18 @@ impl<'a> ExactOracle<'a> {
                                     let contribution = f
                                         * (l[0] * m[0]
                                             + l[1] * (m[1] + x * m[0])
-                                            + l[2] * (m[2] + 2.0 * x * m[1] + x * x * m[0]));
+                                            + l[2] * (m[2] + 2.0 * x * m[1] + x2 * m[0]));
                                     d_b -= contribution / b;
                                 }
                             }
                             Kind::PerDecision => {
-                                lambda[0] += p * u * (l[0] + x * l[1] + x * x * l[2]);
+                                lambda[0] += p * u * (l[0] + x * l[1] + x2 * l[2]);
                                 lambda[1] += p * e * (l[1] + 2.0 * x * l[2]);
                                 lambda[2] += p * b * l[2];
                                 d_b += p * l[2] * m[2];
                                 if e > 0.0 {
-                                    let with_u = p
-                                        * u
-                                        * (l[0] * m[0] + l[1] * x * m[0] + l[2] * x * x * m[0]);
+                                    let with_u =
+                                        p * u * (l[0] * m[0] + l[1] * x * m[0] + l[2] * x2 * m[0]);
                                     d_b -= with_u / b;
                                 }
                             }
@@ -304,7 +354,7 @@ impl<'a> ExactOracle<'a> {
 }
 
 /// The model DR reads (`None` for IS and PDIS), checked against the MDP.
-fn checked_model<'m>(
+pub(crate) fn checked_model<'m>(
     mdp: &TabularMdp,
     estimator: Estimator,
     model: Option<&'m FiniteHorizonValues>,
@@ -339,9 +389,10 @@ fn checked_model<'m>(
     }
 }
 
-/// x_t for each (t, s, a, outcome): γ^t (R − q̂_t(s,a) + γ v̂_{t+1}(s')) with `model`, γ^t R
-/// without, flattened as [t][s·A + a][outcome index].
-fn per_step_terms(mdp: &TabularMdp, model: Option<&FiniteHorizonValues>) -> Vec<Vec<f64>> {
+/// (x̄, x̄₂), the mean and second moment of x_t for each (t, s, a, outcome), where x_t is
+/// γ^t (R − q̂_t(s,a) + γ v̂_{t+1}(s')) with `model` and γ^t R without, flattened as
+/// [t][s·A + a][outcome index]. A random reward adds γ^{2t} Var(R) to the second moment.
+fn per_step_terms(mdp: &TabularMdp, model: Option<&FiniteHorizonValues>) -> Vec<Vec<[f64; 2]>> {
     let (horizon, n_actions) = (mdp.horizon(), mdp.n_actions());
     let gamma = mdp.discount();
     let mut terms = Vec::with_capacity(horizon);
@@ -360,7 +411,9 @@ fn per_step_terms(mdp: &TabularMdp, model: Option<&FiniteHorizonValues>) -> Vec<
                         }
                         _ => 0.0,
                     };
-                    row.push(discount * td_error(outcome.reward, q_hat, gamma * v_next));
+                    let mean = discount * td_error(outcome.reward, q_hat, gamma * v_next);
+                    let second = mean * mean + discount * discount * outcome.reward_variance;
+                    row.push([mean, second]);
                 }
             }
         }
@@ -667,7 +720,7 @@ fn lbfgs_direction(gradient: &[f64], pairs: &CurvaturePairs) -> Vec<f64> {
 }
 
 /// The exact distribution of the return g(H) under the policy `table`, as (return,
-/// probability) pairs in increasing order of return, when every reward is an integer and
+/// probability) pairs in increasing order of return, when every reward is a fixed integer and
 /// γ = 1 (so returns live on a grid of width 2·L·max|R| + 1); `None` otherwise.
 pub fn return_distribution(mdp: &TabularMdp, table: &[f64]) -> Option<Vec<(f64, f64)>> {
     let (n_states, n_actions, horizon) = (mdp.n_states(), mdp.n_actions(), mdp.horizon());
@@ -679,7 +732,7 @@ pub fn return_distribution(mdp: &TabularMdp, table: &[f64]) -> Option<Vec<(f64, 
         for a in 0..n_actions {
             for outcome in mdp.outcomes(s, a) {
                 let r = outcome.reward;
-                if r.fract() != 0.0 || r.abs() > 1e6 {
+                if r.fract() != 0.0 || r.abs() > 1e6 || outcome.reward_variance != 0.0 {
                     return None;
                 }
                 max_reward = max_reward.max(r.abs() as i64);

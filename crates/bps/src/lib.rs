@@ -11,8 +11,10 @@
 //!   [`OracleCem`].
 //! - [`collect`]: reproducible parallel collection; trajectory j of iteration i draws from its
 //!   own generator, so results do not depend on the number of threads.
-//! - [`exact`]: on tabular domains, the exact MSE of any softmax behavior policy, its gradient,
-//!   and the best softmax behavior policy — the limit BPG is trying to reach.
+//! - [`exact`]: on tabular domains, the exact MSE of any behavior policy (stationary or
+//!   time-dependent), its gradient, and the best softmax behavior policy.
+//! - [`design`]: the variance-optimal time-dependent behavior policy of PDIS or DR in closed
+//!   form, by one backward pass — the optimum over all Markov behaviors.
 //! - [`unbiasedness`]: the check that the mean estimate over many trials equals ρ(πe).
 //!
 //! ## Example: BPG against Monte Carlo on the 4x4 gridworld
@@ -43,6 +45,8 @@
 pub mod bpg;
 pub mod cem;
 pub mod collect;
+pub mod design;
+mod design_method;
 pub mod diagnostics;
 mod error;
 pub mod exact;
@@ -54,6 +58,10 @@ pub mod update;
 
 pub use bpg::{BaselineRule, Bpg, BpgConfig, BpgEstimator, OnPolicy};
 pub use cem::{OracleCem, OracleCemConfig};
+pub use design_method::{
+    AdaptiveDesign, AdaptiveDesignConfig, DEFAULT_ADAPTIVE_EPSILON, DEFAULT_PRIOR_WEIGHT,
+    DesignSource,
+};
 pub use diagnostics::{CollapseCriteria, Diagnostics, Warning, WarningKind};
 pub use error::{Error, Result};
 pub use executor::{Executor, IterationRecord, Observer, Problem, RunReport, Termination};

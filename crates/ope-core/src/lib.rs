@@ -10,7 +10,8 @@
 //!
 //! - [`Step`], [`Trajectory`], [`Dataset`]: logged data, generic over observations and actions.
 //! - [`Policy`], [`DifferentiablePolicy`], [`Environment`]: the traits other crates implement;
-//!   [`rollout_into`] runs one episode.
+//!   [`rollout_into`] runs one episode; [`TimeIndexed`] shows policies the time step
+//!   ([`Timed`] observations), for behavior policies that depend on it.
 //! - [`estimators`]: MC, IS, PDIS, WIS, WPDIS, DR and WDR over [`OffPolicyData`], with standard
 //!   errors and confidence intervals ([`Estimator::estimate`]).
 //! - [`gradient`]: Lemma 1 for any [`UnbiasedEstimator`], as per-step coefficients.
@@ -48,6 +49,7 @@ pub mod space;
 pub mod stats;
 #[cfg(feature = "testing")]
 pub mod testing;
+mod timed;
 mod weighted;
 
 pub use data::{Dataset, Step, Trajectory};
@@ -58,3 +60,4 @@ pub use estimators::{
     PerDecisionImportanceSampling, UnbiasedEstimator, ValueModel,
 };
 pub use policy::{DifferentiablePolicy, Policy};
+pub use timed::{TimeIndexed, Timed, untimed};

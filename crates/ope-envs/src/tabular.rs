@@ -1,5 +1,5 @@
-//! An explicit finite MDP: transition outcomes with deterministic rewards, terminal states, a
-//! start-state distribution, a horizon and a discount.
+//! An explicit finite MDP: transition outcomes with their rewards (fixed, or random with a given
+//! mean and variance), terminal states, a start-state distribution, a horizon and a discount.
 //!
 //! [`TabularMdp`] is the single definition of a tabular domain's dynamics: the gridworlds build
 //! one and sample from it, dynamic programming ([`TabularMdp::evaluate_policy`]) reads it, and
@@ -19,26 +19,53 @@ pub const PROBABILITY_TOLERANCE: f64 = 1e-12;
 /// One possible result of taking an action in a state: the next state, its probability and the
 /// reward received on that transition.
 ///
-/// The reward is a fixed number per outcome, so R_t is a deterministic function of
-/// (S_t, A_t, S_{t+1}); exact second moments of returns (an exact MSE) need nothing more.
+/// The reward of an outcome is its mean E[R_t | S_t, A_t, S_{t+1}] and, for a random reward, its
+/// variance (0, the default, for a fixed reward). Exact second moments of returns (an exact MSE,
+/// a variance-optimal behavior) need nothing more than these two moments. Sampling a random
+/// reward draws one of the two values mean ± √variance with probability ½ each (one uniform
+/// draw), a distribution with exactly these moments.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct Outcome {
     /// S_{t+1}, a state index.
     pub next_state: usize,
     /// P(S_{t+1} = next_state | S_t, A_t), in \[0, 1\].
     pub probability: f64,
-    /// R_t received on this transition.
+    /// R_t received on this transition: its mean, when it is random.
     pub reward: f64,
+    /// Var(R_t | S_t, A_t, S_{t+1}) ≥ 0; 0 for a fixed reward.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub reward_variance: f64,
+}
+
+// Serde's `skip_serializing_if` takes a reference.
+#[allow(clippy::trivially_copy_pass_by_ref)]
+fn is_zero(x: &f64) -> bool {
+    *x == 0.0
 }
 
 impl Outcome {
-    /// The outcome that moves to `next_state` with `probability` and pays `reward`.
+    /// The outcome that moves to `next_state` with `probability` and pays the fixed `reward`.
     pub fn new(next_state: usize, probability: f64, reward: f64) -> Self {
         Self {
             next_state,
             probability,
             reward,
+            reward_variance: 0.0,
         }
+    }
+
+    /// The same outcome with a random reward of mean `reward` and variance `variance` (≥ 0,
+    /// checked by [`TabularMdpBuilder::build`]).
+    pub fn with_reward_variance(self, variance: f64) -> Self {
+        Self {
+            reward_variance: variance,
+            ..self
+        }
+    }
+
+    /// E[R²] on this outcome: reward² + variance.
+    pub fn reward_second_moment(&self) -> f64 {
+        self.reward * self.reward + self.reward_variance
     }
 }
 
@@ -104,7 +131,9 @@ fn draw<R: Rng + ?Sized>(how: Draw, thresholds: &[f64], rng: &mut R) -> usize {
 /// - [`step`](Environment::step) consumes one `f64` if the state–action pair has two or more
 ///   outcomes of positive probability, and none otherwise (a deterministic MDP consumes no
 ///   randomness at all). The outcome taken is the first whose cumulative probability exceeds the
-///   draw, in the order the outcomes were given;
+///   draw, in the order the outcomes were given. An outcome with a random reward (a positive
+///   [`Outcome::reward_variance`]) then consumes one more `f64` and pays mean − √variance if it
+///   is below ½, mean + √variance otherwise;
 /// - stepping from a terminal state (which a roll-out never does) leaves it in place with reward 0
 ///   and reports it terminal.
 ///
@@ -383,8 +412,19 @@ impl Environment for TabularMdp {
         }
         let outcome = self.sample_outcome(*state, *action, rng);
         *state = outcome.next_state;
+        let reward = if outcome.reward_variance > 0.0 {
+            // Two values with the outcome's mean and variance; only random rewards draw.
+            let spread = outcome.reward_variance.sqrt();
+            if rng.random::<f64>() < 0.5 {
+                outcome.reward - spread
+            } else {
+                outcome.reward + spread
+            }
+        } else {
+            outcome.reward
+        };
         Ok(Transition {
-            reward: outcome.reward,
+            reward,
             terminated: self.terminal[outcome.next_state],
         })
     }
@@ -607,6 +647,15 @@ impl TabularMdpBuilder {
                 return fail(format!(
                     "outcome {i} of state {state}, action {action} has a non-finite reward ({})",
                     outcome.reward
+                ));
+            }
+            if !(outcome.reward_variance.is_finite() && outcome.reward_variance >= 0.0)
+                || !outcome.reward_second_moment().is_finite()
+            {
+                return fail(format!(
+                    "outcome {i} of state {state}, action {action} has a reward variance of {}: \
+                     it must be finite and non-negative (and reward² + variance finite)",
+                    outcome.reward_variance
                 ));
             }
         }

@@ -69,6 +69,8 @@ pub enum PolicyKind {
     SoftmaxTable,
     /// A [`GaussianMlp`].
     GaussianMlp,
+    /// A [`crate::TimeDependentTable`].
+    TimeDependentTable,
 }
 
 impl PolicyKind {
@@ -77,6 +79,7 @@ impl PolicyKind {
         match self {
             Self::SoftmaxTable => 1,
             Self::GaussianMlp => 2,
+            Self::TimeDependentTable => 3,
         }
     }
 
@@ -85,6 +88,7 @@ impl PolicyKind {
         match code {
             1 => Some(Self::SoftmaxTable),
             2 => Some(Self::GaussianMlp),
+            3 => Some(Self::TimeDependentTable),
             _ => None,
         }
     }
@@ -94,6 +98,7 @@ impl PolicyKind {
         match self {
             Self::SoftmaxTable => crate::SOFTMAX_TABLE_KIND,
             Self::GaussianMlp => crate::GAUSSIAN_MLP_KIND,
+            Self::TimeDependentTable => crate::TIME_DEPENDENT_TABLE_KIND,
         }
     }
 }
@@ -111,6 +116,10 @@ impl Checkpoint for SoftmaxTable {
 
 impl Checkpoint for GaussianMlp {
     const KIND: PolicyKind = PolicyKind::GaussianMlp;
+}
+
+impl Checkpoint for crate::TimeDependentTable {
+    const KIND: PolicyKind = PolicyKind::TimeDependentTable;
 }
 
 /// The unvalidated serde form of a table has the same encoding as the table: writing one is

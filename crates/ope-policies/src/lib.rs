@@ -40,6 +40,7 @@ mod error;
 mod gaussian_mlp;
 mod kernels;
 mod softmax_table;
+mod time_dependent_table;
 pub mod training;
 
 pub use action::ContinuousAction;
@@ -48,6 +49,9 @@ pub use gaussian_mlp::{
     Activation, GAUSSIAN_MLP_KIND, GaussianMlp, GaussianMlpFile, MlpConfig, MlpWorkspace,
 };
 pub use softmax_table::{SOFTMAX_TABLE_KIND, SoftmaxTable, SoftmaxTableFile};
+pub use time_dependent_table::{
+    TIME_DEPENDENT_TABLE_KIND, TimeDependentTable, TimeDependentTableFile, ZERO_PROBABILITY_LOGIT,
+};
 
 /// The README's example, compiled and run as a doctest so it cannot drift.
 #[cfg(doctest)]
