@@ -34,6 +34,73 @@ pub struct FiniteHorizonValues {
 }
 
 impl FiniteHorizonValues {
+    /// Values given as tables, for a model that does not come from dynamic programming here
+    /// (DR's v̂, q̂ of any fixed model): `state_values[k·S + s]` = v_k(s) and
+    /// `action_values[(k·S + s)·A + a]` = q_k(s, a) for k = 0..=`horizon` steps left, and the
+    /// value ρ the model gives the start distribution.
+    ///
+    /// # Errors
+    /// [`Error::InvalidParameter`] for lengths that do not match or values that are not finite.
+    pub fn from_tables(
+        n_states: usize,
+        n_actions: usize,
+        horizon: usize,
+        state_values: Vec<f64>,
+        action_values: Vec<f64>,
+        value: f64,
+    ) -> Result<Self> {
+        let invalid = |reason: String| {
+            Err(Error::InvalidParameter {
+                context: "finite-horizon values",
+                name: "values",
+                reason,
+            })
+        };
+        let layers = horizon.checked_add(1).and_then(|l| l.checked_mul(n_states));
+        if layers != Some(state_values.len()) {
+            return invalid(format!(
+                "{} state values given, expected (horizon + 1) × states = {} × {n_states}",
+                state_values.len(),
+                horizon.saturating_add(1)
+            ));
+        }
+        if layers.and_then(|l| l.checked_mul(n_actions)) != Some(action_values.len()) {
+            return invalid(format!(
+                "{} action values given, expected (horizon + 1) × states × actions = {} × \
+                 {n_states} × {n_actions}",
+                action_values.len(),
+                horizon.saturating_add(1)
+            ));
+        }
+        if let Some(i) = state_values.iter().position(|v| !v.is_finite()) {
+            return invalid(format!(
+                "v with {} steps left of state {} is not finite",
+                i / n_states,
+                i % n_states
+            ));
+        }
+        if let Some(i) = action_values.iter().position(|v| !v.is_finite()) {
+            let row = i / n_actions;
+            return invalid(format!(
+                "q with {} steps left of state {}, action {} is not finite",
+                row / n_states,
+                row % n_states,
+                i % n_actions
+            ));
+        }
+        if !value.is_finite() {
+            return invalid(format!("the value {value} is not finite"));
+        }
+        Ok(Self {
+            n_states,
+            n_actions,
+            horizon,
+            state_values,
+            action_values,
+            value,
+        })
+    }
+
     /// ρ(π) = Σ_s start(s) v_L(s), the policy's exact expected return.
     pub fn value(&self) -> f64 {
         self.value

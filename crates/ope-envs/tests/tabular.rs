@@ -312,3 +312,50 @@ fn serde_round_trips_and_rejects_invalid_mdps() {
     let error = serde_json::from_value::<TabularMdp>(value).unwrap_err();
     assert!(error.to_string().contains("state 0 is terminal"), "{error}");
 }
+
+#[test]
+fn a_random_reward_is_drawn_with_its_mean_and_variance() {
+    // One state, one action: reward mean 2, variance 9, so the two values are −1 and 5.
+    let mdp = one_state(Outcome::new(0, 1.0, 2.0).with_reward_variance(9.0))
+        .build()
+        .unwrap();
+    let mut rng = rng_for(4, &[]);
+    let (mut sum, mut sum_sq, n) = (0.0, 0.0, 20_000);
+    for _ in 0..n {
+        let mut state = mdp.reset(&mut rng);
+        let reward = mdp.step(&mut state, &0, &mut rng).unwrap().reward;
+        assert!(reward == -1.0 || reward == 5.0, "{reward}");
+        sum += reward;
+        sum_sq += reward * reward;
+    }
+    let mean = sum / n as f64;
+    // The mean of 20,000 draws has standard deviation 3/√20000 = 0.021: ±0.13 is 6 sd.
+    assert!((mean - 2.0).abs() < 0.13, "{mean}");
+    let variance = sum_sq / n as f64 - mean * mean;
+    // Each draw is −1 or 5, so the sample variance is 9·(1 − (mean−2)²/9): within 0.02 of 9.
+    assert!((variance - 9.0).abs() < 0.02, "{variance}");
+    // Dynamic programming reads the mean only.
+    assert_eq!(mdp.evaluate_table(&[1.0]).unwrap().value(), 2.0);
+    // Serde keeps the variance; a fixed reward writes none.
+    let json = serde_json::to_string(&mdp).unwrap();
+    assert!(json.contains("\"reward_variance\":9.0"), "{json}");
+    let back: TabularMdp = serde_json::from_str(&json).unwrap();
+    assert_eq!(back, mdp);
+    let fixed = serde_json::to_string(&small_mdp().build().unwrap()).unwrap();
+    assert!(!fixed.contains("reward_variance"), "{fixed}");
+}
+
+#[test]
+fn a_reward_variance_that_is_negative_or_not_finite_is_refused() {
+    for variance in [-1.0, f64::NAN, f64::INFINITY] {
+        let message =
+            match one_state(Outcome::new(0, 1.0, 0.0).with_reward_variance(variance)).build() {
+                Err(error) => error.to_string(),
+                Ok(_) => panic!("variance {variance} accepted"),
+            };
+        has(
+            message,
+            "outcome 0 of state 0, action 0 has a reward variance",
+        );
+    }
+}
