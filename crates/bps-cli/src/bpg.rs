@@ -29,6 +29,13 @@ pub enum Method {
     DrBpg,
     /// The cross-entropy method scored by uncounted trajectories.
     OracleCem,
+    /// The closed-form variance-optimal behavior of PDIS on the model of earlier batches
+    /// (tabular domains).
+    Design,
+    /// The same for DR with the model's v̂, q̂.
+    DrDesign,
+    /// The design of the true MDP: an oracle, for reference (built-in tabular domains).
+    DesignExact,
 }
 
 impl Method {
@@ -41,7 +48,18 @@ impl Method {
             Method::PdisBpg => "pdis-bpg",
             Method::DrBpg => "dr-bpg",
             Method::OracleCem => "oracle-cem",
+            Method::Design => "design",
+            Method::DrDesign => "dr-design",
+            Method::DesignExact => "design-exact",
         }
+    }
+
+    /// Whether the method is one of the design methods (which take `--epsilon`).
+    pub fn is_design(self) -> bool {
+        matches!(
+            self,
+            Method::Design | Method::DrDesign | Method::DesignExact
+        )
     }
 
     /// Whether the method takes an update rule (the BPG methods).
@@ -110,6 +128,10 @@ pub struct Args {
     /// continuous domains, 0 on the gridworlds (one start cell: it would change nothing).
     #[arg(long)]
     initial_state_draws: Option<usize>,
+    /// design, dr-design, design-exact: ε ∈ (0, 1], the share of πe in the behavior
+    /// (1 − ε)·μ* + ε·πe, which bounds every importance ratio by 1/ε (default 0.1).
+    #[arg(long, allow_hyphen_values = true)]
+    epsilon: Option<f64>,
     /// The run's seed.
     #[arg(long, default_value_t = 0, value_parser = parse_seed)]
     seed: u64,
@@ -143,6 +165,7 @@ struct JsonOutput<'a> {
     policy: &'a str,
     update: Option<UpdateConfig>,
     initial_state_draws: Option<usize>,
+    epsilon: Option<f64>,
     seed: u64,
     batch_size: usize,
     estimate: f64,
@@ -258,8 +281,43 @@ pub fn initial_state_draws(
     }
 }
 
+/// ε of a design method (`flag`, or [`bps::DEFAULT_ADAPTIVE_EPSILON`]), checked to lie in
+/// (0, 1]; `None` for the other methods, which refuse the flag.
+pub fn design_epsilon(method: Method, flag: Option<f64>) -> Result<Option<f64>> {
+    match (method.is_design(), flag) {
+        (true, Some(epsilon)) if !(epsilon > 0.0 && epsilon <= 1.0) => {
+            bail!("--epsilon must lie in (0, 1] (the share of πe in the behavior), got {epsilon}")
+        }
+        (true, flag) => Ok(Some(flag.unwrap_or(bps::DEFAULT_ADAPTIVE_EPSILON))),
+        (false, Some(_)) => bail!(
+            "--epsilon has no effect on --method {}: it is the floor of design, dr-design and \
+             design-exact",
+            method.name()
+        ),
+        (false, None) => Ok(None),
+    }
+}
+
+/// The method as data for a design method with ε = `epsilon`; the other methods as
+/// [`method_kind`] makes them.
+pub fn method_kind_with_epsilon(
+    method: Method,
+    update: Option<UpdateConfig>,
+    initial_state_draws: Option<usize>,
+    epsilon: Option<f64>,
+) -> MethodKind {
+    let epsilon = epsilon.unwrap_or(bps::DEFAULT_ADAPTIVE_EPSILON);
+    match method {
+        Method::Design => MethodKind::Design { epsilon },
+        Method::DrDesign => MethodKind::DrDesign { epsilon },
+        Method::DesignExact => MethodKind::DesignExact { epsilon },
+        _ => method_kind(method, update, initial_state_draws),
+    }
+}
+
 /// The method as data, with its update rule (which a BPG method must have) and, for DR
-/// methods, the initial-state draws of the control variate (`None`: 0, off).
+/// methods, the initial-state draws of the control variate (`None`: 0, off). A design method
+/// gets the default ε ([`method_kind_with_epsilon`] takes another).
 pub fn method_kind(
     method: Method,
     update: Option<UpdateConfig>,
@@ -279,6 +337,9 @@ pub fn method_kind(
             initial_state_draws,
         },
         Method::OracleCem => MethodKind::OracleCem,
+        Method::Design | Method::DrDesign | Method::DesignExact => {
+            method_kind_with_epsilon(method, None, None, None)
+        }
     }
 }
 
@@ -293,7 +354,15 @@ pub fn run(args: &Args) -> Result<()> {
         default_step_size(domain, &args.policy, per_decision),
     )?;
     let draws = initial_state_draws(args.method, args.initial_state_draws, domain)?;
-    let kind = method_kind(args.method, update, draws);
+    let epsilon = design_epsilon(args.method, args.epsilon)?;
+    if args.method.is_design() && !domain.is_tabular() {
+        bail!(
+            "--method {} needs a tabular domain (gridworld, stochastic-gridworld): the design is \
+             computed on a model of the MDP",
+            args.method.name()
+        );
+    }
+    let kind = method_kind_with_epsilon(args.method, update, draws, epsilon);
     let batch = args.batch.unwrap_or_else(|| batch_size(domain));
     let iterations = args
         .iterations
@@ -334,13 +403,22 @@ pub fn run(args: &Args) -> Result<()> {
             policy: &args.policy,
             update,
             initial_state_draws: draws,
+            epsilon,
             seed: args.seed,
             batch_size: batch,
         };
         println!("{}", to_json(&labels, &report)?);
         return Ok(());
     }
-    print_summary(args, domain, update, draws, &report, ci95(report.last()));
+    print_summary(
+        args,
+        domain,
+        update,
+        draws,
+        epsilon,
+        &report,
+        ci95(report.last()),
+    );
     Ok(())
 }
 
@@ -363,6 +441,8 @@ pub struct RunLabels<'a> {
     pub update: Option<UpdateConfig>,
     /// M of a DR method's start-state control variate (0: off); `None` for other methods.
     pub initial_state_draws: Option<usize>,
+    /// ε of a design method; `None` for other methods.
+    pub epsilon: Option<f64>,
     /// The run's seed.
     pub seed: u64,
     /// k, trajectories per iteration.
@@ -399,6 +479,7 @@ pub fn to_json(labels: &RunLabels<'_>, report: &bps::RunReport) -> Result<String
         policy: labels.policy,
         update: labels.update,
         initial_state_draws: labels.initial_state_draws,
+        epsilon: labels.epsilon,
         seed: labels.seed,
         batch_size: labels.batch_size,
         estimate: last.estimate,
@@ -418,6 +499,7 @@ fn print_summary(
     domain: Domain,
     update: Option<UpdateConfig>,
     initial_state_draws: Option<usize>,
+    epsilon: Option<f64>,
     report: &bps::RunReport,
     [lo, hi]: [f64; 2],
 ) {
@@ -429,6 +511,9 @@ fn print_summary(
             ", start-state control variate over {m} initial states per trajectory"
         )),
         None => {}
+    }
+    if let Some(epsilon) = epsilon {
+        rule.push_str(&format!(", behavior (1 − {epsilon})·μ* + {epsilon}·πe"));
     }
     println!(
         "{} on {} with πe = {}{rule}: estimate {:.6}, 95% interval [{lo:.6}, {hi:.6}] (naive: the terms are unbiased but not independent)",

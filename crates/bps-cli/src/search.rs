@@ -4,14 +4,16 @@
 
 use anyhow::Result;
 use bps::{
-    BehaviorSearch, Bpg, BpgConfig, BpgEstimator, Executor, OnPolicy, OracleCem, OracleCemConfig,
-    Problem, UpdateConfig,
+    AdaptiveDesign, BehaviorSearch, Bpg, BpgConfig, BpgEstimator, DesignSource, Executor, OnPolicy,
+    OracleCem, OracleCemConfig, Problem, UpdateConfig,
 };
-use ope_core::{DifferentiablePolicy, Environment};
+use ope_core::{DifferentiablePolicy, Environment, TimeIndexed};
+use ope_envs::TabularMdp;
 use ope_models::{
     MaximumLikelihoodConfig, MaximumLikelihoodModel, RidgeStateValueModel, ValueRegressionConfig,
 };
 use ope_policies::GaussianMlp;
+use ope_policies::{SoftmaxTable, TimeDependentTable};
 use serde::{Deserialize, Serialize};
 
 use crate::domains::{Domain, Loaded};
@@ -55,6 +57,41 @@ pub enum MethodKind {
     },
     /// Oracle-CEM with the default settings of `bps::OracleCemConfig`.
     OracleCem,
+    /// The closed-form design on the maximum-likelihood model of earlier batches, with PDIS
+    /// (`bps::AdaptiveDesign`, SPEC §3.13); tabular domains only.
+    Design {
+        /// ε: batches are collected with (1 − ε) μ* + ε πe.
+        epsilon: f64,
+    },
+    /// The same with DR and the model's v̂, q̂.
+    DrDesign {
+        /// ε, as for `design`.
+        epsilon: f64,
+    },
+    /// The design of the true MDP (an oracle, for reference), with PDIS.
+    DesignExact {
+        /// ε, as for `design`.
+        epsilon: f64,
+    },
+}
+
+impl MethodKind {
+    /// The design settings of a design method; `None` for the others.
+    pub fn design_config(&self) -> Option<bps::AdaptiveDesignConfig> {
+        let with = |estimator, source, epsilon| bps::AdaptiveDesignConfig {
+            estimator,
+            source,
+            epsilon,
+            ..bps::AdaptiveDesignConfig::default()
+        };
+        use ope_core::Estimator::{Dr, Pdis};
+        match *self {
+            MethodKind::Design { epsilon } => Some(with(Pdis, DesignSource::Learned, epsilon)),
+            MethodKind::DrDesign { epsilon } => Some(with(Dr, DesignSource::Learned, epsilon)),
+            MethodKind::DesignExact { epsilon } => Some(with(Pdis, DesignSource::Exact, epsilon)),
+            _ => None,
+        }
+    }
 }
 
 // Serde's `skip_serializing_if` takes a reference.
@@ -125,6 +162,14 @@ pub fn run_search(
     spec: &RunSpec,
     observer: &mut (dyn FnMut(&bps::IterationRecord) + Send),
 ) -> Result<bps::RunReport> {
+    if spec.kind.design_config().is_some() {
+        return match loaded {
+            Loaded::Tabular { gridworld, policy } => {
+                run_design(gridworld, policy, spec, Some(gridworld.mdp()), observer)
+            }
+            _ => anyhow::bail!(design_needs_a_table()),
+        };
+    }
     match loaded {
         Loaded::Tabular { gridworld, policy } => {
             let model = || {
@@ -158,6 +203,59 @@ pub fn run_search(
             observer,
         ),
     }
+}
+
+fn design_needs_a_table() -> String {
+    "the design methods (design, dr-design, design-exact) need a tabular domain: states and \
+     actions that are indices, a softmax-table evaluation policy"
+        .into()
+}
+
+/// Runs a design method of `spec` (`design`, `dr-design`, `design-exact`) on a tabular
+/// environment whose states and actions are indices, with the softmax-table evaluation policy
+/// `policy`: in the time-indexed environment, with time-dependent behaviors. `design-exact`
+/// needs the true `mdp`.
+///
+/// # Errors
+/// A method that is not a design method, `design-exact` without an MDP, a policy that does not
+/// fit, and the run's errors.
+pub fn run_design<E>(
+    environment: &E,
+    policy: &SoftmaxTable,
+    spec: &RunSpec,
+    mdp: Option<&TabularMdp>,
+    observer: &mut (dyn FnMut(&bps::IterationRecord) + Send),
+) -> Result<bps::RunReport>
+where
+    E: Environment<Observation = usize, Action = usize>,
+{
+    let Some(config) = spec.kind.design_config() else {
+        anyhow::bail!("run_design runs the design methods only");
+    };
+    let shape = MaximumLikelihoodConfig::new(
+        policy.n_states(),
+        policy.n_actions(),
+        environment.horizon(),
+        environment.discount(),
+    );
+    let method = match (config.source, mdp) {
+        (DesignSource::Learned, _) => AdaptiveDesign::learned(policy, shape, config)?,
+        (DesignSource::Exact, Some(mdp)) => AdaptiveDesign::exact(policy, mdp, config)?,
+        (DesignSource::Exact, None) => {
+            anyhow::bail!("design-exact needs the true MDP: it is a reference for built-in domains")
+        }
+    };
+    let timed = TimeIndexed::new(environment);
+    let evaluation = TimeDependentTable::stationary(policy);
+    let problem = Problem {
+        environment: &timed,
+        evaluation_policy: &evaluation,
+        batch_size: spec.batch_size,
+        seed: spec.seed,
+    };
+    Ok(Executor::new(problem, method, spec.iterations)
+        .with_observer(observer)
+        .run()?)
 }
 
 /// A learned model of an environment, for the DR methods.
@@ -238,6 +336,11 @@ where
             model()?,
         )?),
         MethodKind::OracleCem => Box::new(OracleCem::new(policy, OracleCemConfig::default())?),
+        MethodKind::Design { .. }
+        | MethodKind::DrDesign { .. }
+        | MethodKind::DesignExact { .. } => {
+            anyhow::bail!(design_needs_a_table())
+        }
     };
     let problem = Problem {
         environment,

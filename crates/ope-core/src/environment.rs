@@ -65,6 +65,47 @@ pub trait Environment: Send + Sync {
     }
 }
 
+/// A shared reference to an environment is the environment: wrappers such as
+/// [`crate::TimeIndexed`] can borrow the environment they wrap.
+impl<E: Environment> Environment for &E {
+    type Observation = E::Observation;
+    type Action = E::Action;
+    type State = E::State;
+
+    fn horizon(&self) -> usize {
+        (**self).horizon()
+    }
+
+    fn discount(&self) -> f64 {
+        (**self).discount()
+    }
+
+    fn reset<R: Rng + ?Sized>(&self, rng: &mut R) -> Self::State {
+        (**self).reset(rng)
+    }
+
+    fn observe(&self, state: &Self::State) -> Self::Observation {
+        (**self).observe(state)
+    }
+
+    fn step<R: Rng + ?Sized>(
+        &self,
+        state: &mut Self::State,
+        action: &Self::Action,
+        rng: &mut R,
+    ) -> Result<Transition> {
+        (**self).step(state, action, rng)
+    }
+
+    fn observation_space(&self) -> Option<Space> {
+        (**self).observation_space()
+    }
+
+    fn action_space(&self) -> Option<Space> {
+        (**self).action_space()
+    }
+}
+
 /// Runs one episode of `policy` in `environment`, replacing the contents of `trajectory` (its
 /// allocation is reused). The episode ends at a terminal state or after `horizon()` actions.
 ///
