@@ -129,6 +129,8 @@ pub(crate) fn numpy_array<'py>(py: Python<'py>, values: &[f64]) -> PyResult<Boun
 pub(crate) struct EpisodeState<O> {
     observation: O,
     failed: bool,
+    /// Actions taken in the episode so far.
+    steps: usize,
 }
 
 /// A Python environment with gymnasium's API, for a policy whose observations and actions are
@@ -197,7 +199,8 @@ impl<O: PyValue, A: PyValue> PyEnv<O, A> {
         })
     }
 
-    fn call_step(&self, action: &A) -> PyResult<(O, Transition)> {
+    /// The observation, the transition and whether the environment truncated the episode.
+    fn call_step(&self, action: &A) -> PyResult<(O, Transition, bool)> {
         Python::attach(|py| {
             let result = self
                 .env
@@ -222,12 +225,8 @@ impl<O: PyValue, A: PyValue> PyEnv<O, A> {
                 self.observation_size,
                 "the observation from step",
             )?;
-            // A truncated episode (gymnasium's time limit) ends like a terminal one.
-            let transition = Transition {
-                reward,
-                terminated: terminated || truncated,
-            };
-            Ok((observation, transition))
+            let transition = Transition { reward, terminated };
+            Ok((observation, transition, truncated))
         })
     }
 }
@@ -253,18 +252,21 @@ impl<O: PyValue, A: PyValue> Environment for PyEnv<O, A> {
             return EpisodeState {
                 observation: O::placeholder(self.observation_size),
                 failed: true,
+                steps: 0,
             };
         }
         match self.call_reset(seed) {
             Ok(observation) => EpisodeState {
                 observation,
                 failed: false,
+                steps: 0,
             },
             Err(error) => {
                 self.keep(error);
                 EpisodeState {
                     observation: O::placeholder(self.observation_size),
                     failed: true,
+                    steps: 0,
                 }
             }
         }
@@ -287,9 +289,17 @@ impl<O: PyValue, A: PyValue> Environment for PyEnv<O, A> {
             return Err(python_failed());
         }
         match self.call_step(action) {
-            Ok((observation, transition)) => {
+            Ok((observation, transition, truncated)) => {
                 state.observation = observation;
-                Ok(transition)
+                state.steps += 1;
+                // A truncation at the horizon (gymnasium's time limit, which sets the horizon by
+                // default) is where the roll-out stops anyway: the state is not terminal, which
+                // matters to a model learned from the data. A truncation before the horizon
+                // ends the episode like a terminal state, since the environment cannot go on.
+                Ok(Transition {
+                    terminated: transition.terminated || (truncated && state.steps < self.horizon),
+                    ..transition
+                })
             }
             Err(error) => {
                 self.keep(error);

@@ -7,6 +7,8 @@ use bps_cli::bpg::{self, Method, Rule, RunLabels, UpdateFlags};
 use bps_cli::domains::{Domain, DomainPolicy, Loaded};
 use bps_cli::search::{MethodKind, RunSpec, default_step_size, default_update, no_model};
 use ope_core::DifferentiablePolicy;
+use ope_models::{MaximumLikelihoodConfig, MaximumLikelihoodModel};
+use ope_policies::SoftmaxTable;
 use pyo3::exceptions::{PyTypeError, PyValueError};
 use pyo3::prelude::*;
 
@@ -52,7 +54,7 @@ impl Callback {
 #[pyo3(signature = (
     env, policy, method = "bpg", iterations = 100, batch = None, seed = 0, *,
     horizon = None, gamma = None, callback = None,
-    update = None, step_size = None, kl_radius = None, kappa = None
+    update = None, step_size = None, kl_radius = None, kappa = None, epsilon = None
 ))]
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn search<'py>(
@@ -70,8 +72,10 @@ pub(crate) fn search<'py>(
     step_size: Option<f64>,
     kl_radius: Option<f64>,
     kappa: Option<f64>,
+    epsilon: Option<f64>,
 ) -> PyResult<Bound<'py, PyAny>> {
     let method: Method = parse_choice(method, "method")?;
+    let epsilon = bpg::design_epsilon(method, epsilon).map_err(|e| rust_error(e).rename_flags())?;
     let flags = UpdateFlags {
         update: update
             .map(|u| parse_choice::<Rule>(u, "update"))
@@ -111,7 +115,7 @@ pub(crate) fn search<'py>(
         .map_err(|e| rust_error(e).rename_flags())?;
         // DR's start-state control variate takes the domain's default number of draws.
         let draws = bpg::initial_state_draws(method, None, domain).map_err(rust_error)?;
-        let kind = bpg::method_kind(method, update, draws);
+        let kind = bpg::method_kind_with_epsilon(method, update, draws, epsilon);
         let batch = batch.unwrap_or_else(|| bps_cli::search::batch_size(domain));
         bpg::check_counts(batch, iterations).map_err(|e| rust_error(e).rename_flags())?;
         let loaded =
@@ -134,6 +138,7 @@ pub(crate) fn search<'py>(
             policy: &label,
             update,
             initial_state_draws: draws,
+            epsilon,
             seed,
             batch_size: batch,
         };
@@ -152,12 +157,27 @@ pub(crate) fn search<'py>(
             default_step_size(like, "", per_decision),
         )
         .map_err(|e| rust_error(e).rename_flags())?;
-        let kind = bpg::method_kind(method, update, None);
-        if matches!(kind, MethodKind::DrBpg { .. } | MethodKind::Dr { .. }) {
+        let kind = bpg::method_kind_with_epsilon(method, update, None, epsilon);
+        let tabular = matches!(policy, DomainPolicy::Table(_));
+        if !tabular && matches!(kind, MethodKind::DrBpg { .. } | MethodKind::Dr { .. }) {
             return Err(PyValueError::new_err(format!(
-                "{} needs a model of the environment: use it on the built-in domains",
+                "{} needs a model of the environment: on a Python environment only with a \
+                 SoftmaxTable policy (the maximum-likelihood model of a Discrete environment)",
                 method.name()
             )));
+        }
+        if !tabular && kind.design_config().is_some() {
+            return Err(PyValueError::new_err(format!(
+                "{} needs a tabular problem: a SoftmaxTable policy on an environment with \
+                 Discrete observations and actions",
+                method.name()
+            )));
+        }
+        if matches!(kind, MethodKind::DesignExact { .. }) {
+            return Err(PyValueError::new_err(
+                "design-exact needs the true MDP: it is a reference row of the built-in \
+                 gridworlds; use method=\"design\" or \"dr-design\" on your environment",
+            ));
         }
         let batch = batch.unwrap_or(100);
         bpg::check_counts(batch, iterations).map_err(|e| rust_error(e).rename_flags())?;
@@ -186,10 +206,7 @@ pub(crate) fn search<'py>(
             callback: &callback,
         };
         let report = match policy {
-            DomainPolicy::Table(table) => {
-                let size = table.n_states();
-                run.run::<usize, usize, _>(py, table, size)
-            }
+            DomainPolicy::Table(table) => run.run_table(py, table),
             DomainPolicy::Gaussian(mlp) => {
                 let size = mlp.observation_dim();
                 run.run::<Vec<f64>, Vec<f64>, _>(py, mlp, size)
@@ -202,6 +219,7 @@ pub(crate) fn search<'py>(
             policy: "custom",
             update,
             initial_state_draws: None,
+            epsilon,
             seed,
             batch_size: batch,
         };
@@ -238,6 +256,70 @@ struct PythonRun<'a> {
 }
 
 impl PythonRun<'_> {
+    /// A run with a softmax-table policy: the design methods in the time-indexed environment,
+    /// the DR methods with the maximum-likelihood model of the environment's states and
+    /// actions, the others as [`PythonRun::run`] does.
+    fn run_table(self, py: Python<'_>, table: SoftmaxTable) -> PyResult<bps::RunReport> {
+        let size = table.n_states();
+        let uses_model = matches!(
+            self.spec.kind,
+            MethodKind::Dr { .. } | MethodKind::DrBpg { .. }
+        );
+        if self.spec.kind.design_config().is_none() && !uses_model {
+            return self.run::<usize, usize, _>(py, table, size);
+        }
+        let environment = PyEnv::<usize, usize>::new(self.env, self.horizon, self.gamma, size);
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(1)
+            .build()
+            .map_err(rust_error)?;
+        let (callback, spec) = (self.callback, self.spec);
+        let config = MaximumLikelihoodConfig::new(
+            table.n_states(),
+            table.n_actions(),
+            self.horizon,
+            self.gamma,
+        );
+        let report = py.detach(|| {
+            pool.install(|| {
+                Python::attach(|py| {
+                    py.detach(|| {
+                        if spec.kind.design_config().is_some() {
+                            bps_cli::search::run_design(
+                                &environment,
+                                &table,
+                                &spec,
+                                None,
+                                &mut |r| callback.call(r),
+                            )
+                        } else {
+                            let model = || {
+                                Ok(
+                                    Box::new(MaximumLikelihoodModel::with_policy(config, &table)?)
+                                        as bps_cli::search::BoxedModel<usize, usize>,
+                                )
+                            };
+                            bps_cli::search::run_generic(
+                                &environment,
+                                &Sequential(table.clone()),
+                                &spec,
+                                model,
+                                &mut |r| callback.call(r),
+                            )
+                        }
+                    })
+                })
+            })
+        });
+        if let Some(error) = environment.take_error() {
+            return Err(error);
+        }
+        if let Some(error) = callback.take_error() {
+            return Err(error);
+        }
+        report.map_err(rust_error)
+    }
+
     /// Runs on one worker thread (one Python object holds one episode at a time), with the
     /// interpreter released except inside each call to Python.
     fn run<O, A, P>(
