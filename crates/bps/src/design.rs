@@ -189,7 +189,7 @@ pub fn optimal_behavior(
     model: Option<&FiniteHorizonValues>,
     config: DesignConfig,
 ) -> Result<OptimalBehavior> {
-    design(mdp, evaluation, estimator, model, config, None)
+    design(mdp, evaluation, estimator, model, config, None, true)
 }
 
 /// What a design from a learned model assumes about the state–action pairs it has little or no
@@ -269,7 +269,100 @@ pub fn optimal_behavior_with(
             reason: format!("the prior's {name} must be finite and positive, got {value}"),
         });
     }
-    design(mdp, evaluation, estimator, model, config, Some(unseen))
+    design(
+        mdp,
+        evaluation,
+        estimator,
+        model,
+        config,
+        Some(unseen),
+        true,
+    )
+}
+
+/// [`optimal_behavior_with`] without the on-policy pass (its `on_policy` is NaN): what the
+/// adaptive methods need after every batch.
+pub(crate) fn behavior_only(
+    mdp: &TabularMdp,
+    evaluation: &[f64],
+    estimator: Estimator,
+    model: Option<&FiniteHorizonValues>,
+    config: DesignConfig,
+    unseen: Unseen<'_>,
+) -> Result<OptimalBehavior> {
+    design(
+        mdp,
+        evaluation,
+        estimator,
+        model,
+        config,
+        Some(unseen),
+        false,
+    )
+}
+
+/// v̂, q̂ of the evaluation policy in the posterior-mean MDP of [`UnseenActions::Posterior`]
+/// with weight `pseudo_count`: each pair of `mdp` (a maximum-likelihood fit) visited n times
+/// keeps its outcomes with weight n/(n + α) and moves to a uniformly random state among the
+/// first `visits.len() / A` with reward 0 otherwise. These are the values the design of that
+/// prior assumes, so DR with them satisfies v̂ = Σ_a π q̂.
+///
+/// # Errors
+/// As [`optimal_behavior_with`].
+pub fn posterior_values(
+    mdp: &TabularMdp,
+    evaluation: &[f64],
+    visits: &[u64],
+    pseudo_count: f64,
+) -> Result<FiniteHorizonValues> {
+    let unseen = Unseen {
+        visits,
+        prior: UnseenActions::Posterior { pseudo_count },
+    };
+    mdp.evaluate_table(evaluation)?;
+    let (n_states, n_actions, horizon) = (mdp.n_states(), mdp.n_actions(), mdp.horizon());
+    let pass = BackwardPass {
+        mdp,
+        evaluation,
+        model: None,
+        config: DesignConfig::default(),
+        unseen: Some(unseen),
+        record: Some(std::cell::RefCell::new(vec![
+            0.0;
+            horizon * n_states * n_actions
+        ])),
+    };
+    pass.run(false)?;
+    let q_by_step = pass.record.map(|r| r.into_inner()).unwrap_or_default();
+    let width = n_states * n_actions;
+    let mut action_values = vec![0.0; (horizon + 1) * width];
+    let mut state_values = vec![0.0; (horizon + 1) * n_states];
+    for k in 1..=horizon {
+        let t = horizon - k;
+        let q = &q_by_step[t * width..(t + 1) * width];
+        action_values[k * width..(k + 1) * width].copy_from_slice(q);
+        for s in 0..n_states {
+            if !mdp.is_terminal(s) {
+                state_values[k * n_states + s] = (0..n_actions)
+                    .map(|a| evaluation[s * n_actions + a] * q[s * n_actions + a])
+                    .sum();
+            }
+        }
+    }
+    let start: f64 = mdp
+        .start_distribution()
+        .iter()
+        .enumerate()
+        .map(|(s, p)| p * state_values[horizon * n_states + s])
+        .sum();
+    Ok(FiniteHorizonValues::from_tables(
+        n_states,
+        n_actions,
+        horizon,
+        state_values,
+        action_values,
+        start,
+    )?)
 }
 
 fn design(
@@ -279,6 +372,7 @@ fn design(
     model: Option<&FiniteHorizonValues>,
     config: DesignConfig,
     unseen: Option<Unseen<'_>>,
+    with_on_policy: bool,
 ) -> Result<OptimalBehavior> {
     config.validate()?;
     if !matches!(estimator, Estimator::Pdis | Estimator::Dr) {
@@ -299,9 +393,14 @@ fn design(
         model,
         config,
         unseen,
+        record: None,
     };
     let (behavior, mse) = pass.run(true)?;
-    let (_, on_policy) = pass.run(false)?;
+    let on_policy = if with_on_policy {
+        pass.run(false)?.1
+    } else {
+        f64::NAN
+    };
     let finish = |second_moment: f64| ExactMse {
         value: truth.value(),
         second_moment,
@@ -319,6 +418,15 @@ fn design(
     })
 }
 
+/// Means over the prior's states of the next step's quantities.
+struct UniformMeans {
+    value: f64,
+    square: f64,
+    magnitude: f64,
+    variance: f64,
+    uncertainty: f64,
+}
+
 /// The quantities of one backward pass.
 struct BackwardPass<'a> {
     mdp: &'a TabularMdp,
@@ -326,6 +434,8 @@ struct BackwardPass<'a> {
     model: Option<&'a FiniteHorizonValues>,
     config: DesignConfig,
     unseen: Option<Unseen<'a>>,
+    /// When set, the pass writes c_t(s, a) at (t·S + s)·A + a (for [`posterior_values`]).
+    record: Option<std::cell::RefCell<Vec<f64>>>,
 }
 
 impl BackwardPass<'_> {
@@ -397,72 +507,108 @@ impl BackwardPass<'_> {
         let mut variance = vec![0.0; n_states];
         let mut u = vec![0.0; n_states * n_actions];
         let mut c = vec![0.0; n_states * n_actions];
-        // The posterior variance of the values (Y_t(s), with Y_L = 0) for the posterior prior.
+        // The Dirichlet posterior: (visits, α, the states its pseudo-outcomes spread over).
         let posterior = match self.unseen {
             Some(Unseen {
                 visits,
                 prior: UnseenActions::Posterior { pseudo_count },
-            }) => Some((visits, pseudo_count)),
+            }) => Some((visits, pseudo_count, visits.len() / n_actions)),
             _ => None,
         };
+        // Y_t(s), the posterior variance of the values (Y_L = 0), and the means over the
+        // prior's states of m', m'², |m'|, V', Y' at the next step.
         let mut uncertainty_next = vec![0.0; n_states];
         let mut uncertainty = vec![0.0; n_states];
         for t in (0..horizon).rev() {
+            let uniform = posterior.map(|(_, _, n_real)| {
+                let mean =
+                    |f: &dyn Fn(usize) -> f64| (0..n_real).map(f).sum::<f64>() / n_real as f64;
+                UniformMeans {
+                    value: mean(&|s| mean_next[s]),
+                    square: mean(&|s| mean_next[s] * mean_next[s]),
+                    magnitude: mean(&|s| mean_next[s].abs()),
+                    variance: mean(&|s| variance_next[s]),
+                    uncertainty: mean(&|s| uncertainty_next[s]),
+                }
+            });
             for s in 0..n_states {
                 if mdp.is_terminal(s) {
                     continue;
                 }
                 uncertainty[s] = 0.0;
                 for a in 0..n_actions {
+                    let pair = s * n_actions + a;
                     let q_hat = self.q_hat(t, s, a);
+                    // The weight of the observed outcomes: n/(n + α) under the posterior.
+                    let (weight, concentration) = match posterior {
+                        Some((visits, alpha, _)) if pair < visits.len() => {
+                            let n = visits[pair] as f64;
+                            (n / (n + alpha), n + alpha)
+                        }
+                        _ => (1.0, f64::INFINITY),
+                    };
                     let (mut first, mut second, mut size) = (0.0, 0.0, 0.0);
-                    // For the posterior prior: Σ p f², Σ p Y', Σ (p² + p(1−p)/(N+1)) Y'.
-                    let concentration = posterior.map(|(visits, alpha)| {
-                        visits
-                            .get(s * n_actions + a)
-                            .map_or(f64::INFINITY, |&n| n as f64 + alpha)
-                    });
-                    let (mut square, mut spread, mut carried) = (0.0, 0.0, 0.0);
-                    for outcome in mdp.outcomes(s, a) {
-                        let next = outcome.next_state;
-                        let (m_next, v_next) = (mean_next[next], variance_next[next]);
-                        let correction = outcome.reward + gamma * m_next - q_hat;
-                        let p = outcome.probability;
-                        first += p * (outcome.reward + gamma * m_next);
-                        second += p
-                            * (correction * correction
-                                + outcome.reward_variance
-                                + gamma * gamma * v_next);
-                        let magnitude = outcome.reward.abs() + gamma * m_next.abs() + q_hat.abs();
-                        size += p
-                            * (magnitude * magnitude
-                                + outcome.reward_variance
-                                + gamma * gamma * v_next);
-                        if let Some(n) = concentration {
+                    // For the posterior: Σ p̄ f² and Σ p̄ Y', f = r + γ m'.
+                    let (mut square, mut spread) = (0.0, 0.0);
+                    if weight > 0.0 {
+                        for outcome in mdp.outcomes(s, a) {
+                            let next = outcome.next_state;
+                            let (m_next, v_next) = (mean_next[next], variance_next[next]);
+                            let correction = outcome.reward + gamma * m_next - q_hat;
+                            let p = weight * outcome.probability;
                             let f = outcome.reward + gamma * m_next;
-                            let y = uncertainty_next[next];
+                            first += p * f;
+                            second += p
+                                * (correction * correction
+                                    + outcome.reward_variance
+                                    + gamma * gamma * v_next);
+                            let magnitude =
+                                outcome.reward.abs() + gamma * m_next.abs() + q_hat.abs();
+                            size += p
+                                * (magnitude * magnitude
+                                    + outcome.reward_variance
+                                    + gamma * gamma * v_next);
                             square += p * f * f;
-                            spread += p * y;
-                            carried += (p * p + p * (1.0 - p) / (n + 1.0)) * y;
+                            spread += p * uncertainty_next[next];
                         }
                     }
-                    let pair = s * n_actions + a;
+                    if let Some(means) = &uniform {
+                        // The pseudo-outcomes: a uniformly random state, reward 0.
+                        let w = 1.0 - weight;
+                        first += w * gamma * means.value;
+                        let squared = gamma * gamma * means.square;
+                        second += w
+                            * (squared - 2.0 * gamma * q_hat * means.value
+                                + q_hat * q_hat
+                                + gamma * gamma * means.variance);
+                        size += w
+                            * (squared
+                                + 2.0 * gamma * q_hat.abs() * means.magnitude
+                                + q_hat * q_hat
+                                + gamma * gamma * means.variance);
+                        square += w * squared;
+                        spread += w * means.uncertainty;
+                    }
                     c[pair] = first - q_hat;
                     u[pair] = if second <= self.config.zero_tolerance * size {
                         0.0
                     } else {
                         second
                     };
-                    if let Some(n) = concentration {
-                        // E_post[U] = U(p̄, m̄) + γ² Σ p̄ Y'; Var_post(q) adds to the state's Y.
+                    if posterior.is_some() {
+                        // E_post[U] = U(p̄, m̄) + γ² Σ p̄ Y'; Var_post(q) adds to the state's Y
+                        // (its downstream part bounded by Σ p̄ Y').
                         u[pair] += gamma * gamma * spread;
-                        let value_variance = if n.is_finite() {
-                            (square - first * first).max(0.0) / (n + 1.0)
+                        let own = if concentration.is_finite() {
+                            (square - first * first).max(0.0) / (concentration + 1.0)
                         } else {
                             0.0
-                        } + gamma * gamma * carried;
+                        };
                         let pi_a = self.evaluation[pair];
-                        uncertainty[s] += pi_a * pi_a * value_variance;
+                        uncertainty[s] += pi_a * pi_a * (own + gamma * gamma * spread);
+                    }
+                    if let Some(values) = self.record.as_ref() {
+                        values.borrow_mut()[t * n_states * n_actions + pair] = c[pair];
                     }
                 }
             }

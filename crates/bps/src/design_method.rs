@@ -8,7 +8,9 @@ use ope_models::{MaximumLikelihoodConfig, MaximumLikelihoodModel};
 use ope_policies::{SoftmaxTable, TimeDependentTable};
 use serde::{Deserialize, Serialize};
 
-use crate::design::{DesignConfig, Unseen, UnseenActions, optimal_behavior, optimal_behavior_with};
+use crate::design::{
+    DesignConfig, Unseen, UnseenActions, behavior_only, optimal_behavior, posterior_values,
+};
 use crate::method::{BehaviorSearch, Context, IterationOutcome, Update};
 use crate::{Error, Result};
 
@@ -35,8 +37,8 @@ pub struct AdaptiveDesignConfig {
     /// ε ∈ (0, 1]: batches are collected with (1 − ε) μ* + ε πe, so every ratio is at most 1/ε.
     pub epsilon: f64,
     /// What a learned model assumes about pairs it has little or no data for. With
-    /// [`UnseenActions::Posterior`] of weight α the model is the posterior mean of a Dirichlet
-    /// prior of the same weight (`UnvisitedPairs::UniformPrior` with reward 0).
+    /// [`UnseenActions::Posterior`] of weight α the design and DR's v̂, q̂ come from the
+    /// posterior mean of a Dirichlet prior of that weight on each pair's next state.
     pub unseen: UnseenActions,
     /// At most this many visited states per iteration for the reported KL divergence.
     pub monitored_states: usize,
@@ -133,6 +135,8 @@ pub struct AdaptiveDesign {
     n_states: usize,
     n_actions: usize,
     model: MaximumLikelihoodModel,
+    /// v̂, q̂ for DR and the design: the model's own, or its posterior mean.
+    values: ope_envs::FiniteHorizonValues,
     exact: Option<TabularMdp>,
     behavior: TimeDependentTable,
     frozen: bool,
@@ -143,8 +147,9 @@ pub struct AdaptiveDesign {
 impl AdaptiveDesign {
     /// `design` or `dr-design` on a tabular environment of the shape, horizon and discount of
     /// `model` (its states and actions `usize`), learning the MDP from the trajectories alone.
-    /// With [`UnseenActions::Posterior`] the model's treatment of unvisited pairs is replaced
-    /// by the matching Dirichlet prior.
+    /// With [`UnseenActions::Posterior`] the design and DR's v̂, q̂ use the posterior-mean MDP
+    /// of the counts ([`crate::design::posterior_values`]); `model.unvisited` then does not
+    /// matter.
     ///
     /// # Errors
     /// Bad settings or an evaluation policy that does not fit the shape.
@@ -159,15 +164,6 @@ impl AdaptiveDesign {
                 reason: "AdaptiveDesign::learned needs DesignSource::Learned".into(),
             });
         }
-        let model = match config.unseen {
-            UnseenActions::Posterior { pseudo_count } => {
-                model.with_unvisited(ope_models::UnvisitedPairs::UniformPrior {
-                    pseudo_count,
-                    reward: 0.0,
-                })
-            }
-            _ => model,
-        };
         Self::build(evaluation, model, None, config)
     }
 
@@ -224,13 +220,15 @@ impl AdaptiveDesign {
                 reason: e.to_string(),
             }
         })?;
+        let model = MaximumLikelihoodModel::new(model, table.clone())?;
         Ok(Self {
             config,
-            evaluation: table.clone(),
+            evaluation: table,
             evaluation_with_sink: with_sink,
             n_states,
             n_actions,
-            model: MaximumLikelihoodModel::new(model, table)?,
+            values: model.values().clone(),
+            model,
             exact,
             behavior,
             frozen: false,
@@ -264,8 +262,17 @@ impl AdaptiveDesign {
                 let visits: Vec<u64> = (0..n_states * n_actions)
                     .map(|pair| self.model.n_visits(pair / n_actions, pair % n_actions))
                     .collect();
-                let values = (self.config.estimator == Estimator::Dr).then(|| self.model.values());
-                optimal_behavior_with(
+                self.values = match self.config.unseen {
+                    UnseenActions::Posterior { pseudo_count } => posterior_values(
+                        self.model.fitted_mdp(),
+                        &self.evaluation_with_sink,
+                        &visits,
+                        pseudo_count,
+                    )?,
+                    _ => self.model.values().clone(),
+                };
+                let values = (self.config.estimator == Estimator::Dr).then_some(&self.values);
+                behavior_only(
                     self.model.fitted_mdp(),
                     &self.evaluation_with_sink,
                     self.config.estimator,
@@ -327,8 +334,7 @@ where
         iteration: usize,
     ) -> Result<IterationOutcome> {
         let dr = self.config.estimator == Estimator::Dr;
-        let values = ope_models::LearnedModel::value_model(&self.model);
-        let view = TimedValues(values);
+        let view = TimedValues(&self.values);
         let model: Option<&dyn ValueModel<Timed<usize>, usize>> = dr.then_some(&view as _);
         context.collect_batch(&self.behavior, model, 0, iteration)?;
         let values = self
