@@ -210,6 +210,18 @@ fn dr_bpg(domain: Domain, policy: &str, initial_state_draws: usize) -> MethodKin
     }
 }
 
+/// The closed-form design methods of the tabular experiments (SPEC §3.13), at the default ε:
+/// `design` (PDIS) and `dr-design` (DR) on the model of earlier batches, and `design-exact`,
+/// the design of the true MDP, as the oracle reference row.
+fn design_methods() -> [Method; 3] {
+    let epsilon = bps::DEFAULT_ADAPTIVE_EPSILON;
+    [
+        Method::new("design", MethodKind::Design { epsilon }),
+        Method::new("dr-design", MethodKind::DrDesign { epsilon }),
+        Method::new("design-exact", MethodKind::DesignExact { epsilon }),
+    ]
+}
+
 /// The methods of a comparison experiment on `domain` with `policy`: MC, BPG with the default
 /// rule, BPG with the other rule ([`other_update`]), and the domain's other methods
 /// (Oracle-CEM on the 4x4 gridworld; on-policy DR, DR-BPG and PDIS-BPG on the stochastic
@@ -228,6 +240,9 @@ fn comparison_methods(domain: Domain, policy: &str) -> Vec<Method> {
     ];
     let (key, update) = other_update(domain, policy);
     methods.push(Method::new(key, MethodKind::Bpg { update }));
+    if domain.is_tabular() {
+        methods.extend(design_methods());
+    }
     match domain {
         Domain::Gridworld => methods.push(Method::new("oracle-cem", MethodKind::OracleCem)),
         Domain::StochasticGridworld => {
@@ -313,6 +328,12 @@ pub(crate) fn experiments(profile: Profile, seed: u64) -> Vec<Experiment> {
         let policy = default_policy(domain);
         let update = default_update(domain, policy, false);
         let mut methods = vec![Method::new("bpg", MethodKind::Bpg { update })];
+        // The design methods' learned models must not bias them either (SPEC §3.13).
+        if domain.is_tabular() {
+            let epsilon = bps::DEFAULT_ADAPTIVE_EPSILON;
+            methods.push(Method::new("design", MethodKind::Design { epsilon }));
+            methods.push(Method::new("dr-design", MethodKind::DrDesign { epsilon }));
+        }
         // DR-BPG's model and control variate must not bias it either (SPEC §3.12).
         if !domain.is_tabular() {
             let draws = default_initial_state_draws(domain);

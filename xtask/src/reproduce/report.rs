@@ -118,6 +118,9 @@ fn rule(kind: &MethodKind) -> String {
         MethodKind::Dr {
             initial_state_draws,
         } if initial_state_draws > 0 => format!("—{}", control(initial_state_draws)),
+        MethodKind::Design { epsilon }
+        | MethodKind::DrDesign { epsilon }
+        | MethodKind::DesignExact { epsilon } => format!("(1−ε)μ* + επe, ε = {epsilon}"),
         _ => "—".into(),
     }
 }
@@ -532,16 +535,27 @@ fn exact_paragraph(results: &Results, exact: &super::run::ExactBaselines) -> Str
         }
         None => {}
     }
+    if let Some(design) = exact.design_pdis {
+        let _ = write!(
+            text,
+            ". The variance-optimal time-dependent behavior (closed form, over all Markov \
+             behaviors) reaches {} with PDIS ({} of MC; {} of the best stationary softmax's)",
+            sig(design),
+            sig(design / exact.mc),
+            sig(design / exact.best_pdis)
+        );
+    }
     text.push_str(".\n");
     for key in &results.method_order {
         let m = &results.methods[key];
         let (Some([mean, se]), true) = (m.final_behavior_exact_mse, key != "mc") else {
             continue;
         };
-        let best = if key == "pdis-bpg" {
-            exact.best_pdis
-        } else {
-            exact.best_is
+        let design = matches!(key.as_str(), "design" | "design-exact");
+        let best = match (key.as_str(), exact.design_pdis) {
+            ("design" | "design-exact", Some(optimum)) => optimum,
+            ("pdis-bpg" | "design" | "design-exact", _) => exact.best_pdis,
+            _ => exact.best_is,
         };
         let overflows = m.final_behavior_exact_mse_overflows;
         if overflows > 0 {
@@ -557,10 +571,15 @@ fn exact_paragraph(results: &Results, exact: &super::run::ExactBaselines) -> Str
         let reduction = (exact.mc - mean) / (exact.mc - best);
         let _ = writeln!(
             text,
-            "- {key}: the behavior policies it ended with have exact per-trajectory MSE {} ± {} on average: **{:.0}% of the achievable reduction** from MC to the best softmax behavior policy{}.",
+            "- {key}: the behavior policies it ended with have exact per-trajectory MSE {} ± {} on average: **{:.0}% of the achievable reduction** from MC to {}{}.",
             sig(mean),
             sig(se),
             100.0 * reduction,
+            if design {
+                "the time-dependent optimum"
+            } else {
+                "the best softmax behavior policy"
+            },
             if reduction < 0.0 {
                 " (negative: worse than πe itself)"
             } else {

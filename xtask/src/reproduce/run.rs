@@ -37,7 +37,8 @@ pub(crate) struct TrialRecord {
     /// Oracle-CEM's uncounted scoring trajectories.
     pub(crate) n_extra_trajectories: usize,
     /// Tabular domains: the exact per-trajectory MSE of the behavior policy the run ended with,
-    /// for the estimator the method uses (IS for MC, BPG and Oracle-CEM; PDIS for PDIS-BPG).
+    /// for the estimator the method uses (IS for MC, BPG and Oracle-CEM; PDIS for PDIS-BPG,
+    /// design and design-exact; none for the DR methods, whose model changes).
     pub(crate) final_behavior_exact_mse: Option<f64>,
     /// Whether that exact MSE is infinite or exceeds the range of f64 (the behavior policy
     /// gives some actions of πe zero or vanishing probability).
@@ -73,6 +74,10 @@ pub(crate) struct ExactBaselines {
     pub(crate) best_pdis: f64,
     /// (E|g|)² − ρ²: no behavior distribution at all does better with IS.
     pub(crate) is_floor: Option<f64>,
+    /// The per-trajectory MSE of PDIS under the variance-optimal time-dependent behavior
+    /// (`bps::design` at its default ε): the optimum over all Markov behaviors.
+    #[serde(default)]
+    pub(crate) design_pdis: Option<f64>,
 }
 
 /// Loads the domain and the shipped evaluation policy of `experiment`, and the bytes of the
@@ -145,11 +150,19 @@ pub(crate) fn exact_baselines(loaded: &Loaded) -> Result<Option<ExactBaselines>>
         Ok(best.mse.mse_per_trajectory)
     };
     let is = ExactOracle::new(gridworld.mdp(), table, Estimator::Is, None)?;
+    let design = bps::design::optimal_behavior(
+        gridworld.mdp(),
+        table,
+        Estimator::Pdis,
+        None,
+        bps::design::DesignConfig::default(),
+    )?;
     Ok(Some(ExactBaselines {
         mc: is.mse(table)?.mse_per_trajectory,
         best_is: best(Estimator::Is)?,
         best_pdis: best(Estimator::Pdis)?,
         is_floor: is.importance_sampling_floor(),
+        design_pdis: Some(design.mse.mse_per_trajectory),
     }))
 }
 
@@ -225,8 +238,12 @@ fn final_behavior_mse(
 ) -> Result<Option<f64>, bps::Error> {
     let estimator = match method.kind {
         MethodKind::Mc | MethodKind::Bpg { .. } | MethodKind::OracleCem => Estimator::Is,
-        MethodKind::PdisBpg { .. } => Estimator::Pdis,
-        MethodKind::Dr { .. } | MethodKind::DrBpg { .. } => return Ok(None),
+        MethodKind::PdisBpg { .. } | MethodKind::Design { .. } | MethodKind::DesignExact { .. } => {
+            Estimator::Pdis
+        }
+        MethodKind::Dr { .. } | MethodKind::DrBpg { .. } | MethodKind::DrDesign { .. } => {
+            return Ok(None);
+        }
     };
     let oracle = ExactOracle::new(
         gridworld.mdp(),
@@ -234,7 +251,12 @@ fn final_behavior_mse(
         estimator,
         None,
     )?;
-    let behavior =
-        bps::exact::softmax_table(parameters, evaluation.n_actions(), evaluation.temperature())?;
-    Ok(Some(oracle.mse(&behavior)?.mse_per_trajectory))
+    // A design method's behavior is a time-dependent table (one softmax per step, τ = 1).
+    let temperature = if method.kind.design_config().is_some() {
+        1.0
+    } else {
+        evaluation.temperature()
+    };
+    let behavior = bps::exact::softmax_table(parameters, evaluation.n_actions(), temperature)?;
+    Ok(Some(oracle.mse_time_dependent(&behavior)?.mse_per_trajectory))
 }

@@ -155,6 +155,7 @@ pub(crate) fn config_hash(
         "format": TRIAL_FORMAT,
         "bpg_defaults": bps::BpgConfig::default(),
         "oracle_cem_defaults": bps::OracleCemConfig::default(),
+        "design_defaults": bps::AdaptiveDesignConfig::default(),
         "chunks": bps::collect::DEFAULT_N_CHUNKS,
         "code_version": code_version,
     });
