@@ -63,9 +63,10 @@ pub enum Rule {
 #[derive(clap::Args, Debug, Clone, Copy, Default)]
 pub struct UpdateFlags {
     /// The update rule: sgd (θ − αĝ) or natural (a natural-gradient trust-region step).
-    /// Default: the rule the reproduce experiments use for this domain (natural with κ = 0.005
-    /// on the continuous domains, sgd on the gridworlds); --step-size alone means sgd, and
-    /// --kl-radius or --kappa alone mean natural.
+    /// Default: natural with the automatic radius κ = 0.005, which needs no step size tuned
+    /// to the rewards (its Fisher matrix uses every step of the batch on the gridworlds, 2,500
+    /// of them on the continuous domains); --step-size alone means sgd, and --kl-radius or
+    /// --kappa alone mean natural.
     #[arg(long, value_enum)]
     pub update: Option<Rule>,
     /// sgd's α (default: the step size the reproduce experiments use for this domain, policy
@@ -187,6 +188,12 @@ pub fn update_rule(
             bail!("{flag} must be finite and positive, got {value}");
         }
     }
+    // --kl-radius and --kappa change only the radius of the domain's natural rule (which
+    // states define the Fisher matrix stays the domain's).
+    let natural = match default {
+        UpdateConfig::Natural(config) => config,
+        UpdateConfig::Sgd(_) => NaturalConfig::default(),
+    };
     let rule = match (args.update, args.step_size, args.kl_radius, args.kappa) {
         (_, _, Some(_), Some(_)) => {
             bail!("--kl-radius (a fixed radius) and --kappa (an automatic one) exclude each other")
@@ -205,20 +212,20 @@ pub fn update_rule(
         }
         (_, None, Some(kl), None) => UpdateConfig::Natural(NaturalConfig {
             radius: TrustRadius::Fixed { kl },
-            ..NaturalConfig::default()
+            ..natural
         }),
         (_, None, None, Some(kappa)) => UpdateConfig::Natural(NaturalConfig {
             radius: TrustRadius::Automatic { kappa },
-            ..NaturalConfig::default()
+            ..natural
         }),
         (None, None, None, None) => default,
         (Some(rule), None, None, None) => match (rule, default) {
             (Rule::Sgd, default @ UpdateConfig::Sgd(_))
             | (Rule::Natural, default @ UpdateConfig::Natural(_)) => default,
-            // The continuous domains' sgd default is the step size the sweep found largest
-            // without collapse.
+            // sgd's default is the step size the sweep found best (the largest without collapse
+            // on the continuous domains).
             (Rule::Sgd, _) => UpdateConfig::sgd(default_sgd),
-            (Rule::Natural, _) => UpdateConfig::Natural(NaturalConfig::default()),
+            (Rule::Natural, _) => UpdateConfig::Natural(natural),
         },
         _ => unreachable!("every combination of the flags is covered above"),
     };
@@ -289,7 +296,7 @@ pub fn run(args: &Args) -> Result<()> {
     let update = update_rule(
         &args.update,
         args.method,
-        default_update(domain, &args.policy, per_decision),
+        default_update(domain),
         default_step_size(domain, &args.policy, per_decision),
     )?;
     let draws = initial_state_draws(args.method, args.initial_state_draws, domain)?;

@@ -92,17 +92,30 @@ pub fn default_step_size(domain: Domain, policy: &str, per_decision: bool) -> f6
     }
 }
 
-/// BPG's update rule for an evaluation policy of a domain, in the comparison experiments and
-/// as `bps bpg`'s default, chosen per policy class by measurement (SPEC §3.4): the
-/// natural rule with κ = [`bps::update::DEFAULT_KAPPA`] for the Gaussian MLPs of the continuous
-/// domains, where every step size of plain descent either collapses the behavior policy or
-/// barely moves it; `sgd` at [`default_step_size`] for the softmax tables of the gridworlds,
-/// where the natural rule is better for π1 but fails on the nearly deterministic π2.
-pub fn default_update(domain: Domain, policy: &str, per_decision: bool) -> UpdateConfig {
+/// BPG's update rule on a domain, in the comparison experiments and as `bps bpg`'s and
+/// `bps.search`'s default, chosen by measurement (SPEC §3.4): the natural rule with the
+/// automatic radius κ = [`bps::update::DEFAULT_KAPPA`] everywhere. It is scale-free, so it
+/// needs no step size tuned to a domain's rewards.
+///
+/// - Softmax tables (the gridworlds, and a user's table): the Fisher matrix of every step of
+///   the batch ([`bps::NaturalConfig::default`]). Against sgd at [`default_step_size`] it is
+///   better on π1 and the stochastic grid, moves on FrozenLake where sgd's α = 1e-4 does not,
+///   and never collapsed on π2 once the Fisher matrix covered every step.
+/// - Gaussian MLPs (the continuous domains): 2,500 evenly spaced states of the batch
+///   ([`bps::NaturalConfig::sampled`]), where every step size of plain descent either collapses
+///   the behavior policy or barely moves it.
+pub fn default_update(domain: Domain) -> UpdateConfig {
+    UpdateConfig::Natural(default_natural(domain))
+}
+
+/// The natural rule's settings on a domain, which `--kappa` and `--kl-radius` change only in
+/// the radius: every step of the batch for the Fisher matrix on the tabular domains,
+/// [`bps::NaturalConfig::sampled`] on the continuous ones (SPEC §3.4).
+pub fn default_natural(domain: Domain) -> bps::NaturalConfig {
     if domain.is_tabular() {
-        UpdateConfig::sgd(default_step_size(domain, policy, per_decision))
+        bps::NaturalConfig::default()
     } else {
-        UpdateConfig::Natural(bps::NaturalConfig::default())
+        bps::NaturalConfig::sampled()
     }
 }
 

@@ -105,7 +105,7 @@ pub(crate) fn search<'py>(
         let update = bpg::update_rule(
             &flags,
             method,
-            default_update(domain, &label, per_decision),
+            default_update(domain),
             default_step_size(domain, &label, per_decision),
         )
         .map_err(|e| rust_error(e).rename_flags())?;
@@ -148,7 +148,7 @@ pub(crate) fn search<'py>(
         let update = bpg::update_rule(
             &flags,
             method,
-            default_update(like, "", per_decision),
+            default_update(like),
             default_step_size(like, "", per_decision),
         )
         .map_err(|e| rust_error(e).rename_flags())?;

@@ -75,13 +75,16 @@ pub struct BpgConfig {
 }
 
 impl Default for BpgConfig {
-    /// IS, the natural rule with the automatic radius (κ = [`crate::update::DEFAULT_KAPPA`]),
-    /// the previous batch's mean as baseline, 256 monitored states.
+    /// IS, the natural rule with the automatic radius (κ = [`crate::update::DEFAULT_KAPPA`])
+    /// and the Fisher matrix of every step of the batch ([`NaturalConfig::default`]), the
+    /// previous batch's mean as baseline, 256 monitored states.
     ///
-    /// The natural rule is the default for neural policies, where plain descent either
-    /// collapses the behavior policy or barely moves it. For softmax tables the experiments use
-    /// [`UpdateConfig::sgd`] at a tuned step size: the natural rule does better for the
-    /// gridworlds' π1 but fails on the nearly deterministic π2 (SPEC §3.4).
+    /// The natural rule is the default for every policy class (SPEC §3.4). Its automatic
+    /// radius is scale-free, so it moves on a table of any reward scale, where plain descent
+    /// needs a step size tuned to the rewards (α = 1e-4 barely moves on FrozenLake's rewards of
+    /// 0 and 1); on the softmax tables of the gridworlds it beats sgd at the tuned step sizes on
+    /// π1 and the stochastic grid. Neural policies on long batches run faster with
+    /// [`NaturalConfig::sampled`], the continuous domains' rule.
     fn default() -> Self {
         Self {
             estimator: BpgEstimator::Is,

@@ -15,7 +15,10 @@
 //! policy a Euclidean step either barely moves or leaves the narrow valley at once. A step of
 //! fixed KL follows the valley whatever the parameterisation, and the automatic radius
 //! δ = κ·Var̂(OPE) / (2·mean(OPE²)·T̄) bounds each step's cost to about κ of the current
-//! variance (SPEC §3).
+//! variance (SPEC §3). The automatic radius is also scale-free: multiplying every reward by c
+//! multiplies ĝ by c² and leaves δ and the step unchanged, where plain descent's α would have to
+//! follow 1/c². That is why it is the default on every policy class: a user's table with rewards
+//! of 0 and 1 moves at once, without a step size tuned to its reward scale (SPEC §3.4).
 //!
 //! A rule is a plug-in of [`crate::Bpg`]: implement [`UpdateRule`] for a new one and pass it to
 //! [`crate::Bpg::with_update_rule`]. Rules never see the estimator; [`UpdateConfig`] is the
@@ -31,7 +34,7 @@ use crate::{Error, Result};
 pub struct UpdateInput<'a, O> {
     /// ĝ, the estimate of ∇θ MSE at the current behavior parameters.
     pub gradient: &'a [f64],
-    /// States of the batch, evenly spaced through it (at most
+    /// States of the batch, evenly spaced through it (every step, or at most
     /// [`UpdateRule::wanted_states`]): the Fisher matrix and the step's sample KL are
     /// averaged over them.
     pub states: &'a [O],
@@ -145,7 +148,8 @@ where
     /// The rule's name as on the command line (`"sgd"`, `"natural"`).
     fn name(&self) -> &'static str;
 
-    /// How many states of the batch [`UpdateInput::states`] should hold.
+    /// How many states of the batch [`UpdateInput::states`] should hold, evenly spaced through
+    /// it; `usize::MAX` for every step of the batch.
     fn wanted_states(&self) -> usize;
 
     /// Moves `behavior` from θ_i to θ_{i+1}; leaves it exactly as it was when the step is
@@ -351,6 +355,10 @@ impl TrustRadius {
 /// acrobot 0.972, 0.974, 0.979 — and 1.013 at κ = 0.03.
 pub const DEFAULT_KAPPA: f64 = 0.005;
 
+/// How many states of a batch define the Fisher matrix and the step's KL in
+/// [`NaturalConfig::sampled`], the continuous domains' natural rule: 2,500, evenly spaced.
+pub const SAMPLED_FISHER_STATES: usize = 2500;
+
 /// The settings of [`NaturalGradient`].
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct NaturalConfig {
@@ -361,8 +369,18 @@ pub struct NaturalConfig {
     /// λ in (F + λI) x = ĝ: keeps the solve well posed where the batch says nothing about a
     /// direction (unvisited states, flat directions of the softmax).
     pub damping: f64,
-    /// At most this many states of the batch, evenly spaced, define F and the step's KL.
-    pub max_fisher_states: usize,
+    /// The states of the batch that define F and the step's KL: `None`, the default, takes
+    /// every step of the batch; `Some(n)` at most n of them, evenly spaced
+    /// ([`crate::collect::Collector::monitored_observations`]).
+    ///
+    /// A subsample saves time where each Fisher-vector product costs a forward and a backward
+    /// pass per state (the continuous domains take [`SAMPLED_FISHER_STATES`]), but an evenly
+    /// spaced one can alias with the batch: when every trajectory has the same length and the
+    /// stride divides it, whole time steps are never sampled. A state visited only at such a
+    /// time step then has no curvature in F, its step is ĝ/λ, and the KL check never sees it
+    /// (SPEC §3.4: this collapsed BPG on the 4x4 gridworld's π2). A softmax table's products
+    /// cost O(A) per step, so tables use every step.
+    pub max_fisher_states: Option<usize>,
     /// A step is accepted when its sample KL is at most `kl_tolerance · δ`.
     pub kl_tolerance: f64,
     /// Each refused try multiplies the step by this.
@@ -373,8 +391,9 @@ pub struct NaturalConfig {
 
 impl Default for NaturalConfig {
     /// κ = [`DEFAULT_KAPPA`] (automatic radius), 10 conjugate-gradient iterations, damping
-    /// 1e-3, at most 2,500 states, KL tolerance 1.5, backtracking by halves at most 10 times
-    /// (SPEC §3.2).
+    /// 1e-3, every step of the batch for F and the KL, KL tolerance 1.5, backtracking by halves
+    /// at most 10 times (SPEC §3.2). For a neural policy on long batches,
+    /// [`NaturalConfig::sampled`] is the faster choice of the continuous domains.
     fn default() -> Self {
         Self {
             radius: TrustRadius::Automatic {
@@ -382,7 +401,7 @@ impl Default for NaturalConfig {
             },
             cg_iterations: 10,
             damping: 1e-3,
-            max_fisher_states: 2500,
+            max_fisher_states: None,
             kl_tolerance: 1.5,
             backtrack_ratio: 0.5,
             max_backtracks: 10,
@@ -391,6 +410,16 @@ impl Default for NaturalConfig {
 }
 
 impl NaturalConfig {
+    /// The defaults with F and the KL on at most [`SAMPLED_FISHER_STATES`] states of the batch,
+    /// evenly spaced: the natural rule of the continuous domains' Gaussian MLPs, whose
+    /// Fisher-vector products cost a forward and a backward pass per state (SPEC §3.4).
+    pub fn sampled() -> Self {
+        Self {
+            max_fisher_states: Some(SAMPLED_FISHER_STATES),
+            ..Self::default()
+        }
+    }
+
     fn validate(&self) -> Result<()> {
         match self.radius {
             TrustRadius::Fixed { kl } => check_positive("kl_radius", kl)?,
@@ -405,8 +434,11 @@ impl NaturalConfig {
                 format!("must be finite and non-negative, got {}", self.damping),
             ));
         }
-        if self.max_fisher_states == 0 {
-            return Err(invalid("max_fisher_states", "must be at least 1".into()));
+        if self.max_fisher_states == Some(0) {
+            return Err(invalid(
+                "max_fisher_states",
+                "must be at least 1 (or none: every step of the batch)".into(),
+            ));
         }
         if !(self.kl_tolerance.is_finite() && self.kl_tolerance >= 1.0) {
             return Err(invalid(
@@ -605,7 +637,8 @@ where
     }
 
     fn wanted_states(&self) -> usize {
-        self.config.max_fisher_states
+        // usize::MAX: every step of the batch.
+        self.config.max_fisher_states.unwrap_or(usize::MAX)
     }
 
     fn step(

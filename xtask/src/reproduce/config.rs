@@ -3,7 +3,8 @@
 
 use bps::UpdateConfig;
 pub(crate) use bps_cli::search::{
-    MethodKind, batch_size, default_initial_state_draws, default_step_size, default_update,
+    MethodKind, batch_size, default_initial_state_draws, default_natural, default_step_size,
+    default_update,
 };
 use serde::{Deserialize, Serialize};
 
@@ -138,13 +139,14 @@ pub(crate) fn step_sizes(domain: Domain) -> &'static [f64] {
     }
 }
 
-/// The rule of the other class, run beside the default in the comparisons: the natural rule's
-/// default on the gridworlds, today's tuned plain descent on the continuous domains.
+/// The rule of the other class, run beside the default in the comparisons: plain descent at
+/// the step size the sweep chose for the domain and policy (the gridworlds' default before the
+/// natural rule replaced it, SPEC §3.4), or the natural rule where plain descent is the default.
 fn other_update(domain: Domain, policy: &str) -> (&'static str, UpdateConfig) {
-    match default_update(domain, policy, false) {
+    match default_update(domain) {
         UpdateConfig::Sgd(_) => (
             "bpg-natural",
-            UpdateConfig::Natural(bps::NaturalConfig::default()),
+            UpdateConfig::Natural(default_natural(domain)),
         ),
         UpdateConfig::Natural(_) => (
             "bpg-sgd",
@@ -186,26 +188,33 @@ fn sweep_methods(domain: Domain) -> Vec<Method> {
             .iter()
             .map(|&alpha| bpg(format!("sgd@{alpha:e}"), UpdateConfig::sgd(alpha))),
     );
+    // The domain's natural rule with another radius (its Fisher states stay the domain's).
+    let natural = |radius| {
+        UpdateConfig::Natural(bps::NaturalConfig {
+            radius,
+            ..default_natural(domain)
+        })
+    };
     methods.extend(kl_radii(domain).iter().map(|&kl| {
         bpg(
             format!("natural-delta@{kl:e}"),
-            UpdateConfig::natural_fixed(kl),
+            natural(bps::TrustRadius::Fixed { kl }),
         )
     }));
     methods.extend(KAPPAS.iter().map(|&kappa| {
         bpg(
             format!("natural-kappa@{kappa}"),
-            UpdateConfig::natural_automatic(kappa),
+            natural(bps::TrustRadius::Automatic { kappa }),
         )
     }));
     methods
 }
 
-/// DR-BPG with the domain's default rule for per-decision estimators and `initial_state_draws`
-/// initial states per trajectory for the start-state control variate (0 = off).
-fn dr_bpg(domain: Domain, policy: &str, initial_state_draws: usize) -> MethodKind {
+/// DR-BPG with the domain's default rule and `initial_state_draws` initial states per
+/// trajectory for the start-state control variate (0 = off).
+fn dr_bpg(domain: Domain, initial_state_draws: usize) -> MethodKind {
     MethodKind::DrBpg {
-        update: default_update(domain, policy, true),
+        update: default_update(domain),
         initial_state_draws,
     }
 }
@@ -222,7 +231,7 @@ fn comparison_methods(domain: Domain, policy: &str) -> Vec<Method> {
         Method::new(
             "bpg",
             MethodKind::Bpg {
-                update: default_update(domain, policy, false),
+                update: default_update(domain),
             },
         ),
     ];
@@ -231,7 +240,7 @@ fn comparison_methods(domain: Domain, policy: &str) -> Vec<Method> {
     match domain {
         Domain::Gridworld => methods.push(Method::new("oracle-cem", MethodKind::OracleCem)),
         Domain::StochasticGridworld => {
-            let update = default_update(domain, policy, true);
+            let update = default_update(domain);
             methods.extend([
                 Method::new(
                     "dr",
@@ -239,7 +248,7 @@ fn comparison_methods(domain: Domain, policy: &str) -> Vec<Method> {
                         initial_state_draws: 0,
                     },
                 ),
-                Method::new("dr-bpg", dr_bpg(domain, policy, 0)),
+                Method::new("dr-bpg", dr_bpg(domain, 0)),
                 Method::new("pdis-bpg", MethodKind::PdisBpg { update }),
             ]);
         }
@@ -252,8 +261,8 @@ fn comparison_methods(domain: Domain, policy: &str) -> Vec<Method> {
                         initial_state_draws: draws,
                     },
                 ),
-                Method::new("dr-bpg", dr_bpg(domain, policy, draws)),
-                Method::new("dr-bpg-plain", dr_bpg(domain, policy, 0)),
+                Method::new("dr-bpg", dr_bpg(domain, draws)),
+                Method::new("dr-bpg-plain", dr_bpg(domain, 0)),
             ]);
         }
     }
@@ -310,13 +319,12 @@ pub(crate) fn experiments(profile: Profile, seed: u64) -> Vec<Experiment> {
         ));
     }
     for domain in Domain::ALL {
-        let policy = default_policy(domain);
-        let update = default_update(domain, policy, false);
+        let update = default_update(domain);
         let mut methods = vec![Method::new("bpg", MethodKind::Bpg { update })];
         // DR-BPG's model and control variate must not bias it either (SPEC §3.12).
         if !domain.is_tabular() {
             let draws = default_initial_state_draws(domain);
-            methods.push(Method::new("dr-bpg", dr_bpg(domain, policy, draws)));
+            methods.push(Method::new("dr-bpg", dr_bpg(domain, draws)));
         }
         list.push(experiment(
             format!("unbiasedness-{}", domain.name()),
