@@ -146,7 +146,11 @@ def search(
 
     The update rule of the BPG methods: ``update="sgd"`` with ``step_size`` (α), or
     ``update="natural"`` with ``kl_radius`` (a fixed δ) or ``kappa`` (the automatic radius);
-    the defaults are ``bps bpg``'s (sgd on tables, natural with κ = 0.005 on MLPs).
+    the default is ``bps bpg``'s: natural with the automatic radius κ = 0.005, which is
+    scale-free (no step size to tune to the rewards), its Fisher matrix on every step of the
+    batch for a SoftmaxTable and on 2,500 evenly spaced steps for a GaussianMlp.
+    ``update="sgd"`` alone takes α = 1e-4 on a table (tuned to the gridworlds' rewards) and
+    1e-8 on an MLP.
     ``dr`` and ``dr-bpg`` need a built-in domain (its model: the gridworlds' maximum-likelihood
     MDP, the continuous domains' ridge value model with the start-state control variate over
     ``bps bpg``'s default number of initial states).

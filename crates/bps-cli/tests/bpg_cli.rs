@@ -124,9 +124,20 @@ fn json_of(args: &[&str]) -> serde_json::Value {
 #[test]
 fn the_update_flags_choose_the_rule_and_the_json_records_it() {
     let run = |extra: &[&str]| json_of(&[&SMALL[..], &["--json"], extra].concat());
-    // The gridworlds' default, and --step-size alone, are sgd.
+    // The default is the natural rule with κ = 0.005, its Fisher matrix on every step of the
+    // batch on a gridworld (null: no cap on the states).
     let default = run(&[]);
-    assert_eq!(default["update"]["rule"], "sgd");
+    assert_eq!(default["update"]["rule"], "natural");
+    assert_eq!(default["update"]["radius"]["kappa"], 0.005);
+    assert_eq!(
+        default["update"]["max_fisher_states"],
+        serde_json::Value::Null
+    );
+    // --update sgd alone is plain descent at the step size tuned for π1 (SPEC §3.4).
+    let tuned = run(&["--update", "sgd"]);
+    assert_eq!(tuned["update"]["rule"], "sgd");
+    assert_eq!(tuned["update"]["step_size"], 1e-4);
+    // --step-size alone is sgd.
     let sgd = run(&["--step-size", "2e-5"]);
     assert_eq!(sgd["update"]["rule"], "sgd");
     assert_eq!(sgd["update"]["step_size"], 2e-5);
@@ -146,8 +157,13 @@ fn the_update_flags_choose_the_rule_and_the_json_records_it() {
     }
     let natural = run(&["--update", "natural"]);
     assert_eq!(natural["update"]["radius"]["kappa"], 0.005);
-    // The continuous domains default to the natural rule with κ = 0.005.
-    let continuous = json_of(&[
+    assert_eq!(
+        kappa["update"]["max_fisher_states"],
+        serde_json::Value::Null
+    );
+    // The continuous domains default to the natural rule with κ = 0.005 on 2,500 evenly spaced
+    // Fisher states, and --kappa changes only the radius.
+    let cartpole = [
         "--domain",
         "cartpole-swingup",
         "--policy",
@@ -157,10 +173,15 @@ fn the_update_flags_choose_the_rule_and_the_json_records_it() {
         "--batch",
         "16",
         "--json",
-    ]);
+    ];
+    let continuous = json_of(&cartpole);
     assert_eq!(continuous["update"]["rule"], "natural");
     assert_eq!(continuous["update"]["radius"]["kappa"], 0.005);
+    assert_eq!(continuous["update"]["max_fisher_states"], 2500);
     assert_eq!(continuous["diagnostics"]["reliable"], true);
+    let continuous_kappa = json_of(&[&cartpole[..], &["--kappa", "0.01"]].concat());
+    assert_eq!(continuous_kappa["update"]["radius"]["kappa"], 0.01);
+    assert_eq!(continuous_kappa["update"]["max_fisher_states"], 2500);
 }
 
 #[test]

@@ -352,7 +352,9 @@ impl TrustRadius {
 /// κ of the default automatic radius: chosen by measurement on the 2×32 Gaussian MLPs of
 /// cart-pole swing-up and acrobot (SPEC §3.4). Per-trajectory MSE / MC over 20 trials × 30
 /// iterations × 500 trajectories: cart-pole 0.878, 0.874, 0.871 at κ = 0.003, 0.005, 0.01;
-/// acrobot 0.972, 0.974, 0.979 — and 1.013 at κ = 0.03.
+/// acrobot 0.972, 0.974, 0.979 — and 1.013 at κ = 0.03. It is kept on the softmax tables (the
+/// gridworlds, FrozenLake): of κ = 0.005, 0.01, 0.02, 0.05, the larger ones help only the nearly
+/// deterministic π2, and from 0.02 on make FrozenLake, whose rewards are 0 and 1, worse than MC.
 pub const DEFAULT_KAPPA: f64 = 0.005;
 
 /// How many states of a batch define the Fisher matrix and the step's KL in

@@ -9,9 +9,9 @@ use bps::{
     Bpg, BpgConfig, Executor, NaturalConfig, OnPolicy, Problem, RunReport, SgdConfig, TrustRadius,
     Update, UpdateConfig, WarningKind,
 };
-use ope_core::DifferentiablePolicy;
 use ope_core::seeding::rng_for;
 use ope_core::stats::Summary;
+use ope_core::{DifferentiablePolicy, Policy};
 use ope_envs::Gridworld;
 use ope_policies::{GaussianMlp, MlpConfig, SoftmaxTable};
 use rand::RngExt;
@@ -203,6 +203,65 @@ fn a_natural_step_goes_down_the_gradient() {
 }
 
 #[test]
+fn the_default_natural_step_bounds_the_kl_of_every_visited_state() {
+    // Four trajectories of a deterministic chain, each visiting states 0, 1, 2 once and then
+    // staying in 3: 0 1 2 3 3 3 3 3. Every fourth step of the 32 — what 8 evenly spaced states
+    // are — is state 0 or 3: states 1 and 2 have no rows in F, so their step is ĝ/λ, and the
+    // rule's own KL check cannot see them (SPEC §3.4, the π2 collapse): the mean KL over the
+    // whole batch comes out at about 7,000 δ. With every step, the default, it is within the
+    // rule's tolerance of 1.5 δ (δ up to the cubic term of the KL).
+    let trajectory = [0usize, 1, 2, 3, 3, 3, 3, 3];
+    let every_step: Vec<usize> = trajectory.iter().copied().cycle().take(32).collect();
+    let evenly_spaced: Vec<usize> = every_step.iter().copied().step_by(4).collect();
+    assert!(evenly_spaced.iter().all(|&s| s == 0 || s == 3));
+    // ĝ as a batch with one informative trajectory makes it: the scores of an action taken in
+    // state 1 and of one taken in state 3 (any ĝ is a weighted sum of such scores).
+    let theta = vec![
+        0.0, 0.0, 0.0, //
+        2.0, 0.0, 0.0, //
+        2.0, 0.0, 0.0, //
+        0.0, 0.0, 0.0,
+    ];
+    let policy = SoftmaxTable::new(4, 3, 1.0, theta).unwrap();
+    let mut gradient = vec![0.0; 12];
+    policy.add_grad_log_prob(&1, &2, 1.0, &mut gradient, &mut ());
+    policy.add_grad_log_prob(&3, &1, 1.0, &mut gradient, &mut ());
+    let radius = 1e-6;
+    let batch_kl = |states: &[usize]| {
+        let mut rule = NaturalGradient::new(NaturalConfig {
+            radius: TrustRadius::Fixed { kl: radius },
+            ..NaturalConfig::default()
+        })
+        .unwrap();
+        let input = UpdateInput {
+            gradient: &gradient,
+            states,
+            batch: BatchSummary::new(&[1.0, 2.0], 2),
+        };
+        let mut moved = policy.clone();
+        let report =
+            UpdateRule::<usize, usize, _>::step(&mut rule, &mut moved, &input, &mut ()).unwrap();
+        assert_eq!(report.refusal, None);
+        assert!(report.kl.unwrap() <= 1.5 * radius, "{report:?}");
+        policy
+            .kl_divergence_sum(&moved, &every_step, &mut ())
+            .unwrap()
+            / every_step.len() as f64
+    };
+    let exact = batch_kl(&every_step);
+    assert!(exact <= 1.5 * radius, "every step: {exact}");
+    let aliased = batch_kl(&evenly_spaced);
+    assert!(aliased > 100.0 * radius, "evenly spaced: {aliased}");
+    // The default asks for every step; the continuous domains' rule for 2,500.
+    let rule = |config| NaturalGradient::<SoftmaxTable>::new(config).unwrap();
+    let wanted = |rule: &NaturalGradient<SoftmaxTable>| {
+        UpdateRule::<usize, usize, SoftmaxTable>::wanted_states(rule)
+    };
+    assert_eq!(wanted(&rule(NaturalConfig::default())), usize::MAX);
+    assert_eq!(wanted(&rule(NaturalConfig::sampled())), 2500);
+}
+
+#[test]
 fn the_automatic_radius_by_hand() {
     // Estimates 1, 2, 3, 4 over 10 steps: mean 2.5, sample variance 5/3, mean of squares 7.5,
     // T̄ = 2.5, so δ = κ · (5/3) / (2 · 7.5 · 2.5) = κ · 2/45.
@@ -246,6 +305,13 @@ fn bad_update_settings_are_errors_that_name_the_setting() {
                 ..NaturalConfig::default()
             }),
             "backtrack_ratio",
+        ),
+        (
+            UpdateConfig::Natural(NaturalConfig {
+                max_fisher_states: Some(0),
+                ..NaturalConfig::default()
+            }),
+            "max_fisher_states",
         ),
     ];
     for (config, name) in cases {

@@ -139,20 +139,14 @@ pub(crate) fn step_sizes(domain: Domain) -> &'static [f64] {
     }
 }
 
-/// The rule of the other class, run beside the default in the comparisons: plain descent at
-/// the step size the sweep chose for the domain and policy (the gridworlds' default before the
-/// natural rule replaced it, SPEC §3.4), or the natural rule where plain descent is the default.
+/// The other rule, run beside the default (natural) in the comparisons: plain descent at the
+/// step size the sweep chose for the domain and policy (the gridworlds' default until the
+/// natural rule replaced it, SPEC §3.4).
 fn other_update(domain: Domain, policy: &str) -> (&'static str, UpdateConfig) {
-    match default_update(domain) {
-        UpdateConfig::Sgd(_) => (
-            "bpg-natural",
-            UpdateConfig::Natural(default_natural(domain)),
-        ),
-        UpdateConfig::Natural(_) => (
-            "bpg-sgd",
-            UpdateConfig::sgd(default_step_size(domain, policy, false)),
-        ),
-    }
+    (
+        "bpg-sgd",
+        UpdateConfig::sgd(default_step_size(domain, policy, false)),
+    )
 }
 
 /// The experiment groups `--only` accepts; each expands to one or more experiments.

@@ -197,6 +197,8 @@ mod tests {
         assert!(expected.len() <= 40 && expected.len() >= 20);
         assert_eq!(collector.monitored_observations(7, 40), expected);
         assert_eq!(collector.monitored_observations(7, all.len() + 5), all);
+        // What the natural rule asks for by default: every step.
+        assert_eq!(collector.monitored_observations(7, usize::MAX), all);
         assert!(collector.monitored_observations(7, 0).is_empty());
     }
 
