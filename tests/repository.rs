@@ -419,6 +419,12 @@ fn the_file_format_examples_of_the_spec_are_what_the_code_reads_and_writes() {
     );
     assert_eq!(table.probabilities(1), [0.5, 0.5]);
 
+    // §8.1: a time-dependent table that takes action 1 with probability ¼ at t = 0, ¾ later.
+    let timed =
+        ope_policies::TimeDependentTable::from_json(example("time-dependent-table")).unwrap();
+    assert!((timed.probabilities(0, 0)[1] - 0.25).abs() < 1e-15);
+    assert!((timed.probabilities(7, 0)[1] - 0.75).abs() < 1e-15);
+
     // §8.2: μ(o) = 0.25 + 2 tanh(o) + tanh(0.5 − o), σ = e^−0.5, at o = 0.3 and a = 1.
     let mlp: GaussianMlp = serde_json::from_str(example("gaussian-mlp")).unwrap();
     assert_eq!(mlp.n_parameters(), 8);

@@ -200,7 +200,7 @@ fn two_merged_shards_equal_one_run() {
     // As docs/CLUSTER.md does it: the first folder is named again among the others.
     let stdout = succeed(merge(&[&first, &first, &second])).stdout;
     assert!(
-        String::from_utf8_lossy(&stdout).starts_with("merged 10 trial files from 2 folders"),
+        String::from_utf8_lossy(&stdout).starts_with("merged 16 trial files from 2 folders"),
         "{}",
         String::from_utf8_lossy(&stdout)
     );
@@ -413,7 +413,7 @@ fn another_configuration_in_the_same_folder_is_refused_and_left_as_it_is() {
         let folder = out.join("gridworld-pi1");
         for line in [
             &format!(
-                "{} holds 12 trial files of another configuration:",
+                "{} holds 21 trial files of another configuration:",
                 folder.display()
             ),
             expected,
@@ -474,7 +474,7 @@ fn an_unreadable_or_another_commit_keeps_the_finished_trials() {
         let stderr =
             String::from_utf8_lossy(&succeed(command.output().unwrap()).stderr).into_owned();
         assert!(
-            stderr.contains("all 12 runs (method × trial) already finished"),
+            stderr.contains("all 21 runs (method × trial) already finished"),
             "{what}: {stderr}"
         );
         assert!(trials() == before, "{what}: finished trials were rewritten");
@@ -598,7 +598,7 @@ fn trial_files_that_do_not_match_their_configuration_are_named_and_kept() {
     let before = snapshot(&out.join("gridworld-pi1/trials"));
     let stderr = String::from_utf8_lossy(&reproduce(&out, &pi1(&[])).stderr).into_owned();
     assert!(
-        stderr.contains("all 12 runs (method × trial) already finished"),
+        stderr.contains("all 21 runs (method × trial) already finished"),
         "{stderr}"
     );
     assert!(snapshot(&out.join("gridworld-pi1/trials")) == before);
@@ -776,7 +776,7 @@ fn the_report_covers_every_experiment_in_the_folder() {
     assert!(one.is_some() && two.is_some() && one < two, "{report}");
     assert!(!report.contains("## stochastic-gridworld\n"));
     for note in [
-        "stochastic-gridworld is not in this report: 6 of its 18 runs are missing",
+        "stochastic-gridworld is not in this report: 9 of its 27 runs are missing",
         "acrobot is not in this report: ",
         "acrobot/config.json is not an experiment configuration",
         "step-size-gridworld is not in this report: the policy: unknown policy \"pi9\"",
@@ -798,14 +798,14 @@ fn more_trials_extend_a_finished_run_and_fewer_report_the_first_ones() {
     let two = std::fs::read(out.join("gridworld-pi1/results.json")).unwrap();
     let stderr = String::from_utf8_lossy(&reproduce(&out, &with("3")).stderr).into_owned();
     assert!(
-        stderr.contains("resuming: 8 of 12 runs (method × trial)"),
+        stderr.contains("resuming: 14 of 21 runs (method × trial)"),
         "{stderr}"
     );
     let results = |d: &Path| std::fs::read(d.join("gridworld-pi1/results.json")).unwrap();
     assert!(results(&out) == results(&finished_pi1(&scratch)));
     let stderr = String::from_utf8_lossy(&reproduce(&out, &with("2")).stderr).into_owned();
     assert!(
-        stderr.contains("all 8 runs (method × trial) already finished"),
+        stderr.contains("all 14 runs (method × trial) already finished"),
         "{stderr}"
     );
     assert!(results(&out) == two);
@@ -906,7 +906,7 @@ fn progress_counts_runs_and_too_many_threads_are_capped() {
     );
     assert!(stdout.starts_with("1 experiment in "), "{stdout}");
     assert!(
-        stderr.contains("gridworld-pi1: 12/12 runs (4 methods × 3 trials)"),
+        stderr.contains("gridworld-pi1: 21/21 runs (7 methods × 3 trials)"),
         "{stderr}"
     );
     let cpus = std::thread::available_parallelism().unwrap().get();
@@ -919,7 +919,7 @@ fn progress_counts_runs_and_too_many_threads_are_capped() {
     let stderr =
         String::from_utf8_lossy(&reproduce(&shard, &pi1(&["--shard", "0/2"])).stderr).into_owned();
     assert!(
-        stderr.contains("gridworld-pi1: 8/8 runs (4 methods × 2 trials)")
+        stderr.contains("gridworld-pi1: 14/14 runs (7 methods × 2 trials)")
             && stderr.contains("shard 0/2 done in"),
         "{stderr}"
     );

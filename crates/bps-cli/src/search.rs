@@ -267,6 +267,7 @@ where
         seed: spec.seed,
     };
     Ok(Executor::new(problem, method, spec.iterations)
+        .with_collapse_criteria(config.collapse_criteria())
         .with_observer(observer)
         .run()?)
 }

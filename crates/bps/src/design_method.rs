@@ -108,6 +108,20 @@ impl AdaptiveDesignConfig {
         self.design().validate()
     }
 
+    /// The collapse criteria a design run is judged by (SPEC §3.13). The design concentrates
+    /// sampling where πe's variance is, with per-step ratios up to 1/ε, so the full-trajectory
+    /// weights that the default criteria read are heavy-tailed by design: the exact optimum
+    /// itself (`design-exact`) has batches with an effective sample size of 4.6% on the 4x4
+    /// grid's π1. **Decision**: an effective sample size below 1% of the batch or one trajectory
+    /// over 80% of its weight; the other criteria as by default.
+    pub fn collapse_criteria(&self) -> crate::CollapseCriteria {
+        crate::CollapseCriteria {
+            min_ess_fraction: 0.01,
+            max_weight_share: 0.8,
+            ..crate::CollapseCriteria::default()
+        }
+    }
+
     /// The method's name as on the command line.
     pub fn name(&self) -> &'static str {
         match (self.source, self.estimator) {

@@ -258,5 +258,7 @@ fn final_behavior_mse(
         evaluation.temperature()
     };
     let behavior = bps::exact::softmax_table(parameters, evaluation.n_actions(), temperature)?;
-    Ok(Some(oracle.mse_time_dependent(&behavior)?.mse_per_trajectory))
+    Ok(Some(
+        oracle.mse_time_dependent(&behavior)?.mse_per_trajectory,
+    ))
 }
