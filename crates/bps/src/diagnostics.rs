@@ -19,6 +19,7 @@
 //! are [`CollapseCriteria`], with defaults set far from what healthy runs reach (SPEC §3).
 
 use ope_core::OffPolicyData;
+use ope_core::stats::compact;
 use ope_core::estimators::log_weight;
 use serde::{Deserialize, Serialize};
 
@@ -73,17 +74,28 @@ pub struct CollapseCriteria {
     pub min_uncentered_variance_ratio: f64,
     /// An update whose sample KL between old and new behavior policy exceeds this.
     pub max_step_kl: f64,
+    /// A batch whose uncentered variance plus this many of its standard errors is below the
+    /// square of the first batch's |mean| less this many of its standard errors: E\[OPE²\] ≥
+    /// ρ² then fails at a level no healthy run reaches (5: a one-sided normal tail of 3·10⁻⁷
+    /// per batch and per bound).
+    pub variance_collapse_z: f64,
+    /// The run is flagged by that test when at least this share of its batches (and at least
+    /// one) fail it.
+    pub max_collapsed_batch_share: f64,
 }
 
 impl Default for CollapseCriteria {
     /// ESS below 5% of the batch, one trajectory over half the weight, an uncentered variance
-    /// below 10% of the first batch's squared mean, a step of KL over 0.5.
+    /// below 10% of the first batch's squared mean or, in 10% of the batches, 5 standard
+    /// errors below its lower bound, a step of KL over 0.5.
     fn default() -> Self {
         Self {
             min_ess_fraction: 0.05,
             max_weight_share: 0.5,
             min_uncentered_variance_ratio: 0.1,
             max_step_kl: 0.5,
+            variance_collapse_z: 5.0,
+            max_collapsed_batch_share: 0.1,
         }
     }
 }
@@ -257,10 +269,15 @@ fn collapse_warnings(
                 (
                     r.iteration,
                     format!(
-                        "iteration {}: an update moved the behavior policy by a KL of {:.3} \
-                         per state (over {})",
+                        "iteration {}: an update {} the behavior policy by a KL of {} per state \
+                         (over {}); a smaller step size avoids it",
                         r.iteration,
-                        r.kl_step.unwrap_or(f64::NAN),
+                        if matches!(r.update, Update::Refused { .. }) {
+                            "was refused that would have moved"
+                        } else {
+                            "moved"
+                        },
+                        compact(r.kl_step.unwrap_or(f64::NAN)),
                         criteria.max_step_kl
                     ),
                 )
@@ -287,33 +304,136 @@ fn refusal_warning(records: &[IterationRecord], refused_steps: usize) -> Option<
     })
 }
 
-/// The first batch whose uncentered variance is below the criterion's fraction of the first
-/// batch's squared mean, when that mean is clearly away from 0.
+/// The first batch whose uncentered variance shows that it missed part of the value: below the
+/// criterion's fraction of the first batch's squared mean when that mean is clearly away from
+/// 0, or significantly below the square of a lower confidence bound of |ρ| from the first batch.
 fn variance_collapse(
     records: &[IterationRecord],
     criteria: &CollapseCriteria,
 ) -> Option<(usize, String)> {
     let first = records.first()?;
     let (mean, std_error) = (first.batch_mean, first.std_error);
-    if !(mean.abs() >= 3.0 * std_error && mean != 0.0) {
+    let clear = mean.abs() >= 3.0 * std_error && mean != 0.0;
+    let reference = mean * mean;
+    let z = criteria.variance_collapse_z;
+    // |ρ| ≥ |m₀| − z·se₀ at the test's level, so E[OPE²] ≥ ρ² ≥ that bound squared.
+    let bound = mean.abs() - z * std_error;
+    let below = |r: &&IterationRecord| {
+        bound > 0.0
+            && r.uncentered_variance + z * r.uncentered_variance_std_error < bound * bound
+    };
+    let n_below = records.iter().filter(below).count();
+    let ratio_collapse = records.iter().find(|r| {
+        clear && r.uncentered_variance < criteria.min_uncentered_variance_ratio * reference
+    });
+    if let Some(r) = ratio_collapse {
+        return Some((
+            r.iteration,
+            format!(
+                "iteration {}: the batch's uncentered variance (1/k)Σ OPE² = {} is {:.1}% of the \
+                 first batch's squared mean {}; an unbiased estimator has E[OPE²] ≥ ρ², so the \
+                 batch missed the trajectories that carry the value",
+                r.iteration,
+                compact(r.uncentered_variance),
+                100.0 * r.uncentered_variance / reference,
+                compact(reference)
+            ),
+        ));
+    }
+    // One such batch among many moves the estimate little (default PDIS-BPG on π2 has a few);
+    // a run flagged here has spent a share of its trajectories on them.
+    let enough = (criteria.max_collapsed_batch_share * records.len() as f64).max(1.0);
+    if (n_below as f64) < enough {
         return None;
     }
-    let reference = mean * mean;
-    records
-        .iter()
-        .find(|r| r.uncentered_variance < criteria.min_uncentered_variance_ratio * reference)
-        .map(|r| {
-            (
-                r.iteration,
-                format!(
-                    "iteration {}: the batch's uncentered variance (1/k)Σ OPE² = {:.4} is {:.1}% \
-                     of the first batch's squared mean {:.4}; an unbiased estimator has \
-                     E[OPE²] ≥ ρ², so the batch missed the trajectories that carry the value",
-                    r.iteration,
-                    r.uncentered_variance,
-                    100.0 * r.uncentered_variance / reference,
-                    reference
-                ),
-            )
-        })
+    let r = records.iter().find(below)?;
+    Some((
+        r.iteration,
+        format!(
+            "iteration {}, and {n_below} of the {} batches in all: the batch's (1/k)Σ OPE² = {} \
+             (standard error {}) is {z} standard errors below {}, the square of the first \
+             batch's |mean| less {z} standard errors; an unbiased estimator has E[OPE²] ≥ ρ², \
+             so the behavior policy stopped sampling trajectories that carry part of the value, \
+             however even its importance weights look (a smaller --step-size or the defaults \
+             avoid it)",
+            r.iteration,
+            records.len(),
+            compact(r.uncentered_variance),
+            compact(r.uncentered_variance_std_error),
+            compact(bound * bound)
+        ),
+    ))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A batch of k = 100 with the given mean, (1/k) Σ OPE² and its standard error; the running
+    /// standard error is the first batch's (only the first record's is read).
+    fn record(iteration: usize, mean: f64, std_error: f64, uv: f64, uv_se: f64) -> IterationRecord {
+        IterationRecord {
+            iteration,
+            n_trajectories: 100 * (iteration + 1),
+            n_steps: 0,
+            n_extra_trajectories: 0,
+            n_extra_steps: 0,
+            batch_mean: mean,
+            estimate: mean,
+            std_error,
+            uncentered_variance: uv,
+            uncentered_variance_std_error: uv_se,
+            gradient_norm: None,
+            kl_divergence: None,
+            update: Update::Applied,
+            kl_step: None,
+            trust_radius: None,
+            effective_sample_size: 100.0,
+            max_weight_share: 0.01,
+        }
+    }
+
+    fn warned(records: &[IterationRecord]) -> Option<Warning> {
+        Diagnostics::assess(
+            records,
+            &Termination::MaxIterations,
+            100,
+            &CollapseCriteria::default(),
+        )
+        .warnings
+        .into_iter()
+        .find(|w| w.kind == WarningKind::VarianceCollapse)
+    }
+
+    #[test]
+    fn batches_whose_second_moment_is_significantly_below_the_squared_value_are_a_collapse() {
+        // First batch: mean 93.9, standard error 0.05, so |ρ| ≥ 93.9 − 5·0.05 = 93.65 and
+        // E[OPE²] ≥ 93.65² = 8770.32 at the test's level. A batch whose 100 estimates are all
+        // 89.86 (every weight equal, as on πe's main path) has (1/k) Σ OPE² = 8074.82 with
+        // standard error 0, far below: the weights alone (ESS 100) cannot see it.
+        let healthy = record(1, 94.0, 0.05, 8836.0, 3.0);
+        let collapsed = record(2, 89.86, 0.0, 89.86 * 89.86, 0.0);
+        let mut records = vec![record(0, 93.9, 0.05, 8817.3, 2.0)];
+        // 9 collapsed batches of 91 are under 10% of the batches: not flagged.
+        records.extend((1..83).map(|i| IterationRecord { iteration: i, ..healthy }));
+        records.extend((83..91).map(|i| IterationRecord { iteration: i, ..collapsed }));
+        assert!(warned(&records).is_none(), "8 of 91");
+        // 10 of 92 are.
+        records.extend((91..93).map(|i| IterationRecord { iteration: i, ..collapsed }));
+        let warning = warned(&records).expect("10 of 93 batches collapsed");
+        assert_eq!(warning.iteration, Some(83));
+        assert!(
+            warning.message.contains("10 of the 93 batches")
+                && warning.message.contains("8074.82")
+                && warning.message.contains("8770.32"),
+            "{}",
+            warning.message
+        );
+        // Within 5 standard errors of the bound is not significant: 8770.32 − 8700 = 70.32 <
+        // 5 · 15 = 75.
+        let noisy = record(2, 93.2, 0.1, 8700.0, 15.0);
+        let mut records = vec![record(0, 93.9, 0.05, 8817.3, 2.0)];
+        records.extend((1..20).map(|i| IterationRecord { iteration: i, ..noisy }));
+        assert!(warned(&records).is_none());
+    }
 }

@@ -98,6 +98,9 @@ pub struct IterationRecord {
     /// (1/k) Σ OPE² over this batch: an estimate of E\[OPE²\] under this iteration's behavior
     /// policy, which the search is lowering.
     pub uncentered_variance: f64,
+    /// The standard error of that mean over the batch, sd(OPE²)/√k: how far the batch's
+    /// (1/k) Σ OPE² may be from E\[OPE²\] by chance (the variance-collapse test uses it).
+    pub uncentered_variance_std_error: f64,
     /// ‖ĝ‖₂, for gradient methods.
     pub gradient_norm: Option<f64>,
     /// Mean KL(πe ‖ πb) over visited states, when the policy class has it.
@@ -341,6 +344,11 @@ where
         let k = outcome.values.len();
         let batch_sum: f64 = outcome.values.iter().sum();
         let batch_sum_sq: f64 = outcome.values.iter().map(|v| v * v).sum();
+        let mut squares = ope_core::stats::RunningMoments::default();
+        for &v in &outcome.values {
+            squares.push(v * v);
+        }
+        let uncentered_variance_std_error = squares.std_error().unwrap_or(0.0);
         if !(batch_sum.is_finite() && batch_sum_sq.is_finite()) {
             return Err(ope_core::Error::NonFinite {
                 what: "sum of squared estimates of the batch",
@@ -367,6 +375,7 @@ where
             estimate: totals.running.mean(),
             std_error: totals.running.std_error().unwrap_or(0.0),
             uncentered_variance: batch_sum_sq / k as f64,
+            uncentered_variance_std_error,
             gradient_norm: outcome.gradient_norm,
             kl_divergence: outcome.kl_divergence,
             update: outcome.update,

@@ -242,7 +242,7 @@ impl std::fmt::Display for UpdateConfig {
             UpdateConfig::Natural(NaturalConfig {
                 radius: TrustRadius::Automatic { kappa },
                 ..
-            }) => write!(f, "natural(κ={kappa})"),
+            }) => write!(f, "natural(κ={})", ope_core::stats::compact(*kappa)),
             UpdateConfig::Natural(NaturalConfig {
                 radius: TrustRadius::Fixed { kl },
                 ..

@@ -160,6 +160,35 @@ impl RunningMoments {
     }
 }
 
+/// A number for a message: six significant digits without trailing zeros between 10⁻⁴ and
+/// 10⁶ (`93.875`, `0.0125`), four in scientific notation outside (`1.000e300`), so that no
+/// value prints as hundreds of digits.
+///
+/// ```
+/// use ope_core::stats::compact;
+/// assert_eq!(compact(93.875_201), "93.8752");
+/// assert_eq!(compact(1e300), "1.000e300");
+/// assert_eq!(compact(-2.5e-7), "-2.500e-7");
+/// assert_eq!(compact(8000.0), "8000");
+/// assert_eq!(compact(0.0), "0");
+/// ```
+pub fn compact(x: f64) -> String {
+    if !x.is_finite() || x == 0.0 {
+        return x.to_string();
+    }
+    let magnitude = x.abs();
+    if !(1e-4..1e6).contains(&magnitude) {
+        return format!("{x:.3e}");
+    }
+    let decimals = (5 - magnitude.log10().floor() as i32).clamp(0, 9) as usize;
+    let text = format!("{x:.decimals$}");
+    if text.contains('.') {
+        text.trim_end_matches('0').trim_end_matches('.').to_string()
+    } else {
+        text
+    }
+}
+
 fn check_probability(p: f64) -> Result<()> {
     if p > 0.0 && p < 1.0 {
         Ok(())
