@@ -19,6 +19,71 @@ pub fn parse_count(text: &str) -> Result<usize, String> {
     Ok(x as usize)
 }
 
+/// The worker threads of `--threads`: `requested` (at least 1), at most one per CPU: more never
+/// runs faster, the results are the same for any number, and a count such as `1e9` would spawn
+/// threads without end. A larger count is clamped with a note on standard error.
+pub fn thread_pool(requested: Option<usize>) -> anyhow::Result<rayon::ThreadPool> {
+    use anyhow::Context;
+    let cpus = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let mut pool = rayon::ThreadPoolBuilder::new();
+    match requested {
+        Some(0) => anyhow::bail!("--threads must be at least 1 (leave it out to use every CPU)"),
+        Some(threads) => {
+            if threads > cpus {
+                eprintln!(
+                    "note: --threads {threads} is more than the {cpus} CPU{} of this machine; \
+                     using {cpus} (the results are the same for any number)",
+                    if cpus == 1 { "" } else { "s" }
+                );
+            }
+            pool = pool.num_threads(threads.min(cpus));
+        }
+        None => {}
+    }
+    pool.build().context("cannot start the worker threads")
+}
+
+/// The machine's physical memory in bytes (Linux: `MemTotal` of /proc/meminfo); `None` where
+/// it cannot be read.
+pub fn physical_memory() -> Option<f64> {
+    let text = std::fs::read_to_string("/proc/meminfo").ok()?;
+    let line = text.lines().find(|l| l.starts_with("MemTotal:"))?;
+    let kib: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kib * 1024.0)
+}
+
+/// Refuses work whose memory is out of reach before anything is allocated: `bytes` (a lower
+/// bound of what `what` needs) above the machine's physical memory, or above 2⁶⁴ bytes where
+/// that cannot be read. The message names the size, so an absurd `--batch 1e9` is an error, not
+/// an abort on allocation.
+pub fn check_memory(what: &str, bytes: f64) -> anyhow::Result<()> {
+    let available = physical_memory().unwrap_or(2f64.powi(64));
+    if bytes > available {
+        anyhow::bail!(
+            "{what} needs at least {} of memory, more than this machine's {}",
+            format_bytes(bytes),
+            format_bytes(available)
+        );
+    }
+    Ok(())
+}
+
+/// `3.2 GB`, `6.4 TB`.
+fn format_bytes(bytes: f64) -> String {
+    let units = ["bytes", "kB", "MB", "GB", "TB", "PB", "EB"];
+    let mut value = bytes;
+    let mut unit = 0;
+    while value >= 1000.0 && unit + 1 < units.len() {
+        value /= 1000.0;
+        unit += 1;
+    }
+    if unit == 0 {
+        format!("{value:.0} bytes")
+    } else {
+        format!("{value:.1} {}", units[unit])
+    }
+}
+
 /// A seed: a whole number from 0 to 2^64 − 1.
 pub fn parse_seed(text: &str) -> Result<u64, String> {
     text.replace('_', "").parse::<u64>().map_err(|_| {
@@ -106,6 +171,19 @@ mod tests {
                 "{bad}: {error}"
             );
         }
+    }
+
+    #[test]
+    fn sizes_out_of_reach_are_refused_naming_them() {
+        assert_eq!(format_bytes(6.4e12), "6.4 TB");
+        assert_eq!(format_bytes(512.0), "512 bytes");
+        assert!(check_memory("a batch", 1e6).is_ok());
+        let error = check_memory("--batch 1000000000", 6.4e21).unwrap_err().to_string();
+        assert!(
+            error.starts_with("--batch 1000000000 needs at least 6.4 ZB")
+                || error.starts_with("--batch 1000000000 needs at least 6400.0 EB"),
+            "{error}"
+        );
     }
 
     #[test]

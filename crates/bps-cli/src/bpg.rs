@@ -3,7 +3,7 @@
 //! [--seed S] [--threads T] [--json]`: one behavior-policy-search run, with its final estimate, how the uncentered
 //! variance moved, and whether the run can be trusted.
 
-use anyhow::{Context, Result, bail};
+use anyhow::{Result, bail};
 use bps::{NaturalConfig, SgdConfig, TrustRadius, UpdateConfig};
 
 use crate::args::{parse_count, parse_seed};
@@ -188,6 +188,13 @@ pub fn update_rule(
         }
     }
     let rule = match (args.update, args.step_size, args.kl_radius, args.kappa) {
+        (None, Some(_), kl, kappa) if kl.is_some() || kappa.is_some() => {
+            let other = if kl.is_some() { "--kl-radius" } else { "--kappa" };
+            bail!(
+                "--step-size is sgd's and {other} is natural's: give one rule's settings, \
+                 --step-size for sgd or one of --kl-radius and --kappa for natural"
+            )
+        }
         (_, _, Some(_), Some(_)) => {
             bail!("--kl-radius (a fixed radius) and --kappa (an automatic one) exclude each other")
         }
@@ -220,7 +227,10 @@ pub fn update_rule(
             (Rule::Sgd, _) => UpdateConfig::sgd(default_sgd),
             (Rule::Natural, _) => UpdateConfig::Natural(NaturalConfig::default()),
         },
-        _ => unreachable!("every combination of the flags is covered above"),
+        _ => bail!(
+            "these update flags do not go together: give --step-size for sgd or one of \
+             --kl-radius and --kappa for natural"
+        ),
     };
     Ok(Some(rule))
 }
@@ -236,6 +246,28 @@ pub fn check_counts(batch: usize, iterations: usize) -> Result<()> {
         bail!("--iterations must be at least 1");
     }
     Ok(())
+}
+
+/// Bytes one environment step of a batch takes at least: the step (observation, action,
+/// reward, behavior log-probability) and what the estimators read of it (reward, log-ratio,
+/// v̂, q̂), 32 bytes each for a gridworld.
+const BYTES_PER_STEP: f64 = 64.0;
+
+/// Bytes one iteration's record takes in the run's report.
+const BYTES_PER_RECORD: f64 = std::mem::size_of::<bps::IterationRecord>() as f64;
+
+/// Refuses a `batch` or a number of `iterations` whose memory is out of reach (one batch of
+/// `horizon`-step trajectories is held at a time, and every iteration's record), naming it,
+/// before anything is allocated.
+pub fn check_memory(batch: usize, iterations: usize, horizon: usize) -> Result<()> {
+    crate::args::check_memory(
+        &format!("a batch of {batch} trajectories (--batch) of up to {horizon} steps"),
+        batch as f64 * horizon as f64 * BYTES_PER_STEP,
+    )?;
+    crate::args::check_memory(
+        &format!("a run of {iterations} iterations (--iterations), one record each,"),
+        iterations as f64 * BYTES_PER_RECORD,
+    )
 }
 
 /// M of the start-state control variate for a DR method (`flag`, or the domain's default);
@@ -299,15 +331,10 @@ pub fn run(args: &Args) -> Result<()> {
         .iterations
         .unwrap_or(if domain.is_tabular() { 100 } else { 50 });
     check_counts(batch, iterations)?;
-    let mut pool = rayon::ThreadPoolBuilder::new();
-    match args.threads {
-        Some(0) => bail!("--threads must be at least 1"),
-        Some(threads) => pool = pool.num_threads(threads),
-        None => {}
-    }
-    let pool = pool.build().context("cannot start the worker threads")?;
+    let pool = crate::args::thread_pool(args.threads)?;
     let policy = domains::resolve_policy(domain, &args.policy, ShippedPolicies::Embedded)?;
     let loaded = Loaded::new(domain, policy)?;
+    check_memory(batch, iterations, loaded.horizon())?;
     let spec = RunSpec {
         kind,
         iterations,
@@ -337,11 +364,10 @@ pub fn run(args: &Args) -> Result<()> {
             seed: args.seed,
             batch_size: batch,
         };
-        println!("{}", to_json(&labels, &report)?);
+        crate::outln!("{}", to_json(&labels, &report)?)?;
         return Ok(());
     }
-    print_summary(args, domain, update, draws, &report, ci95(report.last()));
-    Ok(())
+    print_summary(args, domain, update, draws, &report, ci95(report.last()))
 }
 
 /// The naive 95% interval of a run's last estimate (its terms are not independent).
@@ -420,7 +446,7 @@ fn print_summary(
     initial_state_draws: Option<usize>,
     report: &bps::RunReport,
     [lo, hi]: [f64; 2],
-) {
+) -> Result<()> {
     let last = report.last();
     let mut rule = update.map(|u| format!(", update {u}")).unwrap_or_default();
     match initial_state_draws {
@@ -430,14 +456,14 @@ fn print_summary(
         )),
         None => {}
     }
-    println!(
+    crate::outln!(
         "{} on {} with πe = {}{rule}: estimate {:.6}, 95% interval [{lo:.6}, {hi:.6}] (naive: the terms are unbiased but not independent)",
         args.method.name(),
         domain.name(),
         args.policy,
         last.estimate
-    );
-    println!(
+    )?;
+    crate::outln!(
         "{} trajectories, {} environment steps{}; {}",
         last.n_trajectories,
         last.n_steps,
@@ -450,7 +476,7 @@ fn print_summary(
             String::new()
         },
         report.termination
-    );
+    )?;
     // The uncentered variance (1/k) Σ OPE² is noisy batch to batch: compare the first and last
     // tenths of the run.
     let n = report.records.len();
@@ -458,16 +484,17 @@ fn print_summary(
     let mean = |records: &[bps::IterationRecord]| {
         records.iter().map(|r| r.uncentered_variance).sum::<f64>() / records.len() as f64
     };
-    println!(
+    crate::outln!(
         "uncentered variance (1/k)Σ OPE²: {:.6} over the first {tenth} iteration(s), {:.6} over the last {tenth}",
         mean(&report.records[..tenth]),
         mean(&report.records[n - tenth..])
-    );
+    )?;
     let diagnostics = &report.diagnostics;
     if !diagnostics.reliable {
-        println!("WARNING: this run is not reliable; do not trust its estimate or its interval:");
+        crate::outln!("WARNING: this run is not reliable; do not trust its estimate or its interval:")?;
     }
     for warning in &diagnostics.warnings {
-        println!("  - {warning}");
+        crate::outln!("  - {warning}")?;
     }
+    Ok(())
 }

@@ -164,6 +164,16 @@ impl Loaded {
             _ => bail!("the policy does not fit {}", domain.name()),
         })
     }
+
+    /// The domain's horizon L: the most steps an episode can take.
+    pub fn horizon(&self) -> usize {
+        use ope_core::Environment;
+        match self {
+            Loaded::Tabular { gridworld, .. } => gridworld.horizon(),
+            Loaded::CartPole { environment, .. } => environment.horizon(),
+            Loaded::Acrobot { environment, .. } => environment.horizon(),
+        }
+    }
 }
 
 /// The ground truth stored beside a shipped policy, `<domain>-<name>.meta.json`: its value and

@@ -76,23 +76,23 @@ pub fn run(args: &Args) -> Result<()> {
     let data = LoggedData::load(&args.data)?;
     let estimate = estimate(&data, estimator, args.gamma)?;
     if args.json {
-        println!("{}", to_json(&estimate)?);
+        crate::outln!("{}", to_json(&estimate)?)?;
     } else {
         let n = estimate.n_trajectories;
-        println!(
+        crate::outln!(
             "{} estimate over {n} {}: {:.6}",
             estimator.name().to_uppercase(),
             if n == 1 { "trajectory" } else { "trajectories" },
             estimate.value
-        );
+        )?;
         match (estimate.std_error, estimate.ci95) {
             (Some(se), Some([lo, hi])) => {
-                println!("standard error {se:.6}, 95% interval [{lo:.6}, {hi:.6}]")
+                crate::outln!("standard error {se:.6}, 95% interval [{lo:.6}, {hi:.6}]")?
             }
             _ if !estimator.is_unbiased() => {
-                println!("(self-normalised: biased, so no standard error is given)")
+                crate::outln!("(self-normalised: biased, so no standard error is given)")?
             }
-            _ => println!("(one trajectory: no standard error)"),
+            _ => crate::outln!("(one trajectory: no standard error)")?,
         }
     }
     Ok(())

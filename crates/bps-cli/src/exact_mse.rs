@@ -222,9 +222,9 @@ pub fn run(args: &Args) -> Result<()> {
     let behavior = table(query.domain, &args.behavior)?;
     let mse = exact_mse(&query, &behavior)?;
     if args.common.json {
-        println!("{}", serde_json::to_string(&mse)?);
+        crate::outln!("{}", serde_json::to_string(&mse)?)?;
     } else {
-        println!(
+        crate::outln!(
             "{} on {} with πe = {}, πb = {}: ρ(πe) = {:.6}, E[OPE²] = {:.6e}, per-trajectory MSE {:.6e} (‖∇θ MSE‖ = {:.3e})",
             Estimator::from(args.common.estimator).name().to_uppercase(),
             query.domain.name(),
@@ -234,7 +234,7 @@ pub fn run(args: &Args) -> Result<()> {
             mse.second_moment,
             mse.mse_per_trajectory,
             mse.gradient_norm
-        );
+        )?;
     }
     Ok(())
 }
@@ -338,17 +338,17 @@ pub fn best(args: &BestArgs) -> Result<()> {
             best: &best,
             out: args.out.display().to_string(),
         };
-        println!("{}", serde_json::to_string(&output)?);
+        crate::outln!("{}", serde_json::to_string(&output)?)?;
     } else if ratio.is_none() {
-        println!(
+        crate::outln!(
             "{} on {} with πe = {} already has zero MSE on-policy (to rounding): there is nothing for a behavior policy to reduce; πe written to {}",
             Estimator::from(args.common.estimator).name().to_uppercase(),
             query.domain.name(),
             args.common.eval,
             args.out.display()
-        );
+        )?;
     } else {
-        println!(
+        crate::outln!(
             "best softmax behavior policy for {} on {} with πe = {}: per-trajectory MSE {found:.6} against {on_policy:.6} on-policy (ratio {:.4}); {} L-BFGS steps in {seconds:.2}s{}; written to {}",
             Estimator::from(args.common.estimator).name().to_uppercase(),
             query.domain.name(),
@@ -361,11 +361,11 @@ pub fn best(args: &BestArgs) -> Result<()> {
                 " (stopped before convergence)"
             },
             args.out.display()
-        );
+        )?;
         if let Some(floor) = floor {
-            println!(
+            crate::outln!(
                 "no behavior distribution over trajectories, Markov or not, goes below {floor:.6} with IS"
-            );
+            )?;
         }
     }
     Ok(())

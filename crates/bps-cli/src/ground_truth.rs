@@ -87,19 +87,19 @@ pub fn run(args: &Args) -> Result<()> {
             method,
             n_rollouts,
         };
-        println!("{}", serde_json::to_string(&output)?);
+        crate::outln!("{}", serde_json::to_string(&output)?)?;
     } else if let Some(n) = n_rollouts {
-        println!(
+        crate::outln!(
             "{} under {}: {value:.6} ± {std_error:.6} (Monte Carlo, {n} roll-outs, seed {seed}; ± one standard error)",
             domain.name(),
             args.policy,
-        );
+        )?;
     } else {
-        println!(
+        crate::outln!(
             "{} under {}: {value} (exact, dynamic programming)",
             domain.name(),
             args.policy
-        );
+        )?;
     }
     Ok(())
 }

@@ -13,6 +13,18 @@
 //!   their evaluation, exact or by Monte Carlo; [`shipped`]: the evaluation policies, embedded.
 //! - [`report`]: prints an error as one line, each cause once.
 
+/// `println!` that returns a [`output::StdoutError`] instead of panicking when standard output
+/// cannot be written (a full disk, a closed pipe): `outln!("{x}")?;`.
+#[macro_export]
+macro_rules! outln {
+    () => {
+        $crate::output::write_line(format_args!(""))
+    };
+    ($($arg:tt)*) => {
+        $crate::output::write_line(format_args!($($arg)*))
+    };
+}
+
 pub mod args;
 pub mod bpg;
 pub mod domains;
@@ -70,10 +82,13 @@ pub struct Cli {
 
 /// The exit code of a command's result; an error is printed on standard error as one line,
 /// `error: ` and its causes, each cause once (a cause that repeats what was already said, such
-/// as an I/O error quoted by the error above it, is left out).
+/// as an I/O error quoted by the error above it, is left out). A closed pipe on standard output
+/// (`bps … | head`) ends the command quietly with status 141, as SIGPIPE ends standard Unix
+/// tools (128 + 13).
 pub fn report(result: anyhow::Result<()>) -> ExitCode {
     match result {
         Ok(()) => ExitCode::SUCCESS,
+        Err(error) if output::is_closed_pipe(&error) => ExitCode::from(141),
         Err(error) => {
             eprintln!("error: {}", error_message(&error));
             ExitCode::FAILURE

@@ -1,11 +1,46 @@
 //! Output files: a command that writes a file refuses one that exists, or one in the folder of
 //! the shipped policies, unless told `--force`; it checks that before its work starts, and
-//! replaces a file only by renaming a complete one over it.
+//! replaces a file only by renaming a complete one over it. Standard output is written with
+//! [`outln!`](crate::outln), which returns a write error (a full disk) instead of panicking;
+//! [`report`](crate::report) exits quietly when the error is a closed pipe.
 
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result, bail};
+
+/// A write to standard output failed (a full disk, a closed pipe): the command stops with this
+/// error.
+#[derive(Debug)]
+pub struct StdoutError(pub std::io::Error);
+
+impl std::fmt::Display for StdoutError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "cannot write to standard output: {}", self.0)
+    }
+}
+
+impl std::error::Error for StdoutError {}
+
+/// Writes one line on standard output and flushes it, returning the write error instead of
+/// panicking as `println!` does; use it through [`outln!`](crate::outln).
+pub fn write_line(line: std::fmt::Arguments<'_>) -> std::result::Result<(), StdoutError> {
+    let mut out = std::io::stdout().lock();
+    out.write_fmt(line)
+        .and_then(|()| out.write_all(b"\n"))
+        .and_then(|()| out.flush())
+        .map_err(StdoutError)
+}
+
+/// Whether `error` is a write to standard output that failed because its reader went away
+/// (`bps … | head`): a command then stops quietly, as standard Unix tools do.
+pub fn is_closed_pipe(error: &anyhow::Error) -> bool {
+    error.chain().any(|cause| {
+        cause
+            .downcast_ref::<StdoutError>()
+            .is_some_and(|e| e.0.kind() == std::io::ErrorKind::BrokenPipe)
+    })
+}
 
 /// A file a command is going to write, checked up front.
 #[derive(Debug)]

@@ -2,6 +2,8 @@
 //! their default settings per domain, and [`run_search`], which `bps bpg` and every trial of
 //! the workspace's `cargo xtask reproduce` execute.
 
+use std::sync::atomic::AtomicBool;
+
 use anyhow::Result;
 use bps::{
     BehaviorSearch, Bpg, BpgConfig, BpgEstimator, Executor, OnPolicy, OracleCem, OracleCemConfig,
@@ -125,6 +127,17 @@ pub fn run_search(
     spec: &RunSpec,
     observer: &mut (dyn FnMut(&bps::IterationRecord) + Send),
 ) -> Result<bps::RunReport> {
+    run_search_until(loaded, spec, observer, &AtomicBool::new(false))
+}
+
+/// [`run_search`], ended after the iteration during which `interrupt` is set
+/// ([`Termination::Interrupted`](bps::Termination::Interrupted)).
+pub fn run_search_until(
+    loaded: &Loaded,
+    spec: &RunSpec,
+    observer: &mut (dyn FnMut(&bps::IterationRecord) + Send),
+    interrupt: &AtomicBool,
+) -> Result<bps::RunReport> {
     match loaded {
         Loaded::Tabular { gridworld, policy } => {
             let model = || {
@@ -135,27 +148,29 @@ pub fn run_search(
                 .map(|m| Box::new(m) as _)
                 .map_err(Into::into)
             };
-            run_generic(gridworld, policy, spec, model, observer)
+            run_generic_until(gridworld, policy, spec, model, observer, interrupt)
         }
         Loaded::CartPole {
             environment,
             policy,
-        } => run_generic(
+        } => run_generic_until(
             environment,
             policy,
             spec,
             || boxed_continuous_model(environment, policy),
             observer,
+            interrupt,
         ),
         Loaded::Acrobot {
             environment,
             policy,
-        } => run_generic(
+        } => run_generic_until(
             environment,
             policy,
             spec,
             || boxed_continuous_model(environment, policy),
             observer,
+            interrupt,
         ),
     }
 }
@@ -210,6 +225,31 @@ where
     E::Action: 'static,
     P: DifferentiablePolicy<E::Observation, E::Action> + Clone + 'static,
 {
+    run_generic_until(
+        environment,
+        policy,
+        spec,
+        model,
+        observer,
+        &AtomicBool::new(false),
+    )
+}
+
+/// [`run_generic`], ended after the iteration during which `interrupt` is set.
+pub fn run_generic_until<E, P>(
+    environment: &E,
+    policy: &P,
+    spec: &RunSpec,
+    model: impl Fn() -> Result<BoxedModel<E::Observation, E::Action>>,
+    observer: &mut (dyn FnMut(&bps::IterationRecord) + Send),
+    interrupt: &AtomicBool,
+) -> Result<bps::RunReport>
+where
+    E: Environment,
+    E::Observation: 'static,
+    E::Action: 'static,
+    P: DifferentiablePolicy<E::Observation, E::Action> + Clone + 'static,
+{
     let bpg = |estimator, update| BpgConfig {
         estimator,
         update,
@@ -247,5 +287,6 @@ where
     };
     Ok(Executor::new(problem, search, spec.iterations)
         .with_observer(observer)
+        .with_rule(bps::stopping::Interrupt { flag: interrupt })
         .run()?)
 }

@@ -171,7 +171,7 @@ impl<O: PyValue, A: PyValue> PyEnv<O, A> {
         self.error.lock().map_or(true, |e| e.is_some())
     }
 
-    fn keep(&self, error: PyErr) {
+    pub(crate) fn keep(&self, error: PyErr) {
         if let Ok(mut kept) = self.error.lock() {
             kept.get_or_insert(error);
         }

@@ -42,6 +42,66 @@ pub(crate) fn rust_error(error: impl Into<anyhow::Error>) -> PyErr {
     BpsError::new_err(bps_cli::error_message(&error.into()))
 }
 
+/// A whole-number argument: a Python `int` or anything with `__index__` (NumPy integers), not
+/// negative and within `T`'s range; the message names the argument, which PyO3's own
+/// conversion does not ("can't convert negative int to unsigned").
+pub(crate) fn whole<'py, T>(value: &Bound<'py, PyAny>, name: &str) -> PyResult<T>
+where
+    T: pyo3::conversion::FromPyObjectOwned<'py> + std::fmt::Display + num_bound::Max,
+{
+    if value.is_instance_of::<pyo3::types::PyBool>() {
+        return Err(PyTypeError::new_err(format!(
+            "{name} must be an integer, got bool"
+        )));
+    }
+    let index = value.call_method0("__index__").map_err(|_| {
+        PyTypeError::new_err(format!(
+            "{name} must be an integer, got {}",
+            envs::type_name(value)
+        ))
+    })?;
+    if index.lt(0)? {
+        return Err(PyValueError::new_err(format!(
+            "{name} must be a whole number of at least 0, got {index}"
+        )));
+    }
+    index.extract::<T>().map_err(|_| {
+        PyValueError::new_err(format!(
+            "{name} = {index} is too large (at most {})",
+            T::MAX_VALUE
+        ))
+    })
+}
+
+/// [`whole`] of an optional argument.
+pub(crate) fn optional_whole<'py, T>(
+    value: Option<&Bound<'py, PyAny>>,
+    name: &str,
+) -> PyResult<Option<T>>
+where
+    T: pyo3::conversion::FromPyObjectOwned<'py> + std::fmt::Display + num_bound::Max,
+{
+    value
+        .filter(|v| !v.is_none())
+        .map(|v| whole(v, name))
+        .transpose()
+}
+
+/// The largest value of an unsigned integer type, for messages.
+pub(crate) mod num_bound {
+    /// `T::MAX`.
+    pub(crate) trait Max {
+        /// The largest value.
+        const MAX_VALUE: Self;
+    }
+    impl Max for usize {
+        const MAX_VALUE: Self = usize::MAX;
+    }
+    impl Max for u64 {
+        const MAX_VALUE: Self = u64::MAX;
+    }
+}
+
 /// Parses a JSON text into Python objects.
 pub(crate) fn json_to_python<'py>(py: Python<'py>, json: &str) -> PyResult<Bound<'py, PyAny>> {
     py.import("json")?.call_method1("loads", (json,))
@@ -294,8 +354,9 @@ fn best_behavior<'py>(
     evaluation: &Bound<'py, PyAny>,
     estimator: &str,
     model: Option<&str>,
-    max_iterations: Option<usize>,
+    max_iterations: Option<&Bound<'py, PyAny>>,
 ) -> PyResult<Bound<'py, PyAny>> {
+    let max_iterations: Option<usize> = optional_whole(max_iterations, "max_iterations")?;
     let query = exact_query(domain, evaluation, estimator, model)?;
     let max_iterations =
         max_iterations.unwrap_or(bps::exact::DescentConfig::default().max_iterations);

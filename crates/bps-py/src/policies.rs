@@ -4,12 +4,13 @@
 
 use ope_core::Policy;
 use ope_policies::{Activation, GaussianMlp, MlpConfig, MlpWorkspace, SoftmaxTable};
-use pyo3::exceptions::{PyKeyError, PyValueError};
+use pyo3::exceptions::{PyKeyError, PyTypeError, PyValueError};
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
 
 use crate::envs::{float_vector, numpy_array, type_name};
-use crate::rust_error;
+use crate::{optional_whole, rust_error, whole};
+use ope_core::stats::compact;
 
 /// A softmax policy over a finite state and action space: π(a|s) = softmax(θ_s / τ)_a.
 #[pyclass(name = "SoftmaxTable", module = "bps", from_py_object)]
@@ -18,13 +19,14 @@ pub(crate) struct PySoftmaxTable {
     pub(crate) inner: SoftmaxTable,
 }
 
-fn check_index(index: usize, size: usize, what: &str) -> PyResult<()> {
+fn check_index(index: &Bound<'_, PyAny>, size: usize, what: &str) -> PyResult<usize> {
+    let index: usize = whole(index, what)?;
     if index >= size {
         return Err(PyValueError::new_err(format!(
             "{what} {index} is outside 0..{size}"
         )));
     }
-    Ok(())
+    Ok(index)
 }
 
 #[pymethods]
@@ -83,22 +85,26 @@ impl PySoftmaxTable {
     }
 
     /// π(a|s).
-    fn prob(&self, state: usize, action: usize) -> PyResult<f64> {
-        check_index(state, self.inner.n_states(), "state")?;
-        check_index(action, self.inner.n_actions(), "action")?;
+    fn prob(&self, state: &Bound<'_, PyAny>, action: &Bound<'_, PyAny>) -> PyResult<f64> {
+        let state = check_index(state, self.inner.n_states(), "state")?;
+        let action = check_index(action, self.inner.n_actions(), "action")?;
         Ok(self.inner.probabilities(state)[action])
     }
 
     /// log π(a|s).
-    fn log_prob(&self, state: usize, action: usize) -> PyResult<f64> {
-        check_index(state, self.inner.n_states(), "state")?;
-        check_index(action, self.inner.n_actions(), "action")?;
+    fn log_prob(&self, state: &Bound<'_, PyAny>, action: &Bound<'_, PyAny>) -> PyResult<f64> {
+        let state = check_index(state, self.inner.n_states(), "state")?;
+        let action = check_index(action, self.inner.n_actions(), "action")?;
         Ok(self.inner.log_probabilities(state)[action])
     }
 
     /// π(·|s), a NumPy array of n_actions probabilities.
-    fn probs<'py>(&self, py: Python<'py>, state: usize) -> PyResult<Bound<'py, PyAny>> {
-        check_index(state, self.inner.n_states(), "state")?;
+    fn probs<'py>(
+        &self,
+        py: Python<'py>,
+        state: &Bound<'py, PyAny>,
+    ) -> PyResult<Bound<'py, PyAny>> {
+        let state = check_index(state, self.inner.n_states(), "state")?;
         numpy_array(py, self.inner.probabilities(state))
     }
 
@@ -185,15 +191,43 @@ impl PyGaussianMlp {
     /// A network with Glorot-uniform weights drawn from `seed`, zero biases and log σ =
     /// `log_std`.
     #[new]
-    #[pyo3(signature = (obs_dim, action_dim, hidden = vec![32, 32], seed = 0, activation = "tanh", log_std = 0.0))]
+    #[pyo3(signature = (obs_dim, action_dim, hidden = None, seed = None, activation = "tanh", log_std = 0.0))]
     fn new(
-        obs_dim: usize,
-        action_dim: usize,
-        hidden: Vec<usize>,
-        seed: u64,
+        obs_dim: &Bound<'_, PyAny>,
+        action_dim: &Bound<'_, PyAny>,
+        hidden: Option<&Bound<'_, PyAny>>,
+        seed: Option<&Bound<'_, PyAny>>,
         activation: &str,
         log_std: f64,
     ) -> PyResult<Self> {
+        let obs_dim: usize = whole(obs_dim, "obs_dim")?;
+        let action_dim: usize = whole(action_dim, "action_dim")?;
+        let seed: u64 = optional_whole(seed, "seed")?.unwrap_or(0);
+        let hidden: Vec<usize> = match hidden.filter(|h| !h.is_none()) {
+            None => vec![32, 32],
+            Some(hidden) => hidden
+                .try_iter()
+                .map_err(|_| {
+                    PyTypeError::new_err(format!(
+                        "hidden must be a sequence of layer widths, got {}",
+                        type_name(hidden)
+                    ))
+                })?
+                .enumerate()
+                .map(|(l, width)| whole(&width?, &format!("hidden[{l}]")))
+                .collect::<PyResult<_>>()?,
+        };
+        // Refused before allocating: Σ (in + 1)·out weights and biases, and log σ, 8 bytes each.
+        let mut widths = vec![obs_dim as f64];
+        widths.extend(hidden.iter().map(|&h| h as f64));
+        widths.push(action_dim as f64);
+        let n_parameters: f64 = widths.windows(2).map(|w| (w[0] + 1.0) * w[1]).sum::<f64>()
+            + action_dim as f64;
+        bps_cli::args::check_memory(
+            &format!("a GaussianMlp of widths {widths:?} ({} parameters)", compact(n_parameters)),
+            8.0 * n_parameters,
+        )
+        .map_err(rust_error)?;
         let config = MlpConfig::new(obs_dim, action_dim)
             .with_hidden_sizes(hidden)
             .with_activation(self::activation(activation)?)

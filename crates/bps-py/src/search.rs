@@ -1,18 +1,23 @@
 //! `bps.search`: one behavior-policy-search run on a built-in domain or a Python environment,
 //! returning the `bps bpg --json` record.
 
-use std::sync::Mutex;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Condvar, Mutex};
+use std::time::Duration;
 
 use bps_cli::bpg::{self, Method, Rule, RunLabels, UpdateFlags};
 use bps_cli::domains::{Domain, DomainPolicy, Loaded};
 use bps_cli::search::{MethodKind, RunSpec, default_step_size, default_update, no_model};
+use pyo3::exceptions::PyRuntimeError;
 use ope_core::DifferentiablePolicy;
 use pyo3::exceptions::{PyTypeError, PyValueError};
 use pyo3::prelude::*;
 
 use crate::envs::{PyEnv, PyValue};
 use crate::sequential::Sequential;
-use crate::{RenameFlags, domain_policy, json_to_python, parse_choice, rust_error};
+use crate::{
+    RenameFlags, domain_policy, json_to_python, optional_whole, parse_choice, rust_error,
+};
 
 /// A callback of each iteration's record, and the first exception it raised (after which it
 /// is not called again; the exception is raised when the run ends).
@@ -50,7 +55,7 @@ impl Callback {
 /// One behavior-policy-search run (`bps bpg --json` as a dict); see `bps.pyi`.
 #[pyfunction]
 #[pyo3(signature = (
-    env, policy, method = "bpg", iterations = 100, batch = None, seed = 0, *,
+    env, policy, method = "bpg", iterations = None, batch = None, seed = None, *,
     horizon = None, gamma = None, callback = None,
     update = None, step_size = None, kl_radius = None, kappa = None
 ))]
@@ -60,10 +65,10 @@ pub(crate) fn search<'py>(
     env: &Bound<'py, PyAny>,
     policy: &Bound<'py, PyAny>,
     method: &str,
-    iterations: usize,
-    batch: Option<usize>,
-    seed: u64,
-    horizon: Option<usize>,
+    iterations: Option<&Bound<'py, PyAny>>,
+    batch: Option<&Bound<'py, PyAny>>,
+    seed: Option<&Bound<'py, PyAny>>,
+    horizon: Option<&Bound<'py, PyAny>>,
     gamma: Option<f64>,
     callback: Option<Py<PyAny>>,
     update: Option<&str>,
@@ -72,6 +77,11 @@ pub(crate) fn search<'py>(
     kappa: Option<f64>,
 ) -> PyResult<Bound<'py, PyAny>> {
     let method: Method = parse_choice(method, "method")?;
+    // Whole numbers are read here, so that a negative one is refused naming its argument.
+    let iterations: usize = optional_whole(iterations, "iterations")?.unwrap_or(100);
+    let batch: Option<usize> = optional_whole(batch, "batch")?;
+    let seed: u64 = optional_whole(seed, "seed")?.unwrap_or(0);
+    let horizon: Option<usize> = optional_whole(horizon, "horizon")?;
     let flags = UpdateFlags {
         update: update
             .map(|u| parse_choice::<Rule>(u, "update"))
@@ -116,15 +126,22 @@ pub(crate) fn search<'py>(
         bpg::check_counts(batch, iterations).map_err(|e| rust_error(e).rename_flags())?;
         let loaded =
             Loaded::new(domain, domain_policy(policy, Some(domain))?).map_err(rust_error)?;
+        bpg::check_memory(batch, iterations, loaded.horizon())
+            .map_err(|e| rust_error(e).rename_flags())?;
         let spec = RunSpec {
             kind,
             iterations,
             batch_size: batch,
             seed,
         };
-        let report = py
-            .detach(|| bps_cli::search::run_search(&loaded, &spec, &mut |r| callback.call(r)))
-            .map_err(rust_error);
+        let interrupt = AtomicBool::new(false);
+        let (report, signal) = interruptible(py, &interrupt, |_| {}, || {
+            bps_cli::search::run_search_until(&loaded, &spec, &mut |r| callback.call(r), &interrupt)
+        });
+        if let Some(signal) = signal {
+            return Err(signal);
+        }
+        let report = report.map_err(rust_error);
         if let Some(error) = callback.take_error() {
             return Err(error);
         }
@@ -166,6 +183,7 @@ pub(crate) fn search<'py>(
             Some(h) => h,
             None => spec_horizon(env)?,
         };
+        bpg::check_memory(batch, iterations, horizon).map_err(|e| rust_error(e).rename_flags())?;
         let gamma = gamma.unwrap_or(1.0);
         if !(0.0..=1.0).contains(&gamma) {
             return Err(PyValueError::new_err(format!(
@@ -178,6 +196,7 @@ pub(crate) fn search<'py>(
             batch_size: batch,
             seed,
         };
+        let _in_use = InUse::claim(env)?;
         let run = PythonRun {
             env: env.clone().unbind(),
             horizon,
@@ -259,24 +278,32 @@ impl PythonRun<'_> {
             .map_err(rust_error)?;
         let callback = self.callback;
         let spec = self.spec;
+        let interrupt = AtomicBool::new(false);
         // The worker attaches once and detaches for the run, so that it keeps its Python
         // thread state: each step's attach then only takes the GIL (an attach from a thread
         // without one creates and destroys a thread state, several times the cost of a step).
-        let report = py.detach(|| {
-            pool.install(|| {
-                Python::attach(|py| {
-                    py.detach(|| {
-                        bps_cli::search::run_generic(
-                            &environment,
-                            &policy,
-                            &spec,
-                            no_model,
-                            &mut |r| callback.call(r),
-                        )
+        // Ctrl-C is kept by the environment, so the step under way is the last.
+        let (report, _) = interruptible(
+            py,
+            &interrupt,
+            |signal| environment.keep(signal),
+            || {
+                pool.install(|| {
+                    Python::attach(|py| {
+                        py.detach(|| {
+                            bps_cli::search::run_generic_until(
+                                &environment,
+                                &policy,
+                                &spec,
+                                no_model,
+                                &mut |r| callback.call(r),
+                                &interrupt,
+                            )
+                        })
                     })
                 })
-            })
-        });
+            },
+        );
         if let Some(error) = environment.take_error() {
             return Err(error);
         }
@@ -284,5 +311,86 @@ impl PythonRun<'_> {
             return Err(error);
         }
         report.map_err(rust_error)
+    }
+}
+
+/// Runs `work` on a thread of its own while this thread, the interpreter's main thread when
+/// `bps.search` is called from it, checks for signals every 20 ms: Python runs signal handlers
+/// only there, so a run that blocked it would ignore Ctrl-C until it ended. A signal's
+/// exception (`KeyboardInterrupt`) sets `interrupt` (the run ends after its batch), is shown to
+/// `on_signal`, and is returned beside `work`'s result.
+fn interruptible<T: Send>(
+    py: Python<'_>,
+    interrupt: &AtomicBool,
+    on_signal: impl Fn(PyErr),
+    work: impl FnOnce() -> T + Send,
+) -> (T, Option<PyErr>) {
+    let mut signal = None;
+    let finished = (Mutex::new(false), Condvar::new());
+    let result = std::thread::scope(|scope| {
+        let handle = scope.spawn(|| {
+            let result = work();
+            let (done, wake) = &finished;
+            *done.lock().unwrap_or_else(|e| e.into_inner()) = true;
+            wake.notify_all();
+            result
+        });
+        loop {
+            let done = py.detach(|| {
+                let (done, wake) = &finished;
+                let guard = done.lock().unwrap_or_else(|e| e.into_inner());
+                let (guard, _) = wake
+                    .wait_timeout_while(guard, Duration::from_millis(20), |done| !*done)
+                    .unwrap_or_else(|e| e.into_inner());
+                *guard
+            });
+            if done {
+                break;
+            }
+            if signal.is_none() {
+                if let Err(error) = py.check_signals() {
+                    interrupt.store(true, Ordering::Relaxed);
+                    on_signal(error.clone_ref(py));
+                    signal = Some(error);
+                }
+            }
+        }
+        handle.join()
+    });
+    match result {
+        Ok(value) => (value, signal),
+        Err(panic) => std::panic::resume_unwind(panic),
+    }
+}
+
+/// The Python environments that a `bps.search` is running on, by object identity: one object
+/// holds one episode, so a second search on it (from another thread, or from a callback)
+/// would interleave episodes and give wrong numbers without any error.
+static IN_USE: Mutex<Vec<usize>> = Mutex::new(Vec::new());
+
+/// A claim on a Python environment for the length of one run.
+struct InUse(usize);
+
+impl InUse {
+    fn claim(env: &Bound<'_, PyAny>) -> PyResult<Self> {
+        let id = env.as_ptr() as usize;
+        let mut in_use = IN_USE.lock().unwrap_or_else(|e| e.into_inner());
+        if in_use.contains(&id) {
+            return Err(PyRuntimeError::new_err(format!(
+                "this {} object is already in use by another bps.search (in another thread, \
+                 or in a callback of this one): one environment object holds one episode at a \
+                 time, so give each concurrent search an environment of its own",
+                crate::envs::type_name(env)
+            )));
+        }
+        in_use.push(id);
+        Ok(Self(id))
+    }
+}
+
+impl Drop for InUse {
+    fn drop(&mut self) {
+        let mut in_use = IN_USE.lock().unwrap_or_else(|e| e.into_inner());
+        in_use.retain(|&id| id != self.0);
     }
 }

@@ -35,6 +35,8 @@ pub enum Termination {
     /// The smoothed uncentered variance stopped decreasing
     /// ([`crate::stopping::VarianceStalled`] with [`crate::stopping::StallAction::Stop`]).
     VarianceStalled,
+    /// The caller asked the run to stop ([`crate::stopping::Interrupt`]: Ctrl-C in Python).
+    Interrupted,
     /// An iteration's data could not be represented (an importance weight or a gradient
     /// coefficient overflowed); that batch is not part of the estimate. Dropping a batch
     /// because of its own values selects against large estimates, so the run's estimate is no
@@ -55,6 +57,7 @@ impl Termination {
             Termination::MaxIterations => "max_iterations",
             Termination::TrajectoryBudget => "trajectory_budget",
             Termination::VarianceStalled => "variance_stalled",
+            Termination::Interrupted => "interrupted",
             Termination::NumericalOverflow { .. } => "numerical_overflow",
         }
     }
@@ -68,6 +71,7 @@ impl std::fmt::Display for Termination {
             Termination::VarianceStalled => {
                 write!(f, "the uncentered variance stopped decreasing")
             }
+            Termination::Interrupted => write!(f, "interrupted"),
             Termination::NumericalOverflow { iteration, message } => {
                 write!(f, "iteration {iteration}: {message}; the batch was dropped")
             }
@@ -289,7 +293,8 @@ where
             batch: Batch::new(),
         };
         let mut totals = Totals::default();
-        let mut records: Vec<IterationRecord> = Vec::with_capacity(self.max_iterations);
+        // Reserved up to a bound: a huge iteration limit must not allocate before it runs.
+        let mut records: Vec<IterationRecord> = Vec::with_capacity(self.max_iterations.min(4096));
         let mut frozen_at = None;
         let mut termination = Termination::MaxIterations;
         for iteration in 0..self.max_iterations {

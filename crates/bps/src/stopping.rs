@@ -44,6 +44,24 @@ impl StoppingRule for TrajectoryBudget {
     }
 }
 
+/// Ends the run after the iteration during which `flag` was set, so that another thread (a
+/// Python interpreter's main thread that received Ctrl-C) can stop it between batches.
+#[derive(Debug, Clone, Copy)]
+pub struct Interrupt<'a> {
+    /// Set to stop the run.
+    pub flag: &'a std::sync::atomic::AtomicBool,
+}
+
+impl StoppingRule for Interrupt<'_> {
+    fn check(&mut self, _: &IterationRecord, _: &[f64]) -> Decision {
+        if self.flag.load(std::sync::atomic::Ordering::Relaxed) {
+            Decision::Stop(Termination::Interrupted)
+        } else {
+            Decision::Continue
+        }
+    }
+}
+
 /// What [`VarianceStalled`] does when it fires.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum StallAction {

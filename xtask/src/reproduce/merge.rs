@@ -63,13 +63,13 @@ pub(crate) fn merge(args: &MergeArgs) -> Result<()> {
         notes.extend(other_code_note(config)?);
     }
     let report = finish(target, prepared, &notes, &command_line())?;
-    println!(
+    bps_cli::outln!(
         "merged {} from {} into {}; report: {}",
         count(copies.len(), "trial file"),
         count(dirs.len(), "folder"),
         target.display(),
         report.path.display()
-    );
+    )?;
     Ok(())
 }
 

@@ -93,24 +93,6 @@ pub(crate) fn count(n: usize, noun: &str) -> String {
     }
 }
 
-/// The worker threads: `requested`, at most one per CPU (more never runs faster, and the
-/// results are the same for any number).
-fn thread_pool(requested: Option<usize>) -> Result<rayon::ThreadPool> {
-    let cpus = std::thread::available_parallelism().map_or(1, |n| n.get());
-    let mut pool = rayon::ThreadPoolBuilder::new();
-    if let Some(threads) = requested {
-        if threads > cpus {
-            eprintln!(
-                "note: --threads {threads} is more than the {} of this machine; using {cpus} \
-                 (the results are the same for any number)",
-                count(cpus, "CPU")
-            );
-        }
-        pool = pool.num_threads(threads.min(cpus));
-    }
-    pool.build().context("cannot start the worker threads")
-}
-
 /// The experiments selected by the flags, with their overrides applied.
 fn select(args: &Args) -> Result<Vec<Experiment>> {
     for group in &args.only {
@@ -536,7 +518,7 @@ fn write_configs(
 pub(crate) fn run(args: &Args) -> Result<()> {
     let started = Instant::now();
     let experiments = select(args)?;
-    let pool = thread_pool(args.threads)?;
+    let pool = bps_cli::args::thread_pool(args.threads)?;
     let code_version = store::code_version()?;
     let commit = git_commit();
     let with_report = args.shard.is_none();
@@ -589,7 +571,7 @@ pub(crate) fn run(args: &Args) -> Result<()> {
     let ran = selected.len();
     let reported: Vec<Prepared> = selected.into_iter().chain(survey.others).collect();
     let report = finish(&args.out, reported, &survey.notes, &command_line())?;
-    println!(
+    bps_cli::outln!(
         "{} in {:.1}s; report{}: {}",
         count(ran, "experiment"),
         started.elapsed().as_secs_f64(),
@@ -602,7 +584,7 @@ pub(crate) fn run(args: &Args) -> Result<()> {
             String::new()
         },
         report.path.display()
-    );
+    )?;
     Ok(())
 }
 
