@@ -218,10 +218,13 @@ impl PyGaussianMlp {
                 .collect::<PyResult<_>>()?,
         };
         // Refused before allocating: Σ (in + 1)·out weights and biases, and log σ, 8 bytes each.
-        let mut widths = vec![obs_dim as f64];
-        widths.extend(hidden.iter().map(|&h| h as f64));
-        widths.push(action_dim as f64);
-        let n_parameters: f64 = widths.windows(2).map(|w| (w[0] + 1.0) * w[1]).sum::<f64>()
+        let mut widths = vec![obs_dim];
+        widths.extend(&hidden);
+        widths.push(action_dim);
+        let n_parameters: f64 = widths
+            .windows(2)
+            .map(|w| (w[0] as f64 + 1.0) * w[1] as f64)
+            .sum::<f64>()
             + action_dim as f64;
         bps_cli::args::check_memory(
             &format!("a GaussianMlp of widths {widths:?} ({} parameters)", compact(n_parameters)),
@@ -292,6 +295,41 @@ impl PyGaussianMlp {
             }
             parameters.extend(bias);
             l += 1;
+        }
+        // Every key must be one the layers read: a misspelt "layers.1.weigth" would otherwise
+        // end the layers there and give a smaller network without a word.
+        let mut unknown = Vec::new();
+        for key in state_dict.keys() {
+            let name: String = key.str()?.extract()?;
+            let known = name == "log_std"
+                || (0..l).any(|i| name == format!("layers.{i}.weight") || name == format!("layers.{i}.bias"));
+            if !known {
+                unknown.push(format!("{name:?}"));
+            }
+        }
+        // layers.{l}.bias without its weight: the weight's key is the one missing.
+        let orphan_bias = format!("layers.{l}.bias");
+        if state_dict.contains(&orphan_bias)? {
+            unknown.retain(|key| key != &format!("{orphan_bias:?}"));
+            let mut message = format!("state_dict has {orphan_bias:?} but no \"layers.{l}.weight\"");
+            if !unknown.is_empty() {
+                message.push_str(&format!(" (unknown: {})", unknown.join(", ")));
+            }
+            return Err(PyKeyError::new_err(message));
+        }
+        if !unknown.is_empty() {
+            let expected = if l == 0 {
+                "layers.0.weight, layers.0.bias, ..., log_std".to_string()
+            } else if l == 1 {
+                "layers.0.weight, layers.0.bias and log_std".to_string()
+            } else {
+                format!("layers.0 to layers.{} (weight and bias) and log_std", l - 1)
+            };
+            return Err(PyKeyError::new_err(format!(
+                "state_dict has unknown key{} {}: expected {expected}",
+                if unknown.len() == 1 { "" } else { "s" },
+                unknown.join(", ")
+            )));
         }
         if sizes.is_empty() {
             return Err(PyKeyError::new_err(
