@@ -94,6 +94,28 @@ fn edit_json(path: &Path, edit: impl FnOnce(&mut Value)) {
     std::fs::write(path, serde_json::to_string(&value).unwrap()).unwrap();
 }
 
+/// 64-bit FNV-1a (offset basis 0xcbf29ce484222325, prime 0x100000001b3).
+fn fnv1a(bytes: &[u8]) -> u64 {
+    bytes.iter().fold(0xcbf2_9ce4_8422_2325, |hash, &byte| {
+        (hash ^ u64::from(byte)).wrapping_mul(0x0100_0000_01b3)
+    })
+}
+
+/// Edits a trial file and signs it again as reproduce does (SPEC §8.6: the checksum is FNV-1a
+/// of the compact JSON without it), so that only the edit itself is judged.
+fn edit_trial(path: &Path, edit: impl FnOnce(&mut Value)) {
+    edit_json(path, |trial| {
+        edit(trial);
+        let fields = trial.as_object_mut().unwrap();
+        fields.remove("checksum");
+        let checksum = format!(
+            "{:016x}",
+            fnv1a(Value::Object(fields.clone()).to_string().as_bytes())
+        );
+        fields.insert("checksum".into(), checksum.into());
+    });
+}
+
 const TINY: [&str; 6] = ["--trials", "3", "--iterations", "2", "--batch-size", "4"];
 
 #[test]
@@ -344,8 +366,10 @@ type Damage = fn(&Path);
 fn set_commit(dir: &Path, commit: &str) {
     for path in snapshot(dir).into_keys() {
         let name = path.file_name().unwrap().to_string_lossy().into_owned();
-        if name == "config.json" || path.parent().unwrap().parent().unwrap().ends_with("trials") {
+        if name == "config.json" {
             edit_json(&path, |v| v["commit"] = commit.into());
+        } else if path.parent().unwrap().parent().unwrap().ends_with("trials") {
+            edit_trial(&path, |v| v["commit"] = commit.into());
         }
     }
 }
@@ -506,7 +530,21 @@ fn trial_files_that_do_not_match_their_configuration_are_named_and_kept() {
     let scratch = scratch();
     let finished = finished_pi1(&scratch);
     // (what is wrong, how the file of trial 1 of MC is damaged, what the refusal says of it)
-    let cases: [(&str, Damage, &str); 10] = [
+    let cases: [(&str, Damage, &str); 12] = [
+        (
+            "a digit changed",
+            |out| edit_mc1(out, |t| t["estimates"][1] = 2102.0.into()),
+            "was changed after it was written: its checksum",
+        ),
+        (
+            "no checksum",
+            |out| {
+                edit_mc1(out, |t| {
+                    t.as_object_mut().unwrap().remove("checksum");
+                })
+            },
+            "has no \"checksum\": it was written by an older version of xtask",
+        ),
         (
             "cut short",
             |out| edit_mc1(out, |t| truncate_iterations(t, 1)),
@@ -591,7 +629,7 @@ fn trial_files_that_do_not_match_their_configuration_are_named_and_kept() {
     // A trial that stopped early has fewer iterations, and is finished.
     let out = scratch.path().join("stopped-early");
     copy_dir(&finished, &out);
-    edit_mc1(&out, |t| {
+    edit_trial(&out.join(MC1), |t| {
         truncate_iterations(t, 1);
         t["termination"] = "support_lost".into();
     });
@@ -650,7 +688,7 @@ fn a_refused_merge_copies_nothing_and_names_the_folder_or_file() {
     let differing = copy_of_second("differing");
     let mc0 = "gridworld-pi1/trials/mc/000000.json";
     std::fs::copy(first.join(mc0), differing.join(mc0)).unwrap();
-    edit_json(&differing.join(mc0), |t| t["estimates"][1] = 1.5.into());
+    edit_trial(&differing.join(mc0), |t| t["estimates"][1] = 1.5.into());
     let empty = dir("empty");
     std::fs::create_dir(&empty).unwrap();
     let show = |p: &Path| p.display().to_string();
@@ -923,4 +961,56 @@ fn progress_counts_runs_and_too_many_threads_are_capped() {
             && stderr.contains("shard 0/2 done in"),
         "{stderr}"
     );
+}
+
+#[test]
+fn a_damaged_or_deleted_config_keeps_the_trials_and_says_how() {
+    let scratch = scratch();
+    let finished = finished_pi1(&scratch);
+    let config = "gridworld-pi1/config.json";
+    // Truncated mid-write: named as damaged, nothing changes, and the advice keeps the trials
+    // (no --force, which would once have deleted the 12 valid ones).
+    let damaged = scratch.path().join("damaged");
+    copy_dir(&finished, &damaged);
+    let text = std::fs::read_to_string(damaged.join(config)).unwrap();
+    std::fs::write(damaged.join(config), &text[..text.len() / 2]).unwrap();
+    let before = snapshot(&damaged);
+    let stderr = fail(reproduce_command(&damaged, &pi1(&[])).output().unwrap());
+    for expected in [
+        format!("{} is damaged", damaged.join(config).display()),
+        "the 12 trial files beside it are left as they are".into(),
+        "To keep those trials, delete config.json and run again".into(),
+    ] {
+        assert!(stderr.contains(&expected), "{expected:?} in {stderr}");
+    }
+    assert!(!stderr.contains("--force"), "{stderr}");
+    assert!(snapshot(&damaged) == before, "a file changed");
+    // Deleted, as the advice says: the trials are checked one by one and adopted.
+    let trials = |dir: &Path| -> Vec<Vec<u8>> {
+        snapshot(&dir.join("gridworld-pi1/trials"))
+            .into_values()
+            .collect()
+    };
+    for dir in [&damaged, &finished] {
+        std::fs::remove_file(dir.join(config)).unwrap();
+        let stderr = String::from_utf8_lossy(&reproduce(dir, &pi1(&[])).stderr).into_owned();
+        for expected in [
+            "has no config.json; its 12 trial files are checked one by one",
+            "all 12 runs (method × trial) already finished",
+        ] {
+            assert!(stderr.contains(expected), "{expected:?} in {stderr}");
+        }
+        assert!(dir.join(config).is_file(), "config.json is written anew");
+    }
+    assert!(trials(&damaged) == trials(&finished));
+    // --force with a damaged config keeps the trials too: it is not another configuration.
+    std::fs::write(damaged.join(config), "{").unwrap();
+    let before = trials(&damaged);
+    let stderr =
+        String::from_utf8_lossy(&reproduce(&damaged, &pi1(&["--force"])).stderr).into_owned();
+    assert!(
+        stderr.contains("all 12 runs (method × trial) already finished"),
+        "{stderr}"
+    );
+    assert!(trials(&damaged) == before);
 }

@@ -178,7 +178,9 @@ mod tests {
         assert_eq!(format_bytes(6.4e12), "6.4 TB");
         assert_eq!(format_bytes(512.0), "512 bytes");
         assert!(check_memory("a batch", 1e6).is_ok());
-        let error = check_memory("--batch 1000000000", 6.4e21).unwrap_err().to_string();
+        let error = check_memory("--batch 1000000000", 6.4e21)
+            .unwrap_err()
+            .to_string();
         assert!(
             error.starts_with("--batch 1000000000 needs at least 6.4 ZB")
                 || error.starts_with("--batch 1000000000 needs at least 6400.0 EB"),

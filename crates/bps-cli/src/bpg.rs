@@ -189,7 +189,11 @@ pub fn update_rule(
     }
     let rule = match (args.update, args.step_size, args.kl_radius, args.kappa) {
         (None, Some(_), kl, kappa) if kl.is_some() || kappa.is_some() => {
-            let other = if kl.is_some() { "--kl-radius" } else { "--kappa" };
+            let other = if kl.is_some() {
+                "--kl-radius"
+            } else {
+                "--kappa"
+            };
             bail!(
                 "--step-size is sgd's and {other} is natural's: give one rule's settings, \
                  --step-size for sgd or one of --kl-radius and --kappa for natural"
@@ -491,7 +495,9 @@ fn print_summary(
     )?;
     let diagnostics = &report.diagnostics;
     if !diagnostics.reliable {
-        crate::outln!("WARNING: this run is not reliable; do not trust its estimate or its interval:")?;
+        crate::outln!(
+            "WARNING: this run is not reliable; do not trust its estimate or its interval:"
+        )?;
     }
     for warning in &diagnostics.warnings {
         crate::outln!("  - {warning}")?;

@@ -227,7 +227,10 @@ impl PyGaussianMlp {
             .sum::<f64>()
             + action_dim as f64;
         bps_cli::args::check_memory(
-            &format!("a GaussianMlp of widths {widths:?} ({} parameters)", compact(n_parameters)),
+            &format!(
+                "a GaussianMlp of widths {widths:?} ({} parameters)",
+                compact(n_parameters)
+            ),
             8.0 * n_parameters,
         )
         .map_err(rust_error)?;
@@ -302,7 +305,9 @@ impl PyGaussianMlp {
         for key in state_dict.keys() {
             let name: String = key.str()?.extract()?;
             let known = name == "log_std"
-                || (0..l).any(|i| name == format!("layers.{i}.weight") || name == format!("layers.{i}.bias"));
+                || (0..l).any(|i| {
+                    name == format!("layers.{i}.weight") || name == format!("layers.{i}.bias")
+                });
             if !known {
                 unknown.push(format!("{name:?}"));
             }
@@ -311,7 +316,8 @@ impl PyGaussianMlp {
         let orphan_bias = format!("layers.{l}.bias");
         if state_dict.contains(&orphan_bias)? {
             unknown.retain(|key| key != &format!("{orphan_bias:?}"));
-            let mut message = format!("state_dict has {orphan_bias:?} but no \"layers.{l}.weight\"");
+            let mut message =
+                format!("state_dict has {orphan_bias:?} but no \"layers.{l}.weight\"");
             if !unknown.is_empty() {
                 message.push_str(&format!(" (unknown: {})", unknown.join(", ")));
             }

@@ -8,16 +8,14 @@ use std::time::Duration;
 use bps_cli::bpg::{self, Method, Rule, RunLabels, UpdateFlags};
 use bps_cli::domains::{Domain, DomainPolicy, Loaded};
 use bps_cli::search::{MethodKind, RunSpec, default_step_size, default_update, no_model};
-use pyo3::exceptions::PyRuntimeError;
 use ope_core::DifferentiablePolicy;
+use pyo3::exceptions::PyRuntimeError;
 use pyo3::exceptions::{PyTypeError, PyValueError};
 use pyo3::prelude::*;
 
 use crate::envs::{PyEnv, PyValue};
 use crate::sequential::Sequential;
-use crate::{
-    RenameFlags, domain_policy, json_to_python, optional_whole, parse_choice, rust_error,
-};
+use crate::{RenameFlags, domain_policy, json_to_python, optional_whole, parse_choice, rust_error};
 
 /// A callback of each iteration's record, and the first exception it raised (after which it
 /// is not called again; the exception is raised when the run ends).
@@ -135,9 +133,19 @@ pub(crate) fn search<'py>(
             seed,
         };
         let interrupt = AtomicBool::new(false);
-        let (report, signal) = interruptible(py, &interrupt, |_| {}, || {
-            bps_cli::search::run_search_until(&loaded, &spec, &mut |r| callback.call(r), &interrupt)
-        });
+        let (report, signal) = interruptible(
+            py,
+            &interrupt,
+            |_| {},
+            || {
+                bps_cli::search::run_search_until(
+                    &loaded,
+                    &spec,
+                    &mut |r| callback.call(r),
+                    &interrupt,
+                )
+            },
+        );
         if let Some(signal) = signal {
             return Err(signal);
         }

@@ -19,8 +19,8 @@
 //! are [`CollapseCriteria`], with defaults set far from what healthy runs reach (SPEC §3).
 
 use ope_core::OffPolicyData;
-use ope_core::stats::compact;
 use ope_core::estimators::log_weight;
+use ope_core::stats::compact;
 use serde::{Deserialize, Serialize};
 
 use crate::executor::{IterationRecord, Termination};
@@ -319,8 +319,7 @@ fn variance_collapse(
     // |ρ| ≥ |m₀| − z·se₀ at the test's level, so E[OPE²] ≥ ρ² ≥ that bound squared.
     let bound = mean.abs() - z * std_error;
     let below = |r: &&IterationRecord| {
-        bound > 0.0
-            && r.uncentered_variance + z * r.uncentered_variance_std_error < bound * bound
+        bound > 0.0 && r.uncentered_variance + z * r.uncentered_variance_std_error < bound * bound
     };
     let n_below = records.iter().filter(below).count();
     let ratio_collapse = records.iter().find(|r| {
@@ -415,11 +414,20 @@ mod tests {
         let collapsed = record(2, 89.86, 0.0, 89.86 * 89.86, 0.0);
         let mut records = vec![record(0, 93.9, 0.05, 8817.3, 2.0)];
         // 9 collapsed batches of 91 are under 10% of the batches: not flagged.
-        records.extend((1..83).map(|i| IterationRecord { iteration: i, ..healthy }));
-        records.extend((83..91).map(|i| IterationRecord { iteration: i, ..collapsed }));
+        records.extend((1..83).map(|i| IterationRecord {
+            iteration: i,
+            ..healthy
+        }));
+        records.extend((83..91).map(|i| IterationRecord {
+            iteration: i,
+            ..collapsed
+        }));
         assert!(warned(&records).is_none(), "8 of 91");
         // 10 of 92 are.
-        records.extend((91..93).map(|i| IterationRecord { iteration: i, ..collapsed }));
+        records.extend((91..93).map(|i| IterationRecord {
+            iteration: i,
+            ..collapsed
+        }));
         let warning = warned(&records).expect("10 of 93 batches collapsed");
         assert_eq!(warning.iteration, Some(83));
         assert!(
@@ -433,7 +441,10 @@ mod tests {
         // 5 · 15 = 75.
         let noisy = record(2, 93.2, 0.1, 8700.0, 15.0);
         let mut records = vec![record(0, 93.9, 0.05, 8817.3, 2.0)];
-        records.extend((1..20).map(|i| IterationRecord { iteration: i, ..noisy }));
+        records.extend((1..20).map(|i| IterationRecord {
+            iteration: i,
+            ..noisy
+        }));
         assert!(warned(&records).is_none());
     }
 }

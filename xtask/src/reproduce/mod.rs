@@ -289,10 +289,33 @@ fn conflicts(
             Some(Ok(stored)) => {
                 store::differences(stored, &p.stored, "in the folder", "in this run")
             }
-            Some(Err(error)) => vec![format!("{error:#}")],
+            // A damaged config.json says nothing about the trials: each records the
+            // configuration it was run with, so they are checked one by one (`plan`) instead.
+            Some(Err(error)) if !force => bail!(
+                "{}/config.json is damaged ({error:#}); it and the {} beside it are left as \
+                 they are, and nothing was run. To keep those trials, delete config.json and run \
+                 again: each trial file records the configuration it was run with and is reused \
+                 only if it matches this run (config.json is then written anew).",
+                dir.display(),
+                count(store::count_trial_files(out, name), "trial file")
+            ),
+            Some(Err(_)) => Vec::new(),
+            None if dir.join("trials").is_dir() => {
+                let files = store::count_trial_files(out, name);
+                if files > 0 {
+                    eprintln!(
+                        "note: {} has no config.json; its {} are checked one by one against \
+                         this run's configuration and reused where they match",
+                        dir.display(),
+                        count(files, "trial file")
+                    );
+                }
+                Vec::new()
+            }
             None if std::fs::read_dir(&dir).is_ok_and(|mut d| d.next().is_some()) => bail!(
-                "{} exists but is not an experiment folder of cargo xtask reproduce (it has no \
-                 config.json); it is left as it is and nothing was run: choose another --out",
+                "{} exists but is not an experiment folder of cargo xtask reproduce (it has \
+                 neither a config.json nor a trials folder); it is left as it is and nothing \
+                 was run: choose another --out",
                 dir.display()
             ),
             None => Vec::new(),

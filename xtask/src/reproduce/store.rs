@@ -28,7 +28,8 @@ use super::config::{Experiment, Method, fnv1a, trial_seed};
 use super::run::TrialRecord;
 
 /// The version of the trial-file format; bump it when [`TrialRecord`] changes meaning.
-const TRIAL_FORMAT: u32 = 2;
+/// 3: files carry a checksum; the diagnostics test E[OPE²] ≥ ρ² batch by batch.
+const TRIAL_FORMAT: u32 = 3;
 
 /// xtask's source files (below `xtask/`) whose code decides a trial's numbers: the experiments'
 /// definitions, the trial runner and the loading of domains and policies. They are hashed into
@@ -195,10 +196,54 @@ pub(crate) fn write_atomically(path: &Path, contents: &[u8]) -> Result<()> {
     Ok(())
 }
 
-/// Saves a finished trial.
+/// The key of a trial file's checksum: 64-bit FNV-1a, in hex, of the file's JSON without it.
+const CHECKSUM: &str = "checksum";
+
+/// The checksum of a trial file's JSON object (without its checksum): FNV-1a of its compact
+/// text. serde_json writes floats that read back to the same bits, so the text of an object
+/// read from a file is the text it was written from.
+fn json_checksum(json: &serde_json::Value) -> String {
+    format!("{:016x}", fnv1a(json.to_string().as_bytes()))
+}
+
+/// Saves a finished trial, with its checksum as the last field, so that a file edited by hand
+/// (one digit changed, the JSON still valid) is refused on resume instead of changing results.
 pub(crate) fn save_trial(out: &Path, record: &TrialRecord) -> Result<()> {
     let path = trial_path(out, &record.experiment, &record.method, record.trial);
-    write_atomically(&path, serde_json::to_string(record)?.as_bytes())
+    let mut json = serde_json::to_value(record)?;
+    let checksum = json_checksum(&json);
+    if let serde_json::Value::Object(fields) = &mut json {
+        fields.insert(CHECKSUM.into(), checksum.into());
+    }
+    write_atomically(&path, json.to_string().as_bytes())
+}
+
+/// The record of a trial file's text, and whether its checksum matches it (checked after the
+/// record's own consistency, whose messages say more).
+fn read_trial(
+    text: &str,
+) -> std::result::Result<(TrialRecord, std::result::Result<(), String>), String> {
+    let mut json: serde_json::Value = serde_json::from_str(text)
+        .map_err(|error| format!("is not a trial record of this format ({error})"))?;
+    let stored = match &mut json {
+        serde_json::Value::Object(fields) => fields.remove(CHECKSUM),
+        _ => None,
+    };
+    let computed = json_checksum(&json);
+    let record: TrialRecord = serde_json::from_value(json)
+        .map_err(|error| format!("is not a trial record of this format ({error})"))?;
+    let checked = match stored {
+        Some(serde_json::Value::String(stored)) if stored == computed => Ok(()),
+        Some(serde_json::Value::String(stored)) => Err(format!(
+            "was changed after it was written: its checksum {stored} does not match its \
+             contents ({computed}); restore it, or delete it to run that trial again"
+        )),
+        _ => Err(format!(
+            "has no {CHECKSUM:?}: it was written by an older version of xtask, whose trials \
+             this version does not reuse"
+        )),
+    };
+    Ok((record, checked))
 }
 
 /// What a trial's place in the folder holds.
@@ -229,17 +274,13 @@ pub(crate) fn check_trial(path: &Path, expected: &ExpectedTrial<'_>) -> StoredTr
         Err(error) if error.kind() == std::io::ErrorKind::NotFound => return StoredTrial::Missing,
         Err(error) => return StoredTrial::Unusable(format!("cannot be read ({error})")),
     };
-    let record = match serde_json::from_str::<TrialRecord>(&text) {
-        Ok(record) => record,
-        Err(error) => {
-            return StoredTrial::Unusable(format!(
-                "is not a trial record of this format ({error})"
-            ));
-        }
+    let (record, checked) = match read_trial(&text) {
+        Ok(read) => read,
+        Err(problem) => return StoredTrial::Unusable(problem),
     };
-    match trial_problem(&record, expected) {
-        Some(problem) => StoredTrial::Unusable(problem),
-        None => StoredTrial::Finished(Box::new(record)),
+    match trial_problem(&record, expected).map_or(checked, Err) {
+        Err(problem) => StoredTrial::Unusable(problem),
+        Ok(()) => StoredTrial::Finished(Box::new(record)),
     }
 }
 
