@@ -285,8 +285,29 @@ where
         batch_size: spec.batch_size,
         seed: spec.seed,
     };
-    Ok(Executor::new(problem, search, spec.iterations)
+    Executor::new(problem, search, spec.iterations)
         .with_observer(observer)
         .with_rule(bps::stopping::Interrupt { flag: interrupt })
-        .run()?)
+        .run()
+        .map_err(with_rescale_hint)
+}
+
+/// An overflow of the estimates' squares or of the MSE gradient (returns near 10¹⁵⁴ and
+/// beyond) with what to do about it: the methods need OPE², so rewards must be rescaled.
+fn with_rescale_hint(error: bps::Error) -> anyhow::Error {
+    let overflow = matches!(
+        &error,
+        bps::Error::Core(ope_core::Error::NonFinite { what, .. })
+            if what.contains("squared") || what.contains("coefficient")
+    );
+    let error = anyhow::Error::new(error);
+    if overflow {
+        error.context(
+            "the estimates are too large to square in 64-bit floats (the methods need OPE²): \
+             rescale the rewards, for example divide them by 1e100, and multiply the estimate \
+             back",
+        )
+    } else {
+        error
+    }
 }

@@ -14,7 +14,7 @@ use ope_core::{Environment, Transition};
 use pyo3::exceptions::{PyTypeError, PyValueError};
 use pyo3::prelude::*;
 use pyo3::sync::PyOnceLock;
-use pyo3::types::{PyDict, PyFloat, PyInt, PyList};
+use pyo3::types::{PyDict, PyFloat, PyInt, PyList, PyTuple};
 use rand::{Rng, RngExt};
 
 /// An observation or action as it crosses to Python: a state index (softmax tables) or a
@@ -124,6 +124,79 @@ pub(crate) fn numpy_array<'py>(py: Python<'py>, values: &[f64]) -> PyResult<Boun
     array.bind(py).call1((PyList::new(py, values)?, "float64"))
 }
 
+/// A returned value for a message: its type, and its length when it is a tuple or list.
+fn describe_result(result: &Bound<'_, PyAny>) -> String {
+    match result.len() {
+        Ok(n) if result.is_instance_of::<PyTuple>() || result.is_instance_of::<PyList>() => {
+            format!("a {} of {n} values", type_name(result))
+        }
+        _ => type_name(result),
+    }
+}
+
+/// gymnasium's `(observation, reward, terminated, truncated, info)`, each element checked, so
+/// that a wrong tuple is named by its length or by the element that is wrong.
+fn step_result<'py>(result: &Bound<'py, PyAny>) -> PyResult<(Bound<'py, PyAny>, f64, bool, bool)> {
+    const SHAPE: &str = "(observation, reward, terminated, truncated, info)";
+    let Ok(tuple) = result.cast::<PyTuple>() else {
+        return Err(PyTypeError::new_err(format!(
+            "step(action) must return the tuple {SHAPE}, got {}",
+            describe_result(result)
+        )));
+    };
+    if tuple.len() != 5 {
+        let old_api = if tuple.len() == 4 {
+            " ((observation, reward, done, info) is the old gym API: gymnasium's step returns \
+             terminated and truncated apart)"
+        } else {
+            ""
+        };
+        return Err(PyTypeError::new_err(format!(
+            "step(action) must return the 5 values {SHAPE}, got a tuple of {}{old_api}",
+            tuple.len()
+        )));
+    }
+    let element = |i: usize| tuple.get_item(i);
+    let reward_value = element(1)?;
+    let wrong = |name: &str, i: usize, expected: &str, value: &Bound<'_, PyAny>| {
+        PyTypeError::new_err(format!(
+            "step(action) returned {SHAPE} with {name} (element {i}) {}, which is not {expected}",
+            short_repr(value)
+        ))
+    };
+    if reward_value.is_instance_of::<pyo3::types::PyBool>() {
+        return Err(wrong("reward", 1, "a float", &reward_value));
+    }
+    let reward: f64 = reward_value
+        .extract()
+        .map_err(|_| wrong("reward", 1, "a float", &reward_value))?;
+    let flag = |i: usize, name: &str| -> PyResult<bool> {
+        let value = element(i)?;
+        value
+            .extract::<bool>()
+            .map_err(|_| wrong(name, i, "a bool", &value))
+    };
+    Ok((
+        element(0)?,
+        reward,
+        flag(2, "terminated")?,
+        flag(3, "truncated")?,
+    ))
+}
+
+/// `repr(value)` cut to 60 characters, with its type.
+fn short_repr(value: &Bound<'_, PyAny>) -> String {
+    let text = value
+        .repr()
+        .map_or_else(|_| "?".to_string(), |r| r.to_string());
+    let text = if text.chars().count() > 60 {
+        format!("{}…", text.chars().take(60).collect::<String>())
+    } else {
+        text
+    };
+    format!("{text} ({})", type_name(value))
+}
+
 /// One episode's state: the last observation, or a failed `reset`.
 #[derive(Debug, Clone)]
 pub(crate) struct EpisodeState<O> {
@@ -186,7 +259,7 @@ impl<O: PyValue, A: PyValue> PyEnv<O, A> {
                 result.extract().map_err(|_| {
                     PyTypeError::new_err(format!(
                         "reset(seed=...) must return (observation, info), got {}",
-                        type_name(&result)
+                        describe_result(&result)
                     ))
                 })?;
             O::extract(
@@ -203,15 +276,7 @@ impl<O: PyValue, A: PyValue> PyEnv<O, A> {
                 .env
                 .bind(py)
                 .call_method1("step", (action.to_python(py)?,))?;
-            type StepResult<'py> = (Bound<'py, PyAny>, f64, bool, bool, Bound<'py, PyAny>);
-            let (observation, reward, terminated, truncated, _info): StepResult<'_> =
-                result.extract().map_err(|_| {
-                    PyTypeError::new_err(format!(
-                        "step(action) must return (observation, reward, terminated, truncated, \
-                         info) with a float reward and bool flags, got {}",
-                        type_name(&result)
-                    ))
-                })?;
+            let (observation, reward, terminated, truncated) = step_result(&result)?;
             if !reward.is_finite() {
                 return Err(PyValueError::new_err(format!(
                     "step(action) returned a reward that is not finite: {reward}"

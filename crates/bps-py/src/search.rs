@@ -204,6 +204,7 @@ pub(crate) fn search<'py>(
             batch_size: batch,
             seed,
         };
+        check_spaces(env, &policy)?;
         let _in_use = InUse::claim(env)?;
         let run = PythonRun {
             env: env.clone().unbind(),
@@ -401,4 +402,105 @@ impl Drop for InUse {
         let mut in_use = IN_USE.lock().unwrap_or_else(|e| e.into_inner());
         in_use.retain(|&id| id != self.0);
     }
+}
+
+/// Refuses a policy that does not fit the environment's declared `action_space` and
+/// `observation_space` (gymnasium's `Discrete(n, start)` and `Box` shapes), before the first
+/// step: otherwise the environment fails on the first wrong action, inside its own code
+/// (`KeyError: 4`, an `AssertionError` of gymnasium's checker). An environment without the
+/// attributes is not checked.
+fn check_spaces(env: &Bound<'_, PyAny>, policy: &DomainPolicy) -> PyResult<()> {
+    let space = |name: &str| env.getattr(name).ok().filter(|s| !s.is_none());
+    let discrete = |space: &Bound<'_, PyAny>| -> PyResult<Option<(usize, i64)>> {
+        let Ok(n) = space.getattr("n") else {
+            return Ok(None);
+        };
+        let start = match space.getattr("start") {
+            Ok(start) => start.extract::<i64>().unwrap_or(0),
+            Err(_) => 0,
+        };
+        Ok(n.extract::<usize>().ok().map(|n| (n, start)))
+    };
+    let width = |space: &Bound<'_, PyAny>| -> Option<usize> {
+        let shape: Vec<usize> = space.getattr("shape").ok()?.extract().ok()?;
+        Some(shape.iter().product())
+    };
+    let describe = |space: &Bound<'_, PyAny>| {
+        space
+            .repr()
+            .map_or_else(|_| crate::envs::type_name(space), |r| r.to_string())
+    };
+    let refuse = |message: String| Err(PyValueError::new_err(message));
+    match policy {
+        DomainPolicy::Table(table) => {
+            if let Some(actions) = space("action_space") {
+                match discrete(&actions)? {
+                    Some((_, start)) if start != 0 => {
+                        return refuse(format!(
+                            "env.action_space is {}, whose actions start at {start}; a \
+                             SoftmaxTable's actions are 0..{}",
+                            describe(&actions),
+                            table.n_actions()
+                        ));
+                    }
+                    Some((n, _)) if n != table.n_actions() => {
+                        return refuse(format!(
+                            "the policy has {} actions, but env.action_space is {} ({n} \
+                             actions): give a SoftmaxTable of shape (n_states, {n})",
+                            table.n_actions(),
+                            describe(&actions)
+                        ));
+                    }
+                    Some(_) => {}
+                    None => {
+                        return refuse(format!(
+                            "env.action_space is {}, not Discrete: a SoftmaxTable takes \
+                             integer actions; use a GaussianMlp for continuous actions",
+                            describe(&actions)
+                        ));
+                    }
+                }
+            }
+            if let Some(observations) = space("observation_space") {
+                if let Some((n, start)) = discrete(&observations)? {
+                    if start != 0 || n > table.n_states() {
+                        return refuse(format!(
+                            "env.observation_space is {}, but the policy has states \
+                             0..{}: give a SoftmaxTable with a row for every state",
+                            describe(&observations),
+                            table.n_states()
+                        ));
+                    }
+                }
+            }
+        }
+        DomainPolicy::Gaussian(mlp) => {
+            for (name, dim, what) in [
+                ("action_space", mlp.action_dim(), "action_dim"),
+                ("observation_space", mlp.observation_dim(), "obs_dim"),
+            ] {
+                let Some(declared) = space(name) else {
+                    continue;
+                };
+                if discrete(&declared)?.is_some() {
+                    return refuse(format!(
+                        "env.{name} is {}, which is discrete: a GaussianMlp takes and gives \
+                         vectors of floats; use a SoftmaxTable for discrete spaces",
+                        describe(&declared)
+                    ));
+                }
+                if let Some(width) = width(&declared) {
+                    if width != dim {
+                        return refuse(format!(
+                            "the policy's {what} is {dim}, but env.{name} is {} ({width} \
+                             value{})",
+                            describe(&declared),
+                            if width == 1 { "" } else { "s" }
+                        ));
+                    }
+                }
+            }
+        }
+    }
+    Ok(())
 }

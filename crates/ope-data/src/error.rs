@@ -103,6 +103,18 @@ pub enum Error {
         offset: usize,
     },
 
+    /// A line holds NUL bytes or the file starts with a UTF-16 byte-order mark: the file was
+    /// saved as UTF-16 (as Windows tools often do), not UTF-8.
+    #[error(
+        "line {line}: the file looks like UTF-16 text (a UTF-16 byte-order mark, or NUL bytes \
+         between the characters), but logged data must be UTF-8: save it as UTF-8 (for \
+         example `iconv -f UTF-16 -t UTF-8 logs.jsonl > logs-utf8.jsonl`)"
+    )]
+    Utf16 {
+        /// The line.
+        line: usize,
+    },
+
     /// The data holds no trajectory.
     #[error("no trajectories: the data holds no JSON lines")]
     Empty,

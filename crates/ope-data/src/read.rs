@@ -93,6 +93,12 @@ fn read_lines(mut reader: impl BufRead, source: &str) -> Result<LoggedData> {
                 limit: MAX_LINE_BYTES,
             });
         }
+        // UTF-16 puts a NUL byte beside every ASCII character, and starts with FF FE or FE FF.
+        let utf16_mark =
+            line == 1 && (buffer.starts_with(&[0xff, 0xfe]) || buffer.starts_with(&[0xfe, 0xff]));
+        if utf16_mark || buffer.contains(&0) {
+            return Err(Error::Utf16 { line });
+        }
         let mut bytes = &buffer[..];
         if line == 1 {
             bytes = bytes.strip_prefix("\u{feff}".as_bytes()).unwrap_or(bytes);
@@ -386,6 +392,23 @@ fn parse_json(text: &str, line: usize) -> Result<Value> {
                         ),
                     };
                 }
+            }
+            // NaN and Infinity are not JSON, but Python's json.dumps writes them.
+            let rest = text.get(column.saturating_sub(1)..).unwrap_or("");
+            let spelling = ["NaN", "-Infinity", "Infinity"]
+                .into_iter()
+                .find(|word| rest.starts_with(word));
+            if let Some(word) = spelling {
+                let before = &text[..column.saturating_sub(1).min(text.len())];
+                let field =
+                    last_key(before).map_or("a value".to_owned(), |f| format!("field \"{f}\""));
+                return Error::Invalid {
+                    at,
+                    reason: format!(
+                        "{field} is {word}, which is not a number of JSON: every value must be \
+                         finite (column {column})"
+                    ),
+                };
             }
             Error::Invalid {
                 at,
