@@ -92,42 +92,49 @@ where
     }
     let discount = environment.discount();
     let n_chunks = n_rollouts.div_ceil(CHUNK_SIZE);
-    let chunks: Vec<Result<RunningMoments>> = (0..n_chunks)
-        .into_par_iter()
-        .map(|chunk| {
-            let first = chunk * CHUNK_SIZE;
-            let last = (first + CHUNK_SIZE).min(n_rollouts);
-            let mut workspace = policy.workspace();
-            let mut trajectory = Trajectory::new();
-            let mut moments = RunningMoments::new();
-            for index in first..last {
-                let rollout = index as u64;
-                let mut rng = rng_for(seed, &[rollout]);
-                rollout_into(
-                    environment,
-                    policy,
-                    &mut rng,
-                    &mut workspace,
-                    &mut trajectory,
-                )
-                .map_err(|source| Error::Rollout { rollout, source })?;
-                let discounted_return = trajectory.discounted_return(discount);
-                if !discounted_return.is_finite() {
-                    return Err(invalid(
-                        "Monte Carlo",
-                        "return",
-                        format!("roll-out {rollout} has a non-finite return {discounted_return}"),
-                    ));
-                }
-                moments.push(discounted_return);
-            }
-            on_progress((last - first) as u64);
-            Ok(moments)
-        })
-        .collect();
+    // Chunks run in parallel a group at a time and are merged in chunk order, so the memory of
+    // their results stays bounded for any count and the bits do not depend on the grouping.
+    const CHUNKS_PER_GROUP: usize = 4096;
     let mut total = RunningMoments::new();
-    for chunk in chunks {
-        total = total.merge(chunk?);
+    for group in (0..n_chunks).step_by(CHUNKS_PER_GROUP) {
+        let chunks: Vec<Result<RunningMoments>> = (group..(group + CHUNKS_PER_GROUP).min(n_chunks))
+            .into_par_iter()
+            .map(|chunk| {
+                let first = chunk * CHUNK_SIZE;
+                let last = (first + CHUNK_SIZE).min(n_rollouts);
+                let mut workspace = policy.workspace();
+                let mut trajectory = Trajectory::new();
+                let mut moments = RunningMoments::new();
+                for index in first..last {
+                    let rollout = index as u64;
+                    let mut rng = rng_for(seed, &[rollout]);
+                    rollout_into(
+                        environment,
+                        policy,
+                        &mut rng,
+                        &mut workspace,
+                        &mut trajectory,
+                    )
+                    .map_err(|source| Error::Rollout { rollout, source })?;
+                    let discounted_return = trajectory.discounted_return(discount);
+                    if !discounted_return.is_finite() {
+                        return Err(invalid(
+                            "Monte Carlo",
+                            "return",
+                            format!(
+                                "roll-out {rollout} has a non-finite return {discounted_return}"
+                            ),
+                        ));
+                    }
+                    moments.push(discounted_return);
+                }
+                on_progress((last - first) as u64);
+                Ok(moments)
+            })
+            .collect();
+        for chunk in chunks {
+            total = total.merge(chunk?);
+        }
     }
     Ok(MonteCarloValue {
         value: total.mean(),
