@@ -59,7 +59,9 @@ class GaussianMlp:
         activation: Literal["tanh", "relu"] = "tanh",
         log_std: float = 0.0,
     ) -> None:
-        """Glorot-uniform weights drawn from seed, zero biases, log σ = log_std."""
+        """Glorot-uniform weights drawn from seed, zero biases, log σ = log_std. A network
+        whose parameters would not fit in this machine's memory is refused before anything is
+        allocated (a ``BpsError`` naming the widths and the size)."""
     @staticmethod
     def from_state_dict(
         state_dict: Mapping[str, ArrayLike], activation: Literal["tanh", "relu"] = "tanh"
@@ -67,7 +69,8 @@ class GaussianMlp:
         """A network from arrays named as a PyTorch module's state_dict():
         ``layers.{l}.weight`` (out, in) and ``layers.{l}.bias`` (out,) for l = 0, 1, ... from
         the observation side, and ``log_std`` (action_dim,). Convert tensors with
-        ``.detach().numpy()``."""
+        ``.detach().numpy()``. Any other key (a misspelt ``layers.1.weigth``, an optimiser's
+        entry) and a bias without its weight are a ``KeyError`` naming them."""
     @property
     def obs_dim(self) -> int: ...
     @property
@@ -150,6 +153,19 @@ def search(
     ``dr`` and ``dr-bpg`` need a built-in domain (its model: the gridworlds' maximum-likelihood
     MDP, the continuous domains' ridge value model with the start-state control variate over
     ``bps bpg``'s default number of initial states).
+
+    Checked before the run: whole numbers (``iterations``, ``batch``, ``seed``, ``horizon``;
+    NumPy integers too) are refused naming the argument when negative (``ValueError``) or not
+    integers (``TypeError``); a ``batch`` or ``iterations`` whose memory is out of reach is a
+    ``BpsError`` naming the size; a policy that does not fit the environment's declared
+    ``action_space`` or ``observation_space`` (``Discrete(n, start)``, a ``Box`` shape) is a
+    ``ValueError`` before the first ``reset``; ``step`` must return gymnasium's 5-tuple, and a
+    wrong one is a ``TypeError`` naming its length or the wrong element. Ctrl-C (SIGINT) raises
+    ``KeyboardInterrupt`` within a batch on a built-in domain and at the next step of a Python
+    environment (the call runs on a worker thread while this one checks for signals). One
+    environment object holds one episode, so a second ``search`` on an object that a search is
+    still using (from another thread, or from a callback) raises ``RuntimeError``: give each
+    concurrent search its own environment.
     """
 
 def exact_mse(

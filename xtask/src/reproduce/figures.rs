@@ -7,12 +7,12 @@ use std::path::Path;
 
 use anyhow::{Result, anyhow};
 use plotters::coord::Shift;
-use plotters::coord::combinators::LogCoord;
 use plotters::prelude::*;
 
 use bps::{TrustRadius, UpdateConfig};
 
 use super::aggregate::{MethodResults, Results};
+use crate::plot::LogAxis;
 use super::config::MethodKind;
 
 const WIDTH: u32 = 900;
@@ -58,49 +58,80 @@ fn log_range(values: impl Iterator<Item = f64>) -> Option<std::ops::Range<f64>> 
     })
 }
 
-/// A log-log chart with a caption and labelled axes.
-type LogChart<'a, DB> = ChartContext<'a, DB, Cartesian2d<LogCoord<f64>, LogCoord<f64>>>;
+/// A log-log chart with a caption and labelled axes (matplotlib's log ticks:
+/// [`crate::plot::LogAxis`]).
+type LogChart<'a, DB> = ChartContext<'a, DB, Cartesian2d<LogAxis, LogAxis>>;
+
+/// A chart being drawn, with what its legend must not cover: every data point drawn, in
+/// pixels, and the legend's labels.
+struct Figure<'a, DB: DrawingBackend> {
+    chart: LogChart<'a, DB>,
+    drawn: Vec<(i32, i32)>,
+    labels: Vec<String>,
+}
+
+const LEGEND_FONT: u32 = 14;
 
 fn log_chart<'a, DB: DrawingBackend>(
     root: &'a DrawingArea<DB, Shift>,
     caption: String,
     x: (std::ops::Range<f64>, &str),
     y: (std::ops::Range<f64>, &str),
-) -> Result<LogChart<'a, DB>>
+) -> Result<Figure<'a, DB>>
 where
     DB::ErrorType: 'static,
 {
     root.fill(&WHITE).map_err(|e| anyhow!("{e}"))?;
+    let (x_axis, y_axis) = (LogAxis::new(x.0), LogAxis::new(y.0));
+    let (x_ticks, y_ticks) = (x_axis.clone(), y_axis.clone());
     let mut chart = ChartBuilder::on(root)
         .caption(caption, ("sans-serif", 24))
         .margin(15)
         .x_label_area_size(45)
         .y_label_area_size(75)
-        .build_cartesian_2d(x.0.log_scale(), y.0.log_scale())
+        .build_cartesian_2d(x_axis, y_axis)
         .map_err(|e| anyhow!("{e}"))?;
     chart
         .configure_mesh()
         .x_desc(x.1)
         .y_desc(y.1)
-        .label_style(("sans-serif", 14))
+        .x_label_formatter(&|v| x_ticks.label(*v))
+        .y_label_formatter(&|v| y_ticks.label(*v))
+        .label_style(("sans-serif", 16))
+        .light_line_style(BLACK.mix(0.06))
+        .bold_line_style(BLACK.mix(0.18))
         .draw()
         .map_err(|e| anyhow!("{e}"))?;
-    Ok(chart)
+    Ok(Figure {
+        chart,
+        drawn: Vec::new(),
+        labels: Vec::new(),
+    })
 }
 
-/// Draws the legend and writes the figure out.
+/// Draws the legend where it covers the fewest data points, and writes the figure out.
 fn finish<'a, DB: DrawingBackend + 'a>(
-    mut chart: LogChart<'a, DB>,
+    mut figure: Figure<'a, DB>,
     root: &DrawingArea<DB, Shift>,
 ) -> Result<()>
 where
     DB::ErrorType: 'static,
 {
-    chart
+    let area = figure.chart.plotting_area();
+    let (x_pixels, y_pixels) = area.get_pixel_range();
+    let legend = crate::plot::legend_size(figure.labels.iter().map(String::as_str), LEGEND_FONT);
+    let position = crate::plot::best_legend_position(
+        &figure.drawn,
+        legend,
+        ((x_pixels.start, y_pixels.start), (x_pixels.end, y_pixels.end)),
+    );
+    figure
+        .chart
         .configure_series_labels()
-        .background_style(WHITE.mix(0.8))
+        .position(position)
+        .background_style(WHITE.mix(0.9))
         .border_style(BLACK)
-        .label_font(("sans-serif", 14))
+        .label_font(("sans-serif", LEGEND_FONT))
         .draw()
         .map_err(|e| anyhow!("{e}"))?;
     root.present().map_err(|e| anyhow!("{e}"))?;
@@ -112,9 +143,23 @@ fn legend_line(style: ShapeStyle) -> impl Fn((i32, i32)) -> PathElement<(i32, i3
     move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], style)
 }
 
+/// Records data points (as a polyline when `line`) that the legend should not cover.
+fn record<DB: DrawingBackend>(figure: &mut Figure<'_, DB>, points: &[(f64, f64)], line: bool) {
+    let pixels: Vec<(i32, i32)> = points
+        .iter()
+        .filter(|(x, y)| *x > 0.0 && *y > 0.0 && x.is_finite() && y.is_finite())
+        .map(|p| figure.chart.backend_coord(p))
+        .collect();
+    if line {
+        crate::plot::sample_polyline(&pixels, &mut figure.drawn);
+    } else {
+        figure.drawn.extend(pixels);
+    }
+}
+
 /// Draws a polyline through `points`, with a legend entry when `label` is given.
 fn draw_line<DB: DrawingBackend>(
-    chart: &mut LogChart<'_, DB>,
+    figure: &mut Figure<'_, DB>,
     points: impl IntoIterator<Item = (f64, f64)>,
     style: ShapeStyle,
     label: Option<&str>,
@@ -122,11 +167,15 @@ fn draw_line<DB: DrawingBackend>(
 where
     DB::ErrorType: 'static,
 {
-    let series = chart
+    let points: Vec<(f64, f64)> = points.into_iter().collect();
+    record(figure, &points, true);
+    let series = figure
+        .chart
         .draw_series(LineSeries::new(points, style))
         .map_err(|e| anyhow!("{e}"))?;
     if let Some(label) = label {
         series.label(label).legend(legend_line(style));
+        figure.labels.push(label.to_owned());
     }
     Ok(())
 }
@@ -154,7 +203,7 @@ where
     }))
     .unwrap_or(1e-3..1.0);
     let caption = format!("{}: MSE of the estimate", results.experiment);
-    let mut chart = log_chart(
+    let mut figure = log_chart(
         &root,
         caption,
         (x_range, "trajectories"),
@@ -176,11 +225,13 @@ where
                 .rev()
                 .map(|(&n, ci)| (n as f64, ci[0].max(y_lower(&m.mse)))),
         );
-        chart
+        record(&mut figure, &band, true);
+        figure
+            .chart
             .draw_series(std::iter::once(Polygon::new(band, colour.mix(0.15))))
             .map_err(|e| anyhow!("{e}"))?;
         draw_line(
-            &mut chart,
+            &mut figure,
             m.n_trajectories
                 .iter()
                 .zip(&m.mse)
@@ -189,7 +240,7 @@ where
             Some(key.as_str()),
         )?;
     }
-    finish(chart, &root)
+    finish(figure, &root)
 }
 
 /// A floor for band edges on a log axis: a tenth of the smallest positive MSE.
@@ -254,21 +305,21 @@ where
     )
     .unwrap_or(0.1..10.0);
     let caption = format!("{}: {}", results.experiment, ratio.caption);
-    let mut chart = log_chart(
+    let mut figure = log_chart(
         &root,
         caption,
         (x_range.clone(), "trajectories"),
         (y_range, ratio.y_label),
     )?;
     draw_line(
-        &mut chart,
+        &mut figure,
         [(x_range.start, 1.0), (x_range.end, 1.0)],
         BLACK.stroke_width(1),
         None,
     )?;
     for (i, (key, m)) in methods.iter().enumerate() {
         draw_line(
-            &mut chart,
+            &mut figure,
             m.n_trajectories
                 .iter()
                 .zip((ratio.series)(m))
@@ -277,7 +328,7 @@ where
             Some(key.as_str()),
         )?;
     }
-    finish(chart, &root)
+    finish(figure, &root)
 }
 
 /// Which rule family a sweep figure shows, and how to read its parameter off a method.
@@ -357,26 +408,32 @@ where
     )
     .unwrap_or(0.1..10.0);
     let caption = format!("{}: {name}", results.experiment);
-    let mut chart = log_chart(
+    let mut figure = log_chart(
         &root,
         caption,
         (x_range.clone(), x_label),
         (y_range.clone(), "per-trajectory MSE / MC"),
     )?;
     draw_line(
-        &mut chart,
+        &mut figure,
         [(x_range.start, 1.0), (x_range.end, 1.0)],
         BLACK.stroke_width(1),
         Some("MC"),
     )?;
     let blue = colour(1);
     draw_line(
-        &mut chart,
+        &mut figure,
         points.iter().filter(|p| p.3).map(|p| (p.0, p.1)),
         blue.stroke_width(2),
         Some("BPG"),
     )?;
-    chart
+    let bars: Vec<(f64, f64)> = points
+        .iter()
+        .flat_map(|p| [(p.0, p.2[0].max(y_range.start)), (p.0, p.1), (p.0, p.2[1].min(y_range.end))])
+        .collect();
+    record(&mut figure, &bars, false);
+    figure
+        .chart
         .draw_series(points.iter().map(|p| {
             ErrorBar::new_vertical(
                 p.0,
@@ -389,7 +446,9 @@ where
         }))
         .map_err(|e| anyhow!("{e}"))?;
     let red = colour(2);
-    chart
+    figure.labels.push("collapsed".into());
+    figure
+        .chart
         .draw_series(
             points
                 .iter()
@@ -399,7 +458,7 @@ where
         .map_err(|e| anyhow!("{e}"))?
         .label("collapsed")
         .legend(move |(x, y)| Cross::new((x + 10, y), 6, red.stroke_width(2)));
-    finish(chart, &root)
+    finish(figure, &root)
 }
 
 /// The mean estimate over trials at every iteration with its 95% interval (Student's t, the
@@ -454,9 +513,24 @@ where
         .configure_mesh()
         .x_desc("trajectories")
         .y_desc("estimate")
-        .label_style(("sans-serif", 14))
+        .x_label_formatter(&crate::plot::linear_label)
+        .y_label_formatter(&crate::plot::linear_label)
+        .label_style(("sans-serif", 16))
+        .light_line_style(BLACK.mix(0.06))
+        .bold_line_style(BLACK.mix(0.18))
         .draw()
         .map_err(|e| anyhow!("{e}"))?;
+    let mut drawn = Vec::new();
+    let truth_line = [(x_lo * 0.8, truth), (x_hi * 1.05 + 1.0, truth)];
+    let pixels: Vec<(i32, i32)> = truth_line.iter().map(|p| chart.backend_coord(p)).collect();
+    crate::plot::sample_polyline(&pixels, &mut drawn);
+    for &(x, y, h) in &bars {
+        let pixels: Vec<(i32, i32)> = [(x, y - h), (x, y + h)]
+            .iter()
+            .map(|p| chart.backend_coord(p))
+            .collect();
+        crate::plot::sample_polyline(&pixels, &mut drawn);
+    }
     chart
         .draw_series(LineSeries::new(
             [(x_lo * 0.8, truth), (x_hi * 1.05 + 1.0, truth)],
@@ -474,12 +548,22 @@ where
         .map_err(|e| anyhow!("{e}"))?
         .label("mean estimate, 95% interval")
         .legend(legend_line(blue.stroke_width(2)));
+    let (x_pixels, y_pixels) = chart.plotting_area().get_pixel_range();
+    let legend = crate::plot::legend_size(
+        ["ρ(πe)", "mean estimate, 95% interval"].into_iter(),
+        LEGEND_FONT,
+    );
+    let position = crate::plot::best_legend_position(
+        &drawn,
+        legend,
+        ((x_pixels.start, y_pixels.start), (x_pixels.end, y_pixels.end)),
+    );
     chart
         .configure_series_labels()
-        .position(SeriesLabelPosition::UpperRight)
-        .background_style(WHITE.mix(0.8))
+        .position(position)
+        .background_style(WHITE.mix(0.9))
         .border_style(BLACK)
-        .label_font(("sans-serif", 14))
+        .label_font(("sans-serif", LEGEND_FONT))
         .draw()
         .map_err(|e| anyhow!("{e}"))?;
     root.present().map_err(|e| anyhow!("{e}"))?;
