@@ -299,8 +299,10 @@ pub(crate) fn write_line_chart(path: &Path, chart: &LineChart) -> Result<()> {
         let mut drawn = Vec::new();
         for (i, series) in chart.series.iter().enumerate() {
             let colour = PALETTE[i % PALETTE.len()];
-            let pixels: Vec<(i32, i32)> =
-                finite(series).iter().map(|p| plot.backend_coord(p)).collect();
+            let pixels: Vec<(i32, i32)> = finite(series)
+                .iter()
+                .map(|p| plot.backend_coord(p))
+                .collect();
             sample_polyline(&pixels, &mut drawn);
             plot.draw_series(LineSeries::new(finite(series), colour.stroke_width(2)))?
                 .label(&series.label)
@@ -314,7 +316,10 @@ pub(crate) fn write_line_chart(path: &Path, chart: &LineChart) -> Result<()> {
             let position = best_legend_position(
                 &drawn,
                 legend,
-                ((x_pixels.start, y_pixels.start), (x_pixels.end, y_pixels.end)),
+                (
+                    (x_pixels.start, y_pixels.start),
+                    (x_pixels.end, y_pixels.end),
+                ),
             );
             plot.configure_series_labels()
                 .position(position)
@@ -348,7 +353,10 @@ mod tests {
             .map(|&v| axis.label(v))
             .collect();
         assert_eq!(labels, ["10²", "10³", "10⁴"]);
-        assert_eq!(axis.key_points(LightPoints::new(10, 100)).len(), 1 + 9 + 9 + 1);
+        assert_eq!(
+            axis.key_points(LightPoints::new(10, 100)).len(),
+            1 + 9 + 9 + 1
+        );
         assert_eq!(LogAxis::new(1e-5..2e-2).label(1e-3), "10⁻³");
         // Fifteen decades: every second power is labelled.
         assert_eq!(LogAxis::new(1e-7..1e7).key_points(BoldPoints(10)).len(), 8);

@@ -12,8 +12,8 @@ use plotters::prelude::*;
 use bps::{TrustRadius, UpdateConfig};
 
 use super::aggregate::{MethodResults, Results};
-use crate::plot::LogAxis;
 use super::config::MethodKind;
+use crate::plot::LogAxis;
 
 const WIDTH: u32 = 900;
 const HEIGHT: u32 = 600;
@@ -83,7 +83,7 @@ where
 {
     root.fill(&WHITE).map_err(|e| anyhow!("{e}"))?;
     let (x_axis, y_axis) = (LogAxis::new(x.0), LogAxis::new(y.0));
-    let (x_ticks, y_ticks) = (x_axis.clone(), y_axis.clone());
+    let (x_ticks, y_ticks) = (x_axis, y_axis);
     let mut chart = ChartBuilder::on(root)
         .caption(caption, ("sans-serif", 24))
         .margin(15)
@@ -123,7 +123,10 @@ where
     let position = crate::plot::best_legend_position(
         &figure.drawn,
         legend,
-        ((x_pixels.start, y_pixels.start), (x_pixels.end, y_pixels.end)),
+        (
+            (x_pixels.start, y_pixels.start),
+            (x_pixels.end, y_pixels.end),
+        ),
     );
     figure
         .chart
@@ -429,7 +432,13 @@ where
     )?;
     let bars: Vec<(f64, f64)> = points
         .iter()
-        .flat_map(|p| [(p.0, p.2[0].max(y_range.start)), (p.0, p.1), (p.0, p.2[1].min(y_range.end))])
+        .flat_map(|p| {
+            [
+                (p.0, p.2[0].max(y_range.start)),
+                (p.0, p.1),
+                (p.0, p.2[1].min(y_range.end)),
+            ]
+        })
         .collect();
     record(&mut figure, &bars, false);
     figure
@@ -556,7 +565,10 @@ where
     let position = crate::plot::best_legend_position(
         &drawn,
         legend,
-        ((x_pixels.start, y_pixels.start), (x_pixels.end, y_pixels.end)),
+        (
+            (x_pixels.start, y_pixels.start),
+            (x_pixels.end, y_pixels.end),
+        ),
     );
     chart
         .configure_series_labels()
