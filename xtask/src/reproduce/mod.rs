@@ -123,6 +123,21 @@ fn select(args: &Args) -> Result<Vec<Experiment>> {
                 experiment.name
             );
         }
+        // The report reads every trial's per-iteration series (six numbers each) at once.
+        let series = experiment.trials as f64
+            * experiment.methods.len() as f64
+            * experiment.iterations as f64
+            * 48.0;
+        bps_cli::args::check_memory(
+            &format!(
+                "{}: {} trials of {} methods × {} iterations (--trials, --iterations)",
+                experiment.name,
+                experiment.trials,
+                experiment.methods.len(),
+                experiment.iterations
+            ),
+            series,
+        )?;
     }
     Ok(selected)
 }
@@ -150,6 +165,15 @@ fn prepare(
 ) -> Result<Prepared> {
     let name = experiment.name.clone();
     let (setup, bytes) = run::load(&experiment).with_context(|| format!("{name}: the policy"))?;
+    // One batch per worker thread is held at once; at least one.
+    bps_cli::args::check_memory(
+        &format!(
+            "{name}: a batch of {} trajectories (--batch-size) of up to {} steps",
+            experiment.batch_size,
+            setup.horizon()
+        ),
+        experiment.batch_size as f64 * setup.horizon() as f64 * 64.0,
+    )?;
     let policy_hash = config::fnv1a(&bytes);
     let hashes = experiment
         .methods
