@@ -1021,19 +1021,19 @@ fn sizes_out_of_reach_are_refused_before_anything_is_written() {
     let out = scratch.path().join("out");
     let cases: [(&[&str], &str); 3] = [
         (
-            &["--trials", "2", "--iterations", "1000000000"],
-            "gridworld-pi1: 2 trials of 4 methods × 1000000000 iterations (--trials, \
-             --iterations) needs at least 384.0 GB of memory",
+            &["--trials", "2", "--iterations", "1000000000000"],
+            "gridworld-pi1: 2 trials of 4 methods × 1000000000000 iterations (--trials, \
+             --iterations) needs at least 384.0 TB of memory",
         ),
         (
-            &["--trials", "1000000000", "--iterations", "1"],
-            "1000000000 trials of 4 methods × 1 iterations (--trials, --iterations) needs at \
-             least 192.0 GB",
+            &["--trials", "1000000000000", "--iterations", "1"],
+            "1000000000000 trials of 4 methods × 1 iterations (--trials, --iterations) needs \
+             at least 192.0 TB",
         ),
         (
-            &["--trials", "2", "--batch-size", "1000000000"],
-            "gridworld-pi1: a batch of 1000000000 trajectories (--batch-size) of up to 100 steps \
-             needs at least 6.4 TB",
+            &["--trials", "2", "--batch-size", "1000000000000"],
+            "gridworld-pi1: a batch of 1000000000000 trajectories (--batch-size) of up to 100 \
+             steps needs at least 6.4 PB",
         ),
     ];
     for (flags, expected) in cases {

@@ -160,7 +160,9 @@ fn absurd_sizes_are_refused_naming_the_size_before_allocating() {
         .concat();
         let stderr = refused(&args);
         assert!(
-            stderr.contains(expected) && stderr.contains("needs at least") && stderr.contains("TB"),
+            stderr.contains(expected)
+                && stderr.contains("needs at least")
+                && stderr.contains(" TB "),
             "{stderr}"
         );
     }
