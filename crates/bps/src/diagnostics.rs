@@ -9,9 +9,10 @@
 //! - **weight collapse**: a batch's effective sample size (Σw)²/Σw² far below its size, or one
 //!   trajectory carrying most of the batch's weight;
 //! - **variance collapse**: a batch's uncentered variance (1/k)Σ OPE² far below the square of
-//!   the first batch's mean. For an unbiased estimator E\[OPE²\] ≥ ρ², so a batch whose
-//!   estimates are all much smaller in size than the on-policy estimate of ρ has missed the
-//!   trajectories that carry the value;
+//!   the first batch's mean, or, in a tenth of the batches, significantly below the square of
+//!   a lower confidence bound on |ρ|. For an unbiased estimator E\[OPE²\] ≥ ρ², so such a batch
+//!   has missed trajectories that carry the value — even when its weights are all equal, as
+//!   when the behavior policy has collapsed onto πe's most likely path;
 //! - **large steps**: an update whose sample KL exceeds a bound;
 //! - **refused steps** and batches dropped for overflow, which are reported, not hidden.
 //!
