@@ -8,6 +8,7 @@ use bps::{NaturalConfig, SgdConfig, TrustRadius, UpdateConfig};
 
 use crate::args::{parse_count, parse_seed};
 use crate::domains::{self, Domain, Loaded, ShippedPolicies};
+use crate::output::six;
 use crate::progress::with_progress;
 use crate::search::{
     MethodKind, RunSpec, batch_size, default_initial_state_draws, default_step_size,
@@ -461,11 +462,13 @@ fn print_summary(
         None => {}
     }
     crate::outln!(
-        "{} on {} with πe = {}{rule}: estimate {:.6}, 95% interval [{lo:.6}, {hi:.6}] (naive: the terms are unbiased but not independent)",
+        "{} on {} with πe = {}{rule}: estimate {}, 95% interval [{}, {}] (naive: the terms are unbiased but not independent)",
         args.method.name(),
         domain.name(),
         args.policy,
-        last.estimate
+        six(last.estimate),
+        six(lo),
+        six(hi)
     )?;
     crate::outln!(
         "{} trajectories, {} environment steps{}; {}",
@@ -489,9 +492,9 @@ fn print_summary(
         records.iter().map(|r| r.uncentered_variance).sum::<f64>() / records.len() as f64
     };
     crate::outln!(
-        "uncentered variance (1/k)Σ OPE²: {:.6} over the first {tenth} iteration(s), {:.6} over the last {tenth}",
-        mean(&report.records[..tenth]),
-        mean(&report.records[n - tenth..])
+        "uncentered variance (1/k)Σ OPE²: {} over the first {tenth} iteration(s), {} over the last {tenth}",
+        six(mean(&report.records[..tenth])),
+        six(mean(&report.records[n - tenth..]))
     )?;
     let diagnostics = &report.diagnostics;
     if !diagnostics.reliable {

@@ -80,14 +80,20 @@ pub fn run(args: &Args) -> Result<()> {
     } else {
         let n = estimate.n_trajectories;
         crate::outln!(
-            "{} estimate over {n} {}: {:.6}",
+            "{} estimate over {n} {}: {}",
             estimator.name().to_uppercase(),
             if n == 1 { "trajectory" } else { "trajectories" },
-            estimate.value
+            crate::output::six(estimate.value)
         )?;
         match (estimate.std_error, estimate.ci95) {
             (Some(se), Some([lo, hi])) => {
-                crate::outln!("standard error {se:.6}, 95% interval [{lo:.6}, {hi:.6}]")?
+                use crate::output::six;
+                crate::outln!(
+                    "standard error {}, 95% interval [{}, {}]",
+                    six(se),
+                    six(lo),
+                    six(hi)
+                )?
             }
             _ if !estimator.is_unbiased() => {
                 crate::outln!("(self-normalised: biased, so no standard error is given)")?

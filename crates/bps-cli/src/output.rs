@@ -9,6 +9,17 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result, bail};
 
+/// A number in a command's summary: six decimals (`10.870021`), or six significant digits in
+/// scientific notation from 10¹⁵ on (`4.444282e307`), so that no value prints as hundreds of
+/// digits.
+pub fn six(x: f64) -> String {
+    if x.is_finite() && x.abs() >= 1e15 {
+        format!("{x:.6e}")
+    } else {
+        format!("{x:.6}")
+    }
+}
+
 /// A write to standard output failed (a full disk, a closed pipe): the command stops with this
 /// error.
 #[derive(Debug)]

@@ -259,6 +259,22 @@ fn logged_data_in_utf16_or_with_nan_says_so() {
         stderr.contains("looks like UTF-16") && stderr.contains("save it as UTF-8"),
         "{stderr}"
     );
+    // 1e307 twice: IS = 1e307, printed in six significant digits, not 308.
+    let path = dir.path().join("huge.jsonl");
+    let huge = line.replace("\"reward\":1.0", "\"reward\":1e307");
+    std::fs::write(&path, format!("{huge}\n{huge}\n")).unwrap();
+    let output = run(&[
+        "estimate",
+        "--data",
+        path.to_str().unwrap(),
+        "--estimator",
+        "is",
+    ]);
+    let stdout = String::from_utf8_lossy(&output.stdout);
+    assert!(
+        stdout.starts_with("IS estimate over 2 trajectories: 1.000000e307\n"),
+        "{stdout}"
+    );
     let path = dir.path().join("nan.jsonl");
     std::fs::write(&path, line.replace("\"reward\":1.0", "\"reward\":NaN")).unwrap();
     let stderr = refused(&[
