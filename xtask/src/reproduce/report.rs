@@ -27,7 +27,8 @@ about 30%.\n\n\
 A method beat MC significantly when the interval of its ratio lies below 1. \"collapsed\" counts \
 the trials whose diagnostics flag a collapsed behavior policy (effective sample size far \
 below the batch, one trajectory carrying most of the weight, the uncentered variance far \
-below the on-policy squared mean, or a step of large KL).\n\n";
+below the on-policy squared mean or, in a tenth of the batches, significantly below ρ² — the \
+collapse onto πe's main path, whose weights look healthy — or a step of large KL).\n\n";
 
 /// Writes `results.json` and `mse.csv` into `dir`.
 pub(crate) fn write_tables(dir: &Path, results: &Results) -> Result<()> {
