@@ -91,11 +91,12 @@ fn step_size_1e_2_on_pi2_collapses_onto_the_main_path_and_is_flagged() {
 
 #[test]
 fn healthy_runs_on_pi2_are_not_flagged_by_the_variance_test() {
-    // MC and the default rules on π2, seeds 0–3: over 200 seeds the test flagged no MC or
-    // default PDIS-BPG run and 3 default BPG runs (which had 65 and more collapsed batches);
-    // these four seeds are among the unflagged ones.
+    // MC and the default rules on π2, seeds 0–3 (deterministic given the seeds): over seeds
+    // 0–199 the test flagged no run of MC, BPG's default rule, sgd at its tuned α or
+    // PDIS-BPG. Two default runs (seeds 20 and 27) fell 0.3% under the bound, because their
+    // first batch saw none of π2's rare bad outcomes; the 2% margin is for them.
     for method in ["mc", "bpg", "pdis-bpg"] {
-        for seed in ["0", "1", "2", "3"] {
+        for seed in ["0", "1", "20", "27"] {
             let run = json(&[
                 "bpg",
                 "--domain",

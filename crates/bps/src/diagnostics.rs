@@ -80,6 +80,8 @@ pub struct CollapseCriteria {
     /// ρ² then fails at a level no healthy run reaches (5: a one-sided normal tail of 3·10⁻⁷
     /// per batch and per bound).
     pub variance_collapse_z: f64,
+    /// ... and below it by at least this share of it.
+    pub variance_collapse_margin: f64,
     /// The run is flagged by that test when at least this share of its batches (and at least
     /// one) fail it.
     pub max_collapsed_batch_share: f64,
@@ -88,7 +90,7 @@ pub struct CollapseCriteria {
 impl Default for CollapseCriteria {
     /// ESS below 5% of the batch, one trajectory over half the weight, an uncentered variance
     /// below 10% of the first batch's squared mean or, in 10% of the batches, 5 standard
-    /// errors below its lower bound, a step of KL over 0.5.
+    /// errors and 2% below its lower bound, a step of KL over 0.5.
     fn default() -> Self {
         Self {
             min_ess_fraction: 0.05,
@@ -96,6 +98,7 @@ impl Default for CollapseCriteria {
             min_uncentered_variance_ratio: 0.1,
             max_step_kl: 0.5,
             variance_collapse_z: 5.0,
+            variance_collapse_margin: 0.02,
             max_collapsed_batch_share: 0.1,
         }
     }
@@ -319,8 +322,12 @@ fn variance_collapse(
     let z = criteria.variance_collapse_z;
     // |ρ| ≥ |m₀| − z·se₀ at the test's level, so E[OPE²] ≥ ρ² ≥ that bound squared.
     let bound = mean.abs() - z * std_error;
+    // The margin: a first batch that saw none of πe's rare outcomes has a tiny standard error
+    // and overstates ρ² a little (π2: 94² against 93.875², 0.27%), so healthy batches may sit
+    // just under its bound; a collapsed one sits well under (π2's main path: 8%).
+    let limit = (1.0 - criteria.variance_collapse_margin) * bound * bound;
     let below = |r: &&IterationRecord| {
-        bound > 0.0 && r.uncentered_variance + z * r.uncentered_variance_std_error < bound * bound
+        bound > 0.0 && r.uncentered_variance + z * r.uncentered_variance_std_error < limit
     };
     let n_below = records.iter().filter(below).count();
     let ratio_collapse = records.iter().find(|r| {
@@ -351,8 +358,9 @@ fn variance_collapse(
         r.iteration,
         format!(
             "iteration {}, and {n_below} of the {} batches in all: the batch's (1/k)Σ OPE² = {} \
-             (standard error {}) is {z} standard errors below {}, the square of the first \
-             batch's |mean| less {z} standard errors; an unbiased estimator has E[OPE²] ≥ ρ², \
+             (standard error {}) is {z} standard errors and {}% below {}, the square of the \
+             first batch's |mean| less {z} standard errors; an unbiased estimator has E[OPE²] ≥ \
+             ρ², \
              so the behavior policy stopped sampling trajectories that carry part of the value, \
              however even its importance weights look (a smaller --step-size or the defaults \
              avoid it)",
@@ -360,6 +368,7 @@ fn variance_collapse(
             records.len(),
             compact(r.uncentered_variance),
             compact(r.uncentered_variance_std_error),
+            compact(100.0 * criteria.variance_collapse_margin),
             compact(bound * bound)
         ),
     ))
