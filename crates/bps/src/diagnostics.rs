@@ -417,7 +417,7 @@ mod tests {
     #[test]
     fn batches_whose_second_moment_is_significantly_below_the_squared_value_are_a_collapse() {
         // First batch: mean 93.9, standard error 0.05, so |ρ| ≥ 93.9 − 5·0.05 = 93.65 and
-        // E[OPE²] ≥ 93.65² = 8770.32 at the test's level. A batch whose 100 estimates are all
+        // E[OPE²] ≥ 93.65² = 8770.32 at the test's level; flagged below 0.98 of it, 8594.91. A batch whose 100 estimates are all
         // 89.86 (every weight equal, as on πe's main path) has (1/k) Σ OPE² = 8074.82 with
         // standard error 0, far below: the weights alone (ESS 100) cannot see it.
         let healthy = record(1, 94.0, 0.05, 8836.0, 3.0);
@@ -454,6 +454,15 @@ mod tests {
         records.extend((1..20).map(|i| IterationRecord {
             iteration: i,
             ..noisy
+        }));
+        assert!(warned(&records).is_none());
+        // Nor is a shortfall within the 2% margin, however certain: 0.997 · 8770.32 = 8744.01
+        // with standard error 0 is above 0.98 · 8770.32 = 8594.91.
+        let just_under = record(2, 93.5, 0.0, 8744.01, 0.0);
+        let mut records = vec![record(0, 93.9, 0.05, 8817.3, 2.0)];
+        records.extend((1..20).map(|i| IterationRecord {
+            iteration: i,
+            ..just_under
         }));
         assert!(warned(&records).is_none());
     }
