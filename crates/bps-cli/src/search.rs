@@ -2,6 +2,8 @@
 //! their default settings per domain, and [`run_search`], which `bps bpg` and every trial of
 //! the workspace's `cargo xtask reproduce` execute.
 
+use std::sync::atomic::AtomicBool;
+
 use anyhow::Result;
 use bps::{
     BehaviorSearch, Bpg, BpgConfig, BpgEstimator, Executor, OnPolicy, OracleCem, OracleCemConfig,
@@ -138,6 +140,17 @@ pub fn run_search(
     spec: &RunSpec,
     observer: &mut (dyn FnMut(&bps::IterationRecord) + Send),
 ) -> Result<bps::RunReport> {
+    run_search_until(loaded, spec, observer, &AtomicBool::new(false))
+}
+
+/// [`run_search`], ended after the iteration during which `interrupt` is set
+/// ([`Termination::Interrupted`](bps::Termination::Interrupted)).
+pub fn run_search_until(
+    loaded: &Loaded,
+    spec: &RunSpec,
+    observer: &mut (dyn FnMut(&bps::IterationRecord) + Send),
+    interrupt: &AtomicBool,
+) -> Result<bps::RunReport> {
     match loaded {
         Loaded::Tabular { gridworld, policy } => {
             let model = || {
@@ -148,27 +161,29 @@ pub fn run_search(
                 .map(|m| Box::new(m) as _)
                 .map_err(Into::into)
             };
-            run_generic(gridworld, policy, spec, model, observer)
+            run_generic_until(gridworld, policy, spec, model, observer, interrupt)
         }
         Loaded::CartPole {
             environment,
             policy,
-        } => run_generic(
+        } => run_generic_until(
             environment,
             policy,
             spec,
             || boxed_continuous_model(environment, policy),
             observer,
+            interrupt,
         ),
         Loaded::Acrobot {
             environment,
             policy,
-        } => run_generic(
+        } => run_generic_until(
             environment,
             policy,
             spec,
             || boxed_continuous_model(environment, policy),
             observer,
+            interrupt,
         ),
     }
 }
@@ -223,6 +238,31 @@ where
     E::Action: 'static,
     P: DifferentiablePolicy<E::Observation, E::Action> + Clone + 'static,
 {
+    run_generic_until(
+        environment,
+        policy,
+        spec,
+        model,
+        observer,
+        &AtomicBool::new(false),
+    )
+}
+
+/// [`run_generic`], ended after the iteration during which `interrupt` is set.
+pub fn run_generic_until<E, P>(
+    environment: &E,
+    policy: &P,
+    spec: &RunSpec,
+    model: impl Fn() -> Result<BoxedModel<E::Observation, E::Action>>,
+    observer: &mut (dyn FnMut(&bps::IterationRecord) + Send),
+    interrupt: &AtomicBool,
+) -> Result<bps::RunReport>
+where
+    E: Environment,
+    E::Observation: 'static,
+    E::Action: 'static,
+    P: DifferentiablePolicy<E::Observation, E::Action> + Clone + 'static,
+{
     let bpg = |estimator, update| BpgConfig {
         estimator,
         update,
@@ -258,7 +298,29 @@ where
         batch_size: spec.batch_size,
         seed: spec.seed,
     };
-    Ok(Executor::new(problem, search, spec.iterations)
+    Executor::new(problem, search, spec.iterations)
         .with_observer(observer)
-        .run()?)
+        .with_rule(bps::stopping::Interrupt { flag: interrupt })
+        .run()
+        .map_err(with_rescale_hint)
+}
+
+/// An overflow of the estimates' squares or of the MSE gradient (returns near 10¹⁵⁴ and
+/// beyond) with what to do about it: the methods need OPE², so rewards must be rescaled.
+fn with_rescale_hint(error: bps::Error) -> anyhow::Error {
+    let overflow = matches!(
+        &error,
+        bps::Error::Core(ope_core::Error::NonFinite { what, .. })
+            if what.contains("squared") || what.contains("coefficient")
+    );
+    let error = anyhow::Error::new(error);
+    if overflow {
+        error.context(
+            "the estimates are too large to square in 64-bit floats (the methods need OPE²): \
+             rescale the rewards, for example divide them by 1e100, and multiply the estimate \
+             back",
+        )
+    } else {
+        error
+    }
 }
