@@ -93,24 +93,6 @@ pub(crate) fn count(n: usize, noun: &str) -> String {
     }
 }
 
-/// The worker threads: `requested`, at most one per CPU (more never runs faster, and the
-/// results are the same for any number).
-fn thread_pool(requested: Option<usize>) -> Result<rayon::ThreadPool> {
-    let cpus = std::thread::available_parallelism().map_or(1, |n| n.get());
-    let mut pool = rayon::ThreadPoolBuilder::new();
-    if let Some(threads) = requested {
-        if threads > cpus {
-            eprintln!(
-                "note: --threads {threads} is more than the {} of this machine; using {cpus} \
-                 (the results are the same for any number)",
-                count(cpus, "CPU")
-            );
-        }
-        pool = pool.num_threads(threads.min(cpus));
-    }
-    pool.build().context("cannot start the worker threads")
-}
-
 /// The experiments selected by the flags, with their overrides applied.
 fn select(args: &Args) -> Result<Vec<Experiment>> {
     for group in &args.only {
@@ -141,6 +123,21 @@ fn select(args: &Args) -> Result<Vec<Experiment>> {
                 experiment.name
             );
         }
+        // The report reads every trial's per-iteration series (six numbers each) at once.
+        let series = experiment.trials as f64
+            * experiment.methods.len() as f64
+            * experiment.iterations as f64
+            * 48.0;
+        bps_cli::args::check_memory(
+            &format!(
+                "{}: {} trials of {} methods × {} iterations (--trials, --iterations)",
+                experiment.name,
+                experiment.trials,
+                experiment.methods.len(),
+                experiment.iterations
+            ),
+            series,
+        )?;
     }
     Ok(selected)
 }
@@ -168,6 +165,15 @@ fn prepare(
 ) -> Result<Prepared> {
     let name = experiment.name.clone();
     let (setup, bytes) = run::load(&experiment).with_context(|| format!("{name}: the policy"))?;
+    // One batch per worker thread is held at once; at least one.
+    bps_cli::args::check_memory(
+        &format!(
+            "{name}: a batch of {} trajectories (--batch-size) of up to {} steps",
+            experiment.batch_size,
+            setup.horizon()
+        ),
+        experiment.batch_size as f64 * setup.horizon() as f64 * 64.0,
+    )?;
     let policy_hash = config::fnv1a(&bytes);
     let hashes = experiment
         .methods
@@ -307,10 +313,33 @@ fn conflicts(
             Some(Ok(stored)) => {
                 store::differences(stored, &p.stored, "in the folder", "in this run")
             }
-            Some(Err(error)) => vec![format!("{error:#}")],
+            // A damaged config.json says nothing about the trials: each records the
+            // configuration it was run with, so they are checked one by one (`plan`) instead.
+            Some(Err(error)) if !force => bail!(
+                "{}/config.json is damaged ({error:#}); it and the {} beside it are left as \
+                 they are, and nothing was run. To keep those trials, delete config.json and run \
+                 again: each trial file records the configuration it was run with and is reused \
+                 only if it matches this run (config.json is then written anew).",
+                dir.display(),
+                count(store::count_trial_files(out, name), "trial file")
+            ),
+            Some(Err(_)) => Vec::new(),
+            None if dir.join("trials").is_dir() => {
+                let files = store::count_trial_files(out, name);
+                if files > 0 {
+                    eprintln!(
+                        "note: {} has no config.json; its {} are checked one by one against \
+                         this run's configuration and reused where they match",
+                        dir.display(),
+                        count(files, "trial file")
+                    );
+                }
+                Vec::new()
+            }
             None if std::fs::read_dir(&dir).is_ok_and(|mut d| d.next().is_some()) => bail!(
-                "{} exists but is not an experiment folder of cargo xtask reproduce (it has no \
-                 config.json); it is left as it is and nothing was run: choose another --out",
+                "{} exists but is not an experiment folder of cargo xtask reproduce (it has \
+                 neither a config.json nor a trials folder); it is left as it is and nothing \
+                 was run: choose another --out",
                 dir.display()
             ),
             None => Vec::new(),
@@ -536,7 +565,7 @@ fn write_configs(
 pub(crate) fn run(args: &Args) -> Result<()> {
     let started = Instant::now();
     let experiments = select(args)?;
-    let pool = thread_pool(args.threads)?;
+    let pool = bps_cli::args::thread_pool(args.threads)?;
     let code_version = store::code_version()?;
     let commit = git_commit();
     let with_report = args.shard.is_none();
@@ -589,7 +618,7 @@ pub(crate) fn run(args: &Args) -> Result<()> {
     let ran = selected.len();
     let reported: Vec<Prepared> = selected.into_iter().chain(survey.others).collect();
     let report = finish(&args.out, reported, &survey.notes, &command_line())?;
-    println!(
+    bps_cli::outln!(
         "{} in {:.1}s; report{}: {}",
         count(ran, "experiment"),
         started.elapsed().as_secs_f64(),
@@ -602,7 +631,7 @@ pub(crate) fn run(args: &Args) -> Result<()> {
             String::new()
         },
         report.path.display()
-    );
+    )?;
     Ok(())
 }
 

@@ -7,7 +7,7 @@ use ope_envs::{Outcome, TabularMdp};
 /// intended way or to either perpendicular direction with probability 1/3 each (a move off the
 /// grid stays); entering G pays 1; holes and G end the episode; `gymnasium.make` caps an
 /// episode at 100 steps.
-pub fn frozen_lake() -> TabularMdp {
+pub(crate) fn frozen_lake() -> TabularMdp {
     const MAP: [&[u8; 4]; 4] = [b"SFFF", b"FHFH", b"FFFH", b"HFFG"];
     let cell = |s: usize| MAP[s / 4][s % 4];
     let mut builder = TabularMdp::builder(16, 4);
@@ -37,7 +37,7 @@ pub fn frozen_lake() -> TabularMdp {
 
 /// Q*(s, a) of `mdp` with discount γ, by value iteration to a fixed point (the infinite-horizon
 /// values a user would compute for FrozenLake).
-pub fn optimal_action_values(mdp: &TabularMdp, gamma: f64) -> Vec<f64> {
+pub(crate) fn optimal_action_values(mdp: &TabularMdp, gamma: f64) -> Vec<f64> {
     let (n_states, n_actions) = (mdp.n_states(), mdp.n_actions());
     let mut values = vec![0.0; n_states];
     let mut q = vec![0.0; n_states * n_actions];
