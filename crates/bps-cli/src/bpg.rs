@@ -131,7 +131,7 @@ pub struct Args {
     #[arg(long)]
     initial_state_draws: Option<usize>,
     /// design, dr-design, design-exact: ε ∈ (0, 1], the share of πe in the behavior
-    /// (1 − ε)·μ* + ε·πe, which bounds every importance ratio by 1/ε (default 0.1).
+    /// (1 − ε)·μ* + ε·πe, which bounds every importance ratio by 1/ε (default 0.05).
     #[arg(long, allow_hyphen_values = true)]
     epsilon: Option<f64>,
     /// The run's seed.

@@ -44,8 +44,8 @@ pub struct AdaptiveDesignConfig {
     pub monitored_states: usize,
 }
 
-/// **Decision** (SPEC §3.13, by measurement): ε = 0.1 for the adaptive methods.
-pub const DEFAULT_ADAPTIVE_EPSILON: f64 = 0.1;
+/// **Decision** (SPEC §3.13, by measurement): ε = 0.05 for the adaptive methods.
+pub const DEFAULT_ADAPTIVE_EPSILON: f64 = 0.05;
 
 /// **Decision** (SPEC §3.13, by measurement): the weight α = 0.1 of the Dirichlet prior of the
 /// adaptive methods' model.
