@@ -40,6 +40,34 @@ pub enum Error {
         reason: String,
     },
 
+    /// A field of a tabular MDP file or of its arrays ([`crate::DenseMdp`], SPEC §8.7) is not
+    /// valid.
+    #[error("invalid tabular MDP: {field} {reason}")]
+    InvalidMdpField {
+        /// The field with its indices, as in the file: `transitions[3][1]`.
+        field: String,
+        /// What is wrong, naming the state, action and next state concerned.
+        reason: String,
+    },
+
+    /// A tabular MDP file could not be read.
+    #[error("cannot read MDP file {path}: {reason}")]
+    ReadMdpFile {
+        /// The file, as given.
+        path: String,
+        /// Why (the operating system's message, or the file's size or encoding).
+        reason: String,
+    },
+
+    /// A tabular MDP file was read but does not describe a valid MDP.
+    #[error("MDP file {path}: {source}")]
+    MdpFile {
+        /// The file, as given.
+        path: String,
+        /// What is wrong with it.
+        source: Box<Error>,
+    },
+
     /// A tabular policy does not give a probability distribution over actions at some state.
     #[error("invalid tabular policy at state {state}: {reason}")]
     InvalidPolicy {

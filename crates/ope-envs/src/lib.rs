@@ -11,6 +11,8 @@
 //!   with [`TabularMdp::builder`]. [`TabularMdp::evaluate_policy`] computes the time-indexed
 //!   values v_k, q_k (k = steps left) and ρ(π) of any tabular policy by dynamic programming, as a
 //!   [`FiniteHorizonValues`] that DR can use directly as its [`ope_core::ValueModel`].
+//!   A user's own MDP is read from a JSON file ([`TabularMdp::load_json`], SPEC §8.7) or built
+//!   from dense arrays ([`DenseMdp`]).
 //! - [`CartPoleSwingUp`] and [`Acrobot`]: the continuous domains, with their constants in
 //!   [`CartPoleSwingUpConfig`] and [`AcrobotConfig`].
 //! - [`monte_carlo_value`]: N roll-outs in parallel, seeded per roll-out, bit-identical for any
@@ -56,6 +58,7 @@ mod error;
 mod gridworld;
 mod ground_truth;
 mod initial_state;
+mod mdp_file;
 mod tabular;
 
 pub use acrobot::{Acrobot, AcrobotConfig};
@@ -68,4 +71,5 @@ pub use ground_truth::{
     monte_carlo_value_with_progress,
 };
 pub use initial_state::{InitialStateShare, initial_state_share};
+pub use mdp_file::{DENSE_TOLERANCE, DenseMdp, MAX_MDP_FILE_BYTES, RewardTable, TABULAR_MDP_KIND};
 pub use tabular::{Outcome, PROBABILITY_TOLERANCE, TabularMdp, TabularMdpBuilder};

@@ -649,8 +649,9 @@ impl TabularMdpBuilder {
                     outcome.reward
                 ));
             }
-            if !(outcome.reward_variance.is_finite() && outcome.reward_variance >= 0.0)
-                || !outcome.reward_second_moment().is_finite()
+            if !(outcome.reward_variance.is_finite()
+                && outcome.reward_variance >= 0.0
+                && outcome.reward_second_moment().is_finite())
             {
                 return fail(format!(
                     "outcome {i} of state {state}, action {action} has a reward variance of {}: \
