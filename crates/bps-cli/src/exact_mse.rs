@@ -1,6 +1,6 @@
 //! `bps exact-mse` and `bps best-behavior`: the exact per-trajectory MSE of IS, PDIS or DR
-//! under a softmax behavior policy on a gridworld, and the best softmax behavior policy (the
-//! exact oracle of `bps::exact`).
+//! under a behavior policy on a gridworld or a user's MDP, and the best softmax behavior policy
+//! (the exact oracle of `bps::exact`).
 
 use std::path::PathBuf;
 use std::time::Instant;
@@ -12,8 +12,8 @@ use ope_envs::FiniteHorizonValues;
 use ope_policies::SoftmaxTable;
 
 use crate::args::{ExactEstimatorArg, parse_count};
-use crate::domains::{self, Domain, DomainPolicy, ShippedPolicies};
 use crate::output::NewFile;
+use crate::tabular::{Behavior, Source, TabularProblem};
 
 /// The DR model for the exact oracle.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
@@ -24,13 +24,22 @@ pub enum Model {
     Zero,
 }
 
+impl Model {
+    /// The flag value.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Exact => "exact",
+            Self::Zero => "zero",
+        }
+    }
+}
+
 /// Flags shared by both commands.
 #[derive(clap::Args)]
 struct Common {
-    /// gridworld or stochastic-gridworld.
-    #[arg(long, value_enum)]
-    domain: Domain,
-    /// The evaluation policy: uniform, pi1, pi2 or a softmax-table JSON file.
+    #[command(flatten)]
+    source: Source,
+    /// The evaluation policy: uniform, pi1, pi2 (built-in domains) or a softmax-table file.
     #[arg(long)]
     eval: String,
     /// The estimator whose MSE is computed.
@@ -50,7 +59,8 @@ struct Common {
 pub struct Args {
     #[command(flatten)]
     common: Common,
-    /// The behavior policy: uniform, pi1, pi2 or a softmax-table JSON file.
+    /// The behavior policy: uniform, pi1, pi2 (built-in domains), a softmax-table file or a
+    /// time-dependent-table file (as `bps design` writes).
     #[arg(long)]
     behavior: String,
 }
@@ -73,12 +83,12 @@ pub struct BestArgs {
     max_iterations: usize,
 }
 
-/// What the exact oracle is asked about: a gridworld, an evaluation policy, an estimator and
+/// What the exact oracle is asked about: a tabular MDP, an evaluation policy, an estimator and
 /// DR's model (default exact; only with DR).
 #[derive(Debug, Clone)]
 pub struct ExactQuery {
-    /// gridworld or stochastic-gridworld.
-    pub domain: Domain,
+    /// A gridworld or a user's MDP.
+    pub problem: TabularProblem,
     /// The evaluation policy.
     pub evaluation: SoftmaxTable,
     /// The estimator whose MSE is computed.
@@ -87,70 +97,44 @@ pub struct ExactQuery {
     pub model: Option<Model>,
 }
 
-/// A gridworld, its evaluation policy and the oracle's model.
-struct Setup {
-    domain: Domain,
-    gridworld: ope_envs::Gridworld,
-    evaluation: SoftmaxTable,
-    estimator: Estimator,
-    model: Option<FiniteHorizonValues>,
-}
-
-/// The softmax table `name` (uniform, pi1, pi2 or a file) of a gridworld.
-pub fn table(domain: Domain, name: &str) -> Result<SoftmaxTable> {
-    match domains::resolve_policy(domain, name, ShippedPolicies::Embedded)? {
-        DomainPolicy::Table(table) => Ok(table),
-        DomainPolicy::Gaussian(_) => bail!("{name} is not a softmax table"),
-    }
-}
-
-/// The gridworld of a tabular domain; the exact oracle has no other.
-pub fn require_gridworld(domain: Domain) -> Result<ope_envs::Gridworld> {
-    let Some(gridworld) = domain.gridworld() else {
-        bail!(
-            "the exact oracle needs a tabular domain (gridworld or stochastic-gridworld), not {}",
-            domain.name()
-        );
-    };
-    Ok(gridworld)
+/// A checked query: the estimator the oracle runs (DR with the zero model is PDIS) and DR's
+/// model.
+pub(crate) struct Setup<'a> {
+    pub(crate) query: &'a ExactQuery,
+    pub(crate) estimator: Estimator,
+    pub(crate) model: Option<FiniteHorizonValues>,
 }
 
 fn query(common: &Common) -> Result<ExactQuery> {
-    require_gridworld(common.domain)?;
+    let problem = TabularProblem::from_source(&common.source)?;
+    let evaluation = problem.evaluation_policy(&common.eval)?;
     Ok(ExactQuery {
-        domain: common.domain,
-        evaluation: table(common.domain, &common.eval)?,
+        problem,
+        evaluation,
         estimator: common.estimator,
         model: common.model,
     })
 }
 
-fn setup(query: &ExactQuery) -> Result<Setup> {
-    let domain = query.domain;
-    let gridworld = require_gridworld(domain)?;
+/// Checks that `--model` goes with DR only, and the evaluation policy's shape; builds DR's
+/// model.
+pub(crate) fn setup(query: &ExactQuery) -> Result<Setup<'_>> {
     let estimator = Estimator::from(query.estimator);
     if estimator != Estimator::Dr {
         if let Some(model) = query.model {
             bail!(
                 "--model {} applies to --estimator dr only: {} uses no model",
-                clap::ValueEnum::to_possible_value(&model)
-                    .map_or_else(String::new, |v| v.get_name().to_owned()),
+                model.name(),
                 estimator.name()
             );
         }
     }
-    let evaluation = query.evaluation.clone();
-    evaluation
-        .check_shape(gridworld.mdp().n_states(), ope_envs::Gridworld::N_ACTIONS)
-        .map_err(|e| {
-            anyhow::anyhow!("the evaluation policy does not fit {}: {e}", domain.name())
-        })?;
+    query.problem.check_table(&query.evaluation, "evaluation")?;
+    let mdp = &query.problem.mdp;
     let model = match (estimator, query.model.unwrap_or(Model::Exact)) {
-        (Estimator::Dr, Model::Exact) => Some(
-            gridworld
-                .mdp()
-                .evaluate_table(evaluation.probability_matrix())?,
-        ),
+        (Estimator::Dr, Model::Exact) => {
+            Some(mdp.evaluate_table(query.evaluation.probability_matrix())?)
+        }
         _ => None,
     };
     // A zero model is the PDIS oracle: DR with v̂ = q̂ = 0 is PDIS trajectory by trajectory.
@@ -160,19 +144,17 @@ fn setup(query: &ExactQuery) -> Result<Setup> {
         estimator
     };
     Ok(Setup {
-        domain,
-        gridworld,
-        evaluation,
+        query,
         estimator,
         model,
     })
 }
 
-impl Setup {
-    fn oracle(&self) -> Result<ExactOracle<'_>> {
+impl Setup<'_> {
+    pub(crate) fn oracle(&self) -> Result<ExactOracle<'_>> {
         Ok(ExactOracle::new(
-            self.gridworld.mdp(),
-            self.evaluation.probability_matrix(),
+            &self.query.problem.mdp,
+            self.query.evaluation.probability_matrix(),
             self.estimator,
             self.model.as_ref(),
         )?)
@@ -190,50 +172,66 @@ pub struct ExactJson {
     pub second_moment: f64,
     /// E\[OPE²\] − ρ², the MSE of one trajectory's estimate.
     pub mse_per_trajectory: f64,
-    /// ‖∇θ MSE‖ at the behavior policy's logits.
-    pub gradient_norm: f64,
+    /// ‖∇θ MSE‖ at a softmax behavior policy's logits; null for a time-dependent behavior.
+    pub gradient_norm: Option<f64>,
 }
 
 /// The exact per-trajectory MSE of `query` under `behavior` (`bps exact-mse --json`).
-pub fn exact_mse(query: &ExactQuery, behavior: &SoftmaxTable) -> Result<ExactJson> {
+pub fn exact_mse(query: &ExactQuery, behavior: &Behavior) -> Result<ExactJson> {
     let setup = setup(query)?;
-    behavior
-        .check_shape(setup.evaluation.n_states(), setup.evaluation.n_actions())
-        .map_err(|e| {
-            anyhow::anyhow!(
-                "the behavior policy does not fit {}: {e}",
-                setup.domain.name()
-            )
-        })?;
     let oracle = setup.oracle()?;
-    let (mse, gradient) = oracle.mse_and_gradient(behavior.theta(), behavior.temperature())?;
+    let (mse, gradient_norm) = match behavior {
+        Behavior::Stationary(table) => {
+            query.problem.check_table(table, "behavior")?;
+            let (mse, gradient) = oracle.mse_and_gradient(table.theta(), table.temperature())?;
+            (
+                mse,
+                Some(gradient.iter().map(|g| g * g).sum::<f64>().sqrt()),
+            )
+        }
+        Behavior::TimeDependent(table) => {
+            let (n_states, n_actions) = query.problem.shape();
+            if (table.n_states(), table.n_actions()) != (n_states, n_actions) {
+                bail!(
+                    "the behavior policy does not fit {}: it has {} states × {} actions, the \
+                     MDP {n_states} × {n_actions}",
+                    query.problem.name,
+                    table.n_states(),
+                    table.n_actions()
+                );
+            }
+            (oracle.mse_time_dependent(table.probability_layers())?, None)
+        }
+    };
     Ok(ExactJson {
         estimator: Estimator::from(query.estimator).name(),
         value: mse.value,
         second_moment: mse.second_moment,
         mse_per_trajectory: mse.mse_per_trajectory,
-        gradient_norm: gradient.iter().map(|g| g * g).sum::<f64>().sqrt(),
+        gradient_norm,
     })
 }
 
 /// Runs `bps exact-mse`.
 pub fn run(args: &Args) -> Result<()> {
     let query = query(&args.common)?;
-    let behavior = table(query.domain, &args.behavior)?;
+    let behavior = query.problem.behavior_policy(&args.behavior)?;
     let mse = exact_mse(&query, &behavior)?;
     if args.common.json {
         println!("{}", serde_json::to_string(&mse)?);
     } else {
+        let gradient = mse
+            .gradient_norm
+            .map_or_else(String::new, |g| format!(" (‖∇θ MSE‖ = {g:.3e})"));
         println!(
-            "{} on {} with πe = {}, πb = {}: ρ(πe) = {:.6}, E[OPE²] = {:.6e}, per-trajectory MSE {:.6e} (‖∇θ MSE‖ = {:.3e})",
+            "{} on {} with πe = {}, πb = {}: ρ(πe) = {:.6}, E[OPE²] = {:.6e}, per-trajectory MSE {:.6e}{gradient}",
             Estimator::from(args.common.estimator).name().to_uppercase(),
-            query.domain.name(),
+            query.problem.name,
             args.common.eval,
             args.behavior,
             mse.value,
             mse.second_moment,
             mse.mse_per_trajectory,
-            mse.gradient_norm
         );
     }
     Ok(())
@@ -285,15 +283,15 @@ pub fn best_behavior(
         ..DescentConfig::default()
     };
     let best = oracle.best_behavior(
-        setup.evaluation.theta(),
-        setup.evaluation.temperature(),
+        query.evaluation.theta(),
+        query.evaluation.temperature(),
         config,
     )?;
     let seconds = started.elapsed().as_secs_f64();
     let policy = SoftmaxTable::new(
-        setup.evaluation.n_states(),
-        setup.evaluation.n_actions(),
-        setup.evaluation.temperature(),
+        query.evaluation.n_states(),
+        query.evaluation.n_actions(),
+        query.evaluation.temperature(),
         best.logits.clone(),
     )?;
     let floor = (setup.estimator == Estimator::Is)
@@ -343,7 +341,7 @@ pub fn best(args: &BestArgs) -> Result<()> {
         println!(
             "{} on {} with πe = {} already has zero MSE on-policy (to rounding): there is nothing for a behavior policy to reduce; πe written to {}",
             Estimator::from(args.common.estimator).name().to_uppercase(),
-            query.domain.name(),
+            query.problem.name,
             args.common.eval,
             args.out.display()
         );
@@ -351,7 +349,7 @@ pub fn best(args: &BestArgs) -> Result<()> {
         println!(
             "best softmax behavior policy for {} on {} with πe = {}: per-trajectory MSE {found:.6} against {on_policy:.6} on-policy (ratio {:.4}); {} L-BFGS steps in {seconds:.2}s{}; written to {}",
             Estimator::from(args.common.estimator).name().to_uppercase(),
-            query.domain.name(),
+            query.problem.name,
             args.common.eval,
             ratio.unwrap_or(1.0),
             iterations,

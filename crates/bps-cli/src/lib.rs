@@ -1,8 +1,10 @@
 //! # bps-cli
 //!
 //! The `bps` command line (`cargo install --path crates/bps-cli`): off-policy estimates from
-//! logged trajectories, the true value of a policy, and the exact MSE oracle of the paper's
-//! gridworlds with its best behavior policy. The README lists every command with an example.
+//! logged trajectories, the true value of a policy, the exact MSE oracle of the paper's
+//! gridworlds or of a user's tabular MDP with its best softmax behavior policy, and the
+//! variance-optimal time-dependent behavior policy (`design`). The README lists every command
+//! with an example.
 //!
 //! This library is the binary's implementation, shared with the workspace's `cargo xtask`
 //! (which forwards the same commands and reuses [`domains`]); its errors are `anyhow` messages
@@ -11,10 +13,13 @@
 //! - [`Cli`] and [`Command`]: the parsed command line; [`Command::run`] runs one.
 //! - [`domains`]: the names of domains and policies (`gridworld`, `pi1`, a policy file) and
 //!   their evaluation, exact or by Monte Carlo; [`shipped`]: the evaluation policies, embedded.
+//! - [`tabular`]: the tabular problems of the exact commands (`--domain` or `--mdp FILE`) and
+//!   the policies that fit them.
 //! - [`report`]: prints an error as one line, each cause once.
 
 pub mod args;
 pub mod bpg;
+pub mod design;
 pub mod domains;
 pub mod estimate;
 pub mod exact_mse;
@@ -23,6 +28,7 @@ pub mod output;
 pub mod progress;
 pub mod search;
 pub mod shipped;
+pub mod tabular;
 
 use std::process::ExitCode;
 
@@ -33,10 +39,14 @@ pub enum Command {
     Estimate(estimate::Args),
     /// The true value of a policy: exact on the gridworlds, Monte Carlo otherwise.
     GroundTruth(ground_truth::Args),
-    /// The exact per-trajectory MSE of IS, PDIS or DR under a behavior policy (gridworlds).
+    /// The exact per-trajectory MSE of IS, PDIS or DR under a behavior policy (gridworlds or
+    /// an MDP file).
     ExactMse(exact_mse::Args),
-    /// The best softmax behavior policy by descent on the exact MSE (gridworlds).
+    /// The best softmax behavior policy by descent on the exact MSE (gridworlds or an MDP file).
     BestBehavior(exact_mse::BestArgs),
+    /// The variance-optimal time-dependent behavior policy for PDIS or DR, in closed form
+    /// (gridworlds or an MDP file).
+    Design(design::Args),
     /// One behavior policy search run (BPG, PDIS-BPG, DR-BPG, Oracle-CEM or MC).
     Bpg(bpg::Args),
 }
@@ -49,6 +59,7 @@ impl Command {
             Self::GroundTruth(args) => ground_truth::run(args),
             Self::ExactMse(args) => exact_mse::run(args),
             Self::BestBehavior(args) => exact_mse::best(args),
+            Self::Design(args) => design::run(args),
             Self::Bpg(args) => bpg::run(args),
         }
     }
