@@ -2,8 +2,9 @@
 //!
 //! The Python module `bps` (`pip install ./crates/bps-py`): off-policy estimates from logged
 //! trajectories, the softmax-table and Gaussian-MLP policies, behavior policy search on the
-//! built-in domains or on any Python object with gymnasium's API, and the exact MSE oracle of
-//! the gridworlds. Every function is a thin layer over the `bps` command line's library
+//! built-in domains or on any Python object with gymnasium's API, the exact MSE oracle and the
+//! closed-form variance-optimal behavior of the gridworlds or of a user's tabular MDP (NumPy
+//! arrays, an MDP file, or a gymnasium toy-text environment's `env.unwrapped.P`). Every function is a thin layer over the `bps` command line's library
 //! (`bps_cli`), so results and messages are the command line's; `bps.pyi` documents the API.
 //!
 //! Every Rust error becomes a `bps.BpsError` (a `ValueError`) carrying the Rust message; an
@@ -14,12 +15,14 @@ mod envs;
 mod policies;
 mod search;
 mod sequential;
+mod tabular;
 
 use std::io::Cursor;
 
 use bps_cli::args::ExactEstimatorArg;
 use bps_cli::domains::{self, Domain, DomainPolicy, ShippedPolicies};
 use bps_cli::exact_mse::{ExactQuery, Model};
+use bps_cli::tabular::Behavior;
 use ope_core::Estimator;
 use ope_data::LoggedData;
 use pyo3::create_exception;
@@ -197,6 +200,8 @@ impl RenameFlags for PyErr {
                 "gamma",
                 "model",
                 "estimator",
+                "epsilon",
+                "mdp",
             ] {
                 renamed = renamed.replace(
                     &format!("--{flag}"),
@@ -237,47 +242,40 @@ fn load_policy(
 }
 
 fn exact_query(
-    domain: &str,
+    mdp: &Bound<'_, PyAny>,
     evaluation: &Bound<'_, PyAny>,
     estimator: &str,
     model: Option<&str>,
 ) -> PyResult<ExactQuery> {
-    let domain = Domain::from_name(domain).map_err(rust_error)?;
-    bps_cli::exact_mse::require_gridworld(domain).map_err(rust_error)?;
-    let DomainPolicy::Table(evaluation) = domain_policy(evaluation, Some(domain))? else {
-        return Err(PyTypeError::new_err(
-            "the exact oracle needs a SoftmaxTable evaluation policy",
-        ));
-    };
+    let estimator = parse_choice::<ExactEstimatorArg>(estimator, "estimator")?;
+    let model = model
+        .map(|m| parse_choice::<Model>(m, "model"))
+        .transpose()?;
+    let problem = tabular::tabular_problem(mdp)?;
+    let evaluation = tabular::evaluation_policy(&problem, evaluation)?;
     Ok(ExactQuery {
-        domain,
+        problem,
         evaluation,
-        estimator: parse_choice::<ExactEstimatorArg>(estimator, "estimator")?,
-        model: model
-            .map(|m| parse_choice::<Model>(m, "model"))
-            .transpose()?,
+        estimator,
+        model,
     })
 }
 
-/// The exact per-trajectory MSE of IS, PDIS or DR under a softmax behavior policy on a
-/// gridworld, as `bps exact-mse --json`: estimator, value, second_moment,
-/// mse_per_trajectory, gradient_norm.
+/// The exact per-trajectory MSE of IS, PDIS or DR under a behavior policy on a gridworld or a
+/// user's MDP, as `bps exact-mse --json`: estimator, value, second_moment,
+/// mse_per_trajectory, gradient_norm (None for a time-dependent behavior).
 #[pyfunction]
-#[pyo3(signature = (domain, evaluation, behavior, estimator = "is", model = None))]
+#[pyo3(signature = (mdp, evaluation, behavior, estimator = "is", model = None))]
 fn exact_mse<'py>(
     py: Python<'py>,
-    domain: &str,
+    mdp: &Bound<'py, PyAny>,
     evaluation: &Bound<'py, PyAny>,
     behavior: &Bound<'py, PyAny>,
     estimator: &str,
     model: Option<&str>,
 ) -> PyResult<Bound<'py, PyAny>> {
-    let query = exact_query(domain, evaluation, estimator, model)?;
-    let DomainPolicy::Table(behavior) = domain_policy(behavior, Some(query.domain))? else {
-        return Err(PyTypeError::new_err(
-            "the exact oracle needs a SoftmaxTable behavior policy",
-        ));
-    };
+    let query = exact_query(mdp, evaluation, estimator, model)?;
+    let behavior: Behavior = tabular::behavior_policy(&query.problem, behavior)?;
     let output = py
         .detach(|| bps_cli::exact_mse::exact_mse(&query, &behavior))
         .map_err(|e| rust_error(e).rename_flags())?;
@@ -287,16 +285,16 @@ fn exact_mse<'py>(
 /// The best softmax behavior policy by L-BFGS on the exact MSE, as `bps best-behavior --json`
 /// (without `out`), with the policy itself under "policy".
 #[pyfunction]
-#[pyo3(signature = (domain, evaluation, estimator = "is", model = None, max_iterations = None))]
+#[pyo3(signature = (mdp, evaluation, estimator = "is", model = None, max_iterations = None))]
 fn best_behavior<'py>(
     py: Python<'py>,
-    domain: &str,
+    mdp: &Bound<'py, PyAny>,
     evaluation: &Bound<'py, PyAny>,
     estimator: &str,
     model: Option<&str>,
     max_iterations: Option<usize>,
 ) -> PyResult<Bound<'py, PyAny>> {
-    let query = exact_query(domain, evaluation, estimator, model)?;
+    let query = exact_query(mdp, evaluation, estimator, model)?;
     let max_iterations =
         max_iterations.unwrap_or(bps::exact::DescentConfig::default().max_iterations);
     let (policy, output) = py
@@ -320,5 +318,7 @@ fn bps_module(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(search::search, m)?)?;
     m.add_function(wrap_pyfunction!(exact_mse, m)?)?;
     m.add_function(wrap_pyfunction!(best_behavior, m)?)?;
+    m.add_function(wrap_pyfunction!(tabular::optimal_behavior, m)?)?;
+    m.add_function(wrap_pyfunction!(tabular::mdp_from_gymnasium, m)?)?;
     Ok(())
 }

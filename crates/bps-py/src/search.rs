@@ -212,7 +212,7 @@ pub(crate) fn search<'py>(
 
 /// The episode cap of a gymnasium environment made with `gymnasium.make`:
 /// `env.spec.max_episode_steps`.
-fn spec_horizon(env: &Bound<'_, PyAny>) -> PyResult<usize> {
+pub(crate) fn spec_horizon(env: &Bound<'_, PyAny>) -> PyResult<usize> {
     let missing = || {
         PyValueError::new_err(
             "horizon= is required for a Python environment without spec.max_episode_steps",
