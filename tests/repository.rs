@@ -458,6 +458,16 @@ fn the_file_format_examples_of_the_spec_are_what_the_code_reads_and_writes() {
         let value: serde_json::Value = serde_json::from_str(line).unwrap();
         assert!(value["steps"].as_array().is_some_and(|s| !s.is_empty()));
     }
+    // §8.7: under the uniform policy ρ = 1; action 1 of state 0 pays a random reward of mean 1
+    // and variance 5 − 1² = 4; state 1 returns to 0 or ends with probability ½ each.
+    let mdp = ope_envs::TabularMdp::from_json(example("tabular-mdp")).unwrap();
+    assert_eq!((mdp.n_states(), mdp.n_actions(), mdp.horizon()), (3, 2, 2));
+    let uniform = vec![0.5; 6];
+    assert!((mdp.evaluate_table(&uniform).unwrap().value() - 1.0).abs() < 1e-15);
+    assert_eq!(mdp.outcomes(0, 1)[0].reward_variance, 4.0);
+    assert_eq!(mdp.outcomes(1, 1).len(), 2);
+    assert!(mdp.is_terminal(2));
+
     let results: serde_json::Value = serde_json::from_str(example("results")).unwrap();
     let mut fields: Vec<&str> = results
         .as_object()

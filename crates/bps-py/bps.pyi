@@ -5,7 +5,7 @@ exception raised by a Python environment or callback propagates as itself, with 
 """
 
 import os
-from typing import Any, Callable, Literal, Mapping, Optional, Protocol, Sequence, Union
+from typing import Any, Callable, Literal, Mapping, Optional, Protocol, Sequence, TypedDict, Union
 
 import numpy as np
 import numpy.typing as npt
@@ -152,19 +152,46 @@ def search(
     ``bps bpg``'s default number of initial states).
     """
 
+class MdpDict(TypedDict, total=False):
+    """A tabular MDP as arrays: the fields of the dense MDP file (SPEC §8.7).
+
+    Required: transitions, reward_mean, start_distribution, horizon. n_states and n_actions
+    are taken from transitions (checked when given); discount defaults to 1; terminal_states
+    to none."""
+
+    kind: Literal["tabular-mdp"]
+    n_states: int
+    n_actions: int
+    horizon: int
+    discount: float
+    start_distribution: ArrayLike  # (S,)
+    terminal_states: Union[Sequence[int], npt.ArrayLike]  # state indices, or a bool mask (S,)
+    transitions: ArrayLike  # (S, A, S): P(s' | s, a)
+    reward_mean: ArrayLike  # (S, A, S) or (S, A)
+    reward_second_moment: ArrayLike  # optional, (S, A, S) or (S, A): E[R²], random rewards
+
+Mdp = Union[Literal["gridworld", "stochastic-gridworld"], str, os.PathLike[str], MdpDict]
+"""A built-in gridworld by name, the path of an MDP file (SPEC §8.7), or an MDP dict."""
+
 def exact_mse(
-    domain: Literal["gridworld", "stochastic-gridworld"],
+    mdp: Mdp,
     evaluation: Union[SoftmaxTable, str],
-    behavior: Union[SoftmaxTable, str],
+    behavior: Union[SoftmaxTable, str, npt.ArrayLike],
     estimator: Literal["is", "pdis", "dr"] = "is",
     model: Optional[Literal["exact", "zero"]] = None,
 ) -> dict[str, Any]:
     """The exact per-trajectory MSE of an estimator under a behavior policy, as
     ``bps exact-mse --json``: {estimator, value, second_moment, mse_per_trajectory,
-    gradient_norm}. ``model`` is DR's (default exact)."""
+    gradient_norm}. ``model`` is DR's (default exact).
+
+    ``evaluation`` is a SoftmaxTable of the MDP's shape or a name (uniform; pi1, pi2 on a
+    built-in gridworld; a softmax-table file). ``behavior`` may also be a time-dependent-table
+    file or an array of probabilities of shape (n_states, n_actions) or (n_steps, n_states,
+    n_actions), such as ``optimal_behavior(...)["behavior"]`` (step t uses layer
+    min(t, n_steps − 1)); gradient_norm is then None."""
 
 def best_behavior(
-    domain: Literal["gridworld", "stochastic-gridworld"],
+    mdp: Mdp,
     evaluation: Union[SoftmaxTable, str],
     estimator: Literal["is", "pdis", "dr"] = "is",
     model: Optional[Literal["exact", "zero"]] = None,
@@ -174,3 +201,42 @@ def best_behavior(
     ``bps best-behavior --json`` without "out": {estimator, value,
     on_policy_mse_per_trajectory, best_mse_per_trajectory, ratio, importance_sampling_floor,
     iterations, converged, seconds}, plus "policy", the SoftmaxTable found."""
+
+def optimal_behavior(
+    mdp: Mdp,
+    policy: Union[SoftmaxTable, str],
+    estimator: Literal["pdis", "dr"] = "pdis",
+    model: Optional[Literal["exact", "zero"]] = None,
+    epsilon: float = 1e-3,
+    max_iterations: Optional[int] = None,
+) -> dict[str, Any]:
+    """The variance-optimal time-dependent behavior policy for PDIS or DR in closed form
+    (SPEC §3.13): μ*_t(a|s) ∝ π(a|s) √U_t(s, a), returned as (1 − ε) μ* + ε π so that no ratio
+    exceeds 1/ε. The dict of ``bps design --json`` without "out" — {estimator, model, epsilon,
+    value, horizon, mc_mse_per_trajectory, on_policy_mse_per_trajectory,
+    best_stationary_mse_per_trajectory, best_stationary_converged, design_mse_per_trajectory,
+    on_policy_ratio, best_stationary_ratio, design_ratio, seconds}, every MSE exact and every
+    ratio divided by on-policy Monte Carlo's (None when that is 0) — plus "behavior", μ_t(a|s)
+    as a float64 array of shape (horizon, n_states, n_actions).
+
+    ``model`` is DR's fixed model (default exact: v̂, q̂ of πe in the MDP); ``max_iterations``
+    bounds the L-BFGS descent of the best stationary softmax compared with (default 500)."""
+
+def mdp_from_gymnasium(
+    env: Any,
+    horizon: Optional[int] = None,
+    discount: float = 1.0,
+    start: Optional[npt.ArrayLike] = None,
+) -> MdpDict:
+    """The MDP of a gymnasium toy-text environment (FrozenLake, CliffWalking, Taxi) from
+    ``env.unwrapped.P``, where ``P[s][a]`` lists (probability, next_state, reward, terminated),
+    as an MDP dict of NumPy arrays (write it as an MDP file with
+    ``json.dump({k: v.tolist() if hasattr(v, "tolist") else v for k, v in mdp.items()}, f)``).
+
+    Outcomes of one pair reaching the same next state are merged (probabilities added, the
+    reward's mean and second moment probability-weighted: different rewards become a random
+    reward with "reward_second_moment"); every state entered with ``terminated`` true is
+    terminal; the start distribution is ``env.unwrapped.initial_state_distrib`` unless
+    ``start`` is given; the horizon is the TimeLimit's (``env.spec.max_episode_steps``) unless
+    given, and required without one. A P in which a reachable state enters a terminal state
+    without terminating is refused, naming the outcome."""
