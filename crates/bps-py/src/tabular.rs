@@ -7,7 +7,7 @@ use bps_cli::design::{DesignQuery, design};
 use bps_cli::domains::Domain;
 use bps_cli::exact_mse::{ExactQuery, Model};
 use bps_cli::tabular::{Behavior, TabularProblem};
-use ope_envs::{DenseMdp, RewardTable};
+use ope_envs::{DENSE_MDP_FIELDS, DenseMdp, RewardTable};
 use ope_policies::TimeDependentTable;
 use pyo3::exceptions::{PyTypeError, PyValueError};
 use pyo3::prelude::*;
@@ -16,20 +16,6 @@ use pyo3::types::{PyBool, PyDict, PyString};
 use crate::envs::{numpy_array, type_name};
 use crate::policies::{PyGaussianMlp, PySoftmaxTable};
 use crate::{RenameFlags, json_to_python, parse_choice, rust_error};
-
-/// The keys of an MDP dict: the dense file's fields.
-const MDP_KEYS: [&str; 10] = [
-    "kind",
-    "n_states",
-    "n_actions",
-    "horizon",
-    "discount",
-    "start_distribution",
-    "terminal_states",
-    "transitions",
-    "reward_mean",
-    "reward_second_moment",
-];
 
 /// An invalid MDP dict, worded as the file reader words it.
 fn invalid(field: &str, reason: String) -> PyErr {
@@ -189,12 +175,12 @@ fn dense_from_dict(dict: &Bound<'_, PyDict>) -> PyResult<DenseMdp> {
         let name: String = key
             .extract()
             .map_err(|_| PyTypeError::new_err("the keys of an MDP dict are strings"))?;
-        if !MDP_KEYS.contains(&name.as_str()) {
+        if !DENSE_MDP_FIELDS.contains(&name.as_str()) {
             return Err(invalid(
                 &name,
                 format!(
                     "is not a key of an MDP dict; expected {}",
-                    MDP_KEYS.join(", ")
+                    DENSE_MDP_FIELDS.join(", ")
                 ),
             ));
         }

@@ -23,7 +23,7 @@
 //! variance is minimised step by step from the end: over distributions μ_t(·|s) the minimum of
 //! Σ_a π² U/μ is (Σ_a π √U)², reached at **μ*_t(a|s) ∝ π(a|s) √U_t(s,a)**. This is the optimum
 //! over *all* time-dependent Markov behaviors for the MDP given, not only over softmax tables.
-//! E[D_0²] = Σ_s start(s) (V_0(s) + m_0(s)²), and the per-trajectory MSE is E[D_0²] − ρ².
+//! E\[D_0²\] = Σ_s start(s) (V_0(s) + m_0(s)²), and the per-trajectory MSE is E\[D_0²\] − ρ².
 //!
 //! ## Hazards, and what is done about them
 //! - **U = 0 up to rounding.** On deterministic dynamics with an exact model every correction is
@@ -212,7 +212,7 @@ pub enum UnseenActions {
     /// same weight α), and E_post[U_t(s,a)] = U_t(s,a) + γ² Σ_{s'} p̄(s'|s,a) Y_{t+1}(s'), with
     /// Y the posterior variance of the values, Y_t(s) = Σ_a π(a|s)² Z_t(s,a),
     /// Z_t(s,a) = [Σ p̄ f² − (Σ p̄ f)²]/(N+1) + γ² Σ (p̄² + p̄(1−p̄)/(N+1)) Y_{t+1},
-    /// f = r̄ + γ m_{t+1}, N = n(s,a) + α. μ ∝ π √E_post[U] minimises the posterior expected
+    /// f = r̄ + γ m_{t+1}, N = n(s,a) + α. μ ∝ π √E_post\[U\] minimises the posterior expected
     /// variance, which is linear in U.
     Posterior {
         /// α > 0, the prior's total pseudo-count per pair.

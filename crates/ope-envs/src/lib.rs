@@ -71,5 +71,7 @@ pub use ground_truth::{
     monte_carlo_value_with_progress,
 };
 pub use initial_state::{InitialStateShare, initial_state_share};
-pub use mdp_file::{DENSE_TOLERANCE, DenseMdp, MAX_MDP_FILE_BYTES, RewardTable, TABULAR_MDP_KIND};
+pub use mdp_file::{
+    DENSE_MDP_FIELDS, DENSE_TOLERANCE, DenseMdp, MAX_MDP_FILE_BYTES, RewardTable, TABULAR_MDP_KIND,
+};
 pub use tabular::{Outcome, PROBABILITY_TOLERANCE, TabularMdp, TabularMdpBuilder};

@@ -34,8 +34,9 @@ pub const MAX_MDP_FILE_BYTES: u64 = 256 * 1024 * 1024;
 /// The `kind` an MDP file may declare (the field is optional).
 pub const TABULAR_MDP_KIND: &str = "tabular-mdp";
 
-/// The fields of the dense form, in the order they are checked.
-const DENSE_FIELDS: [&str; 10] = [
+/// The fields of the dense form (and the keys of the Python module's MDP dicts), in the order
+/// they are checked.
+pub const DENSE_MDP_FIELDS: [&str; 10] = [
     "kind",
     "n_states",
     "n_actions",
@@ -545,12 +546,15 @@ impl TabularMdp {
 
 /// The dense form's fields from a JSON object, with every shape checked.
 fn dense_from_json(object: &Map<String, Value>) -> Result<DenseMdp> {
-    if let Some(key) = object.keys().find(|k| !DENSE_FIELDS.contains(&k.as_str())) {
+    if let Some(key) = object
+        .keys()
+        .find(|k| !DENSE_MDP_FIELDS.contains(&k.as_str()))
+    {
         return Err(invalid(
             key.as_str(),
             format!(
                 "is not a field of the dense form; expected {}",
-                DENSE_FIELDS.join(", ")
+                DENSE_MDP_FIELDS.join(", ")
             ),
         ));
     }

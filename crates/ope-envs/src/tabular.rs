@@ -63,7 +63,7 @@ impl Outcome {
         }
     }
 
-    /// E[R²] on this outcome: reward² + variance.
+    /// E\[R²\] on this outcome: reward² + variance.
     pub fn reward_second_moment(&self) -> f64 {
         self.reward * self.reward + self.reward_variance
     }
