@@ -53,7 +53,7 @@ pub struct Args {
     /// ε in (0, 1]: the behavior written is (1 − ε) μ* + ε πe, so no ratio exceeds 1/ε.
     #[arg(long, default_value_t = DEFAULT_DESIGN_EPSILON)]
     epsilon: f64,
-    /// Where to write the behavior (time-dependent-table JSON, SPEC §8); an existing file is
+    /// Where to write the behavior (time-dependent-table JSON, SPEC §8.8); an existing file is
     /// refused unless --force is given.
     #[arg(long)]
     out: PathBuf,
