@@ -3,11 +3,12 @@
 //! [--seed S] [--threads T] [--json]`: one behavior-policy-search run, with its final estimate, how the uncentered
 //! variance moved, and whether the run can be trusted.
 
-use anyhow::{Context, Result, bail};
+use anyhow::{Result, bail};
 use bps::{NaturalConfig, SgdConfig, TrustRadius, UpdateConfig};
 
 use crate::args::{parse_count, parse_seed};
 use crate::domains::{self, Domain, Loaded, ShippedPolicies};
+use crate::output::six;
 use crate::progress::with_progress;
 use crate::search::{
     MethodKind, RunSpec, batch_size, default_initial_state_draws, default_step_size,
@@ -29,6 +30,13 @@ pub enum Method {
     DrBpg,
     /// The cross-entropy method scored by uncounted trajectories.
     OracleCem,
+    /// The closed-form variance-optimal behavior of PDIS on the model of earlier batches
+    /// (tabular domains).
+    Design,
+    /// The same for DR with the model's v̂, q̂.
+    DrDesign,
+    /// The design of the true MDP: an oracle, for reference (built-in tabular domains).
+    DesignExact,
 }
 
 impl Method {
@@ -41,7 +49,18 @@ impl Method {
             Method::PdisBpg => "pdis-bpg",
             Method::DrBpg => "dr-bpg",
             Method::OracleCem => "oracle-cem",
+            Method::Design => "design",
+            Method::DrDesign => "dr-design",
+            Method::DesignExact => "design-exact",
         }
+    }
+
+    /// Whether the method is one of the design methods (which take `--epsilon`).
+    pub fn is_design(self) -> bool {
+        matches!(
+            self,
+            Method::Design | Method::DrDesign | Method::DesignExact
+        )
     }
 
     /// Whether the method takes an update rule (the BPG methods).
@@ -63,9 +82,10 @@ pub enum Rule {
 #[derive(clap::Args, Debug, Clone, Copy, Default)]
 pub struct UpdateFlags {
     /// The update rule: sgd (θ − αĝ) or natural (a natural-gradient trust-region step).
-    /// Default: the rule the reproduce experiments use for this domain (natural with κ = 0.005
-    /// on the continuous domains, sgd on the gridworlds); --step-size alone means sgd, and
-    /// --kl-radius or --kappa alone mean natural.
+    /// Default: natural with the automatic radius κ = 0.005, which needs no step size tuned
+    /// to the rewards (its Fisher matrix uses every step of the batch on the gridworlds, 2,500
+    /// of them on the continuous domains); --step-size alone means sgd, and --kl-radius or
+    /// --kappa alone mean natural.
     #[arg(long, value_enum)]
     pub update: Option<Rule>,
     /// sgd's α (default: the step size the reproduce experiments use for this domain, policy
@@ -110,6 +130,10 @@ pub struct Args {
     /// continuous domains, 0 on the gridworlds (one start cell: it would change nothing).
     #[arg(long)]
     initial_state_draws: Option<usize>,
+    /// design, dr-design, design-exact: ε ∈ (0, 1], the share of πe in the behavior
+    /// (1 − ε)·μ* + ε·πe, which bounds every importance ratio by 1/ε (default 0.1).
+    #[arg(long, allow_hyphen_values = true)]
+    epsilon: Option<f64>,
     /// The run's seed.
     #[arg(long, default_value_t = 0, value_parser = parse_seed)]
     seed: u64,
@@ -143,6 +167,7 @@ struct JsonOutput<'a> {
     policy: &'a str,
     update: Option<UpdateConfig>,
     initial_state_draws: Option<usize>,
+    epsilon: Option<f64>,
     seed: u64,
     batch_size: usize,
     estimate: f64,
@@ -187,7 +212,24 @@ pub fn update_rule(
             bail!("{flag} must be finite and positive, got {value}");
         }
     }
+    // --kl-radius and --kappa change only the radius of the domain's natural rule (which
+    // states define the Fisher matrix stays the domain's).
+    let natural = match default {
+        UpdateConfig::Natural(config) => config,
+        UpdateConfig::Sgd(_) => NaturalConfig::default(),
+    };
     let rule = match (args.update, args.step_size, args.kl_radius, args.kappa) {
+        (None, Some(_), kl, kappa) if kl.is_some() || kappa.is_some() => {
+            let other = if kl.is_some() {
+                "--kl-radius"
+            } else {
+                "--kappa"
+            };
+            bail!(
+                "--step-size is sgd's and {other} is natural's: give one rule's settings, \
+                 --step-size for sgd or one of --kl-radius and --kappa for natural"
+            )
+        }
         (_, _, Some(_), Some(_)) => {
             bail!("--kl-radius (a fixed radius) and --kappa (an automatic one) exclude each other")
         }
@@ -205,22 +247,25 @@ pub fn update_rule(
         }
         (_, None, Some(kl), None) => UpdateConfig::Natural(NaturalConfig {
             radius: TrustRadius::Fixed { kl },
-            ..NaturalConfig::default()
+            ..natural
         }),
         (_, None, None, Some(kappa)) => UpdateConfig::Natural(NaturalConfig {
             radius: TrustRadius::Automatic { kappa },
-            ..NaturalConfig::default()
+            ..natural
         }),
         (None, None, None, None) => default,
         (Some(rule), None, None, None) => match (rule, default) {
             (Rule::Sgd, default @ UpdateConfig::Sgd(_))
             | (Rule::Natural, default @ UpdateConfig::Natural(_)) => default,
-            // The continuous domains' sgd default is the step size the sweep found largest
-            // without collapse.
+            // sgd's default is the step size the sweep found best (the largest without collapse
+            // on the continuous domains).
             (Rule::Sgd, _) => UpdateConfig::sgd(default_sgd),
-            (Rule::Natural, _) => UpdateConfig::Natural(NaturalConfig::default()),
+            (Rule::Natural, _) => UpdateConfig::Natural(natural),
         },
-        _ => unreachable!("every combination of the flags is covered above"),
+        _ => bail!(
+            "these update flags do not go together: give --step-size for sgd or one of \
+             --kl-radius and --kappa for natural"
+        ),
     };
     Ok(Some(rule))
 }
@@ -236,6 +281,28 @@ pub fn check_counts(batch: usize, iterations: usize) -> Result<()> {
         bail!("--iterations must be at least 1");
     }
     Ok(())
+}
+
+/// Bytes one environment step of a batch takes at least: the step (observation, action,
+/// reward, behavior log-probability) and what the estimators read of it (reward, log-ratio,
+/// v̂, q̂), 32 bytes each for a gridworld.
+const BYTES_PER_STEP: f64 = 64.0;
+
+/// Bytes one iteration's record takes in the run's report.
+const BYTES_PER_RECORD: f64 = std::mem::size_of::<bps::IterationRecord>() as f64;
+
+/// Refuses a `batch` or a number of `iterations` whose memory is out of reach (one batch of
+/// `horizon`-step trajectories is held at a time, and every iteration's record), naming it,
+/// before anything is allocated.
+pub fn check_memory(batch: usize, iterations: usize, horizon: usize) -> Result<()> {
+    crate::args::check_memory(
+        &format!("a batch of {batch} trajectories (--batch) of up to {horizon} steps"),
+        batch as f64 * horizon as f64 * BYTES_PER_STEP,
+    )?;
+    crate::args::check_memory(
+        &format!("a run of {iterations} iterations (--iterations), one record each,"),
+        iterations as f64 * BYTES_PER_RECORD,
+    )
 }
 
 /// M of the start-state control variate for a DR method (`flag`, or the domain's default);
@@ -258,8 +325,43 @@ pub fn initial_state_draws(
     }
 }
 
+/// ε of a design method (`flag`, or [`bps::DEFAULT_ADAPTIVE_EPSILON`]), checked to lie in
+/// (0, 1]; `None` for the other methods, which refuse the flag.
+pub fn design_epsilon(method: Method, flag: Option<f64>) -> Result<Option<f64>> {
+    match (method.is_design(), flag) {
+        (true, Some(epsilon)) if !(epsilon > 0.0 && epsilon <= 1.0) => {
+            bail!("--epsilon must lie in (0, 1] (the share of πe in the behavior), got {epsilon}")
+        }
+        (true, flag) => Ok(Some(flag.unwrap_or(bps::DEFAULT_ADAPTIVE_EPSILON))),
+        (false, Some(_)) => bail!(
+            "--epsilon has no effect on --method {}: it is the floor of design, dr-design and \
+             design-exact",
+            method.name()
+        ),
+        (false, None) => Ok(None),
+    }
+}
+
+/// The method as data for a design method with ε = `epsilon`; the other methods as
+/// [`method_kind`] makes them.
+pub fn method_kind_with_epsilon(
+    method: Method,
+    update: Option<UpdateConfig>,
+    initial_state_draws: Option<usize>,
+    epsilon: Option<f64>,
+) -> MethodKind {
+    let epsilon = epsilon.unwrap_or(bps::DEFAULT_ADAPTIVE_EPSILON);
+    match method {
+        Method::Design => MethodKind::Design { epsilon },
+        Method::DrDesign => MethodKind::DrDesign { epsilon },
+        Method::DesignExact => MethodKind::DesignExact { epsilon },
+        _ => method_kind(method, update, initial_state_draws),
+    }
+}
+
 /// The method as data, with its update rule (which a BPG method must have) and, for DR
-/// methods, the initial-state draws of the control variate (`None`: 0, off).
+/// methods, the initial-state draws of the control variate (`None`: 0, off). A design method
+/// gets the default ε ([`method_kind_with_epsilon`] takes another).
 pub fn method_kind(
     method: Method,
     update: Option<UpdateConfig>,
@@ -279,6 +381,9 @@ pub fn method_kind(
             initial_state_draws,
         },
         Method::OracleCem => MethodKind::OracleCem,
+        Method::Design | Method::DrDesign | Method::DesignExact => {
+            method_kind_with_epsilon(method, None, None, None)
+        }
     }
 }
 
@@ -289,25 +394,28 @@ pub fn run(args: &Args) -> Result<()> {
     let update = update_rule(
         &args.update,
         args.method,
-        default_update(domain, &args.policy, per_decision),
+        default_update(domain),
         default_step_size(domain, &args.policy, per_decision),
     )?;
     let draws = initial_state_draws(args.method, args.initial_state_draws, domain)?;
-    let kind = method_kind(args.method, update, draws);
+    let epsilon = design_epsilon(args.method, args.epsilon)?;
+    if args.method.is_design() && !domain.is_tabular() {
+        bail!(
+            "--method {} needs a tabular domain (gridworld, stochastic-gridworld): the design is \
+             computed on a model of the MDP",
+            args.method.name()
+        );
+    }
+    let kind = method_kind_with_epsilon(args.method, update, draws, epsilon);
     let batch = args.batch.unwrap_or_else(|| batch_size(domain));
     let iterations = args
         .iterations
         .unwrap_or(if domain.is_tabular() { 100 } else { 50 });
     check_counts(batch, iterations)?;
-    let mut pool = rayon::ThreadPoolBuilder::new();
-    match args.threads {
-        Some(0) => bail!("--threads must be at least 1"),
-        Some(threads) => pool = pool.num_threads(threads),
-        None => {}
-    }
-    let pool = pool.build().context("cannot start the worker threads")?;
+    let pool = crate::args::thread_pool(args.threads)?;
     let policy = domains::resolve_policy(domain, &args.policy, ShippedPolicies::Embedded)?;
     let loaded = Loaded::new(domain, policy)?;
+    check_memory(batch, iterations, loaded.horizon())?;
     let spec = RunSpec {
         kind,
         iterations,
@@ -334,14 +442,22 @@ pub fn run(args: &Args) -> Result<()> {
             policy: &args.policy,
             update,
             initial_state_draws: draws,
+            epsilon,
             seed: args.seed,
             batch_size: batch,
         };
-        println!("{}", to_json(&labels, &report)?);
+        crate::outln!("{}", to_json(&labels, &report)?)?;
         return Ok(());
     }
-    print_summary(args, domain, update, draws, &report, ci95(report.last()));
-    Ok(())
+    print_summary(
+        args,
+        domain,
+        update,
+        draws,
+        epsilon,
+        &report,
+        ci95(report.last()),
+    )
 }
 
 /// The naive 95% interval of a run's last estimate (its terms are not independent).
@@ -363,6 +479,8 @@ pub struct RunLabels<'a> {
     pub update: Option<UpdateConfig>,
     /// M of a DR method's start-state control variate (0: off); `None` for other methods.
     pub initial_state_draws: Option<usize>,
+    /// ε of a design method; `None` for other methods.
+    pub epsilon: Option<f64>,
     /// The run's seed.
     pub seed: u64,
     /// k, trajectories per iteration.
@@ -399,6 +517,7 @@ pub fn to_json(labels: &RunLabels<'_>, report: &bps::RunReport) -> Result<String
         policy: labels.policy,
         update: labels.update,
         initial_state_draws: labels.initial_state_draws,
+        epsilon: labels.epsilon,
         seed: labels.seed,
         batch_size: labels.batch_size,
         estimate: last.estimate,
@@ -418,9 +537,10 @@ fn print_summary(
     domain: Domain,
     update: Option<UpdateConfig>,
     initial_state_draws: Option<usize>,
+    epsilon: Option<f64>,
     report: &bps::RunReport,
     [lo, hi]: [f64; 2],
-) {
+) -> Result<()> {
     let last = report.last();
     let mut rule = update.map(|u| format!(", update {u}")).unwrap_or_default();
     match initial_state_draws {
@@ -430,14 +550,19 @@ fn print_summary(
         )),
         None => {}
     }
-    println!(
-        "{} on {} with πe = {}{rule}: estimate {:.6}, 95% interval [{lo:.6}, {hi:.6}] (naive: the terms are unbiased but not independent)",
+    if let Some(epsilon) = epsilon {
+        rule.push_str(&format!(", behavior (1 − {epsilon})·μ* + {epsilon}·πe"));
+    }
+    crate::outln!(
+        "{} on {} with πe = {}{rule}: estimate {}, 95% interval [{}, {}] (naive: the terms are unbiased but not independent)",
         args.method.name(),
         domain.name(),
         args.policy,
-        last.estimate
-    );
-    println!(
+        six(last.estimate),
+        six(lo),
+        six(hi)
+    )?;
+    crate::outln!(
         "{} trajectories, {} environment steps{}; {}",
         last.n_trajectories,
         last.n_steps,
@@ -450,7 +575,7 @@ fn print_summary(
             String::new()
         },
         report.termination
-    );
+    )?;
     // The uncentered variance (1/k) Σ OPE² is noisy batch to batch: compare the first and last
     // tenths of the run.
     let n = report.records.len();
@@ -458,16 +583,19 @@ fn print_summary(
     let mean = |records: &[bps::IterationRecord]| {
         records.iter().map(|r| r.uncentered_variance).sum::<f64>() / records.len() as f64
     };
-    println!(
-        "uncentered variance (1/k)Σ OPE²: {:.6} over the first {tenth} iteration(s), {:.6} over the last {tenth}",
-        mean(&report.records[..tenth]),
-        mean(&report.records[n - tenth..])
-    );
+    crate::outln!(
+        "uncentered variance (1/k)Σ OPE²: {} over the first {tenth} iteration(s), {} over the last {tenth}",
+        six(mean(&report.records[..tenth])),
+        six(mean(&report.records[n - tenth..]))
+    )?;
     let diagnostics = &report.diagnostics;
     if !diagnostics.reliable {
-        println!("WARNING: this run is not reliable; do not trust its estimate or its interval:");
+        crate::outln!(
+            "WARNING: this run is not reliable; do not trust its estimate or its interval:"
+        )?;
     }
     for warning in &diagnostics.warnings {
-        println!("  - {warning}");
+        crate::outln!("  - {warning}")?;
     }
+    Ok(())
 }

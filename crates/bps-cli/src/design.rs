@@ -53,7 +53,7 @@ pub struct Args {
     /// ε in (0, 1]: the behavior written is (1 − ε) μ* + ε πe, so no ratio exceeds 1/ε.
     #[arg(long, default_value_t = DEFAULT_DESIGN_EPSILON)]
     epsilon: f64,
-    /// Where to write the behavior (time-dependent-table JSON, SPEC §8.8); an existing file is
+    /// Where to write the behavior (time-dependent-table JSON, SPEC §8.1); an existing file is
     /// refused unless --force is given.
     #[arg(long)]
     out: PathBuf,
@@ -228,17 +228,20 @@ pub fn run(args: &Args) -> Result<()> {
             design: &design,
             out: args.out.display().to_string(),
         };
-        println!("{}", serde_json::to_string(&output)?);
+        crate::outln!("{}", serde_json::to_string(&output)?)?;
         return Ok(());
     }
     let name = design.estimator.to_uppercase();
     let model = design
         .model
         .map_or_else(String::new, |m| format!(" ({m} model)"));
-    println!(
+    crate::outln!(
         "{name}{model} on {} with πe = {} (ρ(πe) = {:.6}, horizon {}): exact per-trajectory MSE, and its ratio to Monte Carlo's",
-        query.exact.problem.name, args.eval, design.value, design.horizon
-    );
+        query.exact.problem.name,
+        args.eval,
+        design.value,
+        design.horizon
+    )?;
     let ratio = |r: Option<f64>| r.map_or_else(|| "-".to_owned(), |r| format!("{r:.4}"));
     let mut rows = vec![(
         "on-policy Monte Carlo".to_owned(),
@@ -268,18 +271,18 @@ pub fn run(args: &Args) -> Result<()> {
         ratio(design.design_ratio),
     ));
     for (label, mse, ratio) in rows {
-        println!("  {label:<40} {mse:>14.6e}  {ratio}");
+        crate::outln!("  {label:<40} {mse:>14.6e}  {ratio}")?;
     }
     if design.design_ratio.is_none() {
-        println!(
+        crate::outln!(
             "  Monte Carlo already has zero MSE (to rounding): there is nothing for a behavior policy to reduce"
-        );
+        )?;
     }
-    println!(
+    crate::outln!(
         "the time-dependent behavior ({} step table{}) written to {}",
         design.horizon,
         if design.horizon == 1 { "" } else { "s" },
         args.out.display()
-    );
+    )?;
     Ok(())
 }

@@ -218,12 +218,12 @@ pub fn run(args: &Args) -> Result<()> {
     let behavior = query.problem.behavior_policy(&args.behavior)?;
     let mse = exact_mse(&query, &behavior)?;
     if args.common.json {
-        println!("{}", serde_json::to_string(&mse)?);
+        crate::outln!("{}", serde_json::to_string(&mse)?)?;
     } else {
         let gradient = mse
             .gradient_norm
             .map_or_else(String::new, |g| format!(" (‖∇θ MSE‖ = {g:.3e})"));
-        println!(
+        crate::outln!(
             "{} on {} with πe = {}, πb = {}: ρ(πe) = {:.6}, E[OPE²] = {:.6e}, per-trajectory MSE {:.6e}{gradient}",
             Estimator::from(args.common.estimator).name().to_uppercase(),
             query.problem.name,
@@ -232,7 +232,7 @@ pub fn run(args: &Args) -> Result<()> {
             mse.value,
             mse.second_moment,
             mse.mse_per_trajectory,
-        );
+        )?;
     }
     Ok(())
 }
@@ -336,17 +336,17 @@ pub fn best(args: &BestArgs) -> Result<()> {
             best: &best,
             out: args.out.display().to_string(),
         };
-        println!("{}", serde_json::to_string(&output)?);
+        crate::outln!("{}", serde_json::to_string(&output)?)?;
     } else if ratio.is_none() {
-        println!(
+        crate::outln!(
             "{} on {} with πe = {} already has zero MSE on-policy (to rounding): there is nothing for a behavior policy to reduce; πe written to {}",
             Estimator::from(args.common.estimator).name().to_uppercase(),
             query.problem.name,
             args.common.eval,
             args.out.display()
-        );
+        )?;
     } else {
-        println!(
+        crate::outln!(
             "best softmax behavior policy for {} on {} with πe = {}: per-trajectory MSE {found:.6} against {on_policy:.6} on-policy (ratio {:.4}); {} L-BFGS steps in {seconds:.2}s{}; written to {}",
             Estimator::from(args.common.estimator).name().to_uppercase(),
             query.problem.name,
@@ -359,11 +359,11 @@ pub fn best(args: &BestArgs) -> Result<()> {
                 " (stopped before convergence)"
             },
             args.out.display()
-        );
+        )?;
         if let Some(floor) = floor {
-            println!(
+            crate::outln!(
                 "no behavior distribution over trajectories, Markov or not, goes below {floor:.6} with IS"
-            );
+            )?;
         }
     }
     Ok(())

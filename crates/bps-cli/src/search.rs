@@ -2,16 +2,20 @@
 //! their default settings per domain, and [`run_search`], which `bps bpg` and every trial of
 //! the workspace's `cargo xtask reproduce` execute.
 
+use std::sync::atomic::AtomicBool;
+
 use anyhow::Result;
 use bps::{
-    BehaviorSearch, Bpg, BpgConfig, BpgEstimator, Executor, OnPolicy, OracleCem, OracleCemConfig,
-    Problem, UpdateConfig,
+    AdaptiveDesign, BehaviorSearch, Bpg, BpgConfig, BpgEstimator, DesignSource, Executor, OnPolicy,
+    OracleCem, OracleCemConfig, Problem, UpdateConfig,
 };
-use ope_core::{DifferentiablePolicy, Environment};
+use ope_core::{DifferentiablePolicy, Environment, TimeIndexed};
+use ope_envs::TabularMdp;
 use ope_models::{
     MaximumLikelihoodConfig, MaximumLikelihoodModel, RidgeStateValueModel, ValueRegressionConfig,
 };
 use ope_policies::GaussianMlp;
+use ope_policies::{SoftmaxTable, TimeDependentTable};
 use serde::{Deserialize, Serialize};
 
 use crate::domains::{Domain, Loaded};
@@ -55,6 +59,41 @@ pub enum MethodKind {
     },
     /// Oracle-CEM with the default settings of `bps::OracleCemConfig`.
     OracleCem,
+    /// The closed-form design on the maximum-likelihood model of earlier batches, with PDIS
+    /// (`bps::AdaptiveDesign`, SPEC §3.13); tabular domains only.
+    Design {
+        /// ε: batches are collected with (1 − ε) μ* + ε πe.
+        epsilon: f64,
+    },
+    /// The same with DR and the model's v̂, q̂.
+    DrDesign {
+        /// ε, as for `design`.
+        epsilon: f64,
+    },
+    /// The design of the true MDP (an oracle, for reference), with PDIS.
+    DesignExact {
+        /// ε, as for `design`.
+        epsilon: f64,
+    },
+}
+
+impl MethodKind {
+    /// The design settings of a design method; `None` for the others.
+    pub fn design_config(&self) -> Option<bps::AdaptiveDesignConfig> {
+        let with = |estimator, source, epsilon| bps::AdaptiveDesignConfig {
+            estimator,
+            source,
+            epsilon,
+            ..bps::AdaptiveDesignConfig::default()
+        };
+        use ope_core::Estimator::{Dr, Pdis};
+        match *self {
+            MethodKind::Design { epsilon } => Some(with(Pdis, DesignSource::Learned, epsilon)),
+            MethodKind::DrDesign { epsilon } => Some(with(Dr, DesignSource::Learned, epsilon)),
+            MethodKind::DesignExact { epsilon } => Some(with(Pdis, DesignSource::Exact, epsilon)),
+            _ => None,
+        }
+    }
 }
 
 // Serde's `skip_serializing_if` takes a reference.
@@ -92,17 +131,30 @@ pub fn default_step_size(domain: Domain, policy: &str, per_decision: bool) -> f6
     }
 }
 
-/// BPG's update rule for an evaluation policy of a domain, in the comparison experiments and
-/// as `bps bpg`'s default, chosen per policy class by measurement (SPEC §3.4): the
-/// natural rule with κ = [`bps::update::DEFAULT_KAPPA`] for the Gaussian MLPs of the continuous
-/// domains, where every step size of plain descent either collapses the behavior policy or
-/// barely moves it; `sgd` at [`default_step_size`] for the softmax tables of the gridworlds,
-/// where the natural rule is better for π1 but fails on the nearly deterministic π2.
-pub fn default_update(domain: Domain, policy: &str, per_decision: bool) -> UpdateConfig {
+/// BPG's update rule on a domain, in the comparison experiments and as `bps bpg`'s and
+/// `bps.search`'s default, chosen by measurement (SPEC §3.4): the natural rule with the
+/// automatic radius κ = [`bps::update::DEFAULT_KAPPA`] everywhere. It is scale-free, so it
+/// needs no step size tuned to a domain's rewards.
+///
+/// - Softmax tables (the gridworlds, and a user's table): the Fisher matrix of every step of
+///   the batch ([`bps::NaturalConfig::default`]). Against sgd at [`default_step_size`] it is
+///   better on π1 and the stochastic grid, moves on FrozenLake where sgd's α = 1e-4 does not,
+///   and never collapsed on π2 once the Fisher matrix covered every step.
+/// - Gaussian MLPs (the continuous domains): 2,500 evenly spaced states of the batch
+///   ([`bps::NaturalConfig::sampled`]), where every step size of plain descent either collapses
+///   the behavior policy or barely moves it.
+pub fn default_update(domain: Domain) -> UpdateConfig {
+    UpdateConfig::Natural(default_natural(domain))
+}
+
+/// The natural rule's settings on a domain, which `--kappa` and `--kl-radius` change only in
+/// the radius: every step of the batch for the Fisher matrix on the tabular domains,
+/// [`bps::NaturalConfig::sampled`] on the continuous ones (SPEC §3.4).
+pub fn default_natural(domain: Domain) -> bps::NaturalConfig {
     if domain.is_tabular() {
-        UpdateConfig::sgd(default_step_size(domain, policy, per_decision))
+        bps::NaturalConfig::default()
     } else {
-        UpdateConfig::Natural(bps::NaturalConfig::default())
+        bps::NaturalConfig::sampled()
     }
 }
 
@@ -125,6 +177,30 @@ pub fn run_search(
     spec: &RunSpec,
     observer: &mut (dyn FnMut(&bps::IterationRecord) + Send),
 ) -> Result<bps::RunReport> {
+    run_search_until(loaded, spec, observer, &AtomicBool::new(false))
+}
+
+/// [`run_search`], ended after the iteration during which `interrupt` is set
+/// ([`Termination::Interrupted`](bps::Termination::Interrupted)).
+pub fn run_search_until(
+    loaded: &Loaded,
+    spec: &RunSpec,
+    observer: &mut (dyn FnMut(&bps::IterationRecord) + Send),
+    interrupt: &AtomicBool,
+) -> Result<bps::RunReport> {
+    if spec.kind.design_config().is_some() {
+        return match loaded {
+            Loaded::Tabular { gridworld, policy } => run_design_until(
+                gridworld,
+                policy,
+                spec,
+                Some(gridworld.mdp()),
+                observer,
+                interrupt,
+            ),
+            _ => anyhow::bail!(design_needs_a_table()),
+        };
+    }
     match loaded {
         Loaded::Tabular { gridworld, policy } => {
             let model = || {
@@ -135,29 +211,108 @@ pub fn run_search(
                 .map(|m| Box::new(m) as _)
                 .map_err(Into::into)
             };
-            run_generic(gridworld, policy, spec, model, observer)
+            run_generic_until(gridworld, policy, spec, model, observer, interrupt)
         }
         Loaded::CartPole {
             environment,
             policy,
-        } => run_generic(
+        } => run_generic_until(
             environment,
             policy,
             spec,
             || boxed_continuous_model(environment, policy),
             observer,
+            interrupt,
         ),
         Loaded::Acrobot {
             environment,
             policy,
-        } => run_generic(
+        } => run_generic_until(
             environment,
             policy,
             spec,
             || boxed_continuous_model(environment, policy),
             observer,
+            interrupt,
         ),
     }
+}
+
+fn design_needs_a_table() -> String {
+    "the design methods (design, dr-design, design-exact) need a tabular domain: states and \
+     actions that are indices, a softmax-table evaluation policy"
+        .into()
+}
+
+/// Runs a design method of `spec` (`design`, `dr-design`, `design-exact`) on a tabular
+/// environment whose states and actions are indices, with the softmax-table evaluation policy
+/// `policy`: in the time-indexed environment, with time-dependent behaviors. `design-exact`
+/// needs the true `mdp`.
+///
+/// # Errors
+/// A method that is not a design method, `design-exact` without an MDP, a policy that does not
+/// fit, and the run's errors.
+pub fn run_design<E>(
+    environment: &E,
+    policy: &SoftmaxTable,
+    spec: &RunSpec,
+    mdp: Option<&TabularMdp>,
+    observer: &mut (dyn FnMut(&bps::IterationRecord) + Send),
+) -> Result<bps::RunReport>
+where
+    E: Environment<Observation = usize, Action = usize>,
+{
+    run_design_until(
+        environment,
+        policy,
+        spec,
+        mdp,
+        observer,
+        &AtomicBool::new(false),
+    )
+}
+
+/// [`run_design`], ended after the iteration during which `interrupt` is set.
+pub fn run_design_until<E>(
+    environment: &E,
+    policy: &SoftmaxTable,
+    spec: &RunSpec,
+    mdp: Option<&TabularMdp>,
+    observer: &mut (dyn FnMut(&bps::IterationRecord) + Send),
+    interrupt: &AtomicBool,
+) -> Result<bps::RunReport>
+where
+    E: Environment<Observation = usize, Action = usize>,
+{
+    let Some(config) = spec.kind.design_config() else {
+        anyhow::bail!("run_design runs the design methods only");
+    };
+    let shape = MaximumLikelihoodConfig::new(
+        policy.n_states(),
+        policy.n_actions(),
+        environment.horizon(),
+        environment.discount(),
+    );
+    let method = match (config.source, mdp) {
+        (DesignSource::Learned, _) => AdaptiveDesign::learned(policy, shape, config)?,
+        (DesignSource::Exact, Some(mdp)) => AdaptiveDesign::exact(policy, mdp, config)?,
+        (DesignSource::Exact, None) => {
+            anyhow::bail!("design-exact needs the true MDP: it is a reference for built-in domains")
+        }
+    };
+    let timed = TimeIndexed::new(environment);
+    let evaluation = TimeDependentTable::stationary(policy);
+    let problem = Problem {
+        environment: &timed,
+        evaluation_policy: &evaluation,
+        batch_size: spec.batch_size,
+        seed: spec.seed,
+    };
+    Ok(Executor::new(problem, method, spec.iterations)
+        .with_collapse_criteria(config.collapse_criteria())
+        .with_observer(observer)
+        .with_rule(bps::stopping::Interrupt { flag: interrupt })
+        .run()?)
 }
 
 /// A learned model of an environment, for the DR methods.
@@ -210,6 +365,31 @@ where
     E::Action: 'static,
     P: DifferentiablePolicy<E::Observation, E::Action> + Clone + 'static,
 {
+    run_generic_until(
+        environment,
+        policy,
+        spec,
+        model,
+        observer,
+        &AtomicBool::new(false),
+    )
+}
+
+/// [`run_generic`], ended after the iteration during which `interrupt` is set.
+pub fn run_generic_until<E, P>(
+    environment: &E,
+    policy: &P,
+    spec: &RunSpec,
+    model: impl Fn() -> Result<BoxedModel<E::Observation, E::Action>>,
+    observer: &mut (dyn FnMut(&bps::IterationRecord) + Send),
+    interrupt: &AtomicBool,
+) -> Result<bps::RunReport>
+where
+    E: Environment,
+    E::Observation: 'static,
+    E::Action: 'static,
+    P: DifferentiablePolicy<E::Observation, E::Action> + Clone + 'static,
+{
     let bpg = |estimator, update| BpgConfig {
         estimator,
         update,
@@ -238,6 +418,11 @@ where
             model()?,
         )?),
         MethodKind::OracleCem => Box::new(OracleCem::new(policy, OracleCemConfig::default())?),
+        MethodKind::Design { .. }
+        | MethodKind::DrDesign { .. }
+        | MethodKind::DesignExact { .. } => {
+            anyhow::bail!(design_needs_a_table())
+        }
     };
     let problem = Problem {
         environment,
@@ -245,7 +430,29 @@ where
         batch_size: spec.batch_size,
         seed: spec.seed,
     };
-    Ok(Executor::new(problem, search, spec.iterations)
+    Executor::new(problem, search, spec.iterations)
         .with_observer(observer)
-        .run()?)
+        .with_rule(bps::stopping::Interrupt { flag: interrupt })
+        .run()
+        .map_err(with_rescale_hint)
+}
+
+/// An overflow of the estimates' squares or of the MSE gradient (returns near 10¹⁵⁴ and
+/// beyond) with what to do about it: the methods need OPE², so rewards must be rescaled.
+fn with_rescale_hint(error: bps::Error) -> anyhow::Error {
+    let overflow = matches!(
+        &error,
+        bps::Error::Core(ope_core::Error::NonFinite { what, .. })
+            if what.contains("squared") || what.contains("coefficient")
+    );
+    let error = anyhow::Error::new(error);
+    if overflow {
+        error.context(
+            "the estimates are too large to square in 64-bit floats (the methods need OPE²): \
+             rescale the rewards, for example divide them by 1e100, and multiply the estimate \
+             back",
+        )
+    } else {
+        error
+    }
 }

@@ -14,7 +14,7 @@ use ope_core::{Environment, Transition};
 use pyo3::exceptions::{PyTypeError, PyValueError};
 use pyo3::prelude::*;
 use pyo3::sync::PyOnceLock;
-use pyo3::types::{PyDict, PyFloat, PyInt, PyList};
+use pyo3::types::{PyDict, PyFloat, PyInt, PyList, PyTuple};
 use rand::{Rng, RngExt};
 
 /// An observation or action as it crosses to Python: a state index (softmax tables) or a
@@ -124,11 +124,86 @@ pub(crate) fn numpy_array<'py>(py: Python<'py>, values: &[f64]) -> PyResult<Boun
     array.bind(py).call1((PyList::new(py, values)?, "float64"))
 }
 
+/// A returned value for a message: its type, and its length when it is a tuple or list.
+fn describe_result(result: &Bound<'_, PyAny>) -> String {
+    match result.len() {
+        Ok(n) if result.is_instance_of::<PyTuple>() || result.is_instance_of::<PyList>() => {
+            format!("a {} of {n} values", type_name(result))
+        }
+        _ => type_name(result),
+    }
+}
+
+/// gymnasium's `(observation, reward, terminated, truncated, info)`, each element checked, so
+/// that a wrong tuple is named by its length or by the element that is wrong.
+fn step_result<'py>(result: &Bound<'py, PyAny>) -> PyResult<(Bound<'py, PyAny>, f64, bool, bool)> {
+    const SHAPE: &str = "(observation, reward, terminated, truncated, info)";
+    let Ok(tuple) = result.cast::<PyTuple>() else {
+        return Err(PyTypeError::new_err(format!(
+            "step(action) must return the tuple {SHAPE}, got {}",
+            describe_result(result)
+        )));
+    };
+    if tuple.len() != 5 {
+        let old_api = if tuple.len() == 4 {
+            " ((observation, reward, done, info) is the old gym API: gymnasium's step returns \
+             terminated and truncated apart)"
+        } else {
+            ""
+        };
+        return Err(PyTypeError::new_err(format!(
+            "step(action) must return the 5 values {SHAPE}, got a tuple of {}{old_api}",
+            tuple.len()
+        )));
+    }
+    let element = |i: usize| tuple.get_item(i);
+    let reward_value = element(1)?;
+    let wrong = |name: &str, i: usize, expected: &str, value: &Bound<'_, PyAny>| {
+        PyTypeError::new_err(format!(
+            "step(action) returned {SHAPE} with {name} (element {i}) {}, which is not {expected}",
+            short_repr(value)
+        ))
+    };
+    if reward_value.is_instance_of::<pyo3::types::PyBool>() {
+        return Err(wrong("reward", 1, "a float", &reward_value));
+    }
+    let reward: f64 = reward_value
+        .extract()
+        .map_err(|_| wrong("reward", 1, "a float", &reward_value))?;
+    let flag = |i: usize, name: &str| -> PyResult<bool> {
+        let value = element(i)?;
+        value
+            .extract::<bool>()
+            .map_err(|_| wrong(name, i, "a bool", &value))
+    };
+    Ok((
+        element(0)?,
+        reward,
+        flag(2, "terminated")?,
+        flag(3, "truncated")?,
+    ))
+}
+
+/// `repr(value)` cut to 60 characters, with its type.
+fn short_repr(value: &Bound<'_, PyAny>) -> String {
+    let text = value
+        .repr()
+        .map_or_else(|_| "?".to_string(), |r| r.to_string());
+    let text = if text.chars().count() > 60 {
+        format!("{}…", text.chars().take(60).collect::<String>())
+    } else {
+        text
+    };
+    format!("{text} ({})", type_name(value))
+}
+
 /// One episode's state: the last observation, or a failed `reset`.
 #[derive(Debug, Clone)]
 pub(crate) struct EpisodeState<O> {
     observation: O,
     failed: bool,
+    /// Actions taken in the episode so far.
+    steps: usize,
 }
 
 /// A Python environment with gymnasium's API, for a policy whose observations and actions are
@@ -171,7 +246,7 @@ impl<O: PyValue, A: PyValue> PyEnv<O, A> {
         self.error.lock().map_or(true, |e| e.is_some())
     }
 
-    fn keep(&self, error: PyErr) {
+    pub(crate) fn keep(&self, error: PyErr) {
         if let Ok(mut kept) = self.error.lock() {
             kept.get_or_insert(error);
         }
@@ -186,7 +261,7 @@ impl<O: PyValue, A: PyValue> PyEnv<O, A> {
                 result.extract().map_err(|_| {
                     PyTypeError::new_err(format!(
                         "reset(seed=...) must return (observation, info), got {}",
-                        type_name(&result)
+                        describe_result(&result)
                     ))
                 })?;
             O::extract(
@@ -197,21 +272,14 @@ impl<O: PyValue, A: PyValue> PyEnv<O, A> {
         })
     }
 
-    fn call_step(&self, action: &A) -> PyResult<(O, Transition)> {
+    /// The observation, the transition and whether the environment truncated the episode.
+    fn call_step(&self, action: &A) -> PyResult<(O, Transition, bool)> {
         Python::attach(|py| {
             let result = self
                 .env
                 .bind(py)
                 .call_method1("step", (action.to_python(py)?,))?;
-            type StepResult<'py> = (Bound<'py, PyAny>, f64, bool, bool, Bound<'py, PyAny>);
-            let (observation, reward, terminated, truncated, _info): StepResult<'_> =
-                result.extract().map_err(|_| {
-                    PyTypeError::new_err(format!(
-                        "step(action) must return (observation, reward, terminated, truncated, \
-                         info) with a float reward and bool flags, got {}",
-                        type_name(&result)
-                    ))
-                })?;
+            let (observation, reward, terminated, truncated) = step_result(&result)?;
             if !reward.is_finite() {
                 return Err(PyValueError::new_err(format!(
                     "step(action) returned a reward that is not finite: {reward}"
@@ -222,12 +290,8 @@ impl<O: PyValue, A: PyValue> PyEnv<O, A> {
                 self.observation_size,
                 "the observation from step",
             )?;
-            // A truncated episode (gymnasium's time limit) ends like a terminal one.
-            let transition = Transition {
-                reward,
-                terminated: terminated || truncated,
-            };
-            Ok((observation, transition))
+            let transition = Transition { reward, terminated };
+            Ok((observation, transition, truncated))
         })
     }
 }
@@ -253,18 +317,21 @@ impl<O: PyValue, A: PyValue> Environment for PyEnv<O, A> {
             return EpisodeState {
                 observation: O::placeholder(self.observation_size),
                 failed: true,
+                steps: 0,
             };
         }
         match self.call_reset(seed) {
             Ok(observation) => EpisodeState {
                 observation,
                 failed: false,
+                steps: 0,
             },
             Err(error) => {
                 self.keep(error);
                 EpisodeState {
                     observation: O::placeholder(self.observation_size),
                     failed: true,
+                    steps: 0,
                 }
             }
         }
@@ -287,9 +354,17 @@ impl<O: PyValue, A: PyValue> Environment for PyEnv<O, A> {
             return Err(python_failed());
         }
         match self.call_step(action) {
-            Ok((observation, transition)) => {
+            Ok((observation, transition, truncated)) => {
                 state.observation = observation;
-                Ok(transition)
+                state.steps += 1;
+                // A truncation at the horizon (gymnasium's time limit, which sets the horizon by
+                // default) is where the roll-out stops anyway: the state is not terminal, which
+                // matters to a model learned from the data. A truncation before the horizon
+                // ends the episode like a terminal state, since the environment cannot go on.
+                Ok(Transition {
+                    terminated: transition.terminated || (truncated && state.steps < self.horizon),
+                    ..transition
+                })
             }
             Err(error) => {
                 self.keep(error);

@@ -15,7 +15,7 @@ use pyo3::types::{PyBool, PyDict, PyString};
 
 use crate::envs::{numpy_array, type_name};
 use crate::policies::{PyGaussianMlp, PySoftmaxTable};
-use crate::{RenameFlags, json_to_python, parse_choice, rust_error};
+use crate::{RenameFlags, json_to_python, optional_whole, parse_choice, rust_error};
 
 /// An invalid MDP dict, worded as the file reader words it.
 fn invalid(field: &str, reason: String) -> PyErr {
@@ -99,7 +99,7 @@ fn rewards(
 }
 
 /// A non-negative whole number (a Python or NumPy integer; not a bool or a float).
-fn whole(value: &Bound<'_, PyAny>, field: &str) -> PyResult<usize> {
+fn dict_count(value: &Bound<'_, PyAny>, field: &str) -> PyResult<usize> {
     if value.is_instance_of::<PyBool>() {
         return Err(invalid(field, "is a bool, not a whole number ≥ 0".into()));
     }
@@ -211,7 +211,7 @@ fn dense_from_dict(dict: &Bound<'_, PyDict>) -> PyResult<DenseMdp> {
     }
     for (name, size) in [("n_states", n_states), ("n_actions", n_actions)] {
         if let Some(value) = dict.get_item(name)? {
-            let given = whole(&value, name)?;
+            let given = dict_count(&value, name)?;
             if given != size {
                 return Err(invalid(
                     name,
@@ -232,7 +232,7 @@ fn dense_from_dict(dict: &Bound<'_, PyDict>) -> PyResult<DenseMdp> {
             ));
         }
     }
-    let horizon = whole(&required("horizon")?, "horizon")?;
+    let horizon = dict_count(&required("horizon")?, "horizon")?;
     let discount = match dict.get_item("discount")? {
         None => 1.0,
         Some(value) => value
@@ -390,8 +390,9 @@ pub(crate) fn optimal_behavior<'py>(
     estimator: &str,
     model: Option<&str>,
     epsilon: f64,
-    max_iterations: Option<usize>,
+    max_iterations: Option<&Bound<'py, PyAny>>,
 ) -> PyResult<Bound<'py, PyAny>> {
+    let max_iterations: Option<usize> = optional_whole(max_iterations, "max_iterations")?;
     let estimator = parse_choice::<bps_cli::design::DesignEstimatorArg>(estimator, "estimator")?;
     let model = model
         .map(|m| parse_choice::<Model>(m, "model"))
@@ -439,10 +440,11 @@ struct Entry {
 pub(crate) fn mdp_from_gymnasium<'py>(
     py: Python<'py>,
     env: &Bound<'py, PyAny>,
-    horizon: Option<usize>,
+    horizon: Option<&Bound<'py, PyAny>>,
     discount: f64,
     start: Option<&Bound<'py, PyAny>>,
 ) -> PyResult<Bound<'py, PyAny>> {
+    let horizon: Option<usize> = optional_whole(horizon, "horizon")?;
     let horizon = match horizon {
         Some(0) => {
             return Err(PyValueError::new_err(

@@ -6,14 +6,17 @@ same MDP written as a file, and against the best stationary softmax; CliffWalkin
 convert and validate, with their terminal states worked out by hand."""
 
 import json
+import sys
 
 import numpy as np
 import pytest
 
 import bps
-from conftest import run_cli
+from conftest import ROOT, run_cli
 
 gym = pytest.importorskip("gymnasium")
+sys.path.insert(0, str(ROOT / "crates" / "bps-py"))
+from frozen_lake import optimal_action_values  # noqa: E402
 
 # The temperature and the Q* discount of the issue's FrozenLake example: γ = 0.99 is the one of
 # 0.9, 0.95, 0.98, 0.99, 0.995 and 1 (finite horizon) whose softmax gives ρ = 0.307.
@@ -113,6 +116,10 @@ def test_frozen_lake_converts_with_its_slips_merged(frozen_lake):
     assert mdp["reward_mean"][14, 2, 15] == 1.0
     assert mdp["reward_mean"].sum() == mdp["reward_mean"][:, :, 15].sum()
     assert "reward_second_moment" not in mdp
+    # Q* on the converted arrays is Q* read from env.unwrapped.P directly (frozen_lake.py).
+    env = gym.make("FrozenLake-v1")
+    direct = optimal_action_values(env.unwrapped.P, 16, 4, Q_DISCOUNT)
+    np.testing.assert_allclose(q_star(mdp, Q_DISCOUNT), direct, rtol=0, atol=1e-12)
 
 
 def test_the_policy_has_the_issue_s_value_and_mc_its_bernoulli_variance(frozen_lake, policy):

@@ -35,6 +35,8 @@ pub enum Termination {
     /// The smoothed uncentered variance stopped decreasing
     /// ([`crate::stopping::VarianceStalled`] with [`crate::stopping::StallAction::Stop`]).
     VarianceStalled,
+    /// The caller asked the run to stop ([`crate::stopping::Interrupt`]: Ctrl-C in Python).
+    Interrupted,
     /// An iteration's data could not be represented (an importance weight or a gradient
     /// coefficient overflowed); that batch is not part of the estimate. Dropping a batch
     /// because of its own values selects against large estimates, so the run's estimate is no
@@ -55,6 +57,7 @@ impl Termination {
             Termination::MaxIterations => "max_iterations",
             Termination::TrajectoryBudget => "trajectory_budget",
             Termination::VarianceStalled => "variance_stalled",
+            Termination::Interrupted => "interrupted",
             Termination::NumericalOverflow { .. } => "numerical_overflow",
         }
     }
@@ -68,6 +71,7 @@ impl std::fmt::Display for Termination {
             Termination::VarianceStalled => {
                 write!(f, "the uncentered variance stopped decreasing")
             }
+            Termination::Interrupted => write!(f, "interrupted"),
             Termination::NumericalOverflow { iteration, message } => {
                 write!(f, "iteration {iteration}: {message}; the batch was dropped")
             }
@@ -98,6 +102,9 @@ pub struct IterationRecord {
     /// (1/k) Σ OPE² over this batch: an estimate of E\[OPE²\] under this iteration's behavior
     /// policy, which the search is lowering.
     pub uncentered_variance: f64,
+    /// The standard error of that mean over the batch, sd(OPE²)/√k: how far the batch's
+    /// (1/k) Σ OPE² may be from E\[OPE²\] by chance (the variance-collapse test uses it).
+    pub uncentered_variance_std_error: f64,
     /// ‖ĝ‖₂, for gradient methods.
     pub gradient_norm: Option<f64>,
     /// Mean KL(πe ‖ πb) over visited states, when the policy class has it.
@@ -286,7 +293,8 @@ where
             batch: Batch::new(),
         };
         let mut totals = Totals::default();
-        let mut records: Vec<IterationRecord> = Vec::with_capacity(self.max_iterations);
+        // Reserved up to a bound: a huge iteration limit must not allocate before it runs.
+        let mut records: Vec<IterationRecord> = Vec::with_capacity(self.max_iterations.min(4096));
         let mut frozen_at = None;
         let mut termination = Termination::MaxIterations;
         for iteration in 0..self.max_iterations {
@@ -341,6 +349,11 @@ where
         let k = outcome.values.len();
         let batch_sum: f64 = outcome.values.iter().sum();
         let batch_sum_sq: f64 = outcome.values.iter().map(|v| v * v).sum();
+        let mut squares = ope_core::stats::RunningMoments::default();
+        for &v in &outcome.values {
+            squares.push(v * v);
+        }
+        let uncentered_variance_std_error = squares.std_error().unwrap_or(0.0);
         if !(batch_sum.is_finite() && batch_sum_sq.is_finite()) {
             return Err(ope_core::Error::NonFinite {
                 what: "sum of squared estimates of the batch",
@@ -367,6 +380,7 @@ where
             estimate: totals.running.mean(),
             std_error: totals.running.std_error().unwrap_or(0.0),
             uncentered_variance: batch_sum_sq / k as f64,
+            uncentered_variance_std_error,
             gradient_norm: outcome.gradient_norm,
             kl_divergence: outcome.kl_divergence,
             update: outcome.update,
