@@ -116,10 +116,11 @@ def test_frozen_lake_converts_with_its_slips_merged(frozen_lake):
     assert mdp["reward_mean"][14, 2, 15] == 1.0
     assert mdp["reward_mean"].sum() == mdp["reward_mean"][:, :, 15].sum()
     assert "reward_second_moment" not in mdp
-    # Q* on the converted arrays is Q* read from env.unwrapped.P directly (frozen_lake.py).
+    # Q* on the converted arrays is Q* read from env.unwrapped.P directly (frozen_lake.py),
+    # which stops when a sweep changes v by under 1e-13: within 1e-13/(1 − γ) = 1e-11.
     env = gym.make("FrozenLake-v1")
     direct = optimal_action_values(env.unwrapped.P, 16, 4, Q_DISCOUNT)
-    np.testing.assert_allclose(q_star(mdp, Q_DISCOUNT), direct, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(q_star(mdp, Q_DISCOUNT), direct, rtol=0, atol=1e-10)
 
 
 def test_the_policy_has_the_issue_s_value_and_mc_its_bernoulli_variance(frozen_lake, policy):
