@@ -346,7 +346,7 @@ fn pi1(extra: &[&'static str]) -> Vec<&'static str> {
     [&["--only", "gridworld-pi1"][..], &TINY[..], extra].concat()
 }
 
-/// A folder with a finished tiny run of gridworld-pi1: 4 methods × 3 trials of 2 iterations.
+/// A folder with a finished tiny run of gridworld-pi1: 7 methods × 3 trials of 2 iterations.
 fn finished_pi1(scratch: &TempDir) -> PathBuf {
     let out = scratch.path().join("finished");
     reproduce(&out, &pi1(&[]));
@@ -978,7 +978,7 @@ fn a_damaged_or_deleted_config_keeps_the_trials_and_says_how() {
     let stderr = fail(reproduce_command(&damaged, &pi1(&[])).output().unwrap());
     for expected in [
         format!("{} is damaged", damaged.join(config).display()),
-        "the 12 trial files beside it are left as they are".into(),
+        "the 21 trial files beside it are left as they are".into(),
         "To keep those trials, delete config.json and run again".into(),
     ] {
         assert!(stderr.contains(&expected), "{expected:?} in {stderr}");
@@ -995,8 +995,8 @@ fn a_damaged_or_deleted_config_keeps_the_trials_and_says_how() {
         std::fs::remove_file(dir.join(config)).unwrap();
         let stderr = String::from_utf8_lossy(&reproduce(dir, &pi1(&[])).stderr).into_owned();
         for expected in [
-            "has no config.json; its 12 trial files are checked one by one",
-            "all 12 runs (method × trial) already finished",
+            "has no config.json; its 21 trial files are checked one by one",
+            "all 21 runs (method × trial) already finished",
         ] {
             assert!(stderr.contains(expected), "{expected:?} in {stderr}");
         }
@@ -1009,7 +1009,7 @@ fn a_damaged_or_deleted_config_keeps_the_trials_and_says_how() {
     let stderr =
         String::from_utf8_lossy(&reproduce(&damaged, &pi1(&["--force"])).stderr).into_owned();
     assert!(
-        stderr.contains("all 12 runs (method × trial) already finished"),
+        stderr.contains("all 21 runs (method × trial) already finished"),
         "{stderr}"
     );
     assert!(trials(&damaged) == before);
@@ -1022,13 +1022,13 @@ fn sizes_out_of_reach_are_refused_before_anything_is_written() {
     let cases: [(&[&str], &str); 3] = [
         (
             &["--trials", "2", "--iterations", "1000000000000"],
-            "gridworld-pi1: 2 trials of 4 methods × 1000000000000 iterations (--trials, \
-             --iterations) needs at least 384.0 TB of memory",
+            "gridworld-pi1: 2 trials of 7 methods × 1000000000000 iterations (--trials, \
+             --iterations) needs at least 672.0 TB of memory",
         ),
         (
             &["--trials", "1000000000000", "--iterations", "1"],
-            "1000000000000 trials of 4 methods × 1 iterations (--trials, --iterations) needs \
-             at least 192.0 TB",
+            "1000000000000 trials of 7 methods × 1 iterations (--trials, --iterations) needs \
+             at least 336.0 TB",
         ),
         (
             &["--trials", "2", "--batch-size", "1000000000000"],
