@@ -222,7 +222,7 @@ fn two_merged_shards_equal_one_run() {
     // As docs/CLUSTER.md does it: the first folder is named again among the others.
     let stdout = succeed(merge(&[&first, &first, &second])).stdout;
     assert!(
-        String::from_utf8_lossy(&stdout).starts_with("merged 10 trial files from 2 folders"),
+        String::from_utf8_lossy(&stdout).starts_with("merged 16 trial files from 2 folders"),
         "{}",
         String::from_utf8_lossy(&stdout)
     );
@@ -346,7 +346,7 @@ fn pi1(extra: &[&'static str]) -> Vec<&'static str> {
     [&["--only", "gridworld-pi1"][..], &TINY[..], extra].concat()
 }
 
-/// A folder with a finished tiny run of gridworld-pi1: 4 methods × 3 trials of 2 iterations.
+/// A folder with a finished tiny run of gridworld-pi1: 7 methods × 3 trials of 2 iterations.
 fn finished_pi1(scratch: &TempDir) -> PathBuf {
     let out = scratch.path().join("finished");
     reproduce(&out, &pi1(&[]));
@@ -437,7 +437,7 @@ fn another_configuration_in_the_same_folder_is_refused_and_left_as_it_is() {
         let folder = out.join("gridworld-pi1");
         for line in [
             &format!(
-                "{} holds 12 trial files of another configuration:",
+                "{} holds 21 trial files of another configuration:",
                 folder.display()
             ),
             expected,
@@ -498,7 +498,7 @@ fn an_unreadable_or_another_commit_keeps_the_finished_trials() {
         let stderr =
             String::from_utf8_lossy(&succeed(command.output().unwrap()).stderr).into_owned();
         assert!(
-            stderr.contains("all 12 runs (method × trial) already finished"),
+            stderr.contains("all 21 runs (method × trial) already finished"),
             "{what}: {stderr}"
         );
         assert!(trials() == before, "{what}: finished trials were rewritten");
@@ -636,7 +636,7 @@ fn trial_files_that_do_not_match_their_configuration_are_named_and_kept() {
     let before = snapshot(&out.join("gridworld-pi1/trials"));
     let stderr = String::from_utf8_lossy(&reproduce(&out, &pi1(&[])).stderr).into_owned();
     assert!(
-        stderr.contains("all 12 runs (method × trial) already finished"),
+        stderr.contains("all 21 runs (method × trial) already finished"),
         "{stderr}"
     );
     assert!(snapshot(&out.join("gridworld-pi1/trials")) == before);
@@ -814,7 +814,7 @@ fn the_report_covers_every_experiment_in_the_folder() {
     assert!(one.is_some() && two.is_some() && one < two, "{report}");
     assert!(!report.contains("## stochastic-gridworld\n"));
     for note in [
-        "stochastic-gridworld is not in this report: 6 of its 18 runs are missing",
+        "stochastic-gridworld is not in this report: 9 of its 27 runs are missing",
         "acrobot is not in this report: ",
         "acrobot/config.json is not an experiment configuration",
         "step-size-gridworld is not in this report: the policy: unknown policy \"pi9\"",
@@ -836,14 +836,14 @@ fn more_trials_extend_a_finished_run_and_fewer_report_the_first_ones() {
     let two = std::fs::read(out.join("gridworld-pi1/results.json")).unwrap();
     let stderr = String::from_utf8_lossy(&reproduce(&out, &with("3")).stderr).into_owned();
     assert!(
-        stderr.contains("resuming: 8 of 12 runs (method × trial)"),
+        stderr.contains("resuming: 14 of 21 runs (method × trial)"),
         "{stderr}"
     );
     let results = |d: &Path| std::fs::read(d.join("gridworld-pi1/results.json")).unwrap();
     assert!(results(&out) == results(&finished_pi1(&scratch)));
     let stderr = String::from_utf8_lossy(&reproduce(&out, &with("2")).stderr).into_owned();
     assert!(
-        stderr.contains("all 8 runs (method × trial) already finished"),
+        stderr.contains("all 14 runs (method × trial) already finished"),
         "{stderr}"
     );
     assert!(results(&out) == two);
@@ -944,7 +944,7 @@ fn progress_counts_runs_and_too_many_threads_are_capped() {
     );
     assert!(stdout.starts_with("1 experiment in "), "{stdout}");
     assert!(
-        stderr.contains("gridworld-pi1: 12/12 runs (4 methods × 3 trials)"),
+        stderr.contains("gridworld-pi1: 21/21 runs (7 methods × 3 trials)"),
         "{stderr}"
     );
     let cpus = std::thread::available_parallelism().unwrap().get();
@@ -957,7 +957,7 @@ fn progress_counts_runs_and_too_many_threads_are_capped() {
     let stderr =
         String::from_utf8_lossy(&reproduce(&shard, &pi1(&["--shard", "0/2"])).stderr).into_owned();
     assert!(
-        stderr.contains("gridworld-pi1: 8/8 runs (4 methods × 2 trials)")
+        stderr.contains("gridworld-pi1: 14/14 runs (7 methods × 2 trials)")
             && stderr.contains("shard 0/2 done in"),
         "{stderr}"
     );
@@ -978,7 +978,7 @@ fn a_damaged_or_deleted_config_keeps_the_trials_and_says_how() {
     let stderr = fail(reproduce_command(&damaged, &pi1(&[])).output().unwrap());
     for expected in [
         format!("{} is damaged", damaged.join(config).display()),
-        "the 12 trial files beside it are left as they are".into(),
+        "the 21 trial files beside it are left as they are".into(),
         "To keep those trials, delete config.json and run again".into(),
     ] {
         assert!(stderr.contains(&expected), "{expected:?} in {stderr}");
@@ -995,8 +995,8 @@ fn a_damaged_or_deleted_config_keeps_the_trials_and_says_how() {
         std::fs::remove_file(dir.join(config)).unwrap();
         let stderr = String::from_utf8_lossy(&reproduce(dir, &pi1(&[])).stderr).into_owned();
         for expected in [
-            "has no config.json; its 12 trial files are checked one by one",
-            "all 12 runs (method × trial) already finished",
+            "has no config.json; its 21 trial files are checked one by one",
+            "all 21 runs (method × trial) already finished",
         ] {
             assert!(stderr.contains(expected), "{expected:?} in {stderr}");
         }
@@ -1009,7 +1009,7 @@ fn a_damaged_or_deleted_config_keeps_the_trials_and_says_how() {
     let stderr =
         String::from_utf8_lossy(&reproduce(&damaged, &pi1(&["--force"])).stderr).into_owned();
     assert!(
-        stderr.contains("all 12 runs (method × trial) already finished"),
+        stderr.contains("all 21 runs (method × trial) already finished"),
         "{stderr}"
     );
     assert!(trials(&damaged) == before);
@@ -1022,13 +1022,13 @@ fn sizes_out_of_reach_are_refused_before_anything_is_written() {
     let cases: [(&[&str], &str); 3] = [
         (
             &["--trials", "2", "--iterations", "1000000000000"],
-            "gridworld-pi1: 2 trials of 4 methods × 1000000000000 iterations (--trials, \
-             --iterations) needs at least 384.0 TB of memory",
+            "gridworld-pi1: 2 trials of 7 methods × 1000000000000 iterations (--trials, \
+             --iterations) needs at least 672.0 TB of memory",
         ),
         (
             &["--trials", "1000000000000", "--iterations", "1"],
-            "1000000000000 trials of 4 methods × 1 iterations (--trials, --iterations) needs \
-             at least 192.0 TB",
+            "1000000000000 trials of 7 methods × 1 iterations (--trials, --iterations) needs \
+             at least 336.0 TB",
         ),
         (
             &["--trials", "2", "--batch-size", "1000000000000"],

@@ -202,6 +202,8 @@ fn short_repr(value: &Bound<'_, PyAny>) -> String {
 pub(crate) struct EpisodeState<O> {
     observation: O,
     failed: bool,
+    /// Actions taken in the episode so far.
+    steps: usize,
 }
 
 /// A Python environment with gymnasium's API, for a policy whose observations and actions are
@@ -270,7 +272,8 @@ impl<O: PyValue, A: PyValue> PyEnv<O, A> {
         })
     }
 
-    fn call_step(&self, action: &A) -> PyResult<(O, Transition)> {
+    /// The observation, the transition and whether the environment truncated the episode.
+    fn call_step(&self, action: &A) -> PyResult<(O, Transition, bool)> {
         Python::attach(|py| {
             let result = self
                 .env
@@ -287,12 +290,8 @@ impl<O: PyValue, A: PyValue> PyEnv<O, A> {
                 self.observation_size,
                 "the observation from step",
             )?;
-            // A truncated episode (gymnasium's time limit) ends like a terminal one.
-            let transition = Transition {
-                reward,
-                terminated: terminated || truncated,
-            };
-            Ok((observation, transition))
+            let transition = Transition { reward, terminated };
+            Ok((observation, transition, truncated))
         })
     }
 }
@@ -318,18 +317,21 @@ impl<O: PyValue, A: PyValue> Environment for PyEnv<O, A> {
             return EpisodeState {
                 observation: O::placeholder(self.observation_size),
                 failed: true,
+                steps: 0,
             };
         }
         match self.call_reset(seed) {
             Ok(observation) => EpisodeState {
                 observation,
                 failed: false,
+                steps: 0,
             },
             Err(error) => {
                 self.keep(error);
                 EpisodeState {
                     observation: O::placeholder(self.observation_size),
                     failed: true,
+                    steps: 0,
                 }
             }
         }
@@ -352,9 +354,17 @@ impl<O: PyValue, A: PyValue> Environment for PyEnv<O, A> {
             return Err(python_failed());
         }
         match self.call_step(action) {
-            Ok((observation, transition)) => {
+            Ok((observation, transition, truncated)) => {
                 state.observation = observation;
-                Ok(transition)
+                state.steps += 1;
+                // A truncation at the horizon (gymnasium's time limit, which sets the horizon by
+                // default) is where the roll-out stops anyway: the state is not terminal, which
+                // matters to a model learned from the data. A truncation before the horizon
+                // ends the episode like a terminal state, since the environment cannot go on.
+                Ok(Transition {
+                    terminated: transition.terminated || (truncated && state.steps < self.horizon),
+                    ..transition
+                })
             }
             Err(error) => {
                 self.keep(error);
