@@ -18,7 +18,7 @@ class BpsError(ValueError):
 ArrayLike = Union[npt.ArrayLike, Sequence[float]]
 Estimator = Literal["mc", "is", "pdis", "wis", "wpdis", "dr", "wdr"]
 Domain = Literal["gridworld", "stochastic-gridworld", "cartpole-swingup", "acrobot"]
-Method = Literal["mc", "dr", "bpg", "pdis-bpg", "dr-bpg", "oracle-cem"]
+Method = Literal["mc", "dr", "bpg", "pdis-bpg", "dr-bpg", "oracle-cem", "design", "dr-design", "design-exact"]
 
 class SoftmaxTable:
     """π(a|s) = softmax(θ_s / τ)_a over integer states and actions."""
@@ -131,9 +131,10 @@ def search(
     step_size: Optional[float] = None,
     kl_radius: Optional[float] = None,
     kappa: Optional[float] = None,
+    epsilon: Optional[float] = None,
 ) -> dict[str, Any]:
     """One behavior-policy-search run evaluating ``policy``; the dict of ``bps bpg --json``
-    (method, domain, policy, update, seed, batch_size, estimate, std_error, ci95,
+    (method, domain, policy, update, initial_state_draws, epsilon, seed, batch_size, estimate, std_error, ci95,
     n_trajectories, n_steps, termination, diagnostics, iterations). Deterministic for a seed.
 
     ``env`` is a built-in domain by name, or any object with gymnasium's ``reset(seed=...)``
@@ -141,8 +142,9 @@ def search(
     for a GaussianMlp. Rust drives the episode and calls Python once per step (the GIL is held
     only for the call; trajectories run one at a time); each episode's ``reset`` seed is drawn
     from that trajectory's own random stream. ``horizon`` caps an episode (default
-    ``env.spec.max_episode_steps``), ``gamma`` is the discount (default 1); a truncated episode
-    ends like a terminated one. ``batch`` defaults to 100 (500 on the continuous built-in
+    ``env.spec.max_episode_steps``), ``gamma`` is the discount (default 1); a truncation at the
+    horizon ends the episode without making its last state terminal, an earlier one ends it like
+    a terminal state. ``batch`` defaults to 100 (500 on the continuous built-in
     domains). ``callback`` receives each iteration's record (an element of "iterations"); an
     exception it raises is raised when the run ends, and it is not called again. An exception
     raised by the environment stops the run at that step and propagates with its traceback.
@@ -154,9 +156,16 @@ def search(
     batch for a SoftmaxTable and on 2,500 evenly spaced steps for a GaussianMlp.
     ``update="sgd"`` alone takes α = 1e-4 on a table (tuned to the gridworlds' rewards) and
     1e-8 on an MLP.
-    ``dr`` and ``dr-bpg`` need a built-in domain (its model: the gridworlds' maximum-likelihood
-    MDP, the continuous domains' ridge value model with the start-state control variate over
-    ``bps bpg``'s default number of initial states).
+    ``dr`` and ``dr-bpg`` take their model from a built-in domain (the gridworlds'
+    maximum-likelihood MDP, the continuous domains' ridge value model with the start-state
+    control variate over ``bps bpg``'s default number of initial states) or, on a Python
+    environment with a SoftmaxTable, the maximum-likelihood MDP of its states and actions.
+
+    The design methods (SPEC §3.13) need a table: ``design`` (PDIS) and ``dr-design`` (DR)
+    recompute the variance-optimal time-dependent behavior on the Dirichlet-posterior model of
+    the earlier batches after every batch and collect with (1 − ε)·μ* + ε·πe, ``epsilon`` in
+    (0, 1] (default 0.05), on a built-in gridworld or any Python environment with Discrete
+    spaces; ``design-exact`` uses the true MDP and runs on the built-in gridworlds only.
 
     Checked before the run: whole numbers (``iterations``, ``batch``, ``seed``, ``horizon``;
     NumPy integers too) are refused naming the argument when negative (``ValueError``) or not

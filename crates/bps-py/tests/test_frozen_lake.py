@@ -73,3 +73,36 @@ def test_the_old_default_step_size_does_not_move(setup):
     run = bps.search(env, policy, method="bpg", iterations=10, batch=100, seed=SEEDS[0],
                      update="sgd", step_size=1e-4)
     assert mean_step_kl(run) < 1e-9
+
+
+@pytest.mark.parametrize("method", ["design", "dr-design"])
+def test_the_design_methods_run_on_frozen_lake_and_stay_unbiased(setup, method):
+    # The adaptive design learns FrozenLake's MDP from its own trajectories (Discrete spaces,
+    # a SoftmaxTable): each batch's behavior depends only on earlier batches and every ratio is
+    # at most 1/ε, so the mean of the runs' estimates lies within 4.5 combined standard errors
+    # of ρ (two-sided p ≈ 7e-6 under unbiasedness; fixed seeds). How close the design comes to
+    # the exact optimum (0.941 of MC's MSE) is checked with the exact oracle along the path in
+    # crates/bps/tests/design_frozen_lake.rs: resolving 6% here would take 10⁵ trajectories.
+    env, policy, rho = setup
+    runs = [bps.search(env, policy, method=method, iterations=10, batch=100, seed=seed) for seed in SEEDS]
+    for run in runs:
+        assert run["method"] == method
+        assert run["epsilon"] == 0.05
+        assert run["diagnostics"]["reliable"]
+        assert run["iterations"][-1]["update"] == "applied"
+        # The behavior moved: the weights are no longer all 1.
+        assert run["iterations"][-1]["effective_sample_size"] < 100 - 1e-3
+    mean = sum(r["estimate"] for r in runs) / len(runs)
+    se = math.sqrt(sum(r["std_error"] ** 2 for r in runs)) / len(runs)
+    assert abs(mean - rho) < Z * se
+
+
+def test_the_design_methods_refuse_what_they_cannot_run(setup):
+    env, policy, _ = setup
+    with pytest.raises(ValueError, match="design-exact needs the true MDP"):
+        bps.search(env, policy, method="design-exact", iterations=2, batch=10)
+    for epsilon in (0.0, 1.5, -0.1):
+        with pytest.raises(bps.BpsError, match=r"epsilon= must lie in \(0, 1\]"):
+            bps.search(env, policy, method="design", iterations=2, batch=10, epsilon=epsilon)
+    with pytest.raises(bps.BpsError, match="epsilon= has no effect"):
+        bps.search(env, policy, method="bpg", iterations=2, batch=10, epsilon=0.1)
