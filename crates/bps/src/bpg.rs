@@ -389,7 +389,8 @@ where
         );
         // The batch was estimated with a model of earlier batches only; now it may learn.
         if let Some(model) = self.model.as_mut() {
-            model.add_batch(&context.batch.trajectories)?;
+            let evaluated = context.collector.model_values(context.batch_size);
+            model.add_evaluated_batch(&context.batch.trajectories, &evaluated)?;
             model.refit()?;
         }
         let n_steps = context.batch.n_steps();
@@ -505,7 +506,8 @@ where
         let values = estimator.per_trajectory_values(&context.batch.data)?;
         // The batch was estimated with a model of earlier batches only; now it may learn.
         if let Some(model) = self.model.as_mut() {
-            model.add_batch(&context.batch.trajectories)?;
+            let evaluated = context.collector.model_values(context.batch_size);
+            model.add_evaluated_batch(&context.batch.trajectories, &evaluated)?;
             model.refit()?;
         }
         Ok(IterationOutcome {

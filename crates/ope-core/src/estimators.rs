@@ -52,11 +52,80 @@ pub struct OffPolicyStep {
 /// horizon L it is L − t. Both values must be 0 when `steps_left` is 0 and at terminal states.
 /// DR is unbiased for any fixed model as long as v̂(o, n) = Σ_a πe(a|o) q̂(o, a, n), which holds
 /// when both come from one model by dynamic programming under πe.
+///
+/// The batched methods [`step_values`](ValueModel::step_values) and
+/// [`state_values`](ValueModel::state_values) are what a collector calls, once per batch (or
+/// chunk of one); their defaults loop over the per-step methods, and a model that is cheaper in
+/// bulk (a regression computing its features for many rows at once) overrides them. Overrides
+/// must give the values the per-step methods would, up to rounding.
 pub trait ValueModel<O, A>: Send + Sync {
     /// v̂(o) with `steps_left` actions to go.
     fn state_value(&self, observation: &O, steps_left: usize) -> f64;
     /// q̂(o, a) with `steps_left` actions to go, the first being `action`.
     fn action_value(&self, observation: &O, action: &A, steps_left: usize) -> f64;
+
+    /// v̂(S_t) and q̂(S_t, A_t) with `horizon` − t steps left for every step t of every
+    /// trajectory, in order, into `values.v_hat` and `values.q_hat` (cleared first; one entry
+    /// per step). A model may also leave in `values.scratch` what it computed on the way, for
+    /// its own reuse when it later learns from the same trajectories.
+    ///
+    /// # Panics
+    /// If a trajectory has more than `horizon` steps.
+    fn step_values(
+        &self,
+        trajectories: &[Trajectory<O, A>],
+        horizon: usize,
+        values: &mut StepValues,
+    ) {
+        values.v_hat.clear();
+        values.q_hat.clear();
+        for trajectory in trajectories {
+            for (t, step) in trajectory.steps.iter().enumerate() {
+                let steps_left = horizon - t;
+                values
+                    .v_hat
+                    .push(self.state_value(&step.observation, steps_left));
+                values
+                    .q_hat
+                    .push(self.action_value(&step.observation, &step.action, steps_left));
+            }
+        }
+    }
+
+    /// v̂(o) with `steps_left` actions to go for every observation, into `values` (cleared
+    /// first): for example the initial states of DR's start-state control variate.
+    fn state_values(&self, observations: &[O], steps_left: usize, values: &mut Vec<f64>) {
+        values.clear();
+        values.extend(
+            observations
+                .iter()
+                .map(|observation| self.state_value(observation, steps_left)),
+        );
+    }
+}
+
+/// The values of a run of steps, filled by [`ValueModel::step_values`]; the buffers are reused
+/// from call to call.
+#[derive(Default)]
+pub struct StepValues {
+    /// v̂(S_t) with L − t steps left, one per step, trajectory after trajectory.
+    pub v_hat: Vec<f64>,
+    /// q̂(S_t, A_t) with L − t steps left, in the same order.
+    pub q_hat: Vec<f64>,
+    /// What the model computed for these steps that it may reuse when it learns from the same
+    /// trajectories (a regression model's feature rows), or `None`. Only the model type that
+    /// wrote it reads it; a model checks that it belongs to the same steps before using it.
+    pub scratch: Option<Box<dyn std::any::Any + Send>>,
+}
+
+impl std::fmt::Debug for StepValues {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("StepValues")
+            .field("v_hat", &self.v_hat)
+            .field("q_hat", &self.q_hat)
+            .field("scratch", &self.scratch.as_ref().map(|_| ".."))
+            .finish()
+    }
 }
 
 /// Trajectories reduced to what the estimators need, stored flat: one allocation for all steps,

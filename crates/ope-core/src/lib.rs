@@ -55,6 +55,6 @@ pub use environment::{Environment, Transition, rollout, rollout_into};
 pub use error::{Error, Result};
 pub use estimators::{
     DoublyRobust, Estimate, Estimator, ImportanceSampling, OffPolicyData, OffPolicyStep,
-    PerDecisionImportanceSampling, UnbiasedEstimator, ValueModel,
+    PerDecisionImportanceSampling, StepValues, UnbiasedEstimator, ValueModel,
 };
 pub use policy::{DifferentiablePolicy, Policy};

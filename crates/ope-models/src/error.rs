@@ -37,6 +37,15 @@ pub enum Error {
         reason: String,
     },
 
+    /// A refit found its normal equations too ill-conditioned to solve accurately (singular
+    /// to rounding although the ridge makes them positive definite); the model keeps the
+    /// coefficients of its last successful refit.
+    #[error("the refit is ill-conditioned: {reason}")]
+    IllConditioned {
+        /// What was found.
+        reason: String,
+    },
+
     /// A deserialised model is inconsistent.
     #[error("invalid saved model: {reason}")]
     InvalidModel {

@@ -1,7 +1,7 @@
 //! The shape every model of this crate shares: it may learn from trajectories, is refitted on
 //! demand, and serves the doubly robust estimator's v̂, q̂ as an [`ope_core::ValueModel`].
 
-use ope_core::{Trajectory, ValueModel};
+use ope_core::{StepValues, Trajectory, ValueModel};
 
 use crate::Result;
 
@@ -54,10 +54,31 @@ pub trait LearnedModel<O, A>: Send + Sync {
         self.add_batch(std::slice::from_ref(trajectory))
     }
 
+    /// [`add_batch`](LearnedModel::add_batch) for trajectories whose values were just computed
+    /// by this model's [`ValueModel::step_values`]: `evaluated` holds those values for
+    /// consecutive runs of `trajectories`, in order, covering all of them (for example one per
+    /// chunk of a collector). A model may reuse what it kept in [`StepValues::scratch`] (a
+    /// regression model's feature rows) instead of computing it again; it must record exactly
+    /// what `add_batch` would, and ignore anything that does not belong to these trajectories.
+    /// The default calls `add_batch`.
+    ///
+    /// # Errors
+    /// As [`LearnedModel::add_batch`].
+    fn add_evaluated_batch(
+        &mut self,
+        trajectories: &[Trajectory<O, A>],
+        evaluated: &[&StepValues],
+    ) -> Result<()> {
+        let _ = evaluated;
+        self.add_batch(trajectories)
+    }
+
     /// Refits v̂ and q̂ to all data recorded so far.
     ///
     /// # Errors
-    /// When the fitted model cannot be built or evaluated (see each model).
+    /// When the fitted model cannot be built or evaluated (see each model). On error the model
+    /// keeps serving the values of its last successful refit, so a caller may go on with them
+    /// (bps' methods do, with a warning).
     fn refit(&mut self) -> Result<()>;
 
     /// v̂ and q̂ as of the last refit.

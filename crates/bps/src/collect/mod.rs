@@ -22,8 +22,8 @@ use std::time::{Duration, Instant};
 
 use ope_core::gradient::OnOverflow;
 use ope_core::{
-    DifferentiablePolicy, Environment, OffPolicyData, Policy, Trajectory, UnbiasedEstimator,
-    ValueModel,
+    DifferentiablePolicy, Environment, OffPolicyData, Policy, StepValues, Trajectory,
+    UnbiasedEstimator, ValueModel,
 };
 use rayon::prelude::*;
 
@@ -163,6 +163,16 @@ where
             monitored: MonitoredSteps::default(),
             last_batch_duration: Duration::MAX,
         }
+    }
+
+    /// The model's values of the last batch of `n_trajectories` (collected with a model), one
+    /// per chunk in order: what [`ope_models::LearnedModel::add_evaluated_batch`] reuses when
+    /// the model then learns from the batch.
+    pub fn model_values(&self, n_trajectories: usize) -> Vec<&StepValues> {
+        self.chunks[..self.n_chunks_of(n_trajectories).min(self.chunks.len())]
+            .iter()
+            .map(|chunk| &chunk.model_values)
+            .collect()
     }
 
     fn chunk_size(&self, n_trajectories: usize) -> usize {

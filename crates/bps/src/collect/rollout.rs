@@ -3,8 +3,8 @@
 use ope_core::gradient::BatchCoefficients;
 use ope_core::seeding::{SeedRng, rng_for};
 use ope_core::{
-    DifferentiablePolicy, Environment, OffPolicyData, OffPolicyStep, Policy, Step, Trajectory,
-    ValueModel, rollout_into,
+    DifferentiablePolicy, Environment, OffPolicyData, OffPolicyStep, Policy, Step, StepValues,
+    Trajectory, rollout_into,
 };
 
 use super::BatchSpec;
@@ -38,6 +38,13 @@ pub(super) struct Chunk<E: Environment, W> {
     cursors: Vec<usize>,
     /// The estimator inputs of the chunk's trajectories, in order.
     pub(super) data: OffPolicyData,
+    /// The model's v̂, q̂ of every step of the chunk's trajectories (and what the model kept
+    /// for learning from them), when the batch had a model.
+    pub(super) model_values: StepValues,
+    /// The initial states drawn for the start-state control variate, M per trajectory.
+    draw_observations: Vec<E::Observation>,
+    /// v̂ of each of them.
+    draw_values: Vec<f64>,
     /// The error of the chunk's last collection, if any.
     pub(super) error: Option<Error>,
     /// The chunk's MSE-gradient coefficients, when asked for with the batch.
@@ -72,6 +79,9 @@ impl<E: Environment, W> Chunk<E, W> {
             rows: Vec::new(),
             cursors: Vec::new(),
             data: OffPolicyData::new(1.0).expect("1 is a valid discount"),
+            model_values: StepValues::default(),
+            draw_observations: Vec::new(),
+            draw_values: Vec::new(),
             error: None,
             coefficients: BatchCoefficients::default(),
             coefficient_error: None,
@@ -165,7 +175,9 @@ where
     Ok(())
 }
 
-/// Fills `chunk.data` with the rewards, log-ratios and model values of `trajectories`.
+/// Fills `chunk.data` with the rewards, log-ratios and model values of `trajectories`. The
+/// model, when there is one, evaluates all steps of the chunk in one call, and the initial
+/// states of the control variate in another.
 fn build_data<E, P>(
     spec: BatchSpec<'_, E, P>,
     first_index: usize,
@@ -182,52 +194,58 @@ where
     }
     chunk.data.clear();
     let horizon = spec.environment.horizon();
+    chunk.model_values.v_hat.clear();
+    chunk.model_values.q_hat.clear();
+    chunk.draw_values.clear();
+    let mut draws_per_trajectory = 0;
+    if let Some(model) = spec.model {
+        model.step_values(trajectories, horizon, &mut chunk.model_values);
+        if let Some(draws) = spec.initial_states.filter(|draws| draws.draws > 0) {
+            if let Some(c) = trajectories.iter().position(|h| h.steps.is_empty()) {
+                return Err(Error::InvalidConfig {
+                    name: "initial_state_draws",
+                    reason: format!(
+                        "trajectory {} began in a terminal state: the start-state control \
+                         variate needs every episode to take a step",
+                        first_index + c
+                    ),
+                });
+            }
+            draw_initial_states(spec, draws, first_index, trajectories.len(), chunk);
+            model.state_values(&chunk.draw_observations, horizon, &mut chunk.draw_values);
+            draws_per_trajectory = draws.draws;
+        }
+    }
     let mut offset = 0;
     for (c, trajectory) in trajectories.iter().enumerate() {
-        let start_value = match (spec.model, spec.initial_states) {
-            (Some(model), Some(draws)) if draws.draws > 0 => {
-                if trajectory.steps.is_empty() {
-                    return Err(Error::InvalidConfig {
-                        name: "initial_state_draws",
-                        reason: format!(
-                            "trajectory {} began in a terminal state: the start-state control \
-                             variate needs every episode to take a step",
-                            first_index + c
-                        ),
-                    });
-                }
-                Some(initial_state_mean(
-                    spec.environment,
-                    model,
-                    draws,
-                    spec.seed,
-                    first_index + c,
-                ))
-            }
-            _ => None,
-        };
-        let (targets, rows, in_order) = (
+        // v̂ of step 0 is used only as DR's leading term, which the control variate replaces
+        // by the mean of v̂ over the trajectory's initial-state draws.
+        let start_value = (draws_per_trajectory > 0).then(|| {
+            let values =
+                &chunk.draw_values[c * draws_per_trajectory..(c + 1) * draws_per_trajectory];
+            values.iter().sum::<f64>() / draws_per_trajectory as f64
+        });
+        let (targets, rows, in_order, values) = (
             &chunk.row_target_log_probs,
             &chunk.rows,
             chunk.rows_in_order,
+            &chunk.model_values,
         );
+        let has_model = spec.model.is_some();
         let steps = trajectory.steps.iter().enumerate().map(|(t, step)| {
             let row = if in_order {
                 offset + t
             } else {
                 rows[offset + t]
             };
-            let (v_hat, q_hat) = match spec.model {
-                Some(model) => (
-                    // v̂ of step 0 is used only as DR's leading term, which the control variate
-                    // replaces.
-                    match start_value {
-                        Some(mean) if t == 0 => mean,
-                        _ => model.state_value(&step.observation, horizon - t),
-                    },
-                    model.action_value(&step.observation, &step.action, horizon - t),
-                ),
-                None => (0.0, 0.0),
+            let (v_hat, q_hat) = if has_model {
+                let v_hat = match start_value {
+                    Some(mean) if t == 0 => mean,
+                    _ => values.v_hat[offset + t],
+                };
+                (v_hat, values.q_hat[offset + t])
+            } else {
+                (0.0, 0.0)
             };
             OffPolicyStep {
                 reward: step.reward,
@@ -245,24 +263,28 @@ where
     Ok(())
 }
 
-/// (1/M) Σ_m v̂_L(S₀^m) over the M initial states trajectory `index` draws for the control
-/// variate ([`InitialStateDraws`](super::InitialStateDraws)).
-fn initial_state_mean<E: Environment>(
-    environment: &E,
-    model: &dyn ValueModel<E::Observation, E::Action>,
+/// The M initial states of each of the chunk's `n` trajectories for the control variate
+/// ([`InitialStateDraws`](super::InitialStateDraws)) into `chunk.draw_observations`:
+/// trajectory `first_index + c` draws its states from `rng_for(seed, &[stream.., index])`.
+fn draw_initial_states<E: Environment, P, W>(
+    spec: BatchSpec<'_, E, P>,
     draws: super::InitialStateDraws<'_>,
-    seed: u64,
-    index: usize,
-) -> f64 {
+    first_index: usize,
+    n: usize,
+    chunk: &mut Chunk<E, W>,
+) {
+    let environment = spec.environment;
     let mut path = Vec::with_capacity(draws.stream.len() + 1);
     path.extend_from_slice(draws.stream);
-    path.push(index as u64);
-    let mut rng = rng_for(seed, &path);
-    let horizon = environment.horizon();
-    let sum: f64 = (0..draws.draws)
-        .map(|_| model.state_value(&environment.observe(&environment.reset(&mut rng)), horizon))
-        .sum();
-    sum / draws.draws as f64
+    path.push(0);
+    chunk.draw_observations.clear();
+    for c in 0..n {
+        let mut rng = trajectory_rng(spec.seed, &mut path, first_index + c);
+        for _ in 0..draws.draws {
+            let state = environment.reset(&mut rng);
+            chunk.draw_observations.push(environment.observe(&state));
+        }
+    }
 }
 
 /// Fills `chunk.rows` from `chunk.row_trajectories`: the rows of each trajectory, in the order

@@ -1,13 +1,12 @@
 //! The time-indexed action-value model q̂_k(o, a) for a Gaussian evaluation policy, quadratic in
 //! the action, with v̂_k(o) = E_{a∼πe(·|o)} q̂_k(o, a) exactly.
 
-use std::sync::Mutex;
-
-use ope_core::{Trajectory, ValueModel};
-use ope_policies::{ContinuousAction, GaussianMlp, MlpWorkspace};
+use ope_core::{StepValues, Trajectory, ValueModel};
+use ope_policies::{ContinuousAction, GaussianMlp};
 use serde::{Deserialize, Serialize};
 
-use super::regression::{Regression, RegressionParts};
+use super::regression::{Regression, RegressionParts, dot};
+use super::rows::{self, FeatureRows, ROW_BLOCK, RowSource};
 use super::{AdvantageBasis, FitSummary, Standardisation, ValueRegressionConfig};
 use crate::{Error, LearnedModel, Result};
 
@@ -68,41 +67,16 @@ use crate::{Error, LearnedModel, Result};
 /// assert!((v - (-(mean[0] - 0.5).powi(2) - sigma * sigma)).abs() < 1e-3);
 /// # Ok::<(), Box<dyn std::error::Error>>(())
 /// ```
-#[derive(Debug, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(try_from = "ActionValueParts", into = "ActionValueParts")]
 pub struct RidgeActionValueModel {
     regression: Regression,
     policy: GaussianMlp,
     /// |ψ_A|.
     advantage_width: usize,
-    /// Reused by [`ValueModel::action_value`] when free (a call finding it taken by another
-    /// thread uses a fresh one; the numbers are the same).
-    scratch: Mutex<MeanScratch>,
-}
-
-/// A workspace and a buffer for μ(o) of one observation.
-#[derive(Debug, Default)]
-struct MeanScratch {
-    workspace: MlpWorkspace,
-    mean: Vec<f64>,
-}
-
-impl Clone for RidgeActionValueModel {
-    fn clone(&self) -> Self {
-        Self {
-            regression: self.regression.clone(),
-            policy: self.policy.clone(),
-            advantage_width: self.advantage_width,
-            scratch: Mutex::new(MeanScratch::default()),
-        }
-    }
-}
-
-impl PartialEq for RidgeActionValueModel {
-    /// The same configuration, policy, data and fit.
-    fn eq(&self, other: &Self) -> bool {
-        self.regression == other.regression && self.policy == other.policy
-    }
+    /// A hash of πe's parameters: feature rows (which include the actions standardised under
+    /// πe) are reused only by a model with the same features and πe.
+    policy_fingerprint: u64,
 }
 
 /// (|ψ_A|, row width) for a configuration and an action dimension.
@@ -135,11 +109,12 @@ impl RidgeActionValueModel {
             });
         }
         let (advantage_width, width) = widths(&config, policy.action_dim());
+        let words: Vec<u64> = policy.parameters().iter().map(|x| x.to_bits()).collect();
         Ok(Self {
             regression: Regression::new(config, width)?,
+            policy_fingerprint: ope_core::seeding::derive_seed(policy.action_dim() as u64, &words),
             policy,
             advantage_width,
-            scratch: Mutex::new(MeanScratch::default()),
         })
     }
 
@@ -191,6 +166,26 @@ impl RidgeActionValueModel {
         O: AsRef<[f64]>,
         A: ContinuousAction,
     {
+        self.add_evaluated_batch(trajectories, &[])
+    }
+
+    /// [`add_batch`](Self::add_batch), reusing the feature rows and standardised actions that
+    /// [`ValueModel::step_values`] of this model kept in `evaluated` when it evaluated these
+    /// trajectories (see
+    /// [`RidgeStateValueModel::add_evaluated_batch`](crate::RidgeStateValueModel::add_evaluated_batch));
+    /// the rows are bit for bit those of `add_batch`, the statistics the same up to rounding.
+    ///
+    /// # Errors
+    /// As [`add_batch`](Self::add_batch).
+    pub fn add_evaluated_batch<O, A>(
+        &mut self,
+        trajectories: &[Trajectory<O, A>],
+        evaluated: &[&StepValues],
+    ) -> Result<()>
+    where
+        O: AsRef<[f64]>,
+        A: ContinuousAction,
+    {
         let action_dim = self.policy.action_dim();
         self.regression.check_batch(trajectories, |action: &A| {
             let a = action.as_slice();
@@ -206,44 +201,78 @@ impl RidgeActionValueModel {
             }
         })?;
         self.regression.standardise_from(trajectories);
-        // c_d for every step, in one batched forward pass.
-        let observations: Vec<&O> = trajectories
-            .iter()
-            .flat_map(|h| h.steps.iter().map(|s| &s.observation))
-            .collect();
-        let mut standardised = vec![0.0; observations.len() * action_dim];
-        let mut workspace = ope_policies::MlpWorkspace::default();
-        self.policy
-            .mean_batch(&observations, &mut standardised, &mut workspace);
-        let actions = trajectories
-            .iter()
-            .flat_map(|h| h.steps.iter().map(|s| s.action.as_slice()));
-        for (c, a) in standardised.chunks_exact_mut(action_dim).zip(actions) {
-            standardise_action(c, a, self.policy.std());
-        }
-        let (state_width, advantage_width) = (
+        let (q, w, a) = (
+            self.regression.statistics.width,
             self.regression.config.n_observation_features(),
             self.advantage_width,
         );
-        self.regression
-            .accumulate(trajectories, |features, index, o, row| {
-                let c = &standardised[index * action_dim..(index + 1) * action_dim];
-                features.write(o, row);
-                let (psi, terms) = row.split_at_mut(state_width);
-                for (&c, pair) in c.iter().zip(terms.chunks_exact_mut(2 * advantage_width)) {
-                    let (linear, quadratic) = pair.split_at_mut(advantage_width);
-                    let (he1, he2) = hermite(c);
-                    for ((l, q), x) in linear
-                        .iter_mut()
-                        .zip(quadratic)
-                        .zip(&psi[..advantage_width])
+        let mut buffer = Vec::new();
+        let reused = rows::reuse(
+            evaluated,
+            trajectories,
+            self.rows_fingerprint(),
+            Some(&action::<A>),
+        );
+        if let Some(kept) = reused {
+            self.regression
+                .accumulate(trajectories, &kept.run_lengths(), |_, run, t, sink| {
+                    let (psi, c) = kept.time_step(run, t);
+                    let n = psi.len() / w;
+                    buffer.resize(n * q, 0.0);
+                    for ((row, psi), c) in buffer
+                        .chunks_exact_mut(q)
+                        .zip(psi.chunks_exact(w))
+                        .zip(c.chunks_exact(action_dim))
                     {
-                        *l = he1 * x;
-                        *q = he2 * x;
+                        row[..w].copy_from_slice(psi);
+                        write_action_terms(row, c, w, a);
                     }
+                    sink(&buffer);
+                });
+            return Ok(());
+        }
+        let policy = &self.policy;
+        let (mut c, mut workspace) = (Vec::new(), ope_policies::MlpWorkspace::default());
+        self.regression.accumulate(
+            trajectories,
+            &[trajectories.len()],
+            |features, _, t, sink| {
+                let at_t = rows::with_step(trajectories, t);
+                for block in at_t.chunks(ROW_BLOCK) {
+                    let observations: Vec<&[f64]> = block
+                        .iter()
+                        .map(|&j| trajectories[j].steps[t].observation.as_ref())
+                        .collect();
+                    buffer.resize(block.len() * q, 0.0);
+                    features.write_rows(observations.iter().copied(), q, &mut buffer);
+                    c.resize(block.len() * action_dim, 0.0);
+                    policy.mean_batch(&observations, &mut c, &mut workspace);
+                    for ((row, c), &j) in buffer
+                        .chunks_exact_mut(q)
+                        .zip(c.chunks_exact_mut(action_dim))
+                        .zip(block)
+                    {
+                        standardise_action(
+                            c,
+                            trajectories[j].steps[t].action.as_slice(),
+                            policy.std(),
+                        );
+                        write_action_terms(row, c, w, a);
+                    }
+                    sink(&buffer);
                 }
-            });
+            },
+        );
         Ok(())
+    }
+
+    /// What feature rows of this model depend on: its features and πe (0 before the
+    /// standardisation is known).
+    fn rows_fingerprint(&self) -> u64 {
+        match self.regression.features.fingerprint() {
+            0 => 0,
+            features => ope_core::seeding::derive_seed(features, &[self.policy_fingerprint]) | 1,
+        }
     }
 
     /// Solves the ridge regression on everything recorded.
@@ -259,9 +288,14 @@ impl RidgeActionValueModel {
     /// # Panics
     /// If the model has data and `observation` does not have D components.
     pub fn value(&self, observation: &[f64], steps_left: usize) -> f64 {
-        self.regression.predict(steps_left, |f| {
-            self.regression.features.visit(observation, f);
-        })
+        if self.regression.active(steps_left).is_none() {
+            return 0.0;
+        }
+        let mut psi = vec![0.0; self.regression.features.width()];
+        self.regression
+            .features
+            .write_rows([observation], psi.len(), &mut psi);
+        self.regression.state_value(&psi, steps_left)
     }
 
     /// q̂_k(o, a): 0 before the first refit and for k = 0 (or k > L).
@@ -275,7 +309,7 @@ impl RidgeActionValueModel {
         action: &[f64],
         steps_left: usize,
     ) -> f64 {
-        if self.regression.coefficients.is_none() || steps_left == 0 {
+        if self.regression.active(steps_left).is_none() {
             return 0.0;
         }
         let action_dim = self.policy.action_dim();
@@ -285,42 +319,62 @@ impl RidgeActionValueModel {
             "an action has {} components but the evaluation policy has {action_dim}",
             action.len()
         );
-        let mut fresh;
-        let mut guard = self.scratch.try_lock();
-        let scratch = match guard.as_deref_mut() {
-            Ok(scratch) => scratch,
-            Err(_) => {
-                fresh = MeanScratch::default();
-                &mut fresh
-            }
+        let mut c = vec![0.0; action_dim];
+        let mut workspace = ope_policies::MlpWorkspace::default();
+        self.policy
+            .mean_batch(std::slice::from_ref(observation), &mut c, &mut workspace);
+        standardise_action(&mut c, action, self.policy.std());
+        let mut psi = vec![0.0; self.regression.features.width()];
+        self.regression
+            .features
+            .write_rows([observation.as_ref()], psi.len(), &mut psi);
+        self.values(&psi, &c, steps_left).1
+    }
+
+    /// (v̂_k, q̂_k) of a row: ψ and the standardised action c.
+    #[inline(always)]
+    fn values(&self, psi: &[f64], c: &[f64], steps_left: usize) -> (f64, f64) {
+        let Some((theta, active)) = self.regression.active(steps_left) else {
+            return (0.0, 0.0);
         };
-        scratch.mean.resize(action_dim, 0.0);
-        self.policy.mean_batch(
-            std::slice::from_ref(observation),
-            &mut scratch.mean,
-            &mut scratch.workspace,
-        );
-        standardise_action(&mut scratch.mean, action, self.policy.std());
-        let c = &scratch.mean;
-        let (state_width, advantage_width) = (
-            self.regression.config.n_observation_features(),
+        let (q, w, a) = (
+            self.regression.statistics.width,
+            psi.len(),
             self.advantage_width,
         );
-        self.regression.predict(steps_left, |f| {
-            self.regression
-                .features
-                .visit(observation.as_ref(), |i, x| {
-                    f(i, x);
-                    if i < advantage_width {
-                        for (d, &c) in c.iter().enumerate() {
-                            let (he1, he2) = hermite(c);
-                            let offset = state_width + 2 * d * advantage_width + i;
-                            f(offset, he1 * x);
-                            f(offset + advantage_width, he2 * x);
-                        }
-                    }
-                });
-        })
+        let (mut v, mut q_hat) = (0.0, 0.0);
+        for (j, h) in active {
+            let block = &theta[j * q..(j + 1) * q];
+            let state = dot(&block[..w], psi);
+            let mut terms = 0.0;
+            for (&c, pair) in c.iter().zip(block[w..].chunks_exact(2 * a)) {
+                let (he1, he2) = hermite(c);
+                terms += he1 * dot(&pair[..a], &psi[..a]) + he2 * dot(&pair[a..], &psi[..a]);
+            }
+            v += h * state;
+            q_hat += h * (state + terms);
+        }
+        (v, q_hat)
+    }
+}
+
+/// An action's components.
+fn action<A: ContinuousAction>(a: &A) -> &[f64] {
+    a.as_slice()
+}
+
+/// Writes the action terms He₁(c_d)ψ_A, He₂(c_d)ψ_A of a regression row whose first w entries
+/// are ψ (|ψ_A| = a).
+#[inline(always)]
+fn write_action_terms(row: &mut [f64], c: &[f64], w: usize, a: usize) {
+    let (psi, terms) = row.split_at_mut(w);
+    for (&c, pair) in c.iter().zip(terms.chunks_exact_mut(2 * a)) {
+        let (linear, quadratic) = pair.split_at_mut(a);
+        let (he1, he2) = hermite(c);
+        for ((l, q), x) in linear.iter_mut().zip(quadratic).zip(&psi[..a]) {
+            *l = he1 * x;
+            *q = he2 * x;
+        }
     }
 }
 
@@ -346,11 +400,68 @@ impl<O: AsRef<[f64]>, A: ContinuousAction> ValueModel<O, A> for RidgeActionValue
     fn action_value(&self, observation: &O, action: &A, steps_left: usize) -> f64 {
         RidgeActionValueModel::action_value(self, observation, action.as_slice(), steps_left)
     }
+
+    /// v̂ and q̂ of every step from the features of all steps and πe's means, each computed in
+    /// one batched pass; the rows are kept in `values.scratch` for
+    /// [`RidgeActionValueModel::add_evaluated_batch`].
+    fn step_values(
+        &self,
+        trajectories: &[Trajectory<O, A>],
+        horizon: usize,
+        values: &mut StepValues,
+    ) {
+        let StepValues {
+            v_hat,
+            q_hat,
+            scratch,
+        } = values;
+        let n = trajectories.iter().map(Trajectory::len).sum();
+        v_hat.clear();
+        q_hat.clear();
+        v_hat.resize(n, 0.0);
+        q_hat.resize(n, 0.0);
+        let rows = FeatureRows::in_scratch(scratch);
+        let regression = &self.regression;
+        if regression.coefficients.is_none() || regression.features.standardisation().is_none() {
+            rows.invalidate();
+            return;
+        }
+        let source = RowSource {
+            features: &regression.features,
+            fingerprint: self.rows_fingerprint(),
+            policy: Some(&self.policy),
+            action: &action::<A>,
+        };
+        rows.fill_and_visit(
+            &source,
+            trajectories,
+            #[inline(always)]
+            |index, t, psi, c| {
+                let (v, q) = self.values(psi, c, horizon - t);
+                v_hat[index] = v;
+                q_hat[index] = q;
+            },
+        );
+    }
+
+    /// v̂ of every observation from their features, computed in blocks.
+    fn state_values(&self, observations: &[O], steps_left: usize, values: &mut Vec<f64>) {
+        self.regression
+            .state_values(observations, steps_left, values);
+    }
 }
 
 impl<O: AsRef<[f64]>, A: ContinuousAction> LearnedModel<O, A> for RidgeActionValueModel {
     fn add_batch(&mut self, trajectories: &[Trajectory<O, A>]) -> Result<()> {
         RidgeActionValueModel::add_batch(self, trajectories)
+    }
+
+    fn add_evaluated_batch(
+        &mut self,
+        trajectories: &[Trajectory<O, A>],
+        evaluated: &[&StepValues],
+    ) -> Result<()> {
+        RidgeActionValueModel::add_evaluated_batch(self, trajectories, evaluated)
     }
 
     fn refit(&mut self) -> Result<()> {

@@ -2,7 +2,7 @@
 //! a standardised observation, random Fourier features of it, and piecewise-linear "hat"
 //! functions of the number of steps left.
 
-use std::f64::consts::{PI, SQRT_2};
+use std::f64::consts::PI;
 
 use ope_core::seeding::rng_for;
 use rand::RngExt;
@@ -336,7 +336,8 @@ impl ValueRegressionConfig {
 #[derive(Debug, Clone, PartialEq)]
 pub(crate) struct ObservationFeatures {
     dim: usize,
-    /// ω, M × D row-major.
+    /// ω transposed, D × M row-major: component d's contributions to all M arguments are one
+    /// contiguous run.
     frequencies: Vec<f64>,
     /// b, M.
     phases: Vec<f64>,
@@ -344,20 +345,24 @@ pub(crate) struct ObservationFeatures {
     standardisation: Option<Standardisation>,
     /// 1 / scale.
     inverse_scale: Vec<f64>,
+    /// A hash of everything ψ depends on (seed, D, M, ℓ and the standardisation), 0 until the
+    /// standardisation is known: feature rows computed for one model are reused by another
+    /// only when the two agree.
+    fingerprint: u64,
 }
 
 impl ObservationFeatures {
     /// The features of a validated configuration.
     pub(crate) fn new(config: &ValueRegressionConfig) -> Self {
         let (dim, m) = (config.observation_dim, config.n_fourier_features);
-        let mut frequencies = Vec::with_capacity(m * dim);
+        let mut frequencies = vec![0.0; m * dim];
         let mut phases = Vec::with_capacity(m);
         for i in 0..m {
             let mut rng = rng_for(config.seed, &[i as u64]);
-            for _ in 0..dim {
+            for d in 0..dim {
                 let (u1, u2): (f64, f64) = (rng.random(), rng.random());
                 let normal = (-2.0 * libm::log(1.0 - u1)).sqrt() * libm::cos(2.0 * PI * u2);
-                frequencies.push(normal / config.bandwidth);
+                frequencies[d * m + i] = normal / config.bandwidth;
             }
             phases.push(2.0 * PI * rng.random::<f64>());
         }
@@ -367,6 +372,7 @@ impl ObservationFeatures {
             phases,
             standardisation: None,
             inverse_scale: Vec::new(),
+            fingerprint: 0,
         };
         if let ObservationScaling::Fixed(standardisation) = &config.scaling {
             features.set_standardisation(standardisation.clone());
@@ -378,52 +384,96 @@ impl ObservationFeatures {
         self.standardisation.as_ref()
     }
 
+    /// 1 + D + M, the length of ψ(o).
+    pub(crate) fn width(&self) -> usize {
+        1 + self.dim + self.phases.len()
+    }
+
+    /// See the field; 0 before the standardisation is known.
+    pub(crate) fn fingerprint(&self) -> u64 {
+        self.fingerprint
+    }
+
     /// Fixes the standardisation (checked by the caller).
     pub(crate) fn set_standardisation(&mut self, standardisation: Standardisation) {
         self.inverse_scale = standardisation.scale.iter().map(|s| 1.0 / s).collect();
+        let mut words = vec![self.dim as u64, self.phases.len() as u64];
+        words.extend(
+            self.frequencies
+                .iter()
+                .chain(&self.phases)
+                .map(|x| x.to_bits()),
+        );
+        words.extend(
+            standardisation
+                .offset
+                .iter()
+                .chain(&standardisation.scale)
+                .map(|x| x.to_bits()),
+        );
+        self.fingerprint = ope_core::seeding::derive_seed(0x5eed_f00d, &words) | 1;
         self.standardisation = Some(standardisation);
     }
 
-    /// Calls `f(i, ψ_i(o))` for i = 0..width in order: the one function through which both
-    /// fitting and evaluation see the features, so they agree bit for bit.
+    /// Writes ψ(o_i) into `rows[i·stride..i·stride + width]` for every observation, in one pass
+    /// compiled for the widest SIMD instruction set the CPU has: the one function through which
+    /// fitting and evaluation see the features, so they agree bit for bit, and the bits of a row
+    /// depend only on its observation (not on the batch it is in, nor on the CPU). Arguments are
+    /// accumulated as b_i + Σ_d ω_{id} z_d in the order of d.
     ///
     /// # Panics
-    /// If there is no standardisation yet or `o` has the wrong length.
-    pub(crate) fn visit(&self, o: &[f64], mut f: impl FnMut(usize, f64)) {
+    /// If there is no standardisation yet, an observation has the wrong length, or `rows` is
+    /// shorter than `stride` times the number of observations.
+    pub(crate) fn write_rows<'a>(
+        &self,
+        observations: impl IntoIterator<Item = &'a [f64]>,
+        stride: usize,
+        rows: &mut [f64],
+    ) {
         let standardisation = self
             .standardisation
             .as_ref()
             .expect("the features are used only once the standardisation is known");
-        assert_eq!(
-            o.len(),
-            self.dim,
-            "an observation has {} components but the value model expects {}",
-            o.len(),
-            self.dim
-        );
+        let (dim, m) = (self.dim, self.phases.len());
+        debug_assert!(stride >= self.width());
         let offset = &standardisation.offset;
-        let z = |d: usize| (o[d] - offset[d]) * self.inverse_scale[d];
-        f(0, 1.0);
-        for d in 0..self.dim {
-            f(1 + d, z(d));
-        }
-        for (i, (omega, phase)) in self
-            .frequencies
-            .chunks_exact(self.dim)
-            .zip(&self.phases)
-            .enumerate()
-        {
-            let mut argument = *phase;
-            for (d, w) in omega.iter().enumerate() {
-                argument += w * z(d);
-            }
-            f(1 + self.dim + i, SQRT_2 * libm::cos(argument));
-        }
-    }
-
-    /// Writes ψ(o) into `row[..width]`.
-    pub(crate) fn write(&self, o: &[f64], row: &mut [f64]) {
-        self.visit(o, |i, value| row[i] = value);
+        let mut rows = rows.chunks_exact_mut(stride);
+        super::cosine::with_simd(
+            #[inline(always)]
+            || {
+                for o in observations {
+                    assert_eq!(
+                        o.len(),
+                        dim,
+                        "an observation has {} components but the value model expects {dim}",
+                        o.len()
+                    );
+                    let row = rows.next().expect("a row for every observation");
+                    let (head, arguments) = row[..1 + dim + m].split_at_mut(1 + dim);
+                    head[0] = 1.0;
+                    for d in 0..dim {
+                        head[1 + d] = (o[d] - offset[d]) * self.inverse_scale[d];
+                    }
+                    // b_i + ω_{i0} z_0 first (D ≥ 1), then the other components in order.
+                    let z = head[1];
+                    for ((argument, b), w) in arguments
+                        .iter_mut()
+                        .zip(&self.phases)
+                        .zip(&self.frequencies[..m])
+                    {
+                        *argument = b + w * z;
+                    }
+                    for d in 1..dim {
+                        let z = head[1 + d];
+                        let omega = &self.frequencies[d * m..(d + 1) * m];
+                        for (argument, w) in arguments.iter_mut().zip(omega) {
+                            *argument += w * z;
+                        }
+                    }
+                    super::cosine::sqrt2_cos_in_place(arguments);
+                }
+            },
+        )
     }
 }
 

@@ -25,8 +25,10 @@
 //! reset.
 
 mod action_value;
+mod cosine;
 mod features;
 mod regression;
+mod rows;
 mod state_value;
 
 use serde::{Deserialize, Serialize};

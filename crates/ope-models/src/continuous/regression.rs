@@ -13,18 +13,16 @@
 //! how the data was split into batches but the order of the floating-point sums.
 
 use faer::linalg::matmul::matmul;
+use faer::linalg::matmul::triangular::{self, BlockStructure};
 use faer::linalg::solvers::Solve;
-use faer::{Accum, Mat, MatMut, MatRef, Par, Side};
+use faer::{Accum, MatMut, MatRef, Par, Side};
 use ope_core::Trajectory;
 use serde::{Deserialize, Serialize};
 
 use super::features::{ObservationFeatures, TimeBasis, ValueRegressionConfig};
+use super::rows::ROW_BLOCK;
 use super::{FitSummary, LinearSolver, Standardisation};
 use crate::{Error, ObservationScaling, Result};
-
-/// Rows are accumulated in blocks of this many, so a batch of any size needs at most this many
-/// rows of scratch memory.
-const ROW_BLOCK: usize = 1024;
 
 /// Σ x xᵀ, Σ x y, n, Σ y, Σ y² per steps left.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -61,18 +59,30 @@ impl SufficientStatistics {
     }
 
     /// Adds `rows` (n × q row-major) with targets `y` (n) to the statistics of k steps left.
+    /// S_k is symmetric: faer computes its lower triangle (half the products) and the upper
+    /// one is mirrored from it, so the stored matrix is exactly symmetric.
     fn add(&mut self, steps_left: usize, rows: &[f64], y: &[f64]) {
         let (q, n) = (self.width, y.len());
         let k = steps_left - 1;
         let x = MatRef::from_row_major_slice(rows, n, q);
-        matmul(
-            MatMut::from_row_major_slice_mut(&mut self.gram[k * q * q..(k + 1) * q * q], q, q),
+        let gram = &mut self.gram[k * q * q..(k + 1) * q * q];
+        triangular::matmul(
+            MatMut::from_column_major_slice_mut(gram, q, q),
+            BlockStructure::TriangularLower,
             Accum::Add,
             x.transpose(),
+            BlockStructure::Rectangular,
             x,
+            BlockStructure::Rectangular,
             1.0,
             Par::Seq,
         );
+        // Column c's entries below the diagonal become row c's entries right of it.
+        for c in 0..q {
+            for r in c + 1..q {
+                gram[r * q + c] = gram[c * q + r];
+            }
+        }
         matmul(
             MatMut::from_column_major_slice_mut(&mut self.moment[k * q..(k + 1) * q], q, 1),
             Accum::Add,
@@ -263,14 +273,19 @@ impl Regression {
         }
     }
 
-    /// Adds a checked batch, after [`Regression::standardise_from`]. The row of step t of
-    /// trajectory j is written by `write_row(features, flat_index, step_observation, row)`,
-    /// where `flat_index` counts the batch's steps trajectory by trajectory.
+    /// Adds a checked batch, after [`Regression::standardise_from`], split into runs of
+    /// consecutive trajectories (`runs[r]` trajectories each, covering the batch). For each
+    /// number of steps left k (t = L − k) and each run r, `rows(features, r, t, sink)` hands
+    /// `sink` the rows (each q long, row-major) of step t of the run's trajectories that have
+    /// one, in trajectory order, in one or more contiguous blocks; each block is added to S_k
+    /// as one product.
     pub(crate) fn accumulate<O: AsRef<[f64]>, A>(
         &mut self,
         trajectories: &[Trajectory<O, A>],
-        write_row: impl Fn(&ObservationFeatures, usize, &[f64], &mut [f64]),
+        runs: &[usize],
+        mut rows: impl FnMut(&ObservationFeatures, usize, usize, &mut dyn FnMut(&[f64])),
     ) {
+        debug_assert_eq!(runs.iter().sum::<usize>(), trajectories.len());
         let (horizon, discount, q) = (
             self.config.horizon,
             self.config.discount,
@@ -289,31 +304,29 @@ impl Regression {
                 *y = after;
             }
         }
-        let block = ROW_BLOCK.min(trajectories.len()).max(1);
-        let mut rows = vec![0.0; block * q];
-        let mut targets = Vec::with_capacity(block);
+        let (features, statistics) = (&self.features, &mut self.statistics);
+        let mut targets = Vec::new();
         for steps_left in 1..=horizon {
             let t = horizon - steps_left;
-            targets.clear();
-            for (h, &start) in trajectories.iter().zip(&starts) {
-                if t < h.len() {
-                    let n = targets.len();
-                    write_row(
-                        &self.features,
-                        start + t,
-                        h.steps[t].observation.as_ref(),
-                        &mut rows[n * q..(n + 1) * q],
-                    );
-                    targets.push(to_go[start + t]);
-                    if targets.len() == block {
-                        self.statistics.add(steps_left, &rows, &targets);
-                        targets.clear();
+            let mut first = 0;
+            for (run, &count) in runs.iter().enumerate() {
+                targets.clear();
+                for j in first..first + count {
+                    if t < trajectories[j].len() {
+                        targets.push(to_go[starts[j] + t]);
                     }
                 }
-            }
-            if !targets.is_empty() {
-                self.statistics
-                    .add(steps_left, &rows[..targets.len() * q], &targets);
+                first += count;
+                if targets.is_empty() {
+                    continue;
+                }
+                let mut used = 0;
+                rows(features, run, t, &mut |block: &[f64]| {
+                    let n = block.len() / q;
+                    statistics.add(steps_left, block, &targets[used..used + n]);
+                    used += n;
+                });
+                assert_eq!(used, targets.len(), "one row per step with k steps left");
             }
         }
         self.n_trajectories += trajectories.len() as u64;
@@ -321,34 +334,45 @@ impl Regression {
     }
 
     /// Solves the ridge regression on all statistics and makes it the model's values.
+    ///
+    /// # Errors
+    /// [`Error::IllConditioned`] when λ > 0 and the normal equations cannot be solved
+    /// accurately (see [`solve_symmetric`]), [`Error::InvalidModel`] for a non-finite
+    /// coefficient; either way the coefficients of the last successful refit are kept.
     pub(crate) fn refit(&mut self) -> Result<()> {
         let (q, m) = (self.statistics.width, self.basis.len());
         let p = m * q;
-        let mut gram = Mat::<f64>::zeros(p, p);
-        let mut rhs = Mat::<f64>::zeros(p, 1);
+        // Column-major p × p (symmetric, so the layout only matters for speed): block (j1, j2)
+        // gains Σ_k h_j1(k) h_j2(k) S_k, column by column.
+        let mut gram = vec![0.0; p * p];
+        let mut rhs = vec![0.0; p];
         for steps_left in 1..=self.statistics.horizon() {
             let k = steps_left - 1;
             let s = &self.statistics.gram[k * q * q..(k + 1) * q * q];
             let b = &self.statistics.moment[k * q..(k + 1) * q];
             let active = self.basis.active(steps_left);
             for &(j1, w1) in active.iter().filter(|(_, w)| *w != 0.0) {
-                for (i, bi) in b.iter().enumerate() {
-                    rhs[(j1 * q + i, 0)] += w1 * bi;
+                for (r, bi) in rhs[j1 * q..(j1 + 1) * q].iter_mut().zip(b) {
+                    *r += w1 * bi;
                 }
                 for &(j2, w2) in active.iter().filter(|(_, w)| *w != 0.0) {
                     let w = w1 * w2;
-                    for r in 0..q {
-                        for (c, src) in s[r * q..(r + 1) * q].iter().enumerate() {
-                            gram[(j1 * q + r, j2 * q + c)] += w * src;
+                    for c in 0..q {
+                        let column = (j2 * q + c) * p + j1 * q;
+                        for (g, src) in gram[column..column + q]
+                            .iter_mut()
+                            .zip(&s[c * q..(c + 1) * q])
+                        {
+                            *g += w * src;
                         }
                     }
                 }
             }
         }
         for i in 0..p {
-            gram[(i, i)] += self.config.ridge;
+            gram[i * p + i] += self.config.ridge;
         }
-        let (theta, solver) = solve_symmetric(gram.as_ref(), rhs.as_ref());
+        let (theta, solver) = solve_symmetric(&gram, &rhs, self.config.ridge)?;
         if let Some(i) = theta.iter().position(|x| !x.is_finite()) {
             return Err(Error::InvalidModel {
                 reason: format!("the ridge solve gave a non-finite coefficient {i}"),
@@ -402,31 +426,61 @@ impl Regression {
         }
     }
 
-    /// Σ_j h_j(k) θ_jᵀ x for a row x given through `visit(f)` (which calls `f(i, x_i)` for the
-    /// entries that are not zero): 0 before the first refit, at k = 0 and beyond the horizon.
-    pub(crate) fn predict(
-        &self,
-        steps_left: usize,
-        visit: impl FnOnce(&mut dyn FnMut(usize, f64)),
-    ) -> f64 {
-        let Some(theta) = &self.coefficients else {
-            return 0.0;
-        };
+    /// The coefficients of the last refit and the (at most two) hats active at k, as
+    /// (index, weight) with weight 0 for an unused entry; `None` (every value 0) before the
+    /// first refit, at k = 0 and beyond the horizon.
+    #[inline(always)]
+    pub(crate) fn active(&self, steps_left: usize) -> Option<(&[f64], [(usize, f64); 2])> {
+        let theta = self.coefficients.as_deref()?;
         if steps_left == 0
             || steps_left > self.config.horizon
             || self.features.standardisation().is_none()
         {
-            return 0.0;
+            return None;
         }
-        let q = self.statistics.width;
-        let [(j1, w1), (j2, w2)] = self.basis.active(steps_left);
-        let (theta1, theta2) = (&theta[j1 * q..(j1 + 1) * q], &theta[j2 * q..(j2 + 1) * q]);
-        let (mut dot1, mut dot2) = (0.0, 0.0);
-        visit(&mut |i, x| {
-            dot1 += theta1[i] * x;
-            dot2 += theta2[i] * x;
-        });
-        w1 * dot1 + w2 * dot2
+        Some((theta, self.basis.active(steps_left)))
+    }
+
+    /// v̂_k of every observation (k = `steps_left`), their features computed in blocks, into
+    /// `values` (cleared first).
+    pub(crate) fn state_values<O: AsRef<[f64]>>(
+        &self,
+        observations: &[O],
+        steps_left: usize,
+        values: &mut Vec<f64>,
+    ) {
+        values.clear();
+        if self.active(steps_left).is_none() {
+            values.resize(observations.len(), 0.0);
+            return;
+        }
+        let w = self.features.width();
+        let mut psi = vec![0.0; ROW_BLOCK.min(observations.len()) * w];
+        for block in observations.chunks(ROW_BLOCK) {
+            let psi = &mut psi[..block.len() * w];
+            self.features
+                .write_rows(block.iter().map(AsRef::as_ref), w, psi);
+            super::cosine::with_simd(
+                #[inline(always)]
+                || {
+                    values.extend(
+                        psi.chunks_exact(w)
+                            .map(|row| self.state_value(row, steps_left)),
+                    )
+                },
+            );
+        }
+    }
+
+    /// Σ_j h_j(k) θ_j[..w]ᵀ ψ for a row ψ of the w observation features: v̂_k of both models
+    /// (the action-value model's θ_j starts with its state block).
+    #[inline(always)]
+    pub(crate) fn state_value(&self, psi: &[f64], steps_left: usize) -> f64 {
+        let Some((theta, [(j1, w1), (j2, w2)])) = self.active(steps_left) else {
+            return 0.0;
+        };
+        let (q, w) = (self.statistics.width, psi.len());
+        w1 * dot(&theta[j1 * q..j1 * q + w], psi) + w2 * dot(&theta[j2 * q..j2 * q + w], psi)
     }
 
     pub(crate) fn to_parts(&self) -> RegressionParts {
@@ -487,59 +541,99 @@ impl Regression {
     }
 }
 
-/// θ = A⁻¹ b for symmetric positive semi-definite A: by Cholesky (faer's LLᵀ), or, when that
-/// fails or its solution does not solve the system (A not numerically positive definite, as
-/// with λ = 0 and too little data; see [`LinearSolver::Eigen`]), by the eigendecomposition
-/// A = U diag(s) Uᵀ with θ = Σ_{s_i > τ} u_i (u_iᵀ b) / s_i, τ = p·ε·max|s|: the
-/// minimum-norm least-squares solution.
-fn solve_symmetric(a: MatRef<'_, f64>, b: MatRef<'_, f64>) -> (Vec<f64>, LinearSolver) {
-    let p = a.nrows();
-    if let Ok(llt) = a.llt(Side::Lower) {
-        let theta = llt.solve(b);
-        if solves(a, theta.as_ref(), b) {
-            return (
-                (0..p).map(|i| theta[(i, 0)]).collect(),
-                LinearSolver::Cholesky,
-            );
+/// xᵀy over eight lanes, each summed in index order and the lanes added in a fixed tree: the
+/// same bits on every instruction set (the loop vectorises across lanes, and Rust never fuses
+/// `a * b + c`), for a row alone or in a batch.
+#[inline(always)]
+pub(crate) fn dot(x: &[f64], y: &[f64]) -> f64 {
+    debug_assert_eq!(x.len(), y.len());
+    let mut lanes = [0.0; 8];
+    let (xs, ys) = (x.chunks_exact(8), y.chunks_exact(8));
+    let tail: f64 = xs
+        .remainder()
+        .iter()
+        .zip(ys.remainder())
+        .map(|(a, b)| a * b)
+        .sum();
+    for (a, b) in xs.zip(ys) {
+        for l in 0..8 {
+            lanes[l] += a[l] * b[l];
         }
+    }
+    (((lanes[0] + lanes[4]) + (lanes[1] + lanes[5]))
+        + ((lanes[2] + lanes[6]) + (lanes[3] + lanes[7])))
+        + tail
+}
+
+/// θ = A⁻¹ b for symmetric positive semi-definite A = ΦᵀΦ + λI: by Cholesky (faer's LLᵀ),
+/// accepted when its solution solves the system ([`solves`]).
+///
+/// When it does not (A is not numerically positive definite, or so ill-conditioned that
+/// rounding swamps the solution):
+/// - with λ > 0, where A is positive definite in exact arithmetic, the data made it
+///   ill-conditioned and the fit cannot be trusted: [`Error::IllConditioned`];
+/// - with λ = 0, where a singular A is expected (fewer independent rows than features), the
+///   eigendecomposition A = U diag(s) Uᵀ gives θ = Σ_{s_i > τ} u_i (u_iᵀ b) / s_i,
+///   τ = p·ε·max|s|, the minimum-norm least-squares solution ([`LinearSolver::Eigen`]).
+fn solve_symmetric(gram: &[f64], b: &[f64], ridge: f64) -> Result<(Vec<f64>, LinearSolver)> {
+    let p = b.len();
+    let a = MatRef::from_column_major_slice(gram, p, p);
+    let rhs = MatRef::from_column_major_slice(b, p, 1);
+    if let Ok(llt) = a.llt(Side::Lower) {
+        let solution = llt.solve(rhs);
+        let theta: Vec<f64> = (0..p).map(|i| solution[(i, 0)]).collect();
+        if solves(gram, &theta, b) {
+            return Ok((theta, LinearSolver::Cholesky));
+        }
+    }
+    if ridge > 0.0 {
+        return Err(Error::IllConditioned {
+            reason: format!(
+                "the {p} ridge normal equations (λ = {ridge}) are not numerically positive \
+                 definite: Cholesky failed or its solution leaves a residual above 10⁻⁸ of the \
+                 system's scale; the data are too badly scaled to fit"
+            ),
+        });
     }
     let mut theta = vec![0.0; p];
     let Ok(eigen) = a.self_adjoint_eigen(Side::Lower) else {
         // Not reached for a finite symmetric matrix; no information is the safe answer.
-        return (theta, LinearSolver::Eigen);
+        return Ok((theta, LinearSolver::Eigen));
     };
     let (u, s) = (eigen.U(), eigen.S().column_vector());
     let largest = (0..p).map(|i| s[i].abs()).fold(0.0, f64::max);
     let threshold = p as f64 * f64::EPSILON * largest;
     for i in 0..p {
         if s[i] > threshold {
-            let projection: f64 = (0..p).map(|r| u[(r, i)] * b[(r, 0)]).sum::<f64>() / s[i];
+            let projection: f64 = (0..p).map(|r| u[(r, i)] * b[r]).sum::<f64>() / s[i];
             for (r, t) in theta.iter_mut().enumerate() {
                 *t += u[(r, i)] * projection;
             }
         }
     }
-    (theta, LinearSolver::Eigen)
+    Ok((theta, LinearSolver::Eigen))
 }
 
-/// Whether θ is finite and ‖Aθ − b‖∞ ≤ 10⁻⁸ (‖A‖∞‖θ‖∞ + ‖b‖∞): a Cholesky factorisation of a
-/// nearly singular matrix can succeed with tiny positive pivots and give a θ that does not.
-fn solves(a: MatRef<'_, f64>, theta: MatRef<'_, f64>, b: MatRef<'_, f64>) -> bool {
-    let p = a.nrows();
-    let theta_norm = (0..p).map(|i| theta[(i, 0)].abs()).fold(0.0, f64::max);
+/// Whether θ is finite and ‖Aθ − b‖∞ ≤ 10⁻⁸ (‖A‖∞‖θ‖∞ + ‖b‖∞) for the column-major
+/// symmetric A: a Cholesky factorisation of a nearly singular matrix can succeed with tiny
+/// positive pivots and give a θ that does not.
+fn solves(a: &[f64], theta: &[f64], b: &[f64]) -> bool {
+    let p = b.len();
+    let theta_norm = theta.iter().map(|t| t.abs()).fold(0.0, f64::max);
     if !theta_norm.is_finite() {
         return false;
     }
-    let (mut residual, mut a_norm, mut b_norm) = (0.0f64, 0.0f64, 0.0f64);
-    for r in 0..p {
-        let (mut row, mut row_norm) = (-b[(r, 0)], 0.0);
-        for c in 0..p {
-            row += a[(r, c)] * theta[(c, 0)];
-            row_norm += a[(r, c)].abs();
+    // A is symmetric, so row r of A is its column r: contiguous in the column-major layout.
+    let (mut residual, mut a_norm) = (0.0f64, 0.0f64);
+    for (r, column) in a.chunks_exact(p).enumerate() {
+        let (mut row, mut row_norm) = (-b[r], 0.0);
+        for (x, t) in column.iter().zip(theta) {
+            row += x * t;
+            row_norm += x.abs();
         }
         residual = residual.max(row.abs());
         a_norm = a_norm.max(row_norm);
-        b_norm = b_norm.max(b[(r, 0)].abs());
     }
+    let b_norm = b.iter().map(|x| x.abs()).fold(0.0, f64::max);
     residual <= 1e-8 * (a_norm * theta_norm + b_norm)
 }

@@ -1,10 +1,11 @@
 //! The time-indexed state-value model v̂_k(o), fitted by ridge regression on returns-to-go,
 //! for the state-only doubly robust estimator.
 
-use ope_core::{Trajectory, ValueModel};
+use ope_core::{StepValues, Trajectory, ValueModel};
 use serde::{Deserialize, Serialize};
 
 use super::regression::{Regression, RegressionParts};
+use super::rows::{self, FeatureRows, ROW_BLOCK, RowSource};
 use super::{FitSummary, Standardisation, ValueRegressionConfig};
 use crate::{Error, LearnedModel, Result};
 
@@ -132,18 +133,65 @@ impl RidgeStateValueModel {
         &mut self,
         trajectories: &[Trajectory<O, A>],
     ) -> Result<()> {
+        self.add_evaluated_batch(trajectories, &[])
+    }
+
+    /// [`add_batch`](Self::add_batch), reusing the feature rows that
+    /// [`ValueModel::step_values`] of this model (or of one with the same features) kept in
+    /// `evaluated` when it evaluated these trajectories: `evaluated` holds the values of
+    /// consecutive runs of `trajectories`, in order, covering all of them (one per chunk of a
+    /// collector, say). The rows are bit for bit those `add_batch` computes, and the statistics
+    /// those of `add_batch` up to rounding (each run's rows are summed as one block); rows that
+    /// do not match the trajectories exactly (other observations, other features) are not used.
+    ///
+    /// # Errors
+    /// As [`add_batch`](Self::add_batch).
+    pub fn add_evaluated_batch<O: AsRef<[f64]>, A>(
+        &mut self,
+        trajectories: &[Trajectory<O, A>],
+        evaluated: &[&StepValues],
+    ) -> Result<()> {
         self.regression.check_batch(trajectories, |_| Ok(()))?;
         self.regression.standardise_from(trajectories);
-        self.regression
-            .accumulate(trajectories, |features, _, o, row| features.write(o, row));
+        let fingerprint = self.regression.features.fingerprint();
+        if let Some(kept) = rows::reuse(evaluated, trajectories, fingerprint, None) {
+            // A kept block of ψ rows is the block of regression rows.
+            self.regression
+                .accumulate(trajectories, &kept.run_lengths(), |_, run, t, sink| {
+                    sink(kept.time_step(run, t).0)
+                });
+            return Ok(());
+        }
+        let mut buffer = Vec::new();
+        self.regression.accumulate(
+            trajectories,
+            &[trajectories.len()],
+            |features, _, t, sink| {
+                let at_t = rows::with_step(trajectories, t);
+                for block in at_t.chunks(ROW_BLOCK) {
+                    let w = features.width();
+                    buffer.resize(block.len() * w, 0.0);
+                    features.write_rows(
+                        block
+                            .iter()
+                            .map(|&j| trajectories[j].steps[t].observation.as_ref()),
+                        w,
+                        &mut buffer,
+                    );
+                    sink(&buffer);
+                }
+            },
+        );
         Ok(())
     }
 
     /// Solves the ridge regression on everything recorded; v̂ is then the new fit.
     ///
     /// # Errors
-    /// [`Error::InvalidModel`] if the solve gives a non-finite coefficient (not seen with
-    /// finite data).
+    /// [`Error::IllConditioned`] when the ridge is positive and the normal equations cannot be
+    /// solved accurately (data too badly scaled), [`Error::InvalidModel`] if the solve gives a
+    /// non-finite coefficient (not seen with finite data); either way the model keeps the
+    /// values of its last successful refit.
     pub fn refit(&mut self) -> Result<()> {
         self.regression.refit()
     }
@@ -153,9 +201,14 @@ impl RidgeStateValueModel {
     /// # Panics
     /// If the model has data and `observation` does not have D components.
     pub fn value(&self, observation: &[f64], steps_left: usize) -> f64 {
-        self.regression.predict(steps_left, |f| {
-            self.regression.features.visit(observation, f);
-        })
+        if self.regression.active(steps_left).is_none() {
+            return 0.0;
+        }
+        let mut psi = vec![0.0; self.regression.features.width()];
+        self.regression
+            .features
+            .write_rows([observation], psi.len(), &mut psi);
+        self.regression.state_value(&psi, steps_left)
     }
 }
 
@@ -169,11 +222,67 @@ impl<O: AsRef<[f64]>, A> ValueModel<O, A> for RidgeStateValueModel {
     fn action_value(&self, observation: &O, _action: &A, steps_left: usize) -> f64 {
         self.value(observation.as_ref(), steps_left)
     }
+
+    /// v̂ = q̂ of every step from the features of all steps computed in one pass; the rows are
+    /// kept in `values.scratch` for [`RidgeStateValueModel::add_evaluated_batch`].
+    fn step_values(
+        &self,
+        trajectories: &[Trajectory<O, A>],
+        horizon: usize,
+        values: &mut StepValues,
+    ) {
+        let StepValues {
+            v_hat,
+            q_hat,
+            scratch,
+        } = values;
+        let n = trajectories.iter().map(Trajectory::len).sum();
+        v_hat.clear();
+        q_hat.clear();
+        v_hat.resize(n, 0.0);
+        q_hat.resize(n, 0.0);
+        let rows = FeatureRows::in_scratch(scratch);
+        let regression = &self.regression;
+        if regression.coefficients.is_none() || regression.features.standardisation().is_none() {
+            rows.invalidate();
+            return;
+        }
+        let source = RowSource {
+            features: &regression.features,
+            fingerprint: regression.features.fingerprint(),
+            policy: None,
+            action: &|_: &A| &[],
+        };
+        rows.fill_and_visit(
+            &source,
+            trajectories,
+            #[inline(always)]
+            |index, t, psi, _| {
+                let v = regression.state_value(psi, horizon - t);
+                v_hat[index] = v;
+                q_hat[index] = v;
+            },
+        );
+    }
+
+    /// v̂ of every observation from their features, computed in blocks.
+    fn state_values(&self, observations: &[O], steps_left: usize, values: &mut Vec<f64>) {
+        self.regression
+            .state_values(observations, steps_left, values);
+    }
 }
 
 impl<O: AsRef<[f64]>, A> LearnedModel<O, A> for RidgeStateValueModel {
     fn add_batch(&mut self, trajectories: &[Trajectory<O, A>]) -> Result<()> {
         RidgeStateValueModel::add_batch(self, trajectories)
+    }
+
+    fn add_evaluated_batch(
+        &mut self,
+        trajectories: &[Trajectory<O, A>],
+        evaluated: &[&StepValues],
+    ) -> Result<()> {
+        RidgeStateValueModel::add_evaluated_batch(self, trajectories, evaluated)
     }
 
     fn refit(&mut self) -> Result<()> {
