@@ -1,6 +1,6 @@
 //! `bps bpg --domain D --policy P --method M [--iterations N] [--batch K]
 //! [--update sgd|natural] [--step-size A] [--kl-radius D] [--kappa K] [--initial-state-draws M]
-//! [--seed S] [--threads T] [--json]`: one behavior-policy-search run, with its final estimate, how the uncentered
+//! [--model state|action] [--seed S] [--threads T] [--json]`: one behavior-policy-search run, with its final estimate, how the uncentered
 //! variance moved, and whether the run can be trusted.
 
 use anyhow::{Context, Result, bail};
@@ -10,8 +10,8 @@ use crate::args::{parse_count, parse_seed};
 use crate::domains::{self, Domain, Loaded, ShippedPolicies};
 use crate::progress::with_progress;
 use crate::search::{
-    MethodKind, RunSpec, batch_size, default_initial_state_draws, default_step_size,
-    default_update, run_search,
+    MethodKind, RunSpec, ValueModelKind, batch_size, default_initial_state_draws,
+    default_step_size, default_update, default_value_model, run_search,
 };
 
 /// A behavior-search method, as on the command line.
@@ -110,6 +110,13 @@ pub struct Args {
     /// continuous domains, 0 on the gridworlds (one start cell: it would change nothing).
     #[arg(long)]
     initial_state_draws: Option<usize>,
+    /// dr and dr-bpg on the continuous domains: the value model, fitted on earlier batches:
+    /// state (v̂ only, q̂ := v̂: removes the variance the importance weights add) or action
+    /// (q̂ with terms in the action standardised under πe, v̂ = E_πe q̂: also removes the
+    /// variance of πe's own action noise). Default: action. The gridworlds always use the
+    /// maximum-likelihood MDP model.
+    #[arg(long, value_enum)]
+    model: Option<ValueModelKind>,
     /// The run's seed.
     #[arg(long, default_value_t = 0, value_parser = parse_seed)]
     seed: u64,
@@ -133,6 +140,7 @@ struct JsonIteration {
     trust_radius: Option<f64>,
     effective_sample_size: f64,
     update: bps::method::Update,
+    model_r_squared: Option<f64>,
 }
 
 /// The `--json` output, fields in the documented order.
@@ -143,6 +151,7 @@ struct JsonOutput<'a> {
     policy: &'a str,
     update: Option<UpdateConfig>,
     initial_state_draws: Option<usize>,
+    model: Option<&'a str>,
     seed: u64,
     batch_size: usize,
     estimate: f64,
@@ -258,12 +267,48 @@ pub fn initial_state_draws(
     }
 }
 
+/// The value model of a DR method on `domain` (`flag`, or the domain's default); `None` for
+/// the other methods and on the gridworlds, which refuse the flag.
+pub fn value_model(
+    method: Method,
+    flag: Option<ValueModelKind>,
+    domain: Domain,
+) -> Result<Option<ValueModelKind>> {
+    let dr = matches!(method, Method::Dr | Method::DrBpg);
+    match (dr, flag) {
+        (false, Some(_)) => bail!(
+            "--model has no effect on --method {}: it chooses the value model of dr and dr-bpg",
+            method.name()
+        ),
+        (false, None) => Ok(None),
+        (true, Some(kind)) if domain.is_tabular() => bail!(
+            "--model is for the continuous domains (got {}): on {} dr and dr-bpg use the \
+             maximum-likelihood model of the MDP, which already has a value for every action",
+            kind.name(),
+            domain.name()
+        ),
+        (true, flag) => Ok(flag.or(default_value_model(domain))),
+    }
+}
+
+/// What the `--json` output's `"model"` says for a method on a domain: the continuous value
+/// model's name, `"maximum-likelihood"` for DR on a gridworld, `None` without a model.
+pub fn model_label(method: Method, model: Option<ValueModelKind>) -> Option<&'static str> {
+    match (method, model) {
+        (Method::Dr | Method::DrBpg, Some(kind)) => Some(kind.name()),
+        (Method::Dr | Method::DrBpg, None) => Some("maximum-likelihood"),
+        _ => None,
+    }
+}
+
 /// The method as data, with its update rule (which a BPG method must have) and, for DR
-/// methods, the initial-state draws of the control variate (`None`: 0, off).
+/// methods, the initial-state draws of the control variate (`None`: 0, off) and the value
+/// model on a continuous domain.
 pub fn method_kind(
     method: Method,
     update: Option<UpdateConfig>,
     initial_state_draws: Option<usize>,
+    model: Option<ValueModelKind>,
 ) -> MethodKind {
     let rule = || update.expect("BPG methods have an update rule");
     let initial_state_draws = initial_state_draws.unwrap_or(0);
@@ -271,12 +316,14 @@ pub fn method_kind(
         Method::Mc => MethodKind::Mc,
         Method::Dr => MethodKind::Dr {
             initial_state_draws,
+            model,
         },
         Method::Bpg => MethodKind::Bpg { update: rule() },
         Method::PdisBpg => MethodKind::PdisBpg { update: rule() },
         Method::DrBpg => MethodKind::DrBpg {
             update: rule(),
             initial_state_draws,
+            model,
         },
         Method::OracleCem => MethodKind::OracleCem,
     }
@@ -293,7 +340,8 @@ pub fn run(args: &Args) -> Result<()> {
         default_step_size(domain, &args.policy, per_decision),
     )?;
     let draws = initial_state_draws(args.method, args.initial_state_draws, domain)?;
-    let kind = method_kind(args.method, update, draws);
+    let model = value_model(args.method, args.model, domain)?;
+    let kind = method_kind(args.method, update, draws, model);
     let batch = args.batch.unwrap_or_else(|| batch_size(domain));
     let iterations = args
         .iterations
@@ -334,13 +382,23 @@ pub fn run(args: &Args) -> Result<()> {
             policy: &args.policy,
             update,
             initial_state_draws: draws,
+            model: model_label(args.method, model),
             seed: args.seed,
             batch_size: batch,
         };
         println!("{}", to_json(&labels, &report)?);
         return Ok(());
     }
-    print_summary(args, domain, update, draws, &report, ci95(report.last()));
+    let model = model_label(args.method, model);
+    print_summary(
+        args,
+        domain,
+        update,
+        draws,
+        model,
+        &report,
+        ci95(report.last()),
+    );
     Ok(())
 }
 
@@ -363,6 +421,8 @@ pub struct RunLabels<'a> {
     pub update: Option<UpdateConfig>,
     /// M of a DR method's start-state control variate (0: off); `None` for other methods.
     pub initial_state_draws: Option<usize>,
+    /// A DR method's value model ([`model_label`]); `None` for other methods.
+    pub model: Option<&'a str>,
     /// The run's seed.
     pub seed: u64,
     /// k, trajectories per iteration.
@@ -386,6 +446,7 @@ impl From<&bps::IterationRecord> for JsonIteration {
             trust_radius: r.trust_radius,
             effective_sample_size: r.effective_sample_size,
             update: r.update,
+            model_r_squared: r.model_r_squared,
         }
     }
 }
@@ -399,6 +460,7 @@ pub fn to_json(labels: &RunLabels<'_>, report: &bps::RunReport) -> Result<String
         policy: labels.policy,
         update: labels.update,
         initial_state_draws: labels.initial_state_draws,
+        model: labels.model,
         seed: labels.seed,
         batch_size: labels.batch_size,
         estimate: last.estimate,
@@ -418,11 +480,15 @@ fn print_summary(
     domain: Domain,
     update: Option<UpdateConfig>,
     initial_state_draws: Option<usize>,
+    model: Option<&str>,
     report: &bps::RunReport,
     [lo, hi]: [f64; 2],
 ) {
     let last = report.last();
     let mut rule = update.map(|u| format!(", update {u}")).unwrap_or_default();
+    if let Some(model) = model {
+        rule.push_str(&format!(", {model} value model"));
+    }
     match initial_state_draws {
         Some(0) => rule.push_str(", no start-state control variate"),
         Some(m) => rule.push_str(&format!(
@@ -463,6 +529,18 @@ fn print_summary(
         mean(&report.records[..tenth]),
         mean(&report.records[n - tenth..])
     );
+    // How well the model of earlier batches predicted each batch's returns-to-go.
+    let held_out: Vec<f64> = report
+        .records
+        .iter()
+        .filter_map(|r| r.model_r_squared)
+        .collect();
+    if let (Some(first), Some(last)) = (held_out.first(), held_out.last()) {
+        println!(
+            "the value model's held-out R² on the next batch's returns-to-go: {first:.3} after \
+             the first refit, {last:.3} at the last"
+        );
+    }
     let diagnostics = &report.diagnostics;
     if !diagnostics.reliable {
         println!("WARNING: this run is not reliable; do not trust its estimate or its interval:");

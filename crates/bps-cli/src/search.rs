@@ -9,7 +9,8 @@ use bps::{
 };
 use ope_core::{DifferentiablePolicy, Environment};
 use ope_models::{
-    MaximumLikelihoodConfig, MaximumLikelihoodModel, RidgeStateValueModel, ValueRegressionConfig,
+    MaximumLikelihoodConfig, MaximumLikelihoodModel, RidgeActionValueModel, RidgeStateValueModel,
+    ValueRegressionConfig,
 };
 use ope_policies::GaussianMlp;
 use serde::{Deserialize, Serialize};
@@ -33,6 +34,10 @@ pub enum MethodKind {
         /// ([`bps::collect::InitialStateDraws`]); 0 = off.
         #[serde(default, skip_serializing_if = "is_zero")]
         initial_state_draws: usize,
+        /// The value model on a continuous domain; `None` on the gridworlds (the
+        /// maximum-likelihood MDP model).
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        model: Option<ValueModelKind>,
     },
     /// BPG with IS.
     Bpg {
@@ -52,9 +57,55 @@ pub enum MethodKind {
         /// ([`bps::collect::InitialStateDraws`]); 0 = off.
         #[serde(default, skip_serializing_if = "is_zero")]
         initial_state_draws: usize,
+        /// The value model on a continuous domain; `None` on the gridworlds (the
+        /// maximum-likelihood MDP model).
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        model: Option<ValueModelKind>,
     },
     /// Oracle-CEM with the default settings of `bps::OracleCemConfig`.
     OracleCem,
+}
+
+impl MethodKind {
+    /// The continuous value model of a DR method, if it names one.
+    pub fn value_model(&self) -> Option<ValueModelKind> {
+        match *self {
+            MethodKind::Dr { model, .. } | MethodKind::DrBpg { model, .. } => model,
+            _ => None,
+        }
+    }
+}
+
+/// DR's value model on a continuous domain (SPEC §3.12): both are ridge regressions of the
+/// returns-to-go of earlier batches on the same features of the observation and the steps left.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum ValueModelKind {
+    /// v̂_k(s) alone, with q̂ := v̂ (`ope_models::RidgeStateValueModel`): the state-only DR
+    /// estimator, which removes the variance the importance weights add but, on-policy, none
+    /// of the return's (every ratio 1: it is Monte Carlo).
+    State,
+    /// q̂_k(s, a) with terms in He₁, He₂ of the action standardised under πe and
+    /// v̂ = E_πe q̂ exactly (`ope_models::RidgeActionValueModel`): it also removes the variance
+    /// due to πe's own action noise.
+    Action,
+}
+
+impl ValueModelKind {
+    /// The name on the command line and in the JSON output.
+    pub fn name(self) -> &'static str {
+        match self {
+            ValueModelKind::State => "state",
+            ValueModelKind::Action => "action",
+        }
+    }
+}
+
+/// DR's value model on a domain by default: the action-value model on the continuous domains
+/// (chosen by measurement, SPEC §3.12); `None` on the gridworlds, whose maximum-likelihood MDP
+/// model already gives q̂ for every action.
+pub fn default_value_model(domain: Domain) -> Option<ValueModelKind> {
+    (!domain.is_tabular()).then_some(ValueModelKind::Action)
 }
 
 // Serde's `skip_serializing_if` takes a reference.
@@ -127,6 +178,14 @@ pub fn run_search(
 ) -> Result<bps::RunReport> {
     match loaded {
         Loaded::Tabular { gridworld, policy } => {
+            if let Some(kind) = spec.kind.value_model() {
+                anyhow::bail!(
+                    "the {} value model is for the continuous domains: on the gridworlds DR uses \
+                     the maximum-likelihood model of the MDP, which already has an action value \
+                     for every action",
+                    kind.name()
+                );
+            }
             let model = || {
                 MaximumLikelihoodModel::with_policy(
                     MaximumLikelihoodConfig::for_mdp(gridworld.mdp()),
@@ -144,7 +203,7 @@ pub fn run_search(
             environment,
             policy,
             spec,
-            || boxed_continuous_model(environment, policy),
+            || boxed_continuous_model(environment, policy, spec.kind.value_model()),
             observer,
         ),
         Loaded::Acrobot {
@@ -154,7 +213,7 @@ pub fn run_search(
             environment,
             policy,
             spec,
-            || boxed_continuous_model(environment, policy),
+            || boxed_continuous_model(environment, policy, spec.kind.value_model()),
             observer,
         ),
     }
@@ -163,31 +222,60 @@ pub fn run_search(
 /// A learned model of an environment, for the DR methods.
 pub type BoxedModel<O, A> = Box<dyn ope_models::LearnedModel<O, A>>;
 
-/// DR's model on a continuous domain (SPEC §3.12): the time-indexed ridge state-value model
-/// v̂_k of `ope_models`, with its default features for the domain's observation size, horizon
-/// and discount, and q̂ := v̂, which makes DR the state-only estimator.
+/// The features and fit of DR's value models on a continuous domain (SPEC §3.12): the
+/// defaults of `ope_models::ValueRegressionConfig` for the domain's observation size, horizon
+/// and discount.
+pub fn continuous_model_config<E: Environment>(
+    environment: &E,
+    policy: &GaussianMlp,
+) -> ValueRegressionConfig {
+    ValueRegressionConfig::new(
+        policy.observation_dim(),
+        environment.horizon(),
+        environment.discount(),
+    )
+}
+
+/// DR's state-value model on a continuous domain (SPEC §3.12): the time-indexed ridge
+/// state-value model v̂_k of `ope_models` with [`continuous_model_config`], and q̂ := v̂, which
+/// makes DR the state-only estimator.
 pub fn continuous_value_model<E: Environment>(
     environment: &E,
     policy: &GaussianMlp,
 ) -> Result<RidgeStateValueModel> {
-    let config = ValueRegressionConfig::new(
-        policy.observation_dim(),
-        environment.horizon(),
-        environment.discount(),
-    );
-    Ok(RidgeStateValueModel::new(config)?)
+    Ok(RidgeStateValueModel::new(continuous_model_config(
+        environment,
+        policy,
+    ))?)
+}
+
+/// DR's action-value model on a continuous domain (SPEC §3.12): q̂_k(s, a) of `ope_models`
+/// with [`continuous_model_config`], its action terms standardised under the evaluation
+/// policy `policy`, and v̂ = E_πe q̂.
+pub fn continuous_action_value_model<E: Environment>(
+    environment: &E,
+    policy: &GaussianMlp,
+) -> Result<RidgeActionValueModel> {
+    Ok(RidgeActionValueModel::new(
+        continuous_model_config(environment, policy),
+        policy.clone(),
+    )?)
 }
 
 fn boxed_continuous_model<E>(
     environment: &E,
     policy: &GaussianMlp,
+    kind: Option<ValueModelKind>,
 ) -> Result<BoxedModel<E::Observation, E::Action>>
 where
     E: Environment,
     E::Observation: AsRef<[f64]> + 'static,
-    E::Action: 'static,
+    E::Action: ope_policies::ContinuousAction + 'static,
 {
-    Ok(Box::new(continuous_value_model(environment, policy)?))
+    Ok(match kind.unwrap_or(ValueModelKind::State) {
+        ValueModelKind::State => Box::new(continuous_value_model(environment, policy)?),
+        ValueModelKind::Action => Box::new(continuous_action_value_model(environment, policy)?),
+    })
 }
 
 /// The model factory of an environment without one: DR methods are refused.
@@ -219,6 +307,7 @@ where
         MethodKind::Mc => Box::new(OnPolicy::monte_carlo(policy)),
         MethodKind::Dr {
             initial_state_draws,
+            ..
         } => Box::new(
             OnPolicy::doubly_robust(policy, model()?).with_initial_state_draws(initial_state_draws),
         ),
@@ -229,6 +318,7 @@ where
         MethodKind::DrBpg {
             update,
             initial_state_draws,
+            ..
         } => Box::new(Bpg::with_model(
             policy,
             BpgConfig {

@@ -302,3 +302,60 @@ fn dr_bpg_runs_on_cartpole_with_a_model_of_earlier_batches_only() {
     assert!((batch_mean(&plain, 0) - batch_mean(&mc, 0)).abs() < 1e-9);
     assert!((batch_mean(&plain, 1) - batch_mean(&dr_bpg, 1)).abs() > 1e-6);
 }
+
+#[test]
+fn the_model_flag_chooses_dr_s_value_model_and_the_json_records_its_fit() {
+    // The continuous default is the action-value model.
+    let default = cartpole("dr", &[]);
+    assert_eq!(default["model"], "action");
+    let action = cartpole("dr", &["--model", "action"]);
+    assert_eq!(action["iterations"], default["iterations"]);
+    let state = cartpole("dr", &["--model", "state"]);
+    assert_eq!(state["model"], "state");
+    // Batch 0 has no model (v̂ = q̂ = 0, no R²); batch 1 uses the fit on batch 0, and its R²
+    // on batch 1's returns-to-go is recorded.
+    for json in [&action, &state] {
+        assert_eq!(json["iterations"][0]["model_r_squared"], serde_json::Value::Null);
+        let r2 = json["iterations"][1]["model_r_squared"].as_f64().unwrap();
+        assert!(r2 < 1.0 && r2.is_finite(), "{r2}");
+    }
+    assert!((batch_mean(&action, 0) - batch_mean(&state, 0)).abs() < 1e-9);
+    // The two models estimate batch 1 differently.
+    assert!((batch_mean(&action, 1) - batch_mean(&state, 1)).abs() > 1e-6);
+    let bpg = cartpole("bpg", &[]);
+    assert_eq!(bpg["model"], serde_json::Value::Null);
+    assert_eq!(bpg["iterations"][1]["model_r_squared"], serde_json::Value::Null);
+    // On the gridworlds DR's model is the maximum-likelihood MDP.
+    let grid = json_of(&[&SMALL[..], &["--method", "dr", "--json"]].concat());
+    assert_eq!(grid["model"], "maximum-likelihood");
+}
+
+#[test]
+fn the_model_flag_is_refused_where_it_means_nothing() {
+    assert_rejected(
+        &[&SMALL[..], &["--method", "dr", "--model", "action"]].concat(),
+        "--model is for the continuous domains (got action): on gridworld dr and dr-bpg use the \
+         maximum-likelihood model",
+    );
+    let cartpole = [
+        "--domain",
+        "cartpole-swingup",
+        "--policy",
+        "pie",
+        "--iterations",
+        "1",
+    ];
+    for method in ["mc", "bpg", "pdis-bpg", "oracle-cem"] {
+        assert_rejected(
+            &[&cartpole[..], &["--method", method, "--model", "state"]].concat(),
+            &format!(
+                "--model has no effect on --method {method}: it chooses the value model of dr \
+                 and dr-bpg"
+            ),
+        );
+    }
+    assert_rejected(
+        &[&cartpole[..], &["--method", "dr", "--model", "q"]].concat(),
+        "invalid value 'q' for '--model <MODEL>'",
+    );
+}

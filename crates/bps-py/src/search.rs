@@ -5,7 +5,9 @@ use std::sync::Mutex;
 
 use bps_cli::bpg::{self, Method, Rule, RunLabels, UpdateFlags};
 use bps_cli::domains::{Domain, DomainPolicy, Loaded};
-use bps_cli::search::{MethodKind, RunSpec, default_step_size, default_update, no_model};
+use bps_cli::search::{
+    MethodKind, RunSpec, ValueModelKind, default_step_size, default_update, no_model,
+};
 use ope_core::DifferentiablePolicy;
 use pyo3::exceptions::{PyTypeError, PyValueError};
 use pyo3::prelude::*;
@@ -52,7 +54,7 @@ impl Callback {
 #[pyo3(signature = (
     env, policy, method = "bpg", iterations = 100, batch = None, seed = 0, *,
     horizon = None, gamma = None, callback = None,
-    update = None, step_size = None, kl_radius = None, kappa = None
+    update = None, step_size = None, kl_radius = None, kappa = None, model = None
 ))]
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn search<'py>(
@@ -70,8 +72,10 @@ pub(crate) fn search<'py>(
     step_size: Option<f64>,
     kl_radius: Option<f64>,
     kappa: Option<f64>,
+    model: Option<&str>,
 ) -> PyResult<Bound<'py, PyAny>> {
     let method: Method = parse_choice(method, "method")?;
+    let model: Option<ValueModelKind> = model.map(|m| parse_choice(m, "model")).transpose()?;
     let flags = UpdateFlags {
         update: update
             .map(|u| parse_choice::<Rule>(u, "update"))
@@ -111,7 +115,9 @@ pub(crate) fn search<'py>(
         .map_err(|e| rust_error(e).rename_flags())?;
         // DR's start-state control variate takes the domain's default number of draws.
         let draws = bpg::initial_state_draws(method, None, domain).map_err(rust_error)?;
-        let kind = bpg::method_kind(method, update, draws);
+        let model =
+            bpg::value_model(method, model, domain).map_err(|e| rust_error(e).rename_flags())?;
+        let kind = bpg::method_kind(method, update, draws, model);
         let batch = batch.unwrap_or_else(|| bps_cli::search::batch_size(domain));
         bpg::check_counts(batch, iterations).map_err(|e| rust_error(e).rename_flags())?;
         let loaded =
@@ -134,6 +140,7 @@ pub(crate) fn search<'py>(
             policy: &label,
             update,
             initial_state_draws: draws,
+            model: bpg::model_label(method, model),
             seed,
             batch_size: batch,
         };
@@ -152,7 +159,10 @@ pub(crate) fn search<'py>(
             default_step_size(like, "", per_decision),
         )
         .map_err(|e| rust_error(e).rename_flags())?;
-        let kind = bpg::method_kind(method, update, None);
+        if model.is_some() && !matches!(method, Method::Dr | Method::DrBpg) {
+            bpg::value_model(method, model, like).map_err(|e| rust_error(e).rename_flags())?;
+        }
+        let kind = bpg::method_kind(method, update, None, None);
         if matches!(kind, MethodKind::DrBpg { .. } | MethodKind::Dr { .. }) {
             return Err(PyValueError::new_err(format!(
                 "{} needs a model of the environment: use it on the built-in domains",
@@ -202,6 +212,7 @@ pub(crate) fn search<'py>(
             policy: "custom",
             update,
             initial_state_draws: None,
+            model: None,
             seed,
             batch_size: batch,
         };

@@ -7,7 +7,7 @@ use serde::{Deserialize, Serialize};
 use ope_models::LearnedModel;
 
 use crate::collect::{BatchSpec, GradientRequest, InitialStateDraws};
-use crate::method::{BehaviorSearch, Context, IterationOutcome, Update, stream};
+use crate::method::{BehaviorSearch, Context, IterationOutcome, ModelFit, Update, stream};
 use crate::update::{
     BatchSummary, NaturalConfig, Refusal, StepReport, UpdateConfig, UpdateInput, UpdateRule,
 };
@@ -125,7 +125,7 @@ pub struct Bpg<O, A, P: DifferentiablePolicy<O, A>> {
     config: BpgConfig,
     behavior: P,
     update: Box<dyn UpdateRule<O, A, P>>,
-    model: Option<Box<dyn LearnedModel<O, A>>>,
+    model: Option<DrModel<O, A>>,
     previous_mean_coefficient: Option<f64>,
     frozen: bool,
     coefficients: BatchCoefficients,
@@ -200,7 +200,7 @@ where
             config,
             behavior: evaluation_policy.clone(),
             update,
-            model,
+            model: model.map(DrModel::new),
             previous_mean_coefficient: None,
             frozen: false,
             coefficients: BatchCoefficients::default(),
@@ -241,7 +241,7 @@ where
         E: Environment<Observation = O, Action = A>,
     {
         let baseline = self.baseline(context.batch_size);
-        let model = self.model.as_ref().map(|m| m.value_model());
+        let model = self.model.as_ref().map(|m| m.model.value_model());
         let estimator = self.config.estimator.estimator();
         self.gradient.resize(self.behavior.n_parameters(), 0.0);
         let constant_baseline = match baseline {
@@ -388,11 +388,10 @@ where
             self.config.monitored_states,
         );
         // The batch was estimated with a model of earlier batches only; now it may learn.
-        if let Some(model) = self.model.as_mut() {
-            let evaluated = context.collector.model_values(context.batch_size);
-            model.add_evaluated_batch(&context.batch.trajectories, &evaluated)?;
-            model.refit()?;
-        }
+        let model = match self.model.as_mut() {
+            Some(model) => Some(model.learn(context)?),
+            None => None,
+        };
         let n_steps = context.batch.n_steps();
         let mut outcome = IterationOutcome {
             values: self.coefficients.values.clone(),
@@ -403,6 +402,7 @@ where
             kl_divergence,
             update: Update::Frozen,
             step: None,
+            model,
         };
         if self.frozen {
             return Ok(outcome);
@@ -428,6 +428,56 @@ where
     }
 }
 
+/// A DR method's learned model and whether it has been fitted yet.
+struct DrModel<O, A> {
+    model: Box<dyn LearnedModel<O, A>>,
+    /// Whether a refit has succeeded: before, the model's values are those of no data, and no
+    /// held-out R² is reported.
+    fitted: bool,
+}
+
+impl<O, A> DrModel<O, A> {
+    fn new(model: Box<dyn LearnedModel<O, A>>) -> Self {
+        Self {
+            model,
+            fitted: false,
+        }
+    }
+
+    /// After a batch was estimated with the model: its held-out R² on the batch, then the
+    /// batch added (reusing what the model computed when it evaluated it) and a refit. A refit
+    /// that fails (singular or ill-conditioned normal equations, say) leaves the model serving
+    /// the values of its last successful refit, and is reported, not fatal: the estimate stays
+    /// unbiased, since those values too come from earlier batches only.
+    ///
+    /// # Errors
+    /// A batch the model cannot learn from.
+    fn learn<E, P>(&mut self, context: &Context<'_, E, P>) -> Result<ModelFit>
+    where
+        E: Environment<Observation = O, Action = A>,
+        P: DifferentiablePolicy<O, A>,
+    {
+        let held_out_r_squared = self
+            .fitted
+            .then(|| context.batch.data.model_r_squared())
+            .flatten();
+        let evaluated = context.collector.model_values(context.batch_size);
+        self.model
+            .add_evaluated_batch(&context.batch.trajectories, &evaluated)?;
+        let refit_error = match self.model.refit() {
+            Ok(()) => {
+                self.fitted = true;
+                None
+            }
+            Err(error) => Some(error.to_string()),
+        };
+        Ok(ModelFit {
+            held_out_r_squared,
+            refit_error,
+        })
+    }
+}
+
 /// Which estimator an on-policy method applies to the evaluation policy's own trajectories.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 enum OnPolicyEstimator {
@@ -442,7 +492,7 @@ enum OnPolicyEstimator {
 pub struct OnPolicy<O, A, P> {
     estimator: OnPolicyEstimator,
     behavior: P,
-    model: Option<Box<dyn LearnedModel<O, A>>>,
+    model: Option<DrModel<O, A>>,
     initial_state_draws: usize,
 }
 
@@ -462,7 +512,7 @@ impl<O, A, P: Clone> OnPolicy<O, A, P> {
         Self {
             estimator: OnPolicyEstimator::Dr,
             behavior: evaluation_policy.clone(),
-            model: Some(model),
+            model: Some(DrModel::new(model)),
             initial_state_draws: 0,
         }
     }
@@ -497,7 +547,7 @@ where
         context: &mut Context<'_, E, P>,
         iteration: usize,
     ) -> Result<IterationOutcome> {
-        let model = self.model.as_ref().map(|m| m.value_model());
+        let model = self.model.as_ref().map(|m| m.model.value_model());
         context.collect_batch(&self.behavior, model, self.initial_state_draws, iteration)?;
         let estimator = match self.estimator {
             OnPolicyEstimator::Mc => Estimator::Mc,
@@ -505,11 +555,10 @@ where
         };
         let values = estimator.per_trajectory_values(&context.batch.data)?;
         // The batch was estimated with a model of earlier batches only; now it may learn.
-        if let Some(model) = self.model.as_mut() {
-            let evaluated = context.collector.model_values(context.batch_size);
-            model.add_evaluated_batch(&context.batch.trajectories, &evaluated)?;
-            model.refit()?;
-        }
+        let model = match self.model.as_mut() {
+            Some(model) => Some(model.learn(context)?),
+            None => None,
+        };
         Ok(IterationOutcome {
             values,
             n_steps: context.batch.n_steps(),
@@ -519,6 +568,7 @@ where
             kl_divergence: Some(0.0),
             update: Update::Fixed,
             step: None,
+            model,
         })
     }
 

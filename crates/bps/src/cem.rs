@@ -140,6 +140,7 @@ where
             kl_divergence,
             update: Update::Frozen,
             step: None,
+            model: None,
         };
         if self.frozen {
             return Ok(outcome);

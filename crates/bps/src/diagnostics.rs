@@ -104,6 +104,9 @@ pub enum WarningKind {
     RefusedSteps,
     /// The run ended on a batch that could not be represented.
     NumericalOverflow,
+    /// A refit of DR's learned model failed; the model of the last successful refit was kept
+    /// (the estimate stays unbiased, the run reliable).
+    ModelRefitFailed,
 }
 
 /// One problem found in a run, with the first iteration where it was seen.
@@ -159,6 +162,7 @@ impl Diagnostics {
             .filter(|r| matches!(r.update, Update::Refused { .. }))
             .count();
         warnings.extend(refusal_warning(records, refused_steps));
+        warnings.extend(model_warning(records));
         let overflow = matches!(termination, Termination::NumericalOverflow { .. });
         if let Termination::NumericalOverflow { iteration, message } = termination {
             warnings.push(Warning {
@@ -187,6 +191,27 @@ impl Diagnostics {
             warnings,
         }
     }
+}
+
+/// One warning for the refits of DR's model that failed, at the first of them.
+fn model_warning(records: &[IterationRecord]) -> Option<Warning> {
+    let mut failed = records.iter().filter_map(|r| {
+        r.model_refit_error
+            .as_ref()
+            .map(|error| (r.iteration, error))
+    });
+    let (iteration, error) = failed.next()?;
+    let count = 1 + failed.count();
+    Some(Warning {
+        kind: WarningKind::ModelRefitFailed,
+        iteration: Some(iteration),
+        message: format!(
+            "iteration {iteration}: DR's model could not be refitted ({error}); the model of the \
+             last successful refit was kept ({count} failed refit{} in all): the estimate is \
+             still unbiased, but its variance may be higher",
+            if count == 1 { "" } else { "s" }
+        ),
+    })
 }
 
 /// The first batch that breaks each collapse criterion (effective sample size, dominant

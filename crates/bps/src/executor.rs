@@ -113,6 +113,16 @@ pub struct IterationRecord {
     pub effective_sample_size: f64,
     /// The largest share of this batch's importance weight carried by one trajectory.
     pub max_weight_share: f64,
+    /// DR methods with a learned model: the R² of the model this batch was estimated with
+    /// (fitted on earlier batches only) on this batch's returns-to-go, a held-out measure
+    /// ([`ope_core::OffPolicyData::model_r_squared`]); `None` without a model or before its
+    /// first successful refit.
+    #[serde(default)]
+    pub model_r_squared: Option<f64>,
+    /// DR methods: why the model's refit after this batch failed, when it did; the model of
+    /// the last successful refit was kept.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub model_refit_error: Option<String>,
 }
 
 /// Sees every iteration's record as it is made (for progress bars, logs, files).
@@ -374,6 +384,8 @@ where
             trust_radius: outcome.step.and_then(|s| s.radius),
             effective_sample_size: weights.effective_sample_size,
             max_weight_share: weights.max_weight_share,
+            model_r_squared: outcome.model.as_ref().and_then(|m| m.held_out_r_squared),
+            model_refit_error: outcome.model.and_then(|m| m.refit_error),
         })
     }
 

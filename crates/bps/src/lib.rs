@@ -57,7 +57,7 @@ pub use cem::{OracleCem, OracleCemConfig};
 pub use diagnostics::{CollapseCriteria, Diagnostics, Warning, WarningKind};
 pub use error::{Error, Result};
 pub use executor::{Executor, IterationRecord, Observer, Problem, RunReport, Termination};
-pub use method::{BehaviorSearch, Context, IterationOutcome, Update};
+pub use method::{BehaviorSearch, Context, IterationOutcome, ModelFit, Update};
 pub use unbiasedness::{UnbiasednessCheck, check_estimates, check_unbiasedness};
 pub use update::{
     NaturalConfig, Refusal, SgdConfig, StepReport, TrustRadius, UpdateConfig, UpdateRule,

@@ -110,6 +110,20 @@ pub struct IterationOutcome {
     pub update: Update,
     /// What the update rule did, for methods that have one.
     pub step: Option<StepReport>,
+    /// What the method's learned DR model did, for methods that have one.
+    pub model: Option<ModelFit>,
+}
+
+/// What a method's learned DR model did in an iteration.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct ModelFit {
+    /// The R² of the model the batch was estimated with on the batch's returns-to-go
+    /// ([`ope_core::OffPolicyData::model_r_squared`]): held out, since the model was fitted on
+    /// earlier batches only. `None` before the first successful refit.
+    pub held_out_r_squared: Option<f64>,
+    /// The error of the refit after the batch, when it failed (singular or ill-conditioned
+    /// normal equations, say): the model keeps the values of its last successful refit.
+    pub refit_error: Option<String>,
 }
 
 /// A behavior-search method: each iteration collects k trajectories with the current behavior

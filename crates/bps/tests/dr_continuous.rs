@@ -1,18 +1,28 @@
 //! DR on a small continuous problem whose value is worked out by hand, through bps' own
 //! collection: the start-state control variate keeps DR unbiased off-policy with a deliberately
-//! wrong v̂, replaces exactly DR's leading v̂(S₀) by the mean of v̂ over the documented
-//! independent draws, and removes the initial state's variance on-policy; on-policy DR's model
-//! is fitted on earlier batches only (a test that fails if the current batch leaks in).
+//! wrong v̂, and so does a deliberately wrong action-value model q̂; the control variate replaces
+//! exactly DR's leading v̂(S₀) by the mean of v̂ over the documented independent draws, and
+//! removes the initial state's variance on-policy; on-policy DR's model is fitted on earlier
+//! batches only (a test that fails if the current batch leaks in), each batch records that
+//! model's held-out R², and a failed refit keeps the last good model with a warning. Lemma 1's
+//! gradient of DR with q̂ equals a finite difference of E[DR²] computed by quadrature, and the
+//! collector's sampled gradient agrees with it.
 //!
 //! Statistical checks use fixed seeds, so they cannot flake; each states the confidence its
 //! bound would have for a fresh seed. Each test takes well under a second in the dev profile.
 
-use bps::collect::{Batch, BatchSpec, Collector, InitialStateDraws};
-use bps::{Executor, OnPolicy, Problem};
+use bps::collect::{Batch, BatchSpec, Collector, GradientRequest, InitialStateDraws};
+use bps::{Executor, OnPolicy, Problem, WarningKind};
+use ope_core::gradient::{BatchCoefficients, OnOverflow, mse_gradient_coefficients};
 use ope_core::seeding::rng_for;
 use ope_core::stats::Summary;
-use ope_core::{Environment, Estimator, Transition, ValueModel};
-use ope_models::{LearnedModel, RidgeStateValueModel, ValueRegressionConfig};
+use ope_core::{
+    DifferentiablePolicy, DoublyRobust, Environment, Estimator, OffPolicyStep, Policy, Step,
+    StepValues, Trajectory, Transition, UnbiasedEstimator, ValueModel,
+};
+use ope_models::{
+    LearnedModel, RidgeActionValueModel, RidgeStateValueModel, ValueRegressionConfig,
+};
 use ope_policies::{GaussianMlp, MlpConfig};
 use rand::{Rng, RngExt};
 
@@ -290,4 +300,470 @@ fn on_policy_dr_uses_a_model_fitted_on_earlier_batches_only() {
         (leaked_mean - honest).abs() > 1e-6,
         "{leaked_mean} {honest}"
     );
+}
+
+/// An action-value model for the Drift problem fitted on `n` behavior trajectories whose rewards
+/// were all raised by `shift` (0: an honest fit), seeded by `seed`.
+fn action_model(shift: f64, n: u64, seed: u64) -> RidgeActionValueModel {
+    let behavior = behavior_policy();
+    let mut workspace = ope_policies::MlpWorkspace::default();
+    let mut batch: Vec<_> = (0..n)
+        .map(|i| ope_core::rollout(&Drift, &behavior, &mut rng_for(seed, &[i]), &mut workspace))
+        .collect::<Result<_, _>>()
+        .unwrap();
+    for step in batch.iter_mut().flat_map(|h| h.steps.iter_mut()) {
+        step.reward += shift;
+    }
+    let config = ValueRegressionConfig::new(1, 2, 1.0)
+        .with_time_knots(2)
+        .with_ridge(1e-3);
+    let mut model = RidgeActionValueModel::new(config, evaluation_policy()).unwrap();
+    model.add_batch(&batch).unwrap();
+    model.refit().unwrap();
+    model
+}
+
+#[test]
+fn dr_with_a_wrong_action_value_model_is_unbiased_off_policy() {
+    // Fitted on rewards 5 too high: v̂ and q̂ are off by about 5 per step left, and q̂'s action
+    // terms are fitted too (q̂ ≠ v̂), with v̂ = E_πe q̂ by construction.
+    let wrong = action_model(5.0, 2000, 21);
+    assert!(wrong.value(&[0.0], 2) > TRUE_VALUE + 5.0);
+    let behavior = behavior_policy();
+    for draws in [0, 4] {
+        let values = dr_values(&collect(&behavior, &wrong, draws, 20_000));
+        let (mean, std_error) = mean_and_std_error(&values);
+        // Power: a bias of 0.4 (16% of the value) would be caught (measured 0.04–0.07).
+        assert!(std_error < 0.09, "M = {draws}: std error {std_error}");
+        assert!(
+            (mean - TRUE_VALUE).abs() < Z * std_error,
+            "DR with a wrong q̂ (M = {draws}) {mean} ± {std_error}, exact {TRUE_VALUE}"
+        );
+    }
+}
+
+/// The trapezoid rule on [−7, 7] with `n` nodes for an integral against the standard normal
+/// density: (node, weight). The integrands below are smooth and decay like a Gaussian (σb > σe
+/// bounds the ratios), for which the rule converges exponentially; the tails beyond ±7 carry
+/// under 10⁻¹¹ of the mass.
+fn normal_nodes(n: usize) -> Vec<(f64, f64)> {
+    let h = 14.0 / (n - 1) as f64;
+    (0..n)
+        .map(|i| {
+            let e = -7.0 + h * i as f64;
+            let end = if i == 0 || i == n - 1 { 0.5 } else { 1.0 };
+            (
+                e,
+                end * h * (-0.5 * e * e).exp() / (2.0 * std::f64::consts::PI).sqrt(),
+            )
+        })
+        .collect()
+}
+
+/// The trajectories of Drift from x₀ under `behavior` at every pair of quadrature nodes
+/// (a_t = μ(x_t) + σ ε_t), with their probabilities (x₀ fixed).
+fn quadrature_trajectories(
+    behavior: &GaussianMlp,
+    x0: f64,
+    nodes: &[(f64, f64)],
+) -> (Vec<Trajectory<[f64; 1], [f64; 1]>>, Vec<f64>) {
+    let [slope, intercept, log_std] = behavior.parameters() else {
+        unreachable!("a linear policy has three parameters")
+    };
+    let std = log_std.exp();
+    let mut workspace = ope_policies::MlpWorkspace::default();
+    let (mut trajectories, mut weights) = (Vec::new(), Vec::new());
+    for &(e0, w0) in nodes {
+        for &(e1, w1) in nodes {
+            let mut x = x0;
+            let mut steps = Vec::with_capacity(2);
+            for e in [e0, e1] {
+                let a = slope * x + intercept + std * e;
+                let log_prob = behavior.log_prob(&[x], &[a], &mut workspace);
+                let observation = [x];
+                x += a;
+                steps.push(Step {
+                    observation,
+                    action: [a],
+                    reward: x,
+                    behavior_log_prob: log_prob,
+                });
+            }
+            trajectories.push(Trajectory {
+                steps,
+                final_observation: Some([x]),
+                terminated: false,
+            });
+            weights.push(w0 * w1);
+        }
+    }
+    (trajectories, weights)
+}
+
+/// DR's inputs for `trajectories` against πe with `model`'s values (batched, as the collector
+/// computes them).
+fn dr_steps(
+    trajectories: &[Trajectory<[f64; 1], [f64; 1]>],
+    model: &dyn ValueModel<[f64; 1], [f64; 1]>,
+) -> Vec<Vec<OffPolicyStep>> {
+    let evaluation = evaluation_policy();
+    let mut workspace = ope_policies::MlpWorkspace::default();
+    let mut values = StepValues::default();
+    model.step_values(trajectories, 2, &mut values);
+    let mut index = 0;
+    trajectories
+        .iter()
+        .map(|h| {
+            h.steps
+                .iter()
+                .map(|step| {
+                    let target =
+                        evaluation.log_prob(&step.observation, &step.action, &mut workspace);
+                    let out = OffPolicyStep {
+                        reward: step.reward,
+                        log_ratio: target - step.behavior_log_prob,
+                        v_hat: values.v_hat[index],
+                        q_hat: values.q_hat[index],
+                    };
+                    index += 1;
+                    out
+                })
+                .collect()
+        })
+        .collect()
+}
+
+/// E[DR²] from x₀ under the linear policy with parameters θ, by quadrature.
+fn second_moment(
+    theta: &[f64],
+    x0: f64,
+    model: &RidgeActionValueModel,
+    nodes: &[(f64, f64)],
+) -> f64 {
+    let behavior =
+        GaussianMlp::from_parameters(evaluation_policy().config().clone(), theta.to_vec()).unwrap();
+    let (trajectories, weights) = quadrature_trajectories(&behavior, x0, nodes);
+    dr_steps(&trajectories, model)
+        .iter()
+        .zip(&weights)
+        .map(|(steps, w)| {
+            let dr = DoublyRobust.value(steps, 1.0);
+            w * dr * dr
+        })
+        .sum()
+}
+
+/// Lemma 1's E[Σ_i c_i ∇θ log πθ(A_i|S_i)] from x₀, by the same quadrature, the scores from
+/// the policy's weighted backward pass.
+fn lemma1_gradient(
+    theta: &[f64],
+    x0: f64,
+    model: &RidgeActionValueModel,
+    nodes: &[(f64, f64)],
+) -> Vec<f64> {
+    let behavior =
+        GaussianMlp::from_parameters(evaluation_policy().config().clone(), theta.to_vec()).unwrap();
+    let (trajectories, weights) = quadrature_trajectories(&behavior, x0, nodes);
+    let (mut observations, mut actions, mut step_weights) = (Vec::new(), Vec::new(), Vec::new());
+    for ((h, steps), w) in trajectories
+        .iter()
+        .zip(dr_steps(&trajectories, model))
+        .zip(&weights)
+    {
+        let mut c = vec![0.0; steps.len()];
+        mse_gradient_coefficients(&DoublyRobust, &steps, 1.0, &mut c);
+        for (step, c) in h.steps.iter().zip(c) {
+            observations.push(step.observation);
+            actions.push(step.action);
+            step_weights.push(w * c);
+        }
+    }
+    let mut grad = vec![0.0; theta.len()];
+    let mut workspace = ope_policies::MlpWorkspace::default();
+    behavior.add_weighted_grad_log_probs(
+        &observations,
+        &actions,
+        &step_weights,
+        &mut grad,
+        &mut workspace,
+    );
+    grad
+}
+
+#[test]
+fn lemma_1_with_the_action_value_model_matches_finite_differences_of_the_estimator() {
+    // DR with q̂ depends on θ only through the weights (q̂, v̂ are fitted on other data), so
+    // ∇ E_θ[DR²] = E_θ[Σ_i c_i ∇ log πθ(A_i|S_i)] with ope-core's DR coefficients: compared with a
+    // central difference (h = 10⁻⁵, truncation and rounding below 10⁻⁸ of the scale) of the
+    // same quadrature (41 × 41 nodes: its error is far below that), from two starts.
+    let model = action_model(0.0, 500, 31);
+    let nodes = normal_nodes(41);
+    let theta = behavior_policy().parameters().to_vec();
+    for x0 in [-0.8, 0.6] {
+        let analytic = lemma1_gradient(&theta, x0, &model, &nodes);
+        let h = 1e-5;
+        let finite: Vec<f64> = (0..theta.len())
+            .map(|k| {
+                let (mut plus, mut minus) = (theta.clone(), theta.clone());
+                plus[k] += h;
+                minus[k] -= h;
+                (second_moment(&plus, x0, &model, &nodes)
+                    - second_moment(&minus, x0, &model, &nodes))
+                    / (2.0 * h)
+            })
+            .collect();
+        let scale = finite.iter().fold(0.0f64, |m, g| m.max(g.abs()));
+        assert!(
+            scale > 0.01,
+            "the gradient is not trivially zero: {finite:?}"
+        );
+        for (k, (a, f)) in analytic.iter().zip(&finite).enumerate() {
+            assert!(
+                (a - f).abs() <= 1e-6 * scale,
+                "x₀ = {x0}, parameter {k}: Lemma 1 gives {a}, finite difference {f}"
+            );
+        }
+    }
+}
+
+#[test]
+fn the_collectors_dr_gradient_with_the_action_value_model_is_lemma_1s() {
+    // The mean of the collector's per-batch gradients (DR with q̂, no baseline) over 40 batches
+    // of 500 against Lemma 1's exact gradient with x₀ ~ U[−1, 1) integrated by Simpson's rule
+    // (11 starts; its error is below 10⁻³ of the scale): within 4 standard errors of the batch
+    // mean in every component (a two-sided normal bound a fresh seed would break with
+    // probability about 2·10⁻⁴ over the three).
+    let model = action_model(0.0, 500, 41);
+    let behavior = behavior_policy();
+    let theta = behavior.parameters().to_vec();
+    let nodes = normal_nodes(41);
+    let starts = 11;
+    let mut exact = vec![0.0; theta.len()];
+    for i in 0..starts {
+        let x0 = -1.0 + 2.0 * i as f64 / (starts - 1) as f64;
+        let simpson = match i {
+            0 => 1.0,
+            i if i == starts - 1 => 1.0,
+            i if i % 2 == 1 => 4.0,
+            _ => 2.0,
+        } / (3.0 * (starts - 1) as f64);
+        for (e, g) in exact
+            .iter_mut()
+            .zip(lemma1_gradient(&theta, x0, &model, &nodes))
+        {
+            *e += simpson * g;
+        }
+    }
+    let evaluation = evaluation_policy();
+    let mut collector = Collector::new(4);
+    let (mut batch, mut coefficients) = (Batch::new(), BatchCoefficients::default());
+    let k = 500;
+    let gradients: Vec<Vec<f64>> = (0..40u64)
+        .map(|i| {
+            let mut grad = vec![0.0; theta.len()];
+            let spec = BatchSpec {
+                environment: &Drift,
+                behavior: &behavior,
+                evaluation: &evaluation,
+                model: Some(&model),
+                initial_states: None,
+                n_trajectories: k,
+                seed: SEED,
+                stream: &[5, i],
+            };
+            let request = GradientRequest {
+                estimator: &DoublyRobust,
+                baseline: 0.0,
+                divisor: k as f64,
+                on_overflow: OnOverflow::Error,
+            };
+            collector
+                .collect_with_gradient(spec, &mut batch, request, &mut coefficients, &mut grad)
+                .unwrap();
+            grad
+        })
+        .collect();
+    for (p, e) in exact.iter().enumerate() {
+        let component: Vec<f64> = gradients.iter().map(|g| g[p]).collect();
+        let (mean, std_error) = mean_and_std_error(&component);
+        assert!(
+            (mean - e).abs() < Z * std_error,
+            "parameter {p}: sampled {mean} ± {std_error}, Lemma 1 {e}"
+        );
+    }
+}
+
+#[test]
+fn each_batch_records_the_held_out_r_squared_of_the_earlier_batches_model() {
+    let evaluation = evaluation_policy();
+    let (k, seed) = (300, 5);
+    let config = ValueRegressionConfig::new(1, 2, 1.0)
+        .with_time_knots(2)
+        .with_ridge(1e-3);
+    let fresh = || RidgeActionValueModel::new(config.clone(), evaluation.clone()).unwrap();
+    let problem = Problem {
+        environment: &Drift,
+        evaluation_policy: &evaluation,
+        batch_size: k,
+        seed,
+    };
+    let report = Executor::new(
+        problem,
+        OnPolicy::doubly_robust(&evaluation, Box::new(fresh())),
+        3,
+    )
+    .run()
+    .unwrap();
+    // Before the first refit there is no model to measure.
+    assert_eq!(report.records[0].model_r_squared, None);
+    // Batch 1 by hand, with the model of batch 0, and its R² computed here from scratch.
+    let batch = |i: u64, model: &RidgeActionValueModel| {
+        let mut batch = Batch::new();
+        let spec = BatchSpec {
+            environment: &Drift,
+            behavior: &evaluation,
+            evaluation: &evaluation,
+            model: Some(model),
+            initial_states: None,
+            n_trajectories: k,
+            seed,
+            stream: &[0, i],
+        };
+        Collector::new(8).collect(spec, &mut batch).unwrap();
+        batch
+    };
+    let mut model = fresh();
+    model.add_batch(&batch(0, &model).trajectories).unwrap();
+    model.refit().unwrap();
+    let second = batch(1, &model);
+    let (mut targets, mut predictions) = (Vec::new(), Vec::new());
+    for h in &second.trajectories {
+        let to_go = h.returns_to_go(1.0);
+        for (t, (step, g)) in h.steps.iter().zip(to_go).enumerate() {
+            targets.push(g);
+            predictions.push(model.action_value(&step.observation, &step.action, 2 - t));
+        }
+    }
+    let mean = targets.iter().sum::<f64>() / targets.len() as f64;
+    let total: f64 = targets.iter().map(|g| (g - mean) * (g - mean)).sum();
+    let residual: f64 = targets
+        .iter()
+        .zip(&predictions)
+        .map(|(g, p)| (g - p) * (g - p))
+        .sum();
+    let by_hand = 1.0 - residual / total;
+    let recorded = report.records[1].model_r_squared.unwrap();
+    assert!(
+        (recorded - by_hand).abs() < 1e-9,
+        "{recorded} against {by_hand}"
+    );
+    // The action terms explain part of the returns-to-go the start state does not.
+    assert!(by_hand > 0.3, "{by_hand}");
+    assert!(report.records[2].model_r_squared.is_some());
+    assert!(report.diagnostics.warnings.is_empty());
+}
+
+/// A learned model whose refits fail from the `fail_from`-th call on, as an ill-conditioned
+/// fit does: the model keeps the values of its last successful refit.
+struct FailingRefits {
+    inner: RidgeStateValueModel,
+    refits: usize,
+    fail_from: usize,
+}
+
+impl LearnedModel<[f64; 1], [f64; 1]> for FailingRefits {
+    fn add_batch(
+        &mut self,
+        trajectories: &[Trajectory<[f64; 1], [f64; 1]>],
+    ) -> ope_models::Result<()> {
+        LearnedModel::add_batch(&mut self.inner, trajectories)
+    }
+    fn refit(&mut self) -> ope_models::Result<()> {
+        self.refits += 1;
+        if self.refits >= self.fail_from {
+            return Err(ope_models::Error::IllConditioned {
+                reason: "a test".into(),
+            });
+        }
+        self.inner.refit()
+    }
+    fn value_model(&self) -> &dyn ValueModel<[f64; 1], [f64; 1]> {
+        &self.inner
+    }
+}
+
+#[test]
+fn a_failed_refit_keeps_the_last_good_model_with_a_warning() {
+    let evaluation = evaluation_policy();
+    let (k, seed, draws) = (200, 9, 4);
+    let problem = Problem {
+        environment: &Drift,
+        evaluation_policy: &evaluation,
+        batch_size: k,
+        seed,
+    };
+    let failing = FailingRefits {
+        inner: ridge_model(),
+        refits: 0,
+        fail_from: 2,
+    };
+    let method =
+        OnPolicy::doubly_robust(&evaluation, Box::new(failing)).with_initial_state_draws(draws);
+    let report = Executor::new(problem, method, 4).run().unwrap();
+    // The run went on: refits 2, 3, 4 failed and every later batch used the model of batch 0.
+    assert_eq!(report.records.len(), 4);
+    assert!(report.records[0].model_refit_error.is_none());
+    for record in &report.records[1..] {
+        assert!(
+            record
+                .model_refit_error
+                .as_deref()
+                .unwrap()
+                .contains("a test")
+        );
+        assert!(record.estimate.is_finite());
+    }
+    let warnings: Vec<_> = report
+        .diagnostics
+        .warnings
+        .iter()
+        .filter(|w| w.kind == WarningKind::ModelRefitFailed)
+        .collect();
+    assert_eq!(warnings.len(), 1);
+    assert_eq!(warnings[0].iteration, Some(1));
+    assert!(
+        warnings[0].message.contains("3 failed refits"),
+        "{}",
+        warnings[0].message
+    );
+    assert!(
+        report.diagnostics.reliable,
+        "a kept model does not bias the estimate"
+    );
+    // Batch 3 by hand with the model fitted on batch 0 alone.
+    let mut model = ridge_model();
+    let collect_batch = |i: u64, model: &RidgeStateValueModel| {
+        let mut batch = Batch::new();
+        let spec = BatchSpec {
+            environment: &Drift,
+            behavior: &evaluation,
+            evaluation: &evaluation,
+            model: Some(model),
+            initial_states: Some(InitialStateDraws {
+                draws,
+                stream: &[3, i],
+            }),
+            n_trajectories: k,
+            seed,
+            stream: &[0, i],
+        };
+        Collector::new(8).collect(spec, &mut batch).unwrap();
+        batch
+    };
+    let first = collect_batch(0, &model);
+    LearnedModel::add_batch(&mut model, &first.trajectories).unwrap();
+    model.refit().unwrap();
+    let values = dr_values(&collect_batch(3, &model));
+    let mean = values.iter().sum::<f64>() / values.len() as f64;
+    assert!((report.records[3].batch_mean - mean).abs() < 1e-12);
 }

@@ -95,13 +95,22 @@ impl<O, A> Trajectory<O, A> {
     /// [`Trajectory::returns_to_go`] into a reused buffer (cleared first), computed backwards
     /// as G_t = R_t + γ G_{t+1} with G_T = 0.
     pub fn returns_to_go_into(&self, discount: f64, to_go: &mut Vec<f64>) {
-        to_go.clear();
-        to_go.resize(self.steps.len(), 0.0);
-        let mut running = 0.0;
-        for (g, step) in to_go.iter_mut().zip(&self.steps).rev() {
-            running = step.reward + discount * running;
-            *g = running;
-        }
+        returns_to_go_of(self.steps.iter().map(|step| step.reward), discount, to_go);
+    }
+}
+
+/// The returns-to-go G_t = R_t + γ G_{t+1} (G_T = 0) of a sequence of rewards, into a reused
+/// buffer (cleared first): [`Trajectory::returns_to_go_into`] and the estimators' data share it.
+pub(crate) fn returns_to_go_of<I>(rewards: I, discount: f64, to_go: &mut Vec<f64>)
+where
+    I: DoubleEndedIterator<Item = f64> + ExactSizeIterator,
+{
+    to_go.clear();
+    to_go.resize(rewards.len(), 0.0);
+    let mut running = 0.0;
+    for (g, reward) in to_go.iter_mut().zip(rewards).rev() {
+        running = reward + discount * running;
+        *g = running;
     }
 }
 

@@ -242,6 +242,53 @@ impl OffPolicyData {
         Ok(())
     }
 
+    /// How well the model values predict the returns-to-go of these steps: the pooled
+    /// R² = 1 − Σ (G_t − q̂_t)² / Σ (G_t − Ḡ)² over every step of every trajectory, with
+    /// G_t = Σ_{t'≥t} γ^{t'−t} R_{t'} and Ḡ their mean. q̂(S_t, A_t) is the model's prediction
+    /// of G_t (for a state-only model q̂ = v̂). For a model fitted on earlier data this is a
+    /// held-out measure: 1 for perfect predictions, 0 for predicting the mean, negative for
+    /// worse. `None` without steps or when every G_t is the same.
+    ///
+    /// ```
+    /// use ope_core::{OffPolicyData, OffPolicyStep};
+    /// let step = |reward, q_hat| OffPolicyStep { reward, log_ratio: 0.0, v_hat: q_hat, q_hat };
+    /// let mut data = OffPolicyData::new(1.0)?;
+    /// // G = (3, 2) and (1): predictions (3, 1) and (1) miss one step by 1.
+    /// data.push([step(1.0, 3.0), step(2.0, 1.0)])?;
+    /// data.push([step(1.0, 1.0)])?;
+    /// // Ḡ = 2, Σ (G − Ḡ)² = 2, Σ (G − q̂)² = 1.
+    /// assert_eq!(data.model_r_squared(), Some(0.5));
+    /// # Ok::<(), ope_core::Error>(())
+    /// ```
+    pub fn model_r_squared(&self) -> Option<f64> {
+        let mut to_go = Vec::new();
+        // Two passes: the mean of G, then the squares about it (no cancellation).
+        let mut pass = |mut f: Box<dyn FnMut(f64, f64) + '_>| {
+            for steps in self.trajectories() {
+                let rewards = steps.iter().map(|step| step.reward);
+                crate::data::returns_to_go_of(rewards, self.discount, &mut to_go);
+                for (&g, step) in to_go.iter().zip(steps) {
+                    f(g, step.q_hat);
+                }
+            }
+        };
+        let (mut n, mut sum) = (0usize, 0.0);
+        pass(Box::new(|g, _| {
+            n += 1;
+            sum += g;
+        }));
+        if n == 0 {
+            return None;
+        }
+        let mean = sum / n as f64;
+        let (mut total, mut residual) = (0.0, 0.0);
+        pass(Box::new(|g, q_hat| {
+            total += (g - mean) * (g - mean);
+            residual += (g - q_hat) * (g - q_hat);
+        }));
+        (total > 0.0).then(|| 1.0 - residual / total)
+    }
+
     /// Appends a logged trajectory, with log-ratios from the evaluation policy and no model.
     pub fn push_logged<O, A, P>(
         &mut self,

@@ -566,3 +566,171 @@ fn a_batch_added_without_refit_changes_nothing_until_the_refit() {
     }
     assert!(!state_model.needs_refit() && !action_model.needs_refit());
 }
+
+/// Both models, fitted on the same behavior data.
+fn fitted_models(seed: u64) -> (RidgeStateValueModel, RidgeActionValueModel) {
+    let batch = trajectories(&behavior_policy(), seed, 300);
+    let mut state = RidgeStateValueModel::new(config()).unwrap();
+    state.add_batch(&batch).unwrap();
+    state.refit().unwrap();
+    let mut action = RidgeActionValueModel::new(config(), evaluation_policy()).unwrap();
+    action.add_batch(&batch).unwrap();
+    action.refit().unwrap();
+    (state, action)
+}
+
+#[test]
+fn batched_values_are_the_per_step_values() {
+    // The batched methods compute the features of all rows at once and take the dot products
+    // in another order than one call per step: equal to rounding (1e-12 relative).
+    let (state, action) = fitted_models(61);
+    let batch = trajectories(&behavior_policy(), 62, 40);
+    let models: [&dyn ValueModel<[f64; 1], [f64; 1]>; 2] = [&state, &action];
+    for model in models {
+        let mut values = ope_core::StepValues::default();
+        model.step_values(&batch, HORIZON, &mut values);
+        let steps: Vec<_> = batch
+            .iter()
+            .flat_map(|h| h.steps.iter().enumerate())
+            .collect();
+        assert_eq!(values.v_hat.len(), steps.len());
+        for (i, (t, step)) in steps.iter().enumerate() {
+            let k = HORIZON - t;
+            let v = model.state_value(&step.observation, k);
+            let q = model.action_value(&step.observation, &step.action, k);
+            assert!(
+                (values.v_hat[i] - v).abs() <= 1e-12 * (1.0 + v.abs()),
+                "v̂ {i}"
+            );
+            assert!(
+                (values.q_hat[i] - q).abs() <= 1e-12 * (1.0 + q.abs()),
+                "q̂ {i}"
+            );
+        }
+        let starts: Vec<[f64; 1]> = batch.iter().map(|h| h.steps[0].observation).collect();
+        let mut at_start = Vec::new();
+        model.state_values(&starts, HORIZON, &mut at_start);
+        for (o, v) in starts.iter().zip(&at_start) {
+            let expected = model.state_value(o, HORIZON);
+            assert!((v - expected).abs() <= 1e-12 * (1.0 + expected.abs()));
+        }
+    }
+    // The action terms matter: q̂ differs from v̂ somewhere.
+    let mut values = ope_core::StepValues::default();
+    ValueModel::step_values(&action, &batch, HORIZON, &mut values);
+    assert!(
+        values
+            .v_hat
+            .iter()
+            .zip(&values.q_hat)
+            .any(|(v, q)| (v - q).abs() > 1e-3)
+    );
+}
+
+#[test]
+fn fitting_reuses_the_evaluated_rows_only_for_the_same_steps() {
+    let (state, action) = fitted_models(71);
+    check_reuse(state);
+    check_reuse(action);
+}
+
+/// add_evaluated_batch with the rows `model` kept when it evaluated a batch: the fit of
+/// add_batch when they belong to the batch, and nothing reused when they do not.
+fn check_reuse<M>(model: M)
+where
+    M: ope_models::LearnedModel<[f64; 1], [f64; 1]> + Clone,
+{
+    let evaluated_batch = trajectories(&behavior_policy(), 72, 200);
+    // The same numbers of steps, other observations and actions.
+    let other_batch = trajectories(&behavior_policy(), 73, 200);
+    let fit = |batch: &[Trajectory<[f64; 1], [f64; 1]>], evaluated: &[&ope_core::StepValues]| {
+        let mut model = model.clone();
+        model.add_evaluated_batch(batch, evaluated).unwrap();
+        model.refit().unwrap();
+        [-1.0, 0.0, 1.3]
+            .iter()
+            .flat_map(|x| (1..=HORIZON).map(|k| model.value_model().action_value(&[*x], &[0.4], k)))
+            .collect::<Vec<f64>>()
+    };
+    let close = |a: &[f64], b: &[f64]| {
+        a.iter()
+            .zip(b)
+            .all(|(x, y)| (x - y).abs() <= 1e-9 * (1.0 + y.abs()))
+    };
+    // The rows kept by evaluating two runs of the batch, as a collector's chunks do.
+    let (first, second) = evaluated_batch.split_at(120);
+    let mut runs = [
+        ope_core::StepValues::default(),
+        ope_core::StepValues::default(),
+    ];
+    model
+        .value_model()
+        .step_values(first, HORIZON, &mut runs[0]);
+    model
+        .value_model()
+        .step_values(second, HORIZON, &mut runs[1]);
+    assert!(runs.iter().all(|r| r.scratch.is_some()));
+    let evaluated = [&runs[0], &runs[1]];
+    // Reused rows are the rows add_batch computes: the fit agrees to rounding (the two runs
+    // are summed as two blocks).
+    let reused = fit(&evaluated_batch, &evaluated);
+    assert!(close(&reused, &fit(&evaluated_batch, &[])));
+    // Offered for other steps, the kept rows are not used: the fit is other_batch's.
+    let other = fit(&other_batch, &evaluated);
+    assert!(close(&other, &fit(&other_batch, &[])));
+    assert!(!close(&other, &reused), "the two batches fit differently");
+    // Runs that do not cover the batch (the second left out) are not used either.
+    assert!(close(&fit(&evaluated_batch, &evaluated[..1]), &reused));
+}
+
+#[test]
+fn an_ill_conditioned_refit_is_an_error_and_keeps_the_last_fit() {
+    // λ > 0 but tiny, and every observation the same point: the normal equations are singular
+    // to rounding, which Cholesky cannot solve to the residual check.
+    let config = ValueRegressionConfig::new(1, 2, 1.0)
+        .with_fourier_features(6, 1.0)
+        .with_time_knots(2)
+        .with_ridge(1e-300);
+    let batch = |reward: f64| -> Vec<Trajectory<[f64; 1], [f64; 1]>> {
+        (0..50)
+            .map(|i| Trajectory {
+                steps: (0..2)
+                    .map(|_| Step {
+                        observation: [0.3 + 1e-3 * (i % 2) as f64],
+                        action: [0.0],
+                        reward,
+                        behavior_log_prob: 0.0,
+                    })
+                    .collect(),
+                final_observation: None,
+                terminated: false,
+            })
+            .collect()
+    };
+    let mut model = RidgeStateValueModel::new(config.clone().with_ridge(1.0)).unwrap();
+    model.add_batch(&batch(1.0)).unwrap();
+    model.refit().unwrap();
+    let good = model.clone();
+    // The same data under the tiny ridge: the refit fails and the values stay the last fit's.
+    let mut singular = RidgeStateValueModel::new(config).unwrap();
+    singular.add_batch(&batch(1.0)).unwrap();
+    match singular.refit() {
+        Err(ope_models::Error::IllConditioned { .. }) => {}
+        other => panic!("expected an ill-conditioned refit, got {other:?}"),
+    }
+    assert!(singular.coefficients().is_none(), "no fit was made");
+    assert_eq!(singular.value(&[0.3], 2), 0.0);
+    // A model with a good fit keeps it when a later refit fails.
+    let mut parts: ope_models::RidgeStateValueModel = good.clone();
+    let json = serde_json::to_value(&parts).unwrap();
+    let mut tiny = json.clone();
+    tiny["config"]["ridge"] = serde_json::json!(1e-300);
+    parts = serde_json::from_value(tiny).unwrap();
+    parts.add_batch(&batch(1.0)).unwrap();
+    assert!(matches!(
+        parts.refit(),
+        Err(ope_models::Error::IllConditioned { .. })
+    ));
+    assert_eq!(parts.coefficients(), good.coefficients());
+    assert_eq!(parts.value(&[0.3], 2), good.value(&[0.3], 2));
+}

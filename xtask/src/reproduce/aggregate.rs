@@ -60,6 +60,11 @@ pub(crate) struct MethodResults {
     /// Per iteration: the mean over trials of KL(πe ‖ πb) over visited states, when the policy
     /// class has it.
     pub(crate) mean_kl_divergence: Vec<Option<f64>>,
+    /// DR methods with a learned model, per iteration: the mean over trials of the held-out R²
+    /// of the model the batch was estimated with on the batch's returns-to-go; `null` before
+    /// the first refit and for other methods.
+    #[serde(default)]
+    pub(crate) mean_model_r_squared: Vec<Option<f64>>,
 }
 
 /// The aggregated results of one experiment: the content of `results.json`.
@@ -182,6 +187,7 @@ pub(crate) fn aggregate(
             unreliable_trials: records.iter().filter(|r| !r.reliable).count(),
             refused_steps: records.iter().map(|r| r.refused_steps).sum(),
             mean_kl_divergence: Vec::with_capacity(iterations),
+            mean_model_r_squared: Vec::with_capacity(iterations),
         };
         let paired_mc = mc.filter(|mc| mc.len() == records.len());
         per_trajectory(&mut results, records, paired_mc, truth, iterations);
@@ -210,6 +216,13 @@ pub(crate) fn aggregate(
             results
                 .mean_uncentered_variance
                 .push(variances.iter().sum::<f64>() / variances.len().max(1) as f64);
+            let fits: Vec<f64> = records
+                .iter()
+                .filter_map(|r| r.model_r_squared.get(i).copied().flatten())
+                .collect();
+            results
+                .mean_model_r_squared
+                .push((!fits.is_empty()).then(|| fits.iter().sum::<f64>() / fits.len() as f64));
         }
         for record in records {
             *results
@@ -357,6 +370,7 @@ mod tests {
             reliable: true,
             refused_steps: 0,
             warnings: Vec::new(),
+            model_r_squared: vec![None; estimates.len()],
         }
     }
 

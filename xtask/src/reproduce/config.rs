@@ -3,7 +3,8 @@
 
 use bps::UpdateConfig;
 pub(crate) use bps_cli::search::{
-    MethodKind, batch_size, default_initial_state_draws, default_step_size, default_update,
+    MethodKind, ValueModelKind, batch_size, default_initial_state_draws, default_step_size,
+    default_update, default_value_model,
 };
 use serde::{Deserialize, Serialize};
 
@@ -201,21 +202,31 @@ fn sweep_methods(domain: Domain) -> Vec<Method> {
     methods
 }
 
-/// DR-BPG with the domain's default rule for per-decision estimators and `initial_state_draws`
-/// initial states per trajectory for the start-state control variate (0 = off).
-fn dr_bpg(domain: Domain, policy: &str, initial_state_draws: usize) -> MethodKind {
+/// DR-BPG with the domain's default rule for per-decision estimators, `initial_state_draws`
+/// initial states per trajectory for the start-state control variate (0 = off) and the value
+/// model `model` (`None` on the gridworlds).
+fn dr_bpg(
+    domain: Domain,
+    policy: &str,
+    initial_state_draws: usize,
+    model: Option<ValueModelKind>,
+) -> MethodKind {
     MethodKind::DrBpg {
         update: default_update(domain, policy, true),
         initial_state_draws,
+        model,
     }
 }
 
 /// The methods of a comparison experiment on `domain` with `policy`: MC, BPG with the default
 /// rule, BPG with the other rule ([`other_update`]), and the domain's other methods
 /// (Oracle-CEM on the 4x4 gridworld; on-policy DR, DR-BPG and PDIS-BPG on the stochastic
-/// gridworld; on the continuous domains on-policy DR and DR-BPG with the start-state control
-/// variate (SPEC §3.12) and DR-BPG without it, `dr-bpg-plain`, whose MSE cannot go below the
-/// initial state's share; on-policy DR without it is Monte Carlo to rounding and is not run).
+/// gridworld; on the continuous domains, with the default (action-value) model, on-policy DR
+/// and DR-BPG with the start-state control variate (SPEC §3.12) and DR-BPG without it,
+/// `dr-bpg-plain`, whose MSE cannot go below the initial state's share; and with the state-value
+/// model, on-policy DR and DR-BPG with the control variate, `dr-state` and `dr-bpg-state`, to
+/// show what the action terms add: on-policy state-only DR without it is Monte Carlo to rounding
+/// and is not run).
 fn comparison_methods(domain: Domain, policy: &str) -> Vec<Method> {
     let mut methods = vec![
         Method::new("mc", MethodKind::Mc),
@@ -237,23 +248,34 @@ fn comparison_methods(domain: Domain, policy: &str) -> Vec<Method> {
                     "dr",
                     MethodKind::Dr {
                         initial_state_draws: 0,
+                        model: None,
                     },
                 ),
-                Method::new("dr-bpg", dr_bpg(domain, policy, 0)),
+                Method::new("dr-bpg", dr_bpg(domain, policy, 0, None)),
                 Method::new("pdis-bpg", MethodKind::PdisBpg { update }),
             ]);
         }
         Domain::CartPoleSwingUp | Domain::Acrobot => {
             let draws = default_initial_state_draws(domain);
+            let (model, state) = (default_value_model(domain), Some(ValueModelKind::State));
             methods.extend([
                 Method::new(
                     "dr",
                     MethodKind::Dr {
                         initial_state_draws: draws,
+                        model,
                     },
                 ),
-                Method::new("dr-bpg", dr_bpg(domain, policy, draws)),
-                Method::new("dr-bpg-plain", dr_bpg(domain, policy, 0)),
+                Method::new("dr-bpg", dr_bpg(domain, policy, draws, model)),
+                Method::new("dr-bpg-plain", dr_bpg(domain, policy, 0, model)),
+                Method::new(
+                    "dr-state",
+                    MethodKind::Dr {
+                        initial_state_draws: draws,
+                        model: state,
+                    },
+                ),
+                Method::new("dr-bpg-state", dr_bpg(domain, policy, draws, state)),
             ]);
         }
     }
@@ -313,10 +335,15 @@ pub(crate) fn experiments(profile: Profile, seed: u64) -> Vec<Experiment> {
         let policy = default_policy(domain);
         let update = default_update(domain, policy, false);
         let mut methods = vec![Method::new("bpg", MethodKind::Bpg { update })];
-        // DR-BPG's model and control variate must not bias it either (SPEC §3.12).
+        // DR-BPG's models and control variate must not bias it either (SPEC §3.12).
         if !domain.is_tabular() {
             let draws = default_initial_state_draws(domain);
-            methods.push(Method::new("dr-bpg", dr_bpg(domain, policy, draws)));
+            let model = default_value_model(domain);
+            methods.push(Method::new("dr-bpg", dr_bpg(domain, policy, draws, model)));
+            methods.push(Method::new(
+                "dr-bpg-state",
+                dr_bpg(domain, policy, draws, Some(ValueModelKind::State)),
+            ));
         }
         list.push(experiment(
             format!("unbiasedness-{}", domain.name()),

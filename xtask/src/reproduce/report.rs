@@ -102,22 +102,28 @@ fn terminations(m: &MethodResults) -> String {
 /// The update rule of a method, as in `bps bpg` (`sgd(α=1e-4)`, `natural(κ=0.01)`), or
 /// "—" for a method without one.
 fn rule(kind: &MethodKind) -> String {
-    let control = |draws: usize| {
+    let control = |draws: usize, model: Option<super::config::ValueModelKind>| {
+        let mut text = model
+            .map(|m| format!(", {} model", m.name()))
+            .unwrap_or_default();
         if draws > 0 {
-            format!(", start-state CV M={draws}")
-        } else {
-            String::new()
+            text.push_str(&format!(", start-state CV M={draws}"));
         }
+        text
     };
     match *kind {
         MethodKind::Bpg { update } | MethodKind::PdisBpg { update } => update.to_string(),
         MethodKind::DrBpg {
             update,
             initial_state_draws,
-        } => format!("{update}{}", control(initial_state_draws)),
+            model,
+        } => format!("{update}{}", control(initial_state_draws, model)),
         MethodKind::Dr {
             initial_state_draws,
-        } if initial_state_draws > 0 => format!("—{}", control(initial_state_draws)),
+            model,
+        } if initial_state_draws > 0 || model.is_some() => {
+            format!("—{}", control(initial_state_draws, model))
+        }
         _ => "—".into(),
     }
 }
@@ -292,6 +298,10 @@ fn comparison_section(results: &Results, text: &mut String) {
     if let Some(share) = &results.initial_state {
         text.push('\n');
         text.push_str(&initial_state_paragraph(results, share));
+    }
+    if let Some(fits) = model_fit_paragraph(results) {
+        text.push('\n');
+        text.push_str(&fits);
     }
     if let Some(exact) = &results.exact {
         text.push('\n');
@@ -507,6 +517,26 @@ fn initial_state_paragraph(results: &Results, share: &ope_envs::InitialStateShar
     text.pop();
     text.push_str(".\n");
     text
+}
+
+/// How well each DR method's model, fitted on earlier batches, predicted the next batch's
+/// returns-to-go (the held-out R², mean over trials), after the first refit and at the end.
+fn model_fit_paragraph(results: &Results) -> Option<String> {
+    let mut text = String::from(
+        "**The value models' fit.** Held-out R² of the model each batch was estimated with (fitted on earlier batches only) on that batch's returns-to-go, mean over trials, after the first refit → at the last iteration:",
+    );
+    let mut any = false;
+    for key in &results.method_order {
+        let fits = &results.methods[key].mean_model_r_squared;
+        let mut known = fits.iter().flatten();
+        if let (Some(first), Some(last)) = (known.next(), fits.iter().flatten().last()) {
+            any = true;
+            let _ = write!(text, " {key} {} → {};", sig(*first), sig(*last));
+        }
+    }
+    text.pop();
+    text.push_str(".\n");
+    any.then_some(text)
 }
 
 fn exact_paragraph(results: &Results, exact: &super::run::ExactBaselines) -> String {

@@ -53,6 +53,11 @@ pub(crate) struct TrialRecord {
     pub(crate) refused_steps: usize,
     /// The diagnostics' warnings, in words.
     pub(crate) warnings: Vec<String>,
+    /// DR methods with a learned model, at each iteration: the held-out R² of the model the
+    /// batch was estimated with on the batch's returns-to-go (`None` before the first refit and
+    /// for other methods).
+    #[serde(default)]
+    pub(crate) model_r_squared: Vec<Option<f64>>,
 }
 
 /// The ground truth ρ(πe) with its standard error (0 when exact).
@@ -213,6 +218,7 @@ pub(crate) fn run_trial(
             .iter()
             .map(|w| w.message.clone())
             .collect(),
+        model_r_squared: report.records.iter().map(|r| r.model_r_squared).collect(),
     })
 }
 

@@ -28,7 +28,7 @@ use super::config::{Experiment, Method, fnv1a, trial_seed};
 use super::run::TrialRecord;
 
 /// The version of the trial-file format; bump it when [`TrialRecord`] changes meaning.
-const TRIAL_FORMAT: u32 = 2;
+const TRIAL_FORMAT: u32 = 3;
 
 /// xtask's source files (below `xtask/`) whose code decides a trial's numbers: the experiments'
 /// definitions, the trial runner and the loading of domains and policies. They are hashed into

@@ -438,7 +438,7 @@ impl ObservationFeatures {
         debug_assert!(stride >= self.width());
         let offset = &standardisation.offset;
         let mut rows = rows.chunks_exact_mut(stride);
-        super::cosine::with_simd(
+        super::kernels::with_simd(
             #[inline(always)]
             || {
                 for o in observations {
@@ -470,7 +470,7 @@ impl ObservationFeatures {
                             *argument += w * z;
                         }
                     }
-                    super::cosine::sqrt2_cos_in_place(arguments);
+                    super::kernels::sqrt2_cos_in_place(arguments);
                 }
             },
         )

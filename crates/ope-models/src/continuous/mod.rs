@@ -25,8 +25,8 @@
 //! reset.
 
 mod action_value;
-mod cosine;
 mod features;
+mod kernels;
 mod regression;
 mod rows;
 mod state_value;

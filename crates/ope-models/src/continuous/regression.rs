@@ -59,8 +59,8 @@ impl SufficientStatistics {
     }
 
     /// Adds `rows` (n × q row-major) with targets `y` (n) to the statistics of k steps left.
-    /// S_k is symmetric: faer computes its lower triangle (half the products) and the upper
-    /// one is mirrored from it, so the stored matrix is exactly symmetric.
+    /// S_k is symmetric: faer adds to its lower triangle only (half the products), and
+    /// [`SufficientStatistics::mirror`] must then copy it to the upper one.
     fn add(&mut self, steps_left: usize, rows: &[f64], y: &[f64]) {
         let (q, n) = (self.width, y.len());
         let k = steps_left - 1;
@@ -77,12 +77,6 @@ impl SufficientStatistics {
             1.0,
             Par::Seq,
         );
-        // Column c's entries below the diagonal become row c's entries right of it.
-        for c in 0..q {
-            for r in c + 1..q {
-                gram[r * q + c] = gram[c * q + r];
-            }
-        }
         matmul(
             MatMut::from_column_major_slice_mut(&mut self.moment[k * q..(k + 1) * q], q, 1),
             Accum::Add,
@@ -95,6 +89,19 @@ impl SufficientStatistics {
         for &target in y {
             self.target_sums[k] += target;
             self.target_squares[k] += target * target;
+        }
+    }
+
+    /// Makes S_k exactly symmetric after [`SufficientStatistics::add`]: its lower triangle
+    /// (column-major: column c below the diagonal) copied to the upper one.
+    fn mirror(&mut self, steps_left: usize) {
+        let q = self.width;
+        let k = steps_left - 1;
+        let gram = &mut self.gram[k * q * q..(k + 1) * q * q];
+        for c in 0..q {
+            for r in c + 1..q {
+                gram[r * q + c] = gram[c * q + r];
+            }
         }
     }
 
@@ -328,6 +335,7 @@ impl Regression {
                 });
                 assert_eq!(used, targets.len(), "one row per step with k steps left");
             }
+            statistics.mirror(steps_left);
         }
         self.n_trajectories += trajectories.len() as u64;
         self.needs_refit = true;
@@ -357,15 +365,20 @@ impl Regression {
                 }
                 for &(j2, w2) in active.iter().filter(|(_, w)| *w != 0.0) {
                     let w = w1 * w2;
-                    for c in 0..q {
-                        let column = (j2 * q + c) * p + j1 * q;
-                        for (g, src) in gram[column..column + q]
-                            .iter_mut()
-                            .zip(&s[c * q..(c + 1) * q])
-                        {
-                            *g += w * src;
-                        }
-                    }
+                    super::kernels::with_simd(
+                        #[inline(always)]
+                        || {
+                            for c in 0..q {
+                                let column = (j2 * q + c) * p + j1 * q;
+                                for (g, src) in gram[column..column + q]
+                                    .iter_mut()
+                                    .zip(&s[c * q..(c + 1) * q])
+                                {
+                                    *g += w * src;
+                                }
+                            }
+                        },
+                    );
                 }
             }
         }
@@ -460,7 +473,7 @@ impl Regression {
             let psi = &mut psi[..block.len() * w];
             self.features
                 .write_rows(block.iter().map(AsRef::as_ref), w, psi);
-            super::cosine::with_simd(
+            super::kernels::with_simd(
                 #[inline(always)]
                 || {
                     values.extend(

@@ -138,7 +138,7 @@ impl FeatureRows {
                 }
             }
             let (psi, standardised) = (&self.psi, &self.standardised);
-            super::cosine::with_simd(
+            super::kernels::with_simd(
                 #[inline(always)]
                 || {
                     for (r, &(_, t, index)) in rows.iter().enumerate() {
@@ -281,5 +281,92 @@ impl StepHash {
         }
         // The length too, so that [a, b] then [] differs from [a] then [b].
         self.0 = (self.0 ^ values.len() as u64).wrapping_mul(0xc4ce_b9fe_1a85_ec53);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use ope_core::Step;
+
+    use super::*;
+    use crate::{ObservationScaling, Standardisation, ValueRegressionConfig};
+
+    fn batch(offset: f64) -> Vec<Trajectory<[f64; 2], [f64; 1]>> {
+        (0..5)
+            .map(|j| Trajectory {
+                steps: (0..1 + j % 3)
+                    .map(|t| Step {
+                        observation: [offset + j as f64, t as f64],
+                        action: [0.1 * t as f64],
+                        reward: 1.0,
+                        behavior_log_prob: 0.0,
+                    })
+                    .collect(),
+                final_observation: None,
+                terminated: true,
+            })
+            .collect()
+    }
+
+    /// Rows kept for a batch in two runs are found for exactly that batch, laid out time step
+    /// by time step, and refused for other observations, other features or runs that do not
+    /// cover the batch.
+    #[test]
+    fn kept_rows_are_reused_only_for_their_steps() {
+        let scaling = ObservationScaling::Fixed(Standardisation {
+            offset: vec![0.0, 0.0],
+            scale: vec![1.0, 1.0],
+        });
+        let config = ValueRegressionConfig::new(2, 3, 1.0)
+            .with_fourier_features(3, 1.0)
+            .with_scaling(scaling);
+        let features = ObservationFeatures::new(&config);
+        fn action(a: &[f64; 1]) -> &[f64] {
+            a
+        }
+        let source = RowSource {
+            features: &features,
+            fingerprint: features.fingerprint(),
+            policy: None,
+            action: &action,
+        };
+        let trajectories = batch(0.0);
+        let mut runs = [StepValues::default(), StepValues::default()];
+        let mut visited = Vec::new();
+        for (values, part) in runs
+            .iter_mut()
+            .zip([&trajectories[..2], &trajectories[2..]])
+        {
+            let rows = FeatureRows::in_scratch(&mut values.scratch);
+            rows.fill_and_visit(&source, part, |index, t, psi, _| {
+                visited.push((index, t, psi[1]))
+            });
+        }
+        // Run 2 holds trajectories 2, 3, 4 with 3, 1, 2 steps: step 0 of all three, then step
+        // 1 of trajectories 2 and 4, then step 2 of trajectory 2.
+        assert_eq!(
+            &visited[3..],
+            &[
+                (0, 0, 2.0),
+                (3, 0, 3.0),
+                (4, 0, 4.0),
+                (1, 1, 2.0),
+                (5, 1, 4.0),
+                (2, 2, 2.0)
+            ]
+        );
+        let evaluated = [&runs[0], &runs[1]];
+        let fingerprint = features.fingerprint();
+        let kept = reuse(&evaluated, &trajectories, fingerprint, None).unwrap();
+        assert_eq!(kept.run_lengths(), [2, 3]);
+        let (psi, _) = kept.time_step(1, 1);
+        let w = features.width();
+        assert_eq!((psi.len() / w, psi[1], psi[w + 1]), (2, 2.0, 4.0));
+        assert!(reuse(&evaluated, &trajectories, fingerprint ^ 2, None).is_none());
+        assert!(reuse(&evaluated[..1], &trajectories, fingerprint, None).is_none());
+        assert!(reuse(&evaluated, &batch(0.5), fingerprint, None).is_none());
+        let mut one_changed = trajectories.clone();
+        one_changed[4].steps[1].observation[1] += 1e-12;
+        assert!(reuse(&evaluated, &one_changed, fingerprint, None).is_none());
     }
 }

@@ -1,6 +1,7 @@
-//! √2·cos over a slice of arguments, in branch-free arithmetic that the compiler vectorises:
-//! the random Fourier features' cosines, which dominated the cost of the value models when
-//! computed one `libm::cos` call at a time.
+//! The vectorised kernels of the regression models and their SIMD dispatch: √2·cos over a
+//! slice of arguments in branch-free arithmetic that the compiler vectorises, for the random
+//! Fourier features, whose cosines dominated the cost of the value models when computed one
+//! `libm::cos` call at a time.
 //!
 //! The bits are a function of the argument alone: the same on every x86-64 CPU and under every
 //! instruction set pulp dispatches to (Rust never fuses `a * b + c`, and the loops vectorise
