@@ -128,10 +128,12 @@ def search(
     step_size: Optional[float] = None,
     kl_radius: Optional[float] = None,
     kappa: Optional[float] = None,
+    model: Optional[Literal["state", "action"]] = None,
 ) -> dict[str, Any]:
     """One behavior-policy-search run evaluating ``policy``; the dict of ``bps bpg --json``
-    (method, domain, policy, update, seed, batch_size, estimate, std_error, ci95,
-    n_trajectories, n_steps, termination, diagnostics, iterations). Deterministic for a seed.
+    (method, domain, policy, update, initial_state_draws, model, seed, batch_size, estimate,
+    std_error, ci95, n_trajectories, n_steps, termination, diagnostics, iterations).
+    Deterministic for a seed.
 
     ``env`` is a built-in domain by name, or any object with gymnasium's ``reset(seed=...)``
     and ``step(action)``: integer observations and actions for a SoftmaxTable, float arrays
@@ -149,7 +151,11 @@ def search(
     the defaults are ``bps bpg``'s (sgd on tables, natural with κ = 0.005 on MLPs).
     ``dr`` and ``dr-bpg`` need a built-in domain (its model: the gridworlds' maximum-likelihood
     MDP, the continuous domains' ridge value model with the start-state control variate over
-    ``bps bpg``'s default number of initial states).
+    ``bps bpg``'s default number of initial states). On the continuous domains ``model``
+    chooses that model as ``--model`` does: ``"action"`` (the default, q̂ with terms in the
+    action, v̂ = E_πe q̂) or ``"state"`` (v̂ only); each iteration's ``model_r_squared`` is the
+    held-out R² of the model the batch was estimated with on its returns-to-go (None before
+    the first refit). ``model`` with another method or on a gridworld is an error.
     """
 
 def exact_mse(

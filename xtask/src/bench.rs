@@ -17,7 +17,11 @@
 //!   k = 100, one thread, 200 and 1,000 iterations, timed from spawn to exit, against the same
 //!   200 iterations in process; and cart-pole with its default (natural-gradient) update;
 //! - the **update's share** of a cart-pole iteration at k = 500: 1 − rate(natural)/rate(sgd),
-//!   sgd's update being a vector addition.
+//!   sgd's update being a vector addition;
+//! - **DR's cost** on the continuous domains: seconds per iteration, on one thread, of MC, BPG
+//!   and on-policy DR and DR-BPG with each value model and the start-state control variate,
+//!   run as the reproduce experiments run them (the shipped πe, k = 500, `run_search`), side by
+//!   side, with their ratios to MC and BPG.
 //!
 //! `--scaling` prints instead the time per iteration against the batch size (100 to 10⁵) and
 //! the horizon, on one thread and on all threads.
@@ -33,6 +37,9 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, bail};
 use bps::{Bpg, BpgConfig, BpgEstimator, Executor, Problem, Termination, UpdateConfig};
+use bps_cli::search::{MethodKind, RunSpec, run_search};
+
+use crate::domains::Loaded;
 use ope_core::seeding::{SeedRng, rng_for};
 use ope_core::{DifferentiablePolicy, Environment, Policy};
 use ope_envs::{Acrobot, CartPoleSwingUp, CartPoleSwingUpConfig, Gridworld, GridworldConfig};
@@ -109,11 +116,22 @@ struct UpdateCost {
     natural_update_share: f64,
 }
 
+/// DR's cost per iteration against MC's and BPG's on one continuous domain.
+#[derive(Debug, Clone, Serialize)]
+struct DrCost {
+    domain: &'static str,
+    /// Environment steps per iteration (MC's).
+    steps_per_iteration: f64,
+    /// Seconds per iteration of each method, by name (`dr-action`, `dr-bpg-state`, ...).
+    seconds_per_iteration: Vec<(String, f64)>,
+}
+
 #[derive(Serialize)]
 struct JsonOutput {
     domains: serde_json::Map<String, serde_json::Value>,
     process: ProcessRates,
     update: UpdateCost,
+    dr_cost: Vec<DrCost>,
 }
 
 /// A domain to measure: its name, k, and how to run BPG and the loops once.
@@ -180,6 +198,10 @@ pub(crate) fn run(args: &Args) -> Result<()> {
         eprintln!("measuring the natural-gradient update ...");
     }
     let update = one.install(update_cost)?;
+    if !args.json {
+        eprintln!("measuring DR's cost ...");
+    }
+    let dr_cost = one.install(dr_costs)?;
     if args.json {
         let mut domains = serde_json::Map::new();
         for (name, rates) in &results {
@@ -189,12 +211,123 @@ pub(crate) fn run(args: &Args) -> Result<()> {
             domains,
             process,
             update,
+            dr_cost,
         };
         println!("{}", serde_json::to_string(&output)?);
     } else {
         print_table(&results, &process, &update);
+        print_dr_costs(&dr_cost);
     }
     Ok(())
+}
+
+/// The methods whose cost per iteration [`dr_costs`] measures, by name.
+fn dr_cost_methods(domain: crate::domains::Domain) -> Vec<(String, MethodKind)> {
+    use bps_cli::search::ValueModelKind;
+    let draws = bps_cli::search::default_initial_state_draws(domain);
+    let natural = UpdateConfig::Natural(bps::NaturalConfig::default());
+    let mut methods = vec![
+        ("mc".to_string(), MethodKind::Mc),
+        ("bpg".to_string(), MethodKind::Bpg { update: natural }),
+    ];
+    for model in [ValueModelKind::State, ValueModelKind::Action] {
+        methods.push((
+            format!("dr-{}", model.name()),
+            MethodKind::Dr {
+                initial_state_draws: draws,
+                model: Some(model),
+            },
+        ));
+        methods.push((
+            format!("dr-bpg-{}", model.name()),
+            MethodKind::DrBpg {
+                update: natural,
+                initial_state_draws: draws,
+                model: Some(model),
+            },
+        ));
+    }
+    methods
+}
+
+/// Seconds per iteration of MC, BPG, DR and DR-BPG (both value models, the control variate's
+/// default draws) on each continuous domain with its shipped πe, k = 500, in the calling pool.
+fn dr_costs() -> Result<Vec<DrCost>> {
+    use crate::domains::{self, Domain as Name};
+    let dir = domains::shipped_policies_dir();
+    let mut costs = Vec::new();
+    for name in [Name::CartPoleSwingUp, Name::Acrobot] {
+        let policy = domains::resolve_policy(name, "pie", &dir)?;
+        let loaded = Loaded::new(name, policy)?;
+        let mut cost = DrCost {
+            domain: name.name(),
+            steps_per_iteration: 0.0,
+            seconds_per_iteration: Vec::new(),
+        };
+        for (key, kind) in dr_cost_methods(name) {
+            let work = |iterations: usize| -> Result<usize> {
+                let spec = RunSpec {
+                    kind,
+                    iterations,
+                    batch_size: 500,
+                    seed: SEED,
+                };
+                Ok(run_search(&loaded, &spec, &mut |_| {})?.last().n_steps)
+            };
+            let (seconds, steps) = seconds_per_iteration(&work)?;
+            if key == "mc" {
+                cost.steps_per_iteration = steps;
+            }
+            cost.seconds_per_iteration.push((key, seconds));
+        }
+        costs.push(cost);
+    }
+    Ok(costs)
+}
+
+fn print_dr_costs(costs: &[DrCost]) {
+    println!();
+    println!(
+        "DR's cost per iteration, shipped πe, k = 500, one thread (start-state control variate \
+         over {} draws; DR-BPG with the natural rule):",
+        bps_cli::search::default_initial_state_draws(crate::domains::Domain::Acrobot)
+    );
+    for cost in costs {
+        let of = |key: &str| {
+            cost.seconds_per_iteration
+                .iter()
+                .find(|(k, _)| k == key)
+                .map_or(f64::NAN, |(_, s)| *s)
+        };
+        let (mc, bpg) = (of("mc"), of("bpg"));
+        let cells: Vec<String> = cost
+            .seconds_per_iteration
+            .iter()
+            .map(|(key, seconds)| {
+                let against = if key.starts_with("dr-bpg") { bpg } else { mc };
+                let base = if key.starts_with("dr-bpg") {
+                    "BPG"
+                } else {
+                    "MC"
+                };
+                if key == "mc" || key == "bpg" {
+                    format!("{key} {}", duration(*seconds))
+                } else {
+                    format!(
+                        "{key} {} ({:.1}x {base})",
+                        duration(*seconds),
+                        seconds / against
+                    )
+                }
+            })
+            .collect();
+        println!(
+            "  {} ({:.0} steps per iteration): {}",
+            cost.domain,
+            cost.steps_per_iteration,
+            cells.join(", ")
+        );
+    }
 }
 
 fn mega(x: f64) -> String {

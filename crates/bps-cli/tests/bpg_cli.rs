@@ -315,7 +315,10 @@ fn the_model_flag_chooses_dr_s_value_model_and_the_json_records_its_fit() {
     // Batch 0 has no model (v̂ = q̂ = 0, no R²); batch 1 uses the fit on batch 0, and its R²
     // on batch 1's returns-to-go is recorded.
     for json in [&action, &state] {
-        assert_eq!(json["iterations"][0]["model_r_squared"], serde_json::Value::Null);
+        assert_eq!(
+            json["iterations"][0]["model_r_squared"],
+            serde_json::Value::Null
+        );
         let r2 = json["iterations"][1]["model_r_squared"].as_f64().unwrap();
         assert!(r2 < 1.0 && r2.is_finite(), "{r2}");
     }
@@ -324,7 +327,10 @@ fn the_model_flag_chooses_dr_s_value_model_and_the_json_records_its_fit() {
     assert!((batch_mean(&action, 1) - batch_mean(&state, 1)).abs() > 1e-6);
     let bpg = cartpole("bpg", &[]);
     assert_eq!(bpg["model"], serde_json::Value::Null);
-    assert_eq!(bpg["iterations"][1]["model_r_squared"], serde_json::Value::Null);
+    assert_eq!(
+        bpg["iterations"][1]["model_r_squared"],
+        serde_json::Value::Null
+    );
     // On the gridworlds DR's model is the maximum-likelihood MDP.
     let grid = json_of(&[&SMALL[..], &["--method", "dr", "--json"]].concat());
     assert_eq!(grid["model"], "maximum-likelihood");

@@ -342,6 +342,8 @@ fn dr_with_a_wrong_action_value_model_is_unbiased_off_policy() {
     }
 }
 
+type DriftTrajectory = Trajectory<[f64; 1], [f64; 1]>;
+
 /// The trapezoid rule on [−7, 7] with `n` nodes for an integral against the standard normal
 /// density: (node, weight). The integrands below are smooth and decay like a Gaussian (σb > σe
 /// bounds the ratios), for which the rule converges exponentially; the tails beyond ±7 carry
@@ -366,7 +368,7 @@ fn quadrature_trajectories(
     behavior: &GaussianMlp,
     x0: f64,
     nodes: &[(f64, f64)],
-) -> (Vec<Trajectory<[f64; 1], [f64; 1]>>, Vec<f64>) {
+) -> (Vec<DriftTrajectory>, Vec<f64>) {
     let [slope, intercept, log_std] = behavior.parameters() else {
         unreachable!("a linear policy has three parameters")
     };

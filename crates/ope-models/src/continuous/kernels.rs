@@ -11,7 +11,7 @@
 use std::f64::consts::SQRT_2;
 
 /// 2/π.
-const TWO_OVER_PI: f64 = 6.366_197_723_675_813_8e-1;
+const TWO_OVER_PI: f64 = std::f64::consts::FRAC_2_PI;
 // π/2 in three parts (fdlibm's pio2_1, pio2_2, pio2_2t): the first two have 33 significant
 // bits, so k·PIO2_1 and k·PIO2_2 are exact for |k| < 2^20.
 const PIO2_1: f64 = f64::from_bits(0x3ff9_21fb_5440_0000); // 1.57079632673412561417e+00
@@ -24,19 +24,19 @@ const ROUND_MAGIC: f64 = 6_755_399_441_055_744.0;
 /// features meet only for observations far outside the data, take `libm::cos`.
 const FAST_LIMIT: f64 = 1.0e6;
 
-// fdlibm's __kernel_sin and __kernel_cos on [−π/4, π/4].
-const S1: f64 = -1.666_666_666_666_663_2e-1;
-const S2: f64 = 8.333_333_333_322_489_5e-3;
-const S3: f64 = -1.984_126_982_985_795e-4;
-const S4: f64 = 2.755_731_370_707_006_8e-6;
-const S5: f64 = -2.505_076_025_340_686_3e-8;
-const S6: f64 = 1.589_690_995_211_55e-10;
-const C1: f64 = 4.166_666_666_666_660_2e-2;
-const C2: f64 = -1.388_888_888_887_411e-3;
-const C3: f64 = 2.480_158_728_947_673e-5;
-const C4: f64 = -2.755_731_435_139_066_3e-7;
-const C5: f64 = 2.087_572_321_298_175e-9;
-const C6: f64 = -1.135_964_755_778_819_5e-11;
+// fdlibm's __kernel_sin and __kernel_cos on [−π/4, π/4], bit for bit.
+const S1: f64 = f64::from_bits(0xbfc5_5555_5555_5549); // -0.16666666666666632
+const S2: f64 = f64::from_bits(0x3f81_1111_1110_f8a6); // 0.00833333333332249
+const S3: f64 = f64::from_bits(0xbf2a_01a0_19c1_61d5); // -0.0001984126982985795
+const S4: f64 = f64::from_bits(0x3ec7_1de3_57b1_fe7d); // 2.7557313707070068e-06
+const S5: f64 = f64::from_bits(0xbe5a_e5e6_8a2b_9ceb); // -2.5050760253406863e-08
+const S6: f64 = f64::from_bits(0x3de5_d93a_5acf_d57c); // 1.58969099521155e-10
+const C1: f64 = f64::from_bits(0x3fa5_5555_5555_554c); // 0.0416666666666666
+const C2: f64 = f64::from_bits(0xbf56_c16c_16c1_5177); // -0.001388888888887411
+const C3: f64 = f64::from_bits(0x3efa_01a0_19cb_1590); // 2.480158728947673e-05
+const C4: f64 = f64::from_bits(0xbe92_7e4f_809c_52ad); // -2.7557314351390663e-07
+const C5: f64 = f64::from_bits(0x3e21_ee9e_bdb4_b1c4); // 2.087572321298175e-09
+const C6: f64 = f64::from_bits(0xbda8_fae9_be88_38d4); // -1.1359647557788195e-11
 
 /// cos(x) for |x| ≤ [`FAST_LIMIT`], within 2.3·10⁻¹⁶ of libm's: x = k·π/2 + r with
 /// |r| ≤ π/4 (Cody–Waite reduction in three parts), then ±cos r or ±sin r by the quadrant k

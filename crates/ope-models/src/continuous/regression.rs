@@ -8,7 +8,7 @@
 //!
 //! (Σ_k h(k)h(k)ᵀ ⊗ S_k + λI) θ = Σ_k h(k) ⊗ b_k.
 //!
-//! Keeping them per k costs L·q² numbers instead of (m·q)² but only q² operations per step (a
+//! Keeping them per k costs L·q² numbers instead of (m·q)² but only q²/2 operations per step (a
 //! step touches one S_k instead of four blocks of the assembled matrix), and nothing depends on
 //! how the data was split into batches but the order of the floating-point sums.
 
@@ -150,6 +150,10 @@ impl SufficientStatistics {
         Ok(())
     }
 }
+
+/// The coefficients of a fit and the hats active at some k, as (index, weight) (see
+/// [`Regression::active`]).
+pub(crate) type Active<'a> = (&'a [f64], [(usize, f64); 2]);
 
 /// The state of a regression model: its configuration, features, statistics and the
 /// coefficients of its last refit.
@@ -443,7 +447,7 @@ impl Regression {
     /// (index, weight) with weight 0 for an unused entry; `None` (every value 0) before the
     /// first refit, at k = 0 and beyond the horizon.
     #[inline(always)]
-    pub(crate) fn active(&self, steps_left: usize) -> Option<(&[f64], [(usize, f64); 2])> {
+    pub(crate) fn active(&self, steps_left: usize) -> Option<Active<'_>> {
         let theta = self.coefficients.as_deref()?;
         if steps_left == 0
             || steps_left > self.config.horizon

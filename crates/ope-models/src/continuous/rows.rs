@@ -51,6 +51,9 @@ pub(crate) struct FeatureRows {
     order: Vec<(usize, usize, usize)>,
 }
 
+/// The components of an action of type `A`.
+pub(crate) type ActionComponents<'a, A> = &'a dyn Fn(&A) -> &[f64];
+
 /// What the rows are computed with.
 pub(crate) struct RowSource<'a, A> {
     /// ψ, with its standardisation known.
@@ -61,7 +64,7 @@ pub(crate) struct RowSource<'a, A> {
     /// model.
     pub(crate) policy: Option<&'a GaussianMlp>,
     /// An action's components.
-    pub(crate) action: &'a dyn Fn(&A) -> &[f64],
+    pub(crate) action: ActionComponents<'a, A>,
 }
 
 impl FeatureRows {
@@ -225,7 +228,7 @@ pub(crate) fn reuse<'a, O, A>(
     evaluated: &[&'a StepValues],
     trajectories: &[Trajectory<O, A>],
     fingerprint: u64,
-    action: Option<&dyn Fn(&A) -> &[f64]>,
+    action: Option<ActionComponents<'_, A>>,
 ) -> Option<KeptRows<'a>>
 where
     O: AsRef<[f64]>,

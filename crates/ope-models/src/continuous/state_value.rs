@@ -17,7 +17,9 @@ use crate::{Error, LearnedModel, Result};
 /// `O: AsRef<[f64]>` with D components; actions may be of any type, they are not used.
 ///
 /// - [`add_batch`](Self::add_batch) records trajectories into sufficient statistics, time
-///   linear in the data: q² operations per step, q = 1 + D + M. It does not change v̂.
+///   linear in the data: q²/2 operations per step, q = 1 + D + M. It does not change v̂.
+///   [`add_evaluated_batch`](Self::add_evaluated_batch) does the same from the feature rows
+///   [`ValueModel::step_values`] kept.
 /// - [`refit`](Self::refit) assembles and solves the m·q normal equations with faer
 ///   ([`LinearSolver`](crate::LinearSolver)), cost independent of the amount of data.
 ///   Several batches then give the fit of all their data at once, to rounding.
