@@ -18,10 +18,10 @@
 //!   200 iterations in process; and cart-pole with its default (natural-gradient) update;
 //! - the **update's share** of a cart-pole iteration at k = 500: 1 − rate(natural)/rate(sgd),
 //!   sgd's update being a vector addition;
-//! - **DR's cost** on the continuous domains: seconds per iteration, on one thread, of MC, BPG
-//!   and on-policy DR and DR-BPG with each value model and the start-state control variate,
-//!   run as the reproduce experiments run them (the shipped πe, k = 500, `run_search`), side by
-//!   side, with their ratios to MC and BPG.
+//! - **DR's cost** on the continuous domains: seconds of CPU time per iteration, on one thread,
+//!   of MC, BPG and on-policy DR and DR-BPG with each value model and the start-state control
+//!   variate, run as the reproduce experiments run them (the shipped πe, k = 500, `run_search`),
+//!   measured in interleaved rounds, with their ratios to MC and BPG.
 //!
 //! `--scaling` prints instead the time per iteration against the batch size (100 to 10⁵) and
 //! the horizon, on one thread and on all threads.
@@ -250,8 +250,31 @@ fn dr_cost_methods(domain: crate::domains::Domain) -> Vec<(String, MethodKind)> 
     methods
 }
 
+/// The iterations of the longer of the two runs whose difference [`dr_costs`] times.
+const DR_COST_ITERATIONS: usize = 20;
+
+/// How many times [`dr_costs`] measures every method, interleaved, keeping the fastest.
+const DR_COST_REPEATS: usize = 5;
+
+/// The CPU time of the calling thread in seconds (Linux: `/proc/thread-self/stat`, in clock
+/// ticks of 10 ms), or the wall clock since `start` where that is not available. CPU time does
+/// not count the time other processes on the machine take from the thread.
+fn thread_seconds(start: Instant) -> f64 {
+    let cpu = std::fs::read_to_string("/proc/thread-self/stat")
+        .ok()
+        .and_then(|stat| {
+            let fields: Vec<&str> = stat.rsplit(')').next()?.split_whitespace().collect();
+            let ticks = |i: usize| fields.get(i)?.parse::<f64>().ok();
+            Some((ticks(11)? + ticks(12)?) / 100.0)
+        });
+    cpu.unwrap_or_else(|| start.elapsed().as_secs_f64())
+}
+
 /// Seconds per iteration of MC, BPG, DR and DR-BPG (both value models, the control variate's
-/// default draws) on each continuous domain with its shipped πe, k = 500, in the calling pool.
+/// default draws) on each continuous domain with its shipped πe, k = 500, in the calling pool
+/// (one thread): the CPU time of a run of [`DR_COST_ITERATIONS`] + 1 iterations less that of
+/// one iteration, over [`DR_COST_ITERATIONS`], the fastest of [`DR_COST_REPEATS`] rounds in which
+/// every method is measured once, so that a change in the machine's load falls on all alike.
 fn dr_costs() -> Result<Vec<DrCost>> {
     use crate::domains::{self, Domain as Name};
     let dir = domains::shipped_policies_dir();
@@ -259,28 +282,37 @@ fn dr_costs() -> Result<Vec<DrCost>> {
     for name in [Name::CartPoleSwingUp, Name::Acrobot] {
         let policy = domains::resolve_policy(name, "pie", &dir)?;
         let loaded = Loaded::new(name, policy)?;
-        let mut cost = DrCost {
-            domain: name.name(),
-            steps_per_iteration: 0.0,
-            seconds_per_iteration: Vec::new(),
-        };
-        for (key, kind) in dr_cost_methods(name) {
-            let work = |iterations: usize| -> Result<usize> {
-                let spec = RunSpec {
-                    kind,
-                    iterations,
-                    batch_size: 500,
-                    seed: SEED,
-                };
-                Ok(run_search(&loaded, &spec, &mut |_| {})?.last().n_steps)
+        let methods = dr_cost_methods(name);
+        let run = |kind: MethodKind, iterations: usize| -> Result<(f64, usize)> {
+            let spec = RunSpec {
+                kind,
+                iterations,
+                batch_size: 500,
+                seed: SEED,
             };
-            let (seconds, steps) = seconds_per_iteration(&work)?;
-            if key == "mc" {
-                cost.steps_per_iteration = steps;
+            let start = Instant::now();
+            let before = thread_seconds(start);
+            let steps = run_search(&loaded, &spec, &mut |_| {})?.last().n_steps;
+            Ok((thread_seconds(start) - before, steps))
+        };
+        let mut best = vec![f64::INFINITY; methods.len()];
+        let mut steps_per_iteration = 0.0;
+        for _ in 0..DR_COST_REPEATS {
+            for (i, (key, kind)) in methods.iter().enumerate() {
+                let (one, one_steps) = run(*kind, 1)?;
+                let (many, many_steps) = run(*kind, DR_COST_ITERATIONS + 1)?;
+                best[i] = best[i].min((many - one).max(0.0) / DR_COST_ITERATIONS as f64);
+                if key == "mc" {
+                    steps_per_iteration =
+                        (many_steps - one_steps) as f64 / DR_COST_ITERATIONS as f64;
+                }
             }
-            cost.seconds_per_iteration.push((key, seconds));
         }
-        costs.push(cost);
+        costs.push(DrCost {
+            domain: name.name(),
+            steps_per_iteration,
+            seconds_per_iteration: methods.into_iter().map(|(k, _)| k).zip(best).collect(),
+        });
     }
     Ok(costs)
 }
@@ -288,8 +320,8 @@ fn dr_costs() -> Result<Vec<DrCost>> {
 fn print_dr_costs(costs: &[DrCost]) {
     println!();
     println!(
-        "DR's cost per iteration, shipped πe, k = 500, one thread (start-state control variate \
-         over {} draws; DR-BPG with the natural rule):",
+        "DR's cost per iteration, shipped πe, k = 500, one thread, CPU time (start-state control \
+         variate over {} draws; DR-BPG with the natural rule):",
         bps_cli::search::default_initial_state_draws(crate::domains::Domain::Acrobot)
     );
     for cost in costs {

@@ -35,7 +35,8 @@ pub enum MethodKind {
         #[serde(default, skip_serializing_if = "is_zero")]
         initial_state_draws: usize,
         /// The value model on a continuous domain; `None` on the gridworlds (the
-        /// maximum-likelihood MDP model).
+        /// maximum-likelihood MDP model), and read as the state-value model on a continuous
+        /// domain (what DR used before the field existed).
         #[serde(default, skip_serializing_if = "Option::is_none")]
         model: Option<ValueModelKind>,
     },
@@ -58,7 +59,8 @@ pub enum MethodKind {
         #[serde(default, skip_serializing_if = "is_zero")]
         initial_state_draws: usize,
         /// The value model on a continuous domain; `None` on the gridworlds (the
-        /// maximum-likelihood MDP model).
+        /// maximum-likelihood MDP model), and read as the state-value model on a continuous
+        /// domain (what DR used before the field existed).
         #[serde(default, skip_serializing_if = "Option::is_none")]
         model: Option<ValueModelKind>,
     },

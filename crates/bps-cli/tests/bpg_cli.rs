@@ -98,6 +98,14 @@ fn one_thread_and_two_threads_give_identical_json() {
         "--json",
     ];
     assert_eq!(bpg(&continuous, "1").stdout, bpg(&continuous, "2").stdout);
+    // DR-BPG with each value model: the models' evaluation in the chunks and their fit from
+    // the chunks' rows do not depend on the threads either.
+    for model in ["action", "state"] {
+        let args = [&continuous[..], &["--method", "dr-bpg", "--model", model]].concat();
+        let (one, two) = (bpg(&args, "1"), bpg(&args, "2"));
+        assert!(one.status.success() && two.status.success(), "{model}");
+        assert_eq!(one.stdout, two.stdout, "dr-bpg with the {model} model");
+    }
 }
 
 fn assert_rejected(args: &[&str], message: &str) {
