@@ -3,11 +3,12 @@
 //! [--model state|action] [--seed S] [--threads T] [--json]`: one behavior-policy-search run, with its final estimate, how the uncentered
 //! variance moved, and whether the run can be trusted.
 
-use anyhow::{Context, Result, bail};
+use anyhow::{Result, bail};
 use bps::{NaturalConfig, SgdConfig, TrustRadius, UpdateConfig};
 
 use crate::args::{parse_count, parse_seed};
 use crate::domains::{self, Domain, Loaded, ShippedPolicies};
+use crate::output::six;
 use crate::progress::with_progress;
 use crate::search::{
     MethodKind, RunSpec, ValueModelKind, batch_size, default_initial_state_draws,
@@ -63,9 +64,10 @@ pub enum Rule {
 #[derive(clap::Args, Debug, Clone, Copy, Default)]
 pub struct UpdateFlags {
     /// The update rule: sgd (θ − αĝ) or natural (a natural-gradient trust-region step).
-    /// Default: the rule the reproduce experiments use for this domain (natural with κ = 0.005
-    /// on the continuous domains, sgd on the gridworlds); --step-size alone means sgd, and
-    /// --kl-radius or --kappa alone mean natural.
+    /// Default: natural with the automatic radius κ = 0.005, which needs no step size tuned
+    /// to the rewards (its Fisher matrix uses every step of the batch on the gridworlds, 2,500
+    /// of them on the continuous domains); --step-size alone means sgd, and --kl-radius or
+    /// --kappa alone mean natural.
     #[arg(long, value_enum)]
     pub update: Option<Rule>,
     /// sgd's α (default: the step size the reproduce experiments use for this domain, policy
@@ -196,7 +198,24 @@ pub fn update_rule(
             bail!("{flag} must be finite and positive, got {value}");
         }
     }
+    // --kl-radius and --kappa change only the radius of the domain's natural rule (which
+    // states define the Fisher matrix stays the domain's).
+    let natural = match default {
+        UpdateConfig::Natural(config) => config,
+        UpdateConfig::Sgd(_) => NaturalConfig::default(),
+    };
     let rule = match (args.update, args.step_size, args.kl_radius, args.kappa) {
+        (None, Some(_), kl, kappa) if kl.is_some() || kappa.is_some() => {
+            let other = if kl.is_some() {
+                "--kl-radius"
+            } else {
+                "--kappa"
+            };
+            bail!(
+                "--step-size is sgd's and {other} is natural's: give one rule's settings, \
+                 --step-size for sgd or one of --kl-radius and --kappa for natural"
+            )
+        }
         (_, _, Some(_), Some(_)) => {
             bail!("--kl-radius (a fixed radius) and --kappa (an automatic one) exclude each other")
         }
@@ -214,22 +233,25 @@ pub fn update_rule(
         }
         (_, None, Some(kl), None) => UpdateConfig::Natural(NaturalConfig {
             radius: TrustRadius::Fixed { kl },
-            ..NaturalConfig::default()
+            ..natural
         }),
         (_, None, None, Some(kappa)) => UpdateConfig::Natural(NaturalConfig {
             radius: TrustRadius::Automatic { kappa },
-            ..NaturalConfig::default()
+            ..natural
         }),
         (None, None, None, None) => default,
         (Some(rule), None, None, None) => match (rule, default) {
             (Rule::Sgd, default @ UpdateConfig::Sgd(_))
             | (Rule::Natural, default @ UpdateConfig::Natural(_)) => default,
-            // The continuous domains' sgd default is the step size the sweep found largest
-            // without collapse.
+            // sgd's default is the step size the sweep found best (the largest without collapse
+            // on the continuous domains).
             (Rule::Sgd, _) => UpdateConfig::sgd(default_sgd),
-            (Rule::Natural, _) => UpdateConfig::Natural(NaturalConfig::default()),
+            (Rule::Natural, _) => UpdateConfig::Natural(natural),
         },
-        _ => unreachable!("every combination of the flags is covered above"),
+        _ => bail!(
+            "these update flags do not go together: give --step-size for sgd or one of \
+             --kl-radius and --kappa for natural"
+        ),
     };
     Ok(Some(rule))
 }
@@ -245,6 +267,28 @@ pub fn check_counts(batch: usize, iterations: usize) -> Result<()> {
         bail!("--iterations must be at least 1");
     }
     Ok(())
+}
+
+/// Bytes one environment step of a batch takes at least: the step (observation, action,
+/// reward, behavior log-probability) and what the estimators read of it (reward, log-ratio,
+/// v̂, q̂), 32 bytes each for a gridworld.
+const BYTES_PER_STEP: f64 = 64.0;
+
+/// Bytes one iteration's record takes in the run's report.
+const BYTES_PER_RECORD: f64 = std::mem::size_of::<bps::IterationRecord>() as f64;
+
+/// Refuses a `batch` or a number of `iterations` whose memory is out of reach (one batch of
+/// `horizon`-step trajectories is held at a time, and every iteration's record), naming it,
+/// before anything is allocated.
+pub fn check_memory(batch: usize, iterations: usize, horizon: usize) -> Result<()> {
+    crate::args::check_memory(
+        &format!("a batch of {batch} trajectories (--batch) of up to {horizon} steps"),
+        batch as f64 * horizon as f64 * BYTES_PER_STEP,
+    )?;
+    crate::args::check_memory(
+        &format!("a run of {iterations} iterations (--iterations), one record each,"),
+        iterations as f64 * BYTES_PER_RECORD,
+    )
 }
 
 /// M of the start-state control variate for a DR method (`flag`, or the domain's default);
@@ -336,7 +380,7 @@ pub fn run(args: &Args) -> Result<()> {
     let update = update_rule(
         &args.update,
         args.method,
-        default_update(domain, &args.policy, per_decision),
+        default_update(domain),
         default_step_size(domain, &args.policy, per_decision),
     )?;
     let draws = initial_state_draws(args.method, args.initial_state_draws, domain)?;
@@ -347,15 +391,10 @@ pub fn run(args: &Args) -> Result<()> {
         .iterations
         .unwrap_or(if domain.is_tabular() { 100 } else { 50 });
     check_counts(batch, iterations)?;
-    let mut pool = rayon::ThreadPoolBuilder::new();
-    match args.threads {
-        Some(0) => bail!("--threads must be at least 1"),
-        Some(threads) => pool = pool.num_threads(threads),
-        None => {}
-    }
-    let pool = pool.build().context("cannot start the worker threads")?;
+    let pool = crate::args::thread_pool(args.threads)?;
     let policy = domains::resolve_policy(domain, &args.policy, ShippedPolicies::Embedded)?;
     let loaded = Loaded::new(domain, policy)?;
+    check_memory(batch, iterations, loaded.horizon())?;
     let spec = RunSpec {
         kind,
         iterations,
@@ -386,7 +425,7 @@ pub fn run(args: &Args) -> Result<()> {
             seed: args.seed,
             batch_size: batch,
         };
-        println!("{}", to_json(&labels, &report)?);
+        crate::outln!("{}", to_json(&labels, &report)?)?;
         return Ok(());
     }
     let model = model_label(args.method, model);
@@ -398,8 +437,7 @@ pub fn run(args: &Args) -> Result<()> {
         model,
         &report,
         ci95(report.last()),
-    );
-    Ok(())
+    )
 }
 
 /// The naive 95% interval of a run's last estimate (its terms are not independent).
@@ -483,7 +521,7 @@ fn print_summary(
     model: Option<&str>,
     report: &bps::RunReport,
     [lo, hi]: [f64; 2],
-) {
+) -> Result<()> {
     let last = report.last();
     let mut rule = update.map(|u| format!(", update {u}")).unwrap_or_default();
     if let Some(model) = model {
@@ -496,14 +534,16 @@ fn print_summary(
         )),
         None => {}
     }
-    println!(
-        "{} on {} with πe = {}{rule}: estimate {:.6}, 95% interval [{lo:.6}, {hi:.6}] (naive: the terms are unbiased but not independent)",
+    crate::outln!(
+        "{} on {} with πe = {}{rule}: estimate {}, 95% interval [{}, {}] (naive: the terms are unbiased but not independent)",
         args.method.name(),
         domain.name(),
         args.policy,
-        last.estimate
-    );
-    println!(
+        six(last.estimate),
+        six(lo),
+        six(hi)
+    )?;
+    crate::outln!(
         "{} trajectories, {} environment steps{}; {}",
         last.n_trajectories,
         last.n_steps,
@@ -516,7 +556,7 @@ fn print_summary(
             String::new()
         },
         report.termination
-    );
+    )?;
     // The uncentered variance (1/k) Σ OPE² is noisy batch to batch: compare the first and last
     // tenths of the run.
     let n = report.records.len();
@@ -524,11 +564,11 @@ fn print_summary(
     let mean = |records: &[bps::IterationRecord]| {
         records.iter().map(|r| r.uncentered_variance).sum::<f64>() / records.len() as f64
     };
-    println!(
-        "uncentered variance (1/k)Σ OPE²: {:.6} over the first {tenth} iteration(s), {:.6} over the last {tenth}",
-        mean(&report.records[..tenth]),
-        mean(&report.records[n - tenth..])
-    );
+    crate::outln!(
+        "uncentered variance (1/k)Σ OPE²: {} over the first {tenth} iteration(s), {} over the last {tenth}",
+        six(mean(&report.records[..tenth])),
+        six(mean(&report.records[n - tenth..]))
+    )?;
     // How well the model of earlier batches predicted each batch's returns-to-go.
     let held_out: Vec<f64> = report
         .records
@@ -536,16 +576,19 @@ fn print_summary(
         .filter_map(|r| r.model_r_squared)
         .collect();
     if let (Some(first), Some(last)) = (held_out.first(), held_out.last()) {
-        println!(
+        crate::outln!(
             "the value model's held-out R² on the next batch's returns-to-go: {first:.3} after \
              the first refit, {last:.3} at the last"
-        );
+        )?;
     }
     let diagnostics = &report.diagnostics;
     if !diagnostics.reliable {
-        println!("WARNING: this run is not reliable; do not trust its estimate or its interval:");
+        crate::outln!(
+            "WARNING: this run is not reliable; do not trust its estimate or its interval:"
+        )?;
     }
     for warning in &diagnostics.warnings {
-        println!("  - {warning}");
+        crate::outln!("  - {warning}")?;
     }
+    Ok(())
 }

@@ -2,6 +2,8 @@
 //! their default settings per domain, and [`run_search`], which `bps bpg` and every trial of
 //! the workspace's `cargo xtask reproduce` execute.
 
+use std::sync::atomic::AtomicBool;
+
 use anyhow::Result;
 use bps::{
     BehaviorSearch, Bpg, BpgConfig, BpgEstimator, Executor, OnPolicy, OracleCem, OracleCemConfig,
@@ -145,17 +147,30 @@ pub fn default_step_size(domain: Domain, policy: &str, per_decision: bool) -> f6
     }
 }
 
-/// BPG's update rule for an evaluation policy of a domain, in the comparison experiments and
-/// as `bps bpg`'s default, chosen per policy class by measurement (SPEC §3.4): the
-/// natural rule with κ = [`bps::update::DEFAULT_KAPPA`] for the Gaussian MLPs of the continuous
-/// domains, where every step size of plain descent either collapses the behavior policy or
-/// barely moves it; `sgd` at [`default_step_size`] for the softmax tables of the gridworlds,
-/// where the natural rule is better for π1 but fails on the nearly deterministic π2.
-pub fn default_update(domain: Domain, policy: &str, per_decision: bool) -> UpdateConfig {
+/// BPG's update rule on a domain, in the comparison experiments and as `bps bpg`'s and
+/// `bps.search`'s default, chosen by measurement (SPEC §3.4): the natural rule with the
+/// automatic radius κ = [`bps::update::DEFAULT_KAPPA`] everywhere. It is scale-free, so it
+/// needs no step size tuned to a domain's rewards.
+///
+/// - Softmax tables (the gridworlds, and a user's table): the Fisher matrix of every step of
+///   the batch ([`bps::NaturalConfig::default`]). Against sgd at [`default_step_size`] it is
+///   better on π1 and the stochastic grid, moves on FrozenLake where sgd's α = 1e-4 does not,
+///   and never collapsed on π2 once the Fisher matrix covered every step.
+/// - Gaussian MLPs (the continuous domains): 2,500 evenly spaced states of the batch
+///   ([`bps::NaturalConfig::sampled`]), where every step size of plain descent either collapses
+///   the behavior policy or barely moves it.
+pub fn default_update(domain: Domain) -> UpdateConfig {
+    UpdateConfig::Natural(default_natural(domain))
+}
+
+/// The natural rule's settings on a domain, which `--kappa` and `--kl-radius` change only in
+/// the radius: every step of the batch for the Fisher matrix on the tabular domains,
+/// [`bps::NaturalConfig::sampled`] on the continuous ones (SPEC §3.4).
+pub fn default_natural(domain: Domain) -> bps::NaturalConfig {
     if domain.is_tabular() {
-        UpdateConfig::sgd(default_step_size(domain, policy, per_decision))
+        bps::NaturalConfig::default()
     } else {
-        UpdateConfig::Natural(bps::NaturalConfig::default())
+        bps::NaturalConfig::sampled()
     }
 }
 
@@ -178,6 +193,17 @@ pub fn run_search(
     spec: &RunSpec,
     observer: &mut (dyn FnMut(&bps::IterationRecord) + Send),
 ) -> Result<bps::RunReport> {
+    run_search_until(loaded, spec, observer, &AtomicBool::new(false))
+}
+
+/// [`run_search`], ended after the iteration during which `interrupt` is set
+/// ([`Termination::Interrupted`](bps::Termination::Interrupted)).
+pub fn run_search_until(
+    loaded: &Loaded,
+    spec: &RunSpec,
+    observer: &mut (dyn FnMut(&bps::IterationRecord) + Send),
+    interrupt: &AtomicBool,
+) -> Result<bps::RunReport> {
     match loaded {
         Loaded::Tabular { gridworld, policy } => {
             if let Some(kind) = spec.kind.value_model() {
@@ -196,27 +222,29 @@ pub fn run_search(
                 .map(|m| Box::new(m) as _)
                 .map_err(Into::into)
             };
-            run_generic(gridworld, policy, spec, model, observer)
+            run_generic_until(gridworld, policy, spec, model, observer, interrupt)
         }
         Loaded::CartPole {
             environment,
             policy,
-        } => run_generic(
+        } => run_generic_until(
             environment,
             policy,
             spec,
             || boxed_continuous_model(environment, policy, spec.kind.value_model()),
             observer,
+            interrupt,
         ),
         Loaded::Acrobot {
             environment,
             policy,
-        } => run_generic(
+        } => run_generic_until(
             environment,
             policy,
             spec,
             || boxed_continuous_model(environment, policy, spec.kind.value_model()),
             observer,
+            interrupt,
         ),
     }
 }
@@ -300,6 +328,31 @@ where
     E::Action: 'static,
     P: DifferentiablePolicy<E::Observation, E::Action> + Clone + 'static,
 {
+    run_generic_until(
+        environment,
+        policy,
+        spec,
+        model,
+        observer,
+        &AtomicBool::new(false),
+    )
+}
+
+/// [`run_generic`], ended after the iteration during which `interrupt` is set.
+pub fn run_generic_until<E, P>(
+    environment: &E,
+    policy: &P,
+    spec: &RunSpec,
+    model: impl Fn() -> Result<BoxedModel<E::Observation, E::Action>>,
+    observer: &mut (dyn FnMut(&bps::IterationRecord) + Send),
+    interrupt: &AtomicBool,
+) -> Result<bps::RunReport>
+where
+    E: Environment,
+    E::Observation: 'static,
+    E::Action: 'static,
+    P: DifferentiablePolicy<E::Observation, E::Action> + Clone + 'static,
+{
     let bpg = |estimator, update| BpgConfig {
         estimator,
         update,
@@ -337,7 +390,29 @@ where
         batch_size: spec.batch_size,
         seed: spec.seed,
     };
-    Ok(Executor::new(problem, search, spec.iterations)
+    Executor::new(problem, search, spec.iterations)
         .with_observer(observer)
-        .run()?)
+        .with_rule(bps::stopping::Interrupt { flag: interrupt })
+        .run()
+        .map_err(with_rescale_hint)
+}
+
+/// An overflow of the estimates' squares or of the MSE gradient (returns near 10¹⁵⁴ and
+/// beyond) with what to do about it: the methods need OPE², so rewards must be rescaled.
+fn with_rescale_hint(error: bps::Error) -> anyhow::Error {
+    let overflow = matches!(
+        &error,
+        bps::Error::Core(ope_core::Error::NonFinite { what, .. })
+            if what.contains("squared") || what.contains("coefficient")
+    );
+    let error = anyhow::Error::new(error);
+    if overflow {
+        error.context(
+            "the estimates are too large to square in 64-bit floats (the methods need OPE²): \
+             rescale the rewards, for example divide them by 1e100, and multiply the estimate \
+             back",
+        )
+    } else {
+        error
+    }
 }

@@ -7,7 +7,9 @@ use serde::{Deserialize, Serialize};
 use ope_models::LearnedModel;
 
 use crate::collect::{BatchSpec, GradientRequest, InitialStateDraws};
-use crate::method::{BehaviorSearch, Context, IterationOutcome, ModelFit, Update, stream};
+use crate::method::{
+    BehaviorSearch, Context, IterationOutcome, ModelFit, RefitFailure, Update, stream,
+};
 use crate::update::{
     BatchSummary, NaturalConfig, Refusal, StepReport, UpdateConfig, UpdateInput, UpdateRule,
 };
@@ -75,13 +77,16 @@ pub struct BpgConfig {
 }
 
 impl Default for BpgConfig {
-    /// IS, the natural rule with the automatic radius (κ = [`crate::update::DEFAULT_KAPPA`]),
-    /// the previous batch's mean as baseline, 256 monitored states.
+    /// IS, the natural rule with the automatic radius (κ = [`crate::update::DEFAULT_KAPPA`])
+    /// and the Fisher matrix of every step of the batch ([`NaturalConfig::default`]), the
+    /// previous batch's mean as baseline, 256 monitored states.
     ///
-    /// The natural rule is the default for neural policies, where plain descent either
-    /// collapses the behavior policy or barely moves it. For softmax tables the experiments use
-    /// [`UpdateConfig::sgd`] at a tuned step size: the natural rule does better for the
-    /// gridworlds' π1 but fails on the nearly deterministic π2 (SPEC §3.4).
+    /// The natural rule is the default for every policy class (SPEC §3.4). Its automatic
+    /// radius is scale-free, so it moves on a table of any reward scale, where plain descent
+    /// needs a step size tuned to the rewards (α = 1e-4 barely moves on FrozenLake's rewards of
+    /// 0 and 1); on the softmax tables of the gridworlds it beats sgd at the tuned step sizes on
+    /// π1 and the stochastic grid. Neural policies on long batches run faster with
+    /// [`NaturalConfig::sampled`], the continuous domains' rule.
     fn default() -> Self {
         Self {
             estimator: BpgEstimator::Is,
@@ -464,16 +469,16 @@ impl<O, A> DrModel<O, A> {
         let evaluated = context.collector.model_values(context.batch_size);
         self.model
             .add_evaluated_batch(&context.batch.trajectories, &evaluated)?;
-        let refit_error = match self.model.refit() {
+        let refit_failure = match self.model.refit() {
             Ok(()) => {
                 self.fitted = true;
                 None
             }
-            Err(error) => Some(error.to_string()),
+            Err(error) => Some(RefitFailure::of(&error)),
         };
         Ok(ModelFit {
             held_out_r_squared,
-            refit_error,
+            refit_failure,
         })
     }
 }

@@ -12,7 +12,7 @@
 //! bound would have for a fresh seed. Each test takes well under a second in the dev profile.
 
 use bps::collect::{Batch, BatchSpec, Collector, GradientRequest, InitialStateDraws};
-use bps::{Executor, OnPolicy, Problem, WarningKind};
+use bps::{Executor, OnPolicy, Problem, RefitFailure, WarningKind};
 use ope_core::gradient::{BatchCoefficients, OnOverflow, mse_gradient_coefficients};
 use ope_core::seeding::rng_for;
 use ope_core::stats::Summary;
@@ -714,14 +714,11 @@ fn a_failed_refit_keeps_the_last_good_model_with_a_warning() {
     let report = Executor::new(problem, method, 4).run().unwrap();
     // The run went on: refits 2, 3, 4 failed and every later batch used the model of batch 0.
     assert_eq!(report.records.len(), 4);
-    assert!(report.records[0].model_refit_error.is_none());
+    assert!(report.records[0].model_refit_failure.is_none());
     for record in &report.records[1..] {
-        assert!(
-            record
-                .model_refit_error
-                .as_deref()
-                .unwrap()
-                .contains("a test")
+        assert_eq!(
+            record.model_refit_failure,
+            Some(RefitFailure::IllConditioned)
         );
         assert!(record.estimate.is_finite());
     }
@@ -734,7 +731,8 @@ fn a_failed_refit_keeps_the_last_good_model_with_a_warning() {
     assert_eq!(warnings.len(), 1);
     assert_eq!(warnings[0].iteration, Some(1));
     assert!(
-        warnings[0].message.contains("3 failed refits"),
+        warnings[0].message.contains("3 failed refits")
+            && warnings[0].message.contains("singular or ill-conditioned"),
         "{}",
         warnings[0].message
     );

@@ -3,8 +3,8 @@
 
 use bps::UpdateConfig;
 pub(crate) use bps_cli::search::{
-    MethodKind, ValueModelKind, batch_size, default_initial_state_draws, default_step_size,
-    default_update, default_value_model,
+    MethodKind, ValueModelKind, batch_size, default_initial_state_draws, default_natural,
+    default_step_size, default_update, default_value_model,
 };
 use serde::{Deserialize, Serialize};
 
@@ -139,19 +139,14 @@ pub(crate) fn step_sizes(domain: Domain) -> &'static [f64] {
     }
 }
 
-/// The rule of the other class, run beside the default in the comparisons: the natural rule's
-/// default on the gridworlds, today's tuned plain descent on the continuous domains.
+/// The other rule, run beside the default (natural) in the comparisons: plain descent at the
+/// step size the sweep chose for the domain and policy (the gridworlds' default until the
+/// natural rule replaced it, SPEC §3.4).
 fn other_update(domain: Domain, policy: &str) -> (&'static str, UpdateConfig) {
-    match default_update(domain, policy, false) {
-        UpdateConfig::Sgd(_) => (
-            "bpg-natural",
-            UpdateConfig::Natural(bps::NaturalConfig::default()),
-        ),
-        UpdateConfig::Natural(_) => (
-            "bpg-sgd",
-            UpdateConfig::sgd(default_step_size(domain, policy, false)),
-        ),
-    }
+    (
+        "bpg-sgd",
+        UpdateConfig::sgd(default_step_size(domain, policy, false)),
+    )
 }
 
 /// The experiment groups `--only` accepts; each expands to one or more experiments.
@@ -187,32 +182,34 @@ fn sweep_methods(domain: Domain) -> Vec<Method> {
             .iter()
             .map(|&alpha| bpg(format!("sgd@{alpha:e}"), UpdateConfig::sgd(alpha))),
     );
+    // The domain's natural rule with another radius (its Fisher states stay the domain's).
+    let natural = |radius| {
+        UpdateConfig::Natural(bps::NaturalConfig {
+            radius,
+            ..default_natural(domain)
+        })
+    };
     methods.extend(kl_radii(domain).iter().map(|&kl| {
         bpg(
             format!("natural-delta@{kl:e}"),
-            UpdateConfig::natural_fixed(kl),
+            natural(bps::TrustRadius::Fixed { kl }),
         )
     }));
     methods.extend(KAPPAS.iter().map(|&kappa| {
         bpg(
             format!("natural-kappa@{kappa}"),
-            UpdateConfig::natural_automatic(kappa),
+            natural(bps::TrustRadius::Automatic { kappa }),
         )
     }));
     methods
 }
 
-/// DR-BPG with the domain's default rule for per-decision estimators, `initial_state_draws`
-/// initial states per trajectory for the start-state control variate (0 = off) and the value
-/// model `model` (`None` on the gridworlds).
-fn dr_bpg(
-    domain: Domain,
-    policy: &str,
-    initial_state_draws: usize,
-    model: Option<ValueModelKind>,
-) -> MethodKind {
+/// DR-BPG with the domain's default rule, `initial_state_draws` initial states per trajectory
+/// for the start-state control variate (0 = off) and the value model `model` (`None` on the
+/// gridworlds).
+fn dr_bpg(domain: Domain, initial_state_draws: usize, model: Option<ValueModelKind>) -> MethodKind {
     MethodKind::DrBpg {
-        update: default_update(domain, policy, true),
+        update: default_update(domain),
         initial_state_draws,
         model,
     }
@@ -233,7 +230,7 @@ fn comparison_methods(domain: Domain, policy: &str) -> Vec<Method> {
         Method::new(
             "bpg",
             MethodKind::Bpg {
-                update: default_update(domain, policy, false),
+                update: default_update(domain),
             },
         ),
     ];
@@ -242,7 +239,7 @@ fn comparison_methods(domain: Domain, policy: &str) -> Vec<Method> {
     match domain {
         Domain::Gridworld => methods.push(Method::new("oracle-cem", MethodKind::OracleCem)),
         Domain::StochasticGridworld => {
-            let update = default_update(domain, policy, true);
+            let update = default_update(domain);
             methods.extend([
                 Method::new(
                     "dr",
@@ -251,7 +248,7 @@ fn comparison_methods(domain: Domain, policy: &str) -> Vec<Method> {
                         model: None,
                     },
                 ),
-                Method::new("dr-bpg", dr_bpg(domain, policy, 0, None)),
+                Method::new("dr-bpg", dr_bpg(domain, 0, None)),
                 Method::new("pdis-bpg", MethodKind::PdisBpg { update }),
             ]);
         }
@@ -266,8 +263,8 @@ fn comparison_methods(domain: Domain, policy: &str) -> Vec<Method> {
                         model,
                     },
                 ),
-                Method::new("dr-bpg", dr_bpg(domain, policy, draws, model)),
-                Method::new("dr-bpg-plain", dr_bpg(domain, policy, 0, model)),
+                Method::new("dr-bpg", dr_bpg(domain, draws, model)),
+                Method::new("dr-bpg-plain", dr_bpg(domain, 0, model)),
                 Method::new(
                     "dr-state",
                     MethodKind::Dr {
@@ -275,7 +272,7 @@ fn comparison_methods(domain: Domain, policy: &str) -> Vec<Method> {
                         model: state,
                     },
                 ),
-                Method::new("dr-bpg-state", dr_bpg(domain, policy, draws, state)),
+                Method::new("dr-bpg-state", dr_bpg(domain, draws, state)),
             ]);
         }
     }
@@ -332,17 +329,16 @@ pub(crate) fn experiments(profile: Profile, seed: u64) -> Vec<Experiment> {
         ));
     }
     for domain in Domain::ALL {
-        let policy = default_policy(domain);
-        let update = default_update(domain, policy, false);
+        let update = default_update(domain);
         let mut methods = vec![Method::new("bpg", MethodKind::Bpg { update })];
         // DR-BPG's models and control variate must not bias it either (SPEC §3.12).
         if !domain.is_tabular() {
             let draws = default_initial_state_draws(domain);
             let model = default_value_model(domain);
-            methods.push(Method::new("dr-bpg", dr_bpg(domain, policy, draws, model)));
+            methods.push(Method::new("dr-bpg", dr_bpg(domain, draws, model)));
             methods.push(Method::new(
                 "dr-bpg-state",
-                dr_bpg(domain, policy, draws, Some(ValueModelKind::State)),
+                dr_bpg(domain, draws, Some(ValueModelKind::State)),
             ));
         }
         list.push(experiment(
