@@ -132,10 +132,12 @@ def search(
     kl_radius: Optional[float] = None,
     kappa: Optional[float] = None,
     epsilon: Optional[float] = None,
+    model: Optional[Literal["state", "action"]] = None,
 ) -> dict[str, Any]:
     """One behavior-policy-search run evaluating ``policy``; the dict of ``bps bpg --json``
-    (method, domain, policy, update, initial_state_draws, epsilon, seed, batch_size, estimate, std_error, ci95,
-    n_trajectories, n_steps, termination, diagnostics, iterations). Deterministic for a seed.
+    (method, domain, policy, update, initial_state_draws, epsilon, model, seed, batch_size,
+    estimate, std_error, ci95, n_trajectories, n_steps, termination, diagnostics, iterations).
+    Deterministic for a seed.
 
     ``env`` is a built-in domain by name, or any object with gymnasium's ``reset(seed=...)``
     and ``step(action)``: integer observations and actions for a SoftmaxTable, float arrays
@@ -160,6 +162,11 @@ def search(
     maximum-likelihood MDP, the continuous domains' ridge value model with the start-state
     control variate over ``bps bpg``'s default number of initial states) or, on a Python
     environment with a SoftmaxTable, the maximum-likelihood MDP of its states and actions.
+    On the built-in continuous domains ``model`` chooses the value model as ``--model`` does:
+    ``"action"`` (the default, q̂ with terms in the action, v̂ = E_πe q̂) or ``"state"`` (v̂
+    only); each iteration's ``model_r_squared`` is the held-out R² of the model the batch was
+    estimated with on its returns-to-go (None before the first refit). ``model`` with another
+    method, on a gridworld or on a Python environment is an error.
 
     The design methods (SPEC §3.13) need a table: ``design`` (PDIS) and ``dr-design`` (DR)
     recompute the variance-optimal time-dependent behavior on the Dirichlet-posterior model of

@@ -17,7 +17,11 @@
 //!   k = 100, one thread, 200 and 1,000 iterations, timed from spawn to exit, against the same
 //!   200 iterations in process; and cart-pole with its default (natural-gradient) update;
 //! - the **update's share** of a cart-pole iteration at k = 500: 1 − rate(natural)/rate(sgd),
-//!   sgd's update being a vector addition.
+//!   sgd's update being a vector addition;
+//! - **DR's cost** on the continuous domains: seconds of CPU time per iteration, on one thread,
+//!   of MC, BPG and on-policy DR and DR-BPG with each value model and the start-state control
+//!   variate, run as the reproduce experiments run them (the shipped πe, k = 500, `run_search`),
+//!   measured in interleaved rounds, with their ratios to MC and BPG.
 //!
 //! `--scaling` prints instead the time per iteration against the batch size (100 to 10⁵) and
 //! the horizon, on one thread and on all threads.
@@ -33,6 +37,9 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, bail};
 use bps::{Bpg, BpgConfig, BpgEstimator, Executor, Problem, Termination, UpdateConfig};
+use bps_cli::search::{MethodKind, RunSpec, run_search};
+
+use crate::domains::Loaded;
 use ope_core::seeding::{SeedRng, rng_for};
 use ope_core::{DifferentiablePolicy, Environment, Policy};
 use ope_envs::{Acrobot, CartPoleSwingUp, CartPoleSwingUpConfig, Gridworld, GridworldConfig};
@@ -109,11 +116,22 @@ struct UpdateCost {
     natural_update_share: f64,
 }
 
+/// DR's cost per iteration against MC's and BPG's on one continuous domain.
+#[derive(Debug, Clone, Serialize)]
+struct DrCost {
+    domain: &'static str,
+    /// Environment steps per iteration (MC's).
+    steps_per_iteration: f64,
+    /// Seconds per iteration of each method, by name (`dr-action`, `dr-bpg-state`, ...).
+    seconds_per_iteration: Vec<(String, f64)>,
+}
+
 #[derive(Serialize)]
 struct JsonOutput {
     domains: serde_json::Map<String, serde_json::Value>,
     process: ProcessRates,
     update: UpdateCost,
+    dr_cost: Vec<DrCost>,
 }
 
 /// A domain to measure: its name, k, and how to run BPG and the loops once.
@@ -180,6 +198,10 @@ pub(crate) fn run(args: &Args) -> Result<()> {
         eprintln!("measuring the natural-gradient update ...");
     }
     let update = one.install(update_cost)?;
+    if !args.json {
+        eprintln!("measuring DR's cost ...");
+    }
+    let dr_cost = one.install(dr_costs)?;
     if args.json {
         let mut domains = serde_json::Map::new();
         for (name, rates) in &results {
@@ -189,12 +211,155 @@ pub(crate) fn run(args: &Args) -> Result<()> {
             domains,
             process,
             update,
+            dr_cost,
         };
         println!("{}", serde_json::to_string(&output)?);
     } else {
         print_table(&results, &process, &update);
+        print_dr_costs(&dr_cost);
     }
     Ok(())
+}
+
+/// The methods whose cost per iteration [`dr_costs`] measures, by name.
+fn dr_cost_methods(domain: crate::domains::Domain) -> Vec<(String, MethodKind)> {
+    use bps_cli::search::ValueModelKind;
+    let draws = bps_cli::search::default_initial_state_draws(domain);
+    let natural = UpdateConfig::Natural(bps::NaturalConfig::default());
+    let mut methods = vec![
+        ("mc".to_string(), MethodKind::Mc),
+        ("bpg".to_string(), MethodKind::Bpg { update: natural }),
+    ];
+    for model in [ValueModelKind::State, ValueModelKind::Action] {
+        methods.push((
+            format!("dr-{}", model.name()),
+            MethodKind::Dr {
+                initial_state_draws: draws,
+                model: Some(model),
+            },
+        ));
+        methods.push((
+            format!("dr-bpg-{}", model.name()),
+            MethodKind::DrBpg {
+                update: natural,
+                initial_state_draws: draws,
+                model: Some(model),
+            },
+        ));
+    }
+    methods
+}
+
+/// The iterations of the longer of the two runs whose difference [`dr_costs`] times.
+const DR_COST_ITERATIONS: usize = 20;
+
+/// How many times [`dr_costs`] measures every method, interleaved, keeping the fastest.
+const DR_COST_REPEATS: usize = 5;
+
+/// The CPU time of the calling thread in seconds (Linux: `/proc/thread-self/stat`, in clock
+/// ticks of 10 ms), or the wall clock since `start` where that is not available. CPU time does
+/// not count the time other processes on the machine take from the thread.
+fn thread_seconds(start: Instant) -> f64 {
+    let cpu = std::fs::read_to_string("/proc/thread-self/stat")
+        .ok()
+        .and_then(|stat| {
+            let fields: Vec<&str> = stat.rsplit(')').next()?.split_whitespace().collect();
+            let ticks = |i: usize| fields.get(i)?.parse::<f64>().ok();
+            Some((ticks(11)? + ticks(12)?) / 100.0)
+        });
+    cpu.unwrap_or_else(|| start.elapsed().as_secs_f64())
+}
+
+/// Seconds per iteration of MC, BPG, DR and DR-BPG (both value models, the control variate's
+/// default draws) on each continuous domain with its shipped πe, k = 500, in the calling pool
+/// (one thread): the CPU time of a run of [`DR_COST_ITERATIONS`] + 1 iterations less that of
+/// one iteration, over [`DR_COST_ITERATIONS`], the fastest of [`DR_COST_REPEATS`] rounds in which
+/// every method is measured once, so that a change in the machine's load falls on all alike.
+fn dr_costs() -> Result<Vec<DrCost>> {
+    use crate::domains::{self, Domain as Name};
+    let dir = domains::shipped_policies_dir();
+    let mut costs = Vec::new();
+    for name in [Name::CartPoleSwingUp, Name::Acrobot] {
+        let policy = domains::resolve_policy(name, "pie", &dir)?;
+        let loaded = Loaded::new(name, policy)?;
+        let methods = dr_cost_methods(name);
+        let run = |kind: MethodKind, iterations: usize| -> Result<(f64, usize)> {
+            let spec = RunSpec {
+                kind,
+                iterations,
+                batch_size: 500,
+                seed: SEED,
+            };
+            let start = Instant::now();
+            let before = thread_seconds(start);
+            let steps = run_search(&loaded, &spec, &mut |_| {})?.last().n_steps;
+            Ok((thread_seconds(start) - before, steps))
+        };
+        let mut best = vec![f64::INFINITY; methods.len()];
+        let mut steps_per_iteration = 0.0;
+        for _ in 0..DR_COST_REPEATS {
+            for (i, (key, kind)) in methods.iter().enumerate() {
+                let (one, one_steps) = run(*kind, 1)?;
+                let (many, many_steps) = run(*kind, DR_COST_ITERATIONS + 1)?;
+                best[i] = best[i].min((many - one).max(0.0) / DR_COST_ITERATIONS as f64);
+                if key == "mc" {
+                    steps_per_iteration =
+                        (many_steps - one_steps) as f64 / DR_COST_ITERATIONS as f64;
+                }
+            }
+        }
+        costs.push(DrCost {
+            domain: name.name(),
+            steps_per_iteration,
+            seconds_per_iteration: methods.into_iter().map(|(k, _)| k).zip(best).collect(),
+        });
+    }
+    Ok(costs)
+}
+
+fn print_dr_costs(costs: &[DrCost]) {
+    println!();
+    println!(
+        "DR's cost per iteration, shipped πe, k = 500, one thread, CPU time (start-state control \
+         variate over {} draws; DR-BPG with the natural rule):",
+        bps_cli::search::default_initial_state_draws(crate::domains::Domain::Acrobot)
+    );
+    for cost in costs {
+        let of = |key: &str| {
+            cost.seconds_per_iteration
+                .iter()
+                .find(|(k, _)| k == key)
+                .map_or(f64::NAN, |(_, s)| *s)
+        };
+        let (mc, bpg) = (of("mc"), of("bpg"));
+        let cells: Vec<String> = cost
+            .seconds_per_iteration
+            .iter()
+            .map(|(key, seconds)| {
+                let against = if key.starts_with("dr-bpg") { bpg } else { mc };
+                let base = if key.starts_with("dr-bpg") {
+                    "BPG"
+                } else {
+                    "MC"
+                };
+                if key == "mc" || key == "bpg" {
+                    format!("{key} {}", duration(*seconds))
+                } else {
+                    format!(
+                        "{key} {} ({:.1}x {base})",
+                        duration(*seconds),
+                        seconds / against
+                    )
+                }
+            })
+            .collect();
+        println!(
+            "  {} ({:.0} steps per iteration): {}",
+            cost.domain,
+            cost.steps_per_iteration,
+            cells.join(", ")
+        );
+    }
 }
 
 fn mega(x: f64) -> String {

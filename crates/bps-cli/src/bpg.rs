@@ -1,6 +1,6 @@
 //! `bps bpg --domain D --policy P --method M [--iterations N] [--batch K]
 //! [--update sgd|natural] [--step-size A] [--kl-radius D] [--kappa K] [--initial-state-draws M]
-//! [--seed S] [--threads T] [--json]`: one behavior-policy-search run, with its final estimate, how the uncentered
+//! [--model state|action] [--seed S] [--threads T] [--json]`: one behavior-policy-search run, with its final estimate, how the uncentered
 //! variance moved, and whether the run can be trusted.
 
 use anyhow::{Result, bail};
@@ -11,8 +11,8 @@ use crate::domains::{self, Domain, Loaded, ShippedPolicies};
 use crate::output::six;
 use crate::progress::with_progress;
 use crate::search::{
-    MethodKind, RunSpec, batch_size, default_initial_state_draws, default_step_size,
-    default_update, run_search,
+    MethodKind, RunSpec, ValueModelKind, batch_size, default_initial_state_draws,
+    default_step_size, default_update, default_value_model, run_search,
 };
 
 /// A behavior-search method, as on the command line.
@@ -134,6 +134,13 @@ pub struct Args {
     /// (1 − ε)·μ* + ε·πe, which bounds every importance ratio by 1/ε (default 0.05).
     #[arg(long, allow_hyphen_values = true)]
     epsilon: Option<f64>,
+    /// dr and dr-bpg on the continuous domains: the value model, fitted on earlier batches:
+    /// state (v̂ only, q̂ := v̂: removes the variance the importance weights add) or action
+    /// (q̂ with terms in the action standardised under πe, v̂ = E_πe q̂: also removes the
+    /// variance of πe's own action noise). Default: action. The gridworlds always use the
+    /// maximum-likelihood MDP model.
+    #[arg(long, value_enum)]
+    model: Option<ValueModelKind>,
     /// The run's seed.
     #[arg(long, default_value_t = 0, value_parser = parse_seed)]
     seed: u64,
@@ -157,6 +164,7 @@ struct JsonIteration {
     trust_radius: Option<f64>,
     effective_sample_size: f64,
     update: bps::method::Update,
+    model_r_squared: Option<f64>,
 }
 
 /// The `--json` output, fields in the documented order.
@@ -168,6 +176,7 @@ struct JsonOutput<'a> {
     update: Option<UpdateConfig>,
     initial_state_draws: Option<usize>,
     epsilon: Option<f64>,
+    model: Option<&'a str>,
     seed: u64,
     batch_size: usize,
     estimate: f64,
@@ -348,6 +357,7 @@ pub fn method_kind_with_epsilon(
     method: Method,
     update: Option<UpdateConfig>,
     initial_state_draws: Option<usize>,
+    model: Option<ValueModelKind>,
     epsilon: Option<f64>,
 ) -> MethodKind {
     let epsilon = epsilon.unwrap_or(bps::DEFAULT_ADAPTIVE_EPSILON);
@@ -355,17 +365,53 @@ pub fn method_kind_with_epsilon(
         Method::Design => MethodKind::Design { epsilon },
         Method::DrDesign => MethodKind::DrDesign { epsilon },
         Method::DesignExact => MethodKind::DesignExact { epsilon },
-        _ => method_kind(method, update, initial_state_draws),
+        _ => method_kind(method, update, initial_state_draws, model),
+    }
+}
+
+/// The value model of a DR method on `domain` (`flag`, or the domain's default); `None` for
+/// the other methods and on the gridworlds, which refuse the flag.
+pub fn value_model(
+    method: Method,
+    flag: Option<ValueModelKind>,
+    domain: Domain,
+) -> Result<Option<ValueModelKind>> {
+    let dr = matches!(method, Method::Dr | Method::DrBpg);
+    match (dr, flag) {
+        (false, Some(_)) => bail!(
+            "--model has no effect on --method {}: it chooses the value model of dr and dr-bpg",
+            method.name()
+        ),
+        (false, None) => Ok(None),
+        (true, Some(kind)) if domain.is_tabular() => bail!(
+            "--model is for the continuous domains (got {}): on {} dr and dr-bpg use the \
+             maximum-likelihood model of the MDP, which already has a value for every action",
+            kind.name(),
+            domain.name()
+        ),
+        (true, flag) => Ok(flag.or(default_value_model(domain))),
+    }
+}
+
+/// What the `--json` output's `"model"` says for a method on a domain: the continuous value
+/// model's name, `"maximum-likelihood"` for DR on a gridworld, `None` without a model.
+pub fn model_label(method: Method, model: Option<ValueModelKind>) -> Option<&'static str> {
+    match (method, model) {
+        (Method::Dr | Method::DrBpg, Some(kind)) => Some(kind.name()),
+        (Method::Dr | Method::DrBpg, None) => Some("maximum-likelihood"),
+        _ => None,
     }
 }
 
 /// The method as data, with its update rule (which a BPG method must have) and, for DR
-/// methods, the initial-state draws of the control variate (`None`: 0, off). A design method
-/// gets the default ε ([`method_kind_with_epsilon`] takes another).
+/// methods, the initial-state draws of the control variate (`None`: 0, off) and the value
+/// model on a continuous domain. A design method gets the default ε
+/// ([`method_kind_with_epsilon`] takes another).
 pub fn method_kind(
     method: Method,
     update: Option<UpdateConfig>,
     initial_state_draws: Option<usize>,
+    model: Option<ValueModelKind>,
 ) -> MethodKind {
     let rule = || update.expect("BPG methods have an update rule");
     let initial_state_draws = initial_state_draws.unwrap_or(0);
@@ -373,17 +419,25 @@ pub fn method_kind(
         Method::Mc => MethodKind::Mc,
         Method::Dr => MethodKind::Dr {
             initial_state_draws,
+            model,
         },
         Method::Bpg => MethodKind::Bpg { update: rule() },
         Method::PdisBpg => MethodKind::PdisBpg { update: rule() },
         Method::DrBpg => MethodKind::DrBpg {
             update: rule(),
             initial_state_draws,
+            model,
         },
         Method::OracleCem => MethodKind::OracleCem,
-        Method::Design | Method::DrDesign | Method::DesignExact => {
-            method_kind_with_epsilon(method, None, None, None)
-        }
+        Method::Design => MethodKind::Design {
+            epsilon: bps::DEFAULT_ADAPTIVE_EPSILON,
+        },
+        Method::DrDesign => MethodKind::DrDesign {
+            epsilon: bps::DEFAULT_ADAPTIVE_EPSILON,
+        },
+        Method::DesignExact => MethodKind::DesignExact {
+            epsilon: bps::DEFAULT_ADAPTIVE_EPSILON,
+        },
     }
 }
 
@@ -406,7 +460,8 @@ pub fn run(args: &Args) -> Result<()> {
             args.method.name()
         );
     }
-    let kind = method_kind_with_epsilon(args.method, update, draws, epsilon);
+    let model = value_model(args.method, args.model, domain)?;
+    let kind = method_kind_with_epsilon(args.method, update, draws, model, epsilon);
     let batch = args.batch.unwrap_or_else(|| batch_size(domain));
     let iterations = args
         .iterations
@@ -443,18 +498,21 @@ pub fn run(args: &Args) -> Result<()> {
             update,
             initial_state_draws: draws,
             epsilon,
+            model: model_label(args.method, model),
             seed: args.seed,
             batch_size: batch,
         };
         crate::outln!("{}", to_json(&labels, &report)?)?;
         return Ok(());
     }
+    let model = model_label(args.method, model);
     print_summary(
         args,
         domain,
         update,
         draws,
         epsilon,
+        model,
         &report,
         ci95(report.last()),
     )
@@ -481,6 +539,8 @@ pub struct RunLabels<'a> {
     pub initial_state_draws: Option<usize>,
     /// ε of a design method; `None` for other methods.
     pub epsilon: Option<f64>,
+    /// A DR method's value model ([`model_label`]); `None` for other methods.
+    pub model: Option<&'a str>,
     /// The run's seed.
     pub seed: u64,
     /// k, trajectories per iteration.
@@ -504,6 +564,7 @@ impl From<&bps::IterationRecord> for JsonIteration {
             trust_radius: r.trust_radius,
             effective_sample_size: r.effective_sample_size,
             update: r.update,
+            model_r_squared: r.model_r_squared,
         }
     }
 }
@@ -518,6 +579,7 @@ pub fn to_json(labels: &RunLabels<'_>, report: &bps::RunReport) -> Result<String
         update: labels.update,
         initial_state_draws: labels.initial_state_draws,
         epsilon: labels.epsilon,
+        model: labels.model,
         seed: labels.seed,
         batch_size: labels.batch_size,
         estimate: last.estimate,
@@ -538,11 +600,15 @@ fn print_summary(
     update: Option<UpdateConfig>,
     initial_state_draws: Option<usize>,
     epsilon: Option<f64>,
+    model: Option<&str>,
     report: &bps::RunReport,
     [lo, hi]: [f64; 2],
 ) -> Result<()> {
     let last = report.last();
     let mut rule = update.map(|u| format!(", update {u}")).unwrap_or_default();
+    if let Some(model) = model {
+        rule.push_str(&format!(", {model} value model"));
+    }
     match initial_state_draws {
         Some(0) => rule.push_str(", no start-state control variate"),
         Some(m) => rule.push_str(&format!(
@@ -588,6 +654,18 @@ fn print_summary(
         six(mean(&report.records[..tenth])),
         six(mean(&report.records[n - tenth..]))
     )?;
+    // How well the model of earlier batches predicted each batch's returns-to-go.
+    let held_out: Vec<f64> = report
+        .records
+        .iter()
+        .filter_map(|r| r.model_r_squared)
+        .collect();
+    if let (Some(first), Some(last)) = (held_out.first(), held_out.last()) {
+        crate::outln!(
+            "the value model's held-out R² on the next batch's returns-to-go: {first:.3} after \
+             the first refit, {last:.3} at the last"
+        )?;
+    }
     let diagnostics = &report.diagnostics;
     if !diagnostics.reliable {
         crate::outln!(

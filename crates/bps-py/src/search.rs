@@ -7,7 +7,9 @@ use std::time::Duration;
 
 use bps_cli::bpg::{self, Method, Rule, RunLabels, UpdateFlags};
 use bps_cli::domains::{Domain, DomainPolicy, Loaded};
-use bps_cli::search::{MethodKind, RunSpec, default_step_size, default_update, no_model};
+use bps_cli::search::{
+    MethodKind, RunSpec, ValueModelKind, default_step_size, default_update, no_model,
+};
 use ope_core::DifferentiablePolicy;
 use ope_models::{MaximumLikelihoodConfig, MaximumLikelihoodModel};
 use ope_policies::SoftmaxTable;
@@ -57,7 +59,7 @@ impl Callback {
 #[pyo3(signature = (
     env, policy, method = "bpg", iterations = None, batch = None, seed = None, *,
     horizon = None, gamma = None, callback = None,
-    update = None, step_size = None, kl_radius = None, kappa = None, epsilon = None
+    update = None, step_size = None, kl_radius = None, kappa = None, epsilon = None, model = None
 ))]
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn search<'py>(
@@ -76,9 +78,11 @@ pub(crate) fn search<'py>(
     kl_radius: Option<f64>,
     kappa: Option<f64>,
     epsilon: Option<f64>,
+    model: Option<&str>,
 ) -> PyResult<Bound<'py, PyAny>> {
     let method: Method = parse_choice(method, "method")?;
     let epsilon = bpg::design_epsilon(method, epsilon).map_err(|e| rust_error(e).rename_flags())?;
+    let model: Option<ValueModelKind> = model.map(|m| parse_choice(m, "model")).transpose()?;
     // Whole numbers are read here, so that a negative one is refused naming its argument.
     let iterations: usize = optional_whole(iterations, "iterations")?.unwrap_or(100);
     let batch: Option<usize> = optional_whole(batch, "batch")?;
@@ -123,7 +127,9 @@ pub(crate) fn search<'py>(
         .map_err(|e| rust_error(e).rename_flags())?;
         // DR's start-state control variate takes the domain's default number of draws.
         let draws = bpg::initial_state_draws(method, None, domain).map_err(rust_error)?;
-        let kind = bpg::method_kind_with_epsilon(method, update, draws, epsilon);
+        let model =
+            bpg::value_model(method, model, domain).map_err(|e| rust_error(e).rename_flags())?;
+        let kind = bpg::method_kind_with_epsilon(method, update, draws, model, epsilon);
         let batch = batch.unwrap_or_else(|| bps_cli::search::batch_size(domain));
         bpg::check_counts(batch, iterations).map_err(|e| rust_error(e).rename_flags())?;
         let loaded =
@@ -164,6 +170,7 @@ pub(crate) fn search<'py>(
             update,
             initial_state_draws: draws,
             epsilon,
+            model: bpg::model_label(method, model),
             seed,
             batch_size: batch,
         };
@@ -182,7 +189,20 @@ pub(crate) fn search<'py>(
             default_step_size(like, "", per_decision),
         )
         .map_err(|e| rust_error(e).rename_flags())?;
-        let kind = bpg::method_kind_with_epsilon(method, update, None, epsilon);
+        if let Some(kind) = model {
+            if !matches!(method, Method::Dr | Method::DrBpg) {
+                bpg::value_model(method, Some(kind), like)
+                    .map_err(|e| rust_error(e).rename_flags())?;
+            }
+            return Err(PyValueError::new_err(format!(
+                "model=\"{}\" is for the built-in continuous domains: on a Python environment \
+                 {} uses the maximum-likelihood model of its Discrete states and actions, which \
+                 already has a value for every action",
+                kind.name(),
+                method.name()
+            )));
+        }
+        let kind = bpg::method_kind_with_epsilon(method, update, None, None, epsilon);
         let tabular = matches!(policy, DomainPolicy::Table(_));
         if !tabular && matches!(kind, MethodKind::DrBpg { .. } | MethodKind::Dr { .. }) {
             return Err(PyValueError::new_err(format!(
@@ -248,6 +268,8 @@ pub(crate) fn search<'py>(
             update,
             initial_state_draws: None,
             epsilon,
+            // dr and dr-bpg here use the maximum-likelihood model of the Discrete environment.
+            model: bpg::model_label(method, None),
             seed,
             batch_size: batch,
         };

@@ -382,6 +382,9 @@ where
             kl_divergence,
             update,
             step: None,
+            // The tabular model has no held-out fit measure (ModelFit is the continuous
+            // models' R²).
+            model: None,
         })
     }
 

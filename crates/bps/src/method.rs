@@ -110,6 +110,49 @@ pub struct IterationOutcome {
     pub update: Update,
     /// What the update rule did, for methods that have one.
     pub step: Option<StepReport>,
+    /// What the method's learned DR model did, for methods that have one.
+    pub model: Option<ModelFit>,
+}
+
+/// What a method's learned DR model did in an iteration.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct ModelFit {
+    /// The R² of the model the batch was estimated with on the batch's returns-to-go
+    /// ([`ope_core::OffPolicyData::model_r_squared`]): held out, since the model was fitted on
+    /// earlier batches only. `None` before the first successful refit.
+    pub held_out_r_squared: Option<f64>,
+    /// Why the refit after the batch failed, when it did: the model keeps the values of its
+    /// last successful refit.
+    pub refit_failure: Option<RefitFailure>,
+}
+
+/// Why a refit of DR's learned model failed; the model of the last successful refit was kept.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum RefitFailure {
+    /// Singular or ill-conditioned normal equations (`ope_models::Error::IllConditioned`).
+    IllConditioned,
+    /// Any other error of the refit (a non-finite coefficient, a model that cannot be built).
+    Failed,
+}
+
+impl RefitFailure {
+    /// The failure of a refit that returned `error`.
+    pub fn of(error: &ope_models::Error) -> Self {
+        match error {
+            ope_models::Error::IllConditioned { .. } => RefitFailure::IllConditioned,
+            _ => RefitFailure::Failed,
+        }
+    }
+}
+
+impl std::fmt::Display for RefitFailure {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            RefitFailure::IllConditioned => "its normal equations are singular or ill-conditioned",
+            RefitFailure::Failed => "the refit returned an error",
+        })
+    }
 }
 
 /// A behavior-search method: each iteration collects k trajectories with the current behavior

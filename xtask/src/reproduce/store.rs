@@ -29,7 +29,8 @@ use super::run::TrialRecord;
 
 /// The version of the trial-file format; bump it when [`TrialRecord`] changes meaning.
 /// 3: files carry a checksum; the diagnostics test E\[OPE²\] ≥ ρ² batch by batch.
-const TRIAL_FORMAT: u32 = 3;
+/// 4: files carry each iteration's held-out R² of DR's model (`model_r_squared`).
+const TRIAL_FORMAT: u32 = 4;
 
 /// xtask's source files (below `xtask/`) whose code decides a trial's numbers: the experiments'
 /// definitions, the trial runner and the loading of domains and policies. They are hashed into

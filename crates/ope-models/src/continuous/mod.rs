@@ -26,7 +26,9 @@
 
 mod action_value;
 mod features;
+mod kernels;
 mod regression;
+mod rows;
 mod state_value;
 
 use serde::{Deserialize, Serialize};
