@@ -14,6 +14,8 @@
 //! - [`estimators`]: MC, IS, PDIS, WIS, WPDIS, DR and WDR over [`OffPolicyData`], with standard
 //!   errors and confidence intervals ([`Estimator::estimate`]).
 //! - [`gradient`]: Lemma 1 for any [`UnbiasedEstimator`], as per-step coefficients.
+//! - [`intervals`]: normal, t, bootstrap, empirical-Bernstein and betting intervals and
+//!   one-sided lower bounds for the mean of per-trajectory values collected in batches.
 //! - [`seeding`]: one generator per unit of work, so results do not depend on scheduling.
 //! - [`stats`]: mean, variance, standard error, normal and Student-t quantiles and p-values.
 //! - `testing` (feature `testing`): small policies for the tests, examples and benches of the
@@ -41,6 +43,7 @@ mod environment;
 mod error;
 pub mod estimators;
 pub mod gradient;
+pub mod intervals;
 pub mod linalg;
 mod policy;
 pub mod seeding;

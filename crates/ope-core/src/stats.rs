@@ -160,6 +160,109 @@ impl RunningMoments {
     }
 }
 
+/// The Pareto k̂ of importance weights given by their logarithms: the shape of a generalized
+/// Pareto distribution fitted to the largest weights, as in Pareto smoothed importance sampling
+/// (Vehtari, Simpson, Gelman, Yao and Gabry, *Pareto Smoothed Importance Sampling*, JMLR 2024).
+///
+/// k̂ estimates how heavy the right tail of the weights is: weights with a tail like x^(−1/k)
+/// have finite moments of order below 1/k. **Thresholds** (Vehtari et al.): k̂ ≤ 0.5, the
+/// weights have a finite variance and the central limit theorem behind a normal or bootstrap
+/// interval applies; 0.5 < k̂ ≤ 0.7, the variance is likely infinite, so plain importance
+/// sampling converges slowly and its interval can be far too narrow; k̂ > 0.7 (more precisely
+/// above min(1 − 1/log₁₀ S, 0.7) for S weights), estimates are unreliable.
+///
+/// The procedure is the paper's: the M = ⌈min(S/5, 3√S)⌉ largest weights, their excesses over
+/// the (M + 1)-th largest, and the shape fitted by the method of Zhang and Stephens
+/// (*Technometrics* 2009) with its weakly informative prior, k̂ ← (M k̂ + 10 · 0.5)/(M + 10),
+/// as the R package loo does. `None` when there are fewer than 25 weights (M < 5) or the
+/// largest M + 1 weights are all equal (no tail to fit; on-policy data, whose weights are all 1).
+///
+/// ```
+/// use ope_core::stats::pareto_k_hat;
+/// // Weights u^(−0.8) for u evenly spread in (0, 1): a Pareto tail with k = 0.8.
+/// let n = 10_000;
+/// let log_weights: Vec<f64> = (0..n).map(|i| -0.8 * ((i as f64 + 0.5) / n as f64).ln()).collect();
+/// let k = pareto_k_hat(&log_weights).unwrap();
+/// assert!((k - 0.8).abs() < 0.05, "{k}");
+/// assert_eq!(pareto_k_hat(&[0.0; 100]), None);
+/// ```
+pub fn pareto_k_hat(log_weights: &[f64]) -> Option<f64> {
+    let s = log_weights.len() as f64;
+    let tail = (0.2 * s).min(3.0 * s.sqrt()).ceil() as usize;
+    if tail < 5 || tail >= log_weights.len() {
+        return None;
+    }
+    let mut sorted: Vec<f64> = log_weights.to_vec();
+    sorted.sort_by(|a, b| b.total_cmp(a));
+    let largest = sorted[0];
+    if !largest.is_finite() {
+        return None;
+    }
+    let cutoff = libm::exp(sorted[tail] - largest);
+    // The M largest weights' excesses over the cutoff, smallest first; the largest is divided
+    // out so that no weight overflows.
+    let excesses: Vec<f64> = sorted[..tail]
+        .iter()
+        .rev()
+        .map(|&l| (libm::exp(l - largest) - cutoff).max(0.0))
+        .collect();
+    if excesses[tail - 1] <= 0.0 {
+        return None;
+    }
+    let k = generalized_pareto_shape(&excesses);
+    let n = tail as f64;
+    k.is_finite().then(|| (n * k + 10.0 * 0.5) / (n + 10.0))
+}
+
+/// The shape k of a generalized Pareto distribution fitted to nonnegative `x`, sorted
+/// ascending with a positive largest value, by Zhang and Stephens' posterior mean of
+/// θ = −k/σ over a grid of m = 30 + ⌊√n⌋ points with their prior of scale 3, then
+/// k = mean(ln(1 − θ̂ x_i)).
+fn generalized_pareto_shape(x: &[f64]) -> f64 {
+    let n = x.len();
+    let prior = 3.0;
+    let m = 30 + (n as f64).sqrt().floor() as usize;
+    // The first quartile, x_(⌊n/4 + 1/2⌋); ties at the cutoff can make it 0, and the smallest
+    // positive excess then takes its place as the grid's scale.
+    let quartile = x[((n as f64) / 4.0 + 0.5).floor() as usize - 1];
+    let scale = if quartile > 0.0 {
+        quartile
+    } else {
+        x.iter()
+            .copied()
+            .find(|&v| v > 0.0)
+            .expect("the largest is positive")
+    };
+    let largest = x[n - 1];
+    let thetas: Vec<f64> = (1..=m)
+        .map(|j| 1.0 / largest + (1.0 - (m as f64 / (j as f64 - 0.5)).sqrt()) / (prior * scale))
+        .collect();
+    // The profile log-likelihood n (ln(a/k) − k − 1) with a = −θ, k = mean(ln(1 + a x)).
+    let log_likelihood: Vec<f64> = thetas
+        .iter()
+        .map(|&theta| {
+            let a = -theta;
+            let k = x.iter().map(|&v| libm::log1p(a * v)).sum::<f64>() / n as f64;
+            n as f64 * (libm::log(a / k) - k - 1.0)
+        })
+        .collect();
+    let top = log_likelihood
+        .iter()
+        .copied()
+        .filter(|l| l.is_finite())
+        .fold(f64::NEG_INFINITY, f64::max);
+    let (mut total, mut weighted) = (0.0, 0.0);
+    for (&theta, &l) in thetas.iter().zip(&log_likelihood) {
+        if l.is_finite() {
+            let w = libm::exp(l - top);
+            total += w;
+            weighted += w * theta;
+        }
+    }
+    let theta = weighted / total;
+    x.iter().map(|&v| libm::log1p(-theta * v)).sum::<f64>() / n as f64
+}
+
 fn check_probability(p: f64) -> Result<()> {
     if p > 0.0 && p < 1.0 {
         Ok(())
