@@ -19,6 +19,7 @@ ArrayLike = Union[npt.ArrayLike, Sequence[float]]
 Estimator = Literal["mc", "is", "pdis", "wis", "wpdis", "dr", "wdr"]
 Domain = Literal["gridworld", "stochastic-gridworld", "cartpole-swingup", "acrobot"]
 Method = Literal["mc", "dr", "bpg", "pdis-bpg", "dr-bpg", "oracle-cem"]
+Interval = Literal["normal", "t", "bootstrap", "bernstein", "betting", "betting-cs"]
 
 class SoftmaxTable:
     """π(a|s) = softmax(θ_s / τ)_a over integer states and actions."""
@@ -100,13 +101,25 @@ def estimate(
     trajectories: Union[str, os.PathLike[str], Sequence[Mapping[str, Any]]],
     estimator: Estimator = "is",
     gamma: float = 1.0,
+    *,
+    ci: Optional[Interval] = None,
+    lower_bound: Optional[float] = None,
+    value_range: Optional[tuple[float, float]] = None,
+    seed: int = 0,
 ) -> dict[str, Any]:
     """An estimate of the target policy's value from logged trajectories, as
-    ``bps estimate --json``: {estimator, estimate, std_error, ci95, n_trajectories}.
+    ``bps estimate --json``: {estimator, estimate, std_error, ci95, ci_method, lower_bound,
+    n_trajectories}.
 
     ``trajectories`` is the path of a JSON Lines file or a list of ``{"steps": [...]}`` dicts
-    in the same schema (the n-th dict is "line n" in messages). std_error and ci95 are None
-    for self-normalised estimators and for a single trajectory.
+    in the same schema (the n-th dict is "line n" in messages). std_error, ci95, ci_method and
+    lower_bound are None for self-normalised estimators and for a single trajectory.
+
+    ``ci`` chooses how ci95 is computed (default "bootstrap", the studentized bootstrap with
+    ``seed``); "bernstein", "betting" and "betting-cs" need ``value_range=(lo, hi)``, bounds
+    on every per-trajectory value known in advance (for mc, the smallest and largest possible
+    return). ``lower_bound=0.95`` adds {"level": 0.95, "value": b}: the value is at least b
+    with probability 0.95 (one-sided, by the ``ci`` method).
     """
 
 def load_policy(path: Union[str, os.PathLike[str]], domain: Optional[Domain] = None) -> Policy:
@@ -128,10 +141,13 @@ def search(
     step_size: Optional[float] = None,
     kl_radius: Optional[float] = None,
     kappa: Optional[float] = None,
+    ci: Optional[Interval] = None,
+    lower_bound: Optional[float] = None,
 ) -> dict[str, Any]:
     """One behavior-policy-search run evaluating ``policy``; the dict of ``bps bpg --json``
-    (method, domain, policy, update, seed, batch_size, estimate, std_error, ci95,
-    n_trajectories, n_steps, termination, diagnostics, iterations). Deterministic for a seed.
+    (method, domain, policy, update, initial_state_draws, seed, batch_size, estimate,
+    std_error, ci95, ci_method, lower_bound, n_trajectories, n_steps, termination, diagnostics,
+    iterations). Deterministic for a seed.
 
     ``env`` is a built-in domain by name, or any object with gymnasium's ``reset(seed=...)``
     and ``step(action)``: integer observations and actions for a SoftmaxTable, float arrays
@@ -150,6 +166,14 @@ def search(
     ``dr`` and ``dr-bpg`` need a built-in domain (its model: the gridworlds' maximum-likelihood
     MDP, the continuous domains' ridge value model with the start-state control variate over
     ``bps bpg``'s default number of initial states).
+
+    ``ci`` chooses how ci95 is computed (default "bootstrap": the studentized bootstrap
+    resampling within each batch, seeded by the run's seed); the bounded methods apply to
+    ``mc`` on a built-in domain only (the range of its returns). ``lower_bound=0.95`` adds a
+    one-sided lower bound. diagnostics holds the mean importance weight over the run with its
+    standard error (a significant shortfall below 1 makes the run unreliable) and the Pareto
+    k̂ of the weights (None on-policy; over 0.5 the interval may be too narrow, over 0.7 far
+    too narrow).
     """
 
 def exact_mse(

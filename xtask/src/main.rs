@@ -1,9 +1,10 @@
-//! `cargo xtask`: the project's own work (reproduce, merge, bench, train-policies) and,
+//! `cargo xtask`: the project's own work (reproduce, merge, bench, train-policies, coverage) and,
 //! forwarded to the same code as the `bps` command line, the user-facing commands (estimate,
 //! ground-truth, bpg, exact-mse, best-behavior). One module per subcommand; run
 //! `cargo xtask --help` for the list.
 
 mod bench;
+mod coverage;
 mod domains;
 mod plot;
 mod progress;
@@ -37,6 +38,8 @@ enum Command {
     Reproduce(reproduce::Args),
     /// Combine the output folders of sharded `reproduce --shard I/N` runs.
     Merge(reproduce::MergeArgs),
+    /// Measure how often each interval method covers the exact value on the gridworlds.
+    Coverage(coverage::Args),
 }
 
 fn main() -> ExitCode {
@@ -47,6 +50,7 @@ fn main() -> ExitCode {
         Command::TrainPolicies(args) => train_policies::run(&args),
         Command::Reproduce(args) => reproduce::run(&args),
         Command::Merge(args) => reproduce::merge(&args),
+        Command::Coverage(args) => coverage::run(&args),
     };
     bps_cli::report(result)
 }

@@ -8,6 +8,7 @@ use bps::{NaturalConfig, SgdConfig, TrustRadius, UpdateConfig};
 
 use crate::args::{parse_count, parse_seed};
 use crate::domains::{self, Domain, Loaded, ShippedPolicies};
+use crate::intervals::{self, IntervalFlags, Intervals, LowerBound};
 use crate::progress::with_progress;
 use crate::search::{
     MethodKind, RunSpec, batch_size, default_initial_state_draws, default_step_size,
@@ -116,6 +117,9 @@ pub struct Args {
     /// Worker threads (default: all cores). The output does not depend on it.
     #[arg(long, value_parser = parse_count)]
     threads: Option<usize>,
+    /// How the final interval is computed, and a lower bound.
+    #[command(flatten)]
+    intervals: IntervalFlags,
     /// Print one JSON object instead of a summary.
     #[arg(long)]
     json: bool,
@@ -132,6 +136,7 @@ struct JsonIteration {
     kl_step: Option<f64>,
     trust_radius: Option<f64>,
     effective_sample_size: f64,
+    mean_weight: f64,
     update: bps::method::Update,
 }
 
@@ -148,6 +153,8 @@ struct JsonOutput<'a> {
     estimate: f64,
     std_error: f64,
     ci95: [f64; 2],
+    ci_method: &'a str,
+    lower_bound: Option<LowerBound>,
     n_trajectories: usize,
     n_steps: usize,
     termination: &'a str,
@@ -294,6 +301,7 @@ pub fn run(args: &Args) -> Result<()> {
     )?;
     let draws = initial_state_draws(args.method, args.initial_state_draws, domain)?;
     let kind = method_kind(args.method, update, draws);
+    args.intervals.check()?;
     let batch = args.batch.unwrap_or_else(|| batch_size(domain));
     let iterations = args
         .iterations
@@ -308,6 +316,9 @@ pub fn run(args: &Args) -> Result<()> {
     let pool = pool.build().context("cannot start the worker threads")?;
     let policy = domains::resolve_policy(domain, &args.policy, ShippedPolicies::Embedded)?;
     let loaded = Loaded::new(domain, policy)?;
+    let value_bounds = intervals::value_bounds(&loaded, &kind);
+    // Refused before the run, not after it.
+    intervals::check_bounds(&args.intervals, value_bounds, args.method.name())?;
     let spec = RunSpec {
         kind,
         iterations,
@@ -327,27 +338,24 @@ pub fn run(args: &Args) -> Result<()> {
             })
         })
     })?;
+    let labels = RunLabels {
+        method: args.method.name(),
+        domain: domain.name(),
+        policy: &args.policy,
+        update,
+        initial_state_draws: draws,
+        seed: args.seed,
+        batch_size: batch,
+        intervals: args.intervals,
+        value_bounds,
+    };
     if args.json {
-        let labels = RunLabels {
-            method: args.method.name(),
-            domain: domain.name(),
-            policy: &args.policy,
-            update,
-            initial_state_draws: draws,
-            seed: args.seed,
-            batch_size: batch,
-        };
         println!("{}", to_json(&labels, &report)?);
         return Ok(());
     }
-    print_summary(args, domain, update, draws, &report, ci95(report.last()));
+    let intervals = intervals::of_run(&report, &args.intervals, value_bounds, labels.method)?;
+    print_summary(args, domain, update, draws, &report, &intervals);
     Ok(())
-}
-
-/// The naive 95% interval of a run's last estimate (its terms are not independent).
-fn ci95(last: &bps::IterationRecord) -> [f64; 2] {
-    let half = ope_core::stats::Z_95 * last.std_error;
-    [last.estimate - half, last.estimate + half]
 }
 
 /// What a run was, as the `--json` output names it.
@@ -367,6 +375,11 @@ pub struct RunLabels<'a> {
     pub seed: u64,
     /// k, trajectories per iteration.
     pub batch_size: usize,
+    /// How the final interval is computed, and the lower bound asked for.
+    pub intervals: IntervalFlags,
+    /// Bounds on every per-trajectory value, for the bounded interval methods
+    /// ([`intervals::value_bounds`]).
+    pub value_bounds: Option<[f64; 2]>,
 }
 
 /// One iteration's record as in the `--json` output's `iterations`.
@@ -385,6 +398,7 @@ impl From<&bps::IterationRecord> for JsonIteration {
             kl_step: r.kl_step,
             trust_radius: r.trust_radius,
             effective_sample_size: r.effective_sample_size,
+            mean_weight: r.mean_weight,
             update: r.update,
         }
     }
@@ -393,6 +407,12 @@ impl From<&bps::IterationRecord> for JsonIteration {
 /// The `--json` output of a run: one JSON object, fields in the documented order.
 pub fn to_json(labels: &RunLabels<'_>, report: &bps::RunReport) -> Result<String> {
     let last = report.last();
+    let intervals = intervals::of_run(
+        report,
+        &labels.intervals,
+        labels.value_bounds,
+        labels.method,
+    )?;
     let output = JsonOutput {
         method: labels.method,
         domain: labels.domain,
@@ -403,7 +423,9 @@ pub fn to_json(labels: &RunLabels<'_>, report: &bps::RunReport) -> Result<String
         batch_size: labels.batch_size,
         estimate: last.estimate,
         std_error: last.std_error,
-        ci95: ci95(last),
+        ci95: intervals.ci95,
+        ci_method: intervals.method.name(),
+        lower_bound: intervals.lower_bound,
         n_trajectories: last.n_trajectories,
         n_steps: last.n_steps,
         termination: report.termination.name(),
@@ -419,8 +441,9 @@ fn print_summary(
     update: Option<UpdateConfig>,
     initial_state_draws: Option<usize>,
     report: &bps::RunReport,
-    [lo, hi]: [f64; 2],
+    intervals: &Intervals,
 ) {
+    let [lo, hi] = intervals.ci95;
     let last = report.last();
     let mut rule = update.map(|u| format!(", update {u}")).unwrap_or_default();
     match initial_state_draws {
@@ -431,12 +454,19 @@ fn print_summary(
         None => {}
     }
     println!(
-        "{} on {} with πe = {}{rule}: estimate {:.6}, 95% interval [{lo:.6}, {hi:.6}] (naive: the terms are unbiased but not independent)",
+        "{} on {} with πe = {}{rule}: estimate {:.6}, 95% interval [{lo:.6}, {hi:.6}] ({})",
         args.method.name(),
         domain.name(),
         args.policy,
-        last.estimate
+        last.estimate,
+        intervals.method
     );
+    if let Some(bound) = intervals.lower_bound {
+        println!(
+            "one-sided lower bound at {}: {:.6} ({})",
+            bound.level, bound.value, intervals.method
+        );
+    }
     println!(
         "{} trajectories, {} environment steps{}; {}",
         last.n_trajectories,

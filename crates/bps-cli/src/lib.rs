@@ -19,6 +19,7 @@ pub mod domains;
 pub mod estimate;
 pub mod exact_mse;
 pub mod ground_truth;
+pub mod intervals;
 pub mod output;
 pub mod progress;
 pub mod search;

@@ -51,20 +51,27 @@ fn every_method_prints_the_documented_json() {
         // What was run, and whether to trust it.
         assert_eq!(json["seed"], 0);
         assert_eq!(json["batch_size"], 20);
-        let (estimate, se) = (
-            json["estimate"].as_f64().unwrap(),
-            json["std_error"].as_f64().unwrap(),
-        );
+        // The default interval is the bootstrap's, around the estimate.
+        let estimate = json["estimate"].as_f64().unwrap();
         let ci = json["ci95"].as_array().unwrap();
-        assert!((ci[0].as_f64().unwrap() - (estimate - 1.959963984540054 * se)).abs() < 1e-9);
-        assert!((ci[1].as_f64().unwrap() - (estimate + 1.959963984540054 * se)).abs() < 1e-9);
+        assert!(ci[0].as_f64().unwrap() < estimate && estimate < ci[1].as_f64().unwrap());
+        assert_eq!(json["ci_method"], "bootstrap");
+        assert!(json["lower_bound"].is_null());
         assert!(json["diagnostics"]["reliable"].is_boolean(), "{method}");
+        let mean_weight = json["diagnostics"]["mean_weight"].as_f64().unwrap();
+        if method == "mc" {
+            // On-policy every weight is exactly 1, and there is no tail to fit.
+            assert_eq!(mean_weight, 1.0);
+            assert_eq!(json["diagnostics"]["mean_weight_std_error"], 0.0);
+            assert!(json["diagnostics"]["pareto_k"].is_null());
+        }
         assert!(json["diagnostics"]["warnings"].is_array());
         let has_rule = matches!(method, "bpg" | "pdis-bpg" | "dr-bpg");
         assert_eq!(json["update"].is_object(), has_rule, "{method}");
         for record in iterations {
             assert!(record["batch_mean"].as_f64().unwrap().is_finite());
             assert!(record["effective_sample_size"].as_f64().unwrap() >= 1.0);
+            assert!(record["mean_weight"].as_f64().unwrap() > 0.0);
             assert_eq!(record["kl_step"].is_number(), has_rule, "{method}");
         }
         firsts.push(iterations[0]["estimate"].as_f64().unwrap());
@@ -194,6 +201,97 @@ fn a_collapsed_run_says_so_and_a_healthy_one_does_not() {
     );
     let text = bpg(&policy, "2");
     assert!(!String::from_utf8_lossy(&text.stdout).contains("WARNING"));
+}
+
+#[test]
+fn the_interval_flags_choose_the_method_and_add_a_lower_bound() {
+    let mc = |extra: &[&str]| json_of(&[&SMALL[..], &["--method", "mc", "--json"], extra].concat());
+    let normal = mc(&["--ci", "normal", "--lower-bound", "0.9"]);
+    let (estimate, se) = (
+        normal["estimate"].as_f64().unwrap(),
+        normal["std_error"].as_f64().unwrap(),
+    );
+    let ends = |json: &serde_json::Value| -> [f64; 2] {
+        let ci = json["ci95"].as_array().unwrap();
+        [ci[0].as_f64().unwrap(), ci[1].as_f64().unwrap()]
+    };
+    // z(0.975) = 1.959964 and z(0.9) = 1.281552; t(0.975; 79) = 1.990450 for 80 values
+    // (standard tables).
+    let [lo, hi] = ends(&normal);
+    assert!((lo - (estimate - 1.959_964 * se)).abs() < 1e-5 * se.max(1.0));
+    assert!((hi - (estimate + 1.959_964 * se)).abs() < 1e-5 * se.max(1.0));
+    assert_eq!(normal["ci_method"], "normal");
+    assert_eq!(normal["lower_bound"]["level"], 0.9);
+    let lower = normal["lower_bound"]["value"].as_f64().unwrap();
+    assert!((lower - (estimate - 1.281_552 * se)).abs() < 1e-5 * se.max(1.0));
+    let t = mc(&["--ci", "t"]);
+    let [lo, hi] = ends(&t);
+    assert!((hi - lo - 2.0 * 1.990_450 * se).abs() < 1e-5 * se.max(1.0));
+    // Monte Carlo's values are returns, within the grid's return range [−550, 101]: the bounded
+    // methods apply, are wider than the normal interval here, and stay inside the range.
+    for method in ["bernstein", "betting", "betting-cs"] {
+        let json = mc(&["--ci", method, "--lower-bound", "0.95"]);
+        let [lo, hi] = ends(&json);
+        assert!(
+            -550.0 <= lo && lo < estimate && estimate < hi && hi <= 101.0,
+            "{method}"
+        );
+        assert!(hi - lo > 2.0 * 1.959_964 * se, "{method}");
+        assert!(
+            json["lower_bound"]["value"].as_f64().unwrap() > lo,
+            "{method}"
+        );
+    }
+    // The importance-weighted values of BPG have no bounds.
+    assert_rejected(
+        &[&SMALL[..], &["--ci", "bernstein"]].concat(),
+        "--ci bernstein needs bounds on every per-trajectory value",
+    );
+    assert_rejected(
+        &[&SMALL[..], &["--lower-bound", "1"]].concat(),
+        "--lower-bound must lie strictly between 0 and 1, got 1",
+    );
+    assert_rejected(
+        &[&SMALL[..], &["--ci", "wald"]].concat(),
+        "invalid value 'wald'",
+    );
+}
+
+#[test]
+fn the_collapse_that_looks_healthy_is_flagged_by_the_mean_weight() {
+    // The case: the natural rule on π2 collapses onto πe's main path, so every batch's
+    // weights are nearly equal, its effective sample size near k, and the estimate 92.16 (the
+    // truth is 93.875, by dynamic programming). The mean weight over the run, 1 in expectation
+    // under a covering behavior policy, is 0.981 ± 0.00004: hundreds of standard errors short.
+    let json = json_of(&[
+        "--domain",
+        "gridworld",
+        "--policy",
+        "pi2",
+        "--update",
+        "natural",
+        "--seed",
+        "62",
+        "--json",
+    ]);
+    let diagnostics = &json["diagnostics"];
+    assert_eq!(diagnostics["reliable"], false, "{diagnostics}");
+    assert!(diagnostics["min_batch_ess"].as_f64().unwrap() > 50.0);
+    let mean_weight = diagnostics["mean_weight"].as_f64().unwrap();
+    let se = diagnostics["mean_weight_std_error"].as_f64().unwrap();
+    assert!((1.0 - mean_weight) / se > 100.0, "{mean_weight} ± {se}");
+    let warnings = diagnostics["warnings"].as_array().unwrap();
+    let shortfall = warnings
+        .iter()
+        .find(|w| w["kind"] == "mean_weight_shortfall")
+        .unwrap_or_else(|| panic!("{warnings:?}"));
+    assert!(
+        shortfall["message"]
+            .as_str()
+            .unwrap()
+            .contains("standard errors below 1"),
+        "{shortfall}"
+    );
 }
 
 #[test]

@@ -148,13 +148,21 @@ fn json_default<'py>(value: &Bound<'py, PyAny>) -> PyResult<Bound<'py, PyAny>> {
 }
 
 /// The estimate of a policy's value from logged trajectories, as `bps estimate --json`:
-/// a dict with estimator, estimate, std_error, ci95 and n_trajectories.
+/// a dict with estimator, estimate, std_error, ci95, ci_method, lower_bound and
+/// n_trajectories.
 #[pyfunction]
-#[pyo3(signature = (trajectories, estimator = "is", gamma = 1.0))]
+#[pyo3(signature = (
+    trajectories, estimator = "is", gamma = 1.0, *,
+    ci = None, lower_bound = None, value_range = None, seed = 0
+))]
 fn estimate<'py>(
     trajectories: &Bound<'py, PyAny>,
     estimator: &str,
     gamma: f64,
+    ci: Option<&str>,
+    lower_bound: Option<f64>,
+    value_range: Option<(f64, f64)>,
+    seed: u64,
 ) -> PyResult<Bound<'py, PyAny>> {
     let py = trajectories.py();
     let estimator = Estimator::from_name(estimator).ok_or_else(|| {
@@ -165,14 +173,42 @@ fn estimate<'py>(
         ))
     })?;
     bps_cli::estimate::check_gamma(gamma).map_err(|e| rust_error(e).rename_flags())?;
+    let spec = bps_cli::estimate::IntervalSpec {
+        flags: interval_flags(ci, lower_bound)?,
+        value_range: value_range.map(|(lo, hi)| [lo, hi]),
+        seed,
+    };
+    if let Some((lo, hi)) = value_range {
+        if !(lo.is_finite() && hi.is_finite() && lo < hi) {
+            return Err(PyValueError::new_err(format!(
+                "value_range must be (lo, hi) with finite numbers lo < hi, got ({lo}, {hi})"
+            )));
+        }
+    }
+    spec.flags
+        .check()
+        .map_err(|e| rust_error(e).rename_flags())?;
     let data = logged_data(trajectories)?;
-    let estimate = py
-        .detach(|| bps_cli::estimate::estimate(&data, estimator, gamma))
-        .map_err(rust_error)?;
+    let (estimate, intervals) = py
+        .detach(|| bps_cli::estimate::estimate_with_intervals(&data, estimator, gamma, &spec))
+        .map_err(|e| rust_error(e).rename_flags())?;
     json_to_python(
         py,
-        &bps_cli::estimate::to_json(&estimate).map_err(rust_error)?,
+        &bps_cli::estimate::to_json(&estimate, intervals.as_ref()).map_err(rust_error)?,
     )
+}
+
+/// The interval flags from the keyword arguments `ci` and `lower_bound`.
+pub(crate) fn interval_flags(
+    ci: Option<&str>,
+    lower_bound: Option<f64>,
+) -> PyResult<bps_cli::intervals::IntervalFlags> {
+    Ok(bps_cli::intervals::IntervalFlags {
+        ci: ci
+            .map(|c| parse_choice::<bps_cli::intervals::CiArg>(c, "ci"))
+            .transpose()?,
+        lower_bound,
+    })
 }
 
 /// Command-line flag names in a message, as the Python keyword arguments.
@@ -197,6 +233,9 @@ impl RenameFlags for PyErr {
                 "gamma",
                 "model",
                 "estimator",
+                "ci",
+                "lower-bound",
+                "value-range",
             ] {
                 renamed = renamed.replace(
                     &format!("--{flag}"),

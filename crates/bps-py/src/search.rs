@@ -52,7 +52,8 @@ impl Callback {
 #[pyo3(signature = (
     env, policy, method = "bpg", iterations = 100, batch = None, seed = 0, *,
     horizon = None, gamma = None, callback = None,
-    update = None, step_size = None, kl_radius = None, kappa = None
+    update = None, step_size = None, kl_radius = None, kappa = None,
+    ci = None, lower_bound = None
 ))]
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn search<'py>(
@@ -70,8 +71,14 @@ pub(crate) fn search<'py>(
     step_size: Option<f64>,
     kl_radius: Option<f64>,
     kappa: Option<f64>,
+    ci: Option<&str>,
+    lower_bound: Option<f64>,
 ) -> PyResult<Bound<'py, PyAny>> {
     let method: Method = parse_choice(method, "method")?;
+    let intervals = crate::interval_flags(ci, lower_bound)?;
+    intervals
+        .check()
+        .map_err(|e| rust_error(e).rename_flags())?;
     let flags = UpdateFlags {
         update: update
             .map(|u| parse_choice::<Rule>(u, "update"))
@@ -116,6 +123,9 @@ pub(crate) fn search<'py>(
         bpg::check_counts(batch, iterations).map_err(|e| rust_error(e).rename_flags())?;
         let loaded =
             Loaded::new(domain, domain_policy(policy, Some(domain))?).map_err(rust_error)?;
+        let value_bounds = bps_cli::intervals::value_bounds(&loaded, &kind);
+        bps_cli::intervals::check_bounds(&intervals, value_bounds, method.name())
+            .map_err(|e| rust_error(e).rename_flags())?;
         let spec = RunSpec {
             kind,
             iterations,
@@ -136,6 +146,8 @@ pub(crate) fn search<'py>(
             initial_state_draws: draws,
             seed,
             batch_size: batch,
+            intervals,
+            value_bounds,
         };
         bpg::to_json(&labels, &report?).map_err(rust_error)?
     } else {
@@ -161,6 +173,8 @@ pub(crate) fn search<'py>(
         }
         let batch = batch.unwrap_or(100);
         bpg::check_counts(batch, iterations).map_err(|e| rust_error(e).rename_flags())?;
+        bps_cli::intervals::check_bounds(&intervals, None, method.name())
+            .map_err(|e| rust_error(e).rename_flags())?;
         let horizon = match horizon {
             Some(0) => return Err(PyValueError::new_err("horizon must be at least 1")),
             Some(h) => h,
@@ -204,6 +218,8 @@ pub(crate) fn search<'py>(
             initial_state_draws: None,
             seed,
             batch_size: batch,
+            intervals,
+            value_bounds: None,
         };
         bpg::to_json(&labels, &report).map_err(rust_error)?
     };

@@ -38,6 +38,43 @@ def test_estimate_equals_the_command_line_bit_for_bit(estimator, gamma):
     same_bits(bps.estimate(trajectories, estimator, gamma), expected)
 
 
+@pytest.mark.parametrize(
+    "ci, lower, extra",
+    [
+        ("normal", 0.9, {}),
+        ("t", None, {}),
+        ("bootstrap", 0.95, {"seed": 3}),
+        ("betting", 0.95, {"value_range": (-550.0, 101.0)}),
+    ],
+)
+def test_the_interval_arguments_equal_the_command_line_flags(ci, lower, extra):
+    flags = ["--ci", ci]
+    if lower is not None:
+        flags += ["--lower-bound", str(lower)]
+    if "seed" in extra:
+        flags += ["--seed", str(extra["seed"])]
+    if "value_range" in extra:
+        flags += ["--value-range", "{},{}".format(*extra["value_range"])]
+    expected = cli_json("estimate", "--data", str(LOGS), "--estimator", "mc", *flags)
+    result = bps.estimate(LOGS, "mc", ci=ci, lower_bound=lower, **extra)
+    same_bits(result, expected)
+    assert result["ci_method"] == ci
+    assert (result["lower_bound"] is None) == (lower is None)
+
+
+def test_interval_arguments_that_cannot_apply_are_refused():
+    with pytest.raises(bps.BpsError, match="needs value_range= LO,HI"):
+        bps.estimate(LOGS, "mc", ci="bernstein")
+    with pytest.raises(bps.BpsError, match="wis is self-normalised"):
+        bps.estimate(LOGS, "wis", ci="normal")
+    with pytest.raises(bps.BpsError, match="lower_bound= must lie strictly between 0 and 1"):
+        bps.estimate(LOGS, "is", lower_bound=1.5)
+    with pytest.raises(ValueError, match="unknown ci"):
+        bps.estimate(LOGS, "is", ci="wald")
+    with pytest.raises(ValueError, match="value_range must be"):
+        bps.estimate(LOGS, "mc", ci="betting", value_range=(1.0, 0.0))
+
+
 def test_numpy_values_in_dicts_are_read_as_their_numbers():
     trajectories = [json.loads(line) for line in LOGS.read_text().splitlines() if line.strip()]
     for trajectory in trajectories:

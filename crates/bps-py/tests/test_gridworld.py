@@ -42,6 +42,19 @@ def test_bpg_on_the_python_gridworld_agrees_with_the_built_in_one(pi1, truth, se
     assert abs(python["estimate"] - built_in["estimate"]) < Z * spread
 
 
+def test_the_interval_arguments_of_search_equal_the_command_line_flags():
+    from conftest import cli_json
+
+    args = ["--domain", "gridworld", "--policy", "pi1", "--iterations", "3", "--batch", "20"]
+    for method, ci in [("bpg", "t"), ("mc", "betting")]:
+        expected = cli_json("bpg", *args, "--method", method, "--ci", ci, "--lower-bound", "0.9")
+        result = bps.search("gridworld", "pi1", method=method, iterations=3, batch=20, ci=ci, lower_bound=0.9)
+        assert result == expected
+        assert result["ci_method"] == ci and result["lower_bound"]["level"] == 0.9
+    with pytest.raises(bps.BpsError, match="ci= bernstein needs bounds"):
+        bps.search("gridworld", "pi1", iterations=2, batch=20, ci="bernstein")
+
+
 def test_a_python_run_is_deterministic_for_its_seed_and_seeds_each_reset(pi1):
     records = []
     env = PyGridworld()

@@ -20,6 +20,7 @@
 
 use ope_core::OffPolicyData;
 use ope_core::estimators::log_weight;
+use ope_core::stats::RunningMoments;
 use serde::{Deserialize, Serialize};
 
 use crate::executor::{IterationRecord, Termination};
@@ -32,6 +33,11 @@ pub struct WeightSummary {
     pub effective_sample_size: f64,
     /// max_j w_j / Σ_j w_j, between 1/k and 1. 1 when every weight is 0.
     pub max_weight_share: f64,
+    /// (1/k) Σ_j w_j: 1 in expectation under any behavior policy that covers πe, and exactly 1
+    /// on-policy.
+    pub mean_weight: f64,
+    /// Its standard error √(s_w² / k), s_w² the sample variance of the weights.
+    pub mean_weight_std_error: f64,
 }
 
 impl WeightSummary {
@@ -46,17 +52,25 @@ impl WeightSummary {
             return Self {
                 effective_sample_size: 0.0,
                 max_weight_share: 1.0,
+                mean_weight: 0.0,
+                mean_weight_std_error: 0.0,
             };
         }
         let (mut sum, mut sum_sq) = (0.0, 0.0);
+        let mut moments = RunningMoments::new();
         for steps in data.trajectories() {
             let w = libm::exp(log_weight(steps) - max);
             sum += w;
             sum_sq += w * w;
+            moments.push(w);
         }
+        // Scaled back by e^max, which is finite: no log-weight exceeds MAX_LOG_WEIGHT.
+        let scale = libm::exp(max);
         Self {
             effective_sample_size: sum * sum / sum_sq,
             max_weight_share: 1.0 / sum,
+            mean_weight: scale * moments.mean(),
+            mean_weight_std_error: scale * moments.std_error().unwrap_or(0.0),
         }
     }
 }
@@ -73,17 +87,32 @@ pub struct CollapseCriteria {
     pub min_uncentered_variance_ratio: f64,
     /// An update whose sample KL between old and new behavior policy exceeds this.
     pub max_step_kl: f64,
+    /// A mean importance weight this many standard errors or more below 1 over the run or its
+    /// last half, quarter or tenth: under a behavior policy that covers πe, E\[w\] = 1, so a
+    /// significant shortfall means the batches missed trajectories that carry πe's
+    /// probability.
+    pub mean_weight_z: f64,
 }
+
+/// The Pareto k̂ above which the weights' variance is likely infinite, so the estimate
+/// converges slowly and its interval may be too narrow (Vehtari et al. 2024).
+pub const PARETO_K_HEAVY: f64 = 0.5;
+
+/// The Pareto k̂ above which importance-sampling estimates are unreliable (Vehtari et al.
+/// 2024; their sample-size-dependent threshold min(1 − 1/log₁₀ S, 0.7) is 0.7 for S ≥ 10⁴/3).
+pub const PARETO_K_UNRELIABLE: f64 = 0.7;
 
 impl Default for CollapseCriteria {
     /// ESS below 5% of the batch, one trajectory over half the weight, an uncentered variance
-    /// below 10% of the first batch's squared mean, a step of KL over 0.5.
+    /// below 10% of the first batch's squared mean, a step of KL over 0.5, a mean weight 5
+    /// standard errors below 1 (over the run or its last half, quarter or tenth).
     fn default() -> Self {
         Self {
             min_ess_fraction: 0.05,
             max_weight_share: 0.5,
             min_uncentered_variance_ratio: 0.1,
             max_step_kl: 0.5,
+            mean_weight_z: 5.0,
         }
     }
 }
@@ -100,6 +129,12 @@ pub enum WarningKind {
     VarianceCollapse,
     /// An update moved the behavior policy by a large KL.
     LargeStep,
+    /// The mean importance weight fell significantly below 1: the behavior policy no longer
+    /// samples trajectories that carry part of πe's probability.
+    MeanWeightShortfall,
+    /// The importance weights' tail is heavy (Pareto k̂ over 0.5): the interval may be too
+    /// narrow. Reported only; it does not make the run unreliable.
+    HeavyTail,
     /// Updates were refused (the behavior policy was kept).
     RefusedSteps,
     /// The run ended on a batch that could not be represented.
@@ -139,21 +174,38 @@ pub struct Diagnostics {
     pub max_step_kl: Option<f64>,
     /// The number of updates refused (the behavior policy was kept and collection went on).
     pub refused_steps: usize,
+    /// The mean importance weight over every counted trajectory, (1/N) Σ w: 1 in expectation
+    /// under any behavior policy that covers πe.
+    pub mean_weight: f64,
+    /// Its standard error √(Σ_j k_j² se_j²)/N from the batches' standard errors (the batches
+    /// are conditionally independent given the past, so their deviations add as a martingale).
+    pub mean_weight_std_error: f64,
+    /// The Pareto k̂ of the importance weights of every counted trajectory
+    /// ([`ope_core::stats::pareto_k_hat`]); `None` when the weights have no tail to fit
+    /// (on-policy data: every weight is 1).
+    pub pareto_k: Option<f64>,
     /// The problems found, in the order of their first iteration.
     pub warnings: Vec<Warning>,
 }
 
 impl Diagnostics {
     /// Examines the records of a run that ended with `termination`, with batches of
-    /// `batch_size` trajectories.
+    /// `batch_size` trajectories, and the log-weights of its counted trajectories.
     pub fn assess(
         records: &[IterationRecord],
         termination: &Termination,
         batch_size: usize,
+        log_weights: &[f64],
         criteria: &CollapseCriteria,
     ) -> Self {
         let mut warnings = collapse_warnings(records, batch_size, criteria);
+        let (mean_weight, mean_weight_std_error) = run_mean_weight(records);
+        warnings.extend(mean_weight_warning(records, criteria));
         let unreliable = !warnings.is_empty();
+        // A heavy tail is reported, but does not make the run unreliable: the estimate stays
+        // unbiased, and the healthy default runs on π2 have k̂ near 1 (SPEC §3.7).
+        let pareto_k = ope_core::stats::pareto_k_hat(log_weights);
+        warnings.extend(heavy_tail_warning(pareto_k));
         let refused_steps = records
             .iter()
             .filter(|r| matches!(r.update, Update::Refused { .. }))
@@ -184,9 +236,138 @@ impl Diagnostics {
                 .fold(0.0, f64::max),
             max_step_kl: records.iter().filter_map(|r| r.kl_step).reduce(f64::max),
             refused_steps,
+            mean_weight,
+            mean_weight_std_error,
+            pareto_k,
             warnings,
         }
     }
+}
+
+/// The mean weight Σ_j k_j m_j / Σ_j k_j of `records` (consecutive batches) and its standard
+/// error √(Σ_j k_j² se_j²) / Σ_j k_j.
+fn window_mean_weight(records: &[IterationRecord], previous: usize) -> (f64, f64) {
+    let (mut total, mut variance, mut previous, mut n) = (0.0, 0.0, previous, 0usize);
+    for r in records {
+        let k = r.n_trajectories - previous;
+        previous = r.n_trajectories;
+        n += k;
+        total += k as f64 * r.mean_weight;
+        variance += (k as f64 * r.mean_weight_std_error).powi(2);
+    }
+    let n = n.max(1) as f64;
+    (total / n, variance.sqrt() / n)
+}
+
+/// The run's mean weight over every counted trajectory and its standard error.
+fn run_mean_weight(records: &[IterationRecord]) -> (f64, f64) {
+    window_mean_weight(records, 0)
+}
+
+/// The windows the mean weight is tested over: the whole run, and its last half, quarter and
+/// tenth of iterations (a behavior policy that collapses late leaves the early batches
+/// healthy), as the index of each window's first record.
+fn mean_weight_windows(n_records: usize) -> Vec<usize> {
+    let mut starts: Vec<usize> = [0, n_records / 2, 3 * n_records / 4, 9 * n_records / 10]
+        .into_iter()
+        .filter(|&s| s < n_records)
+        .collect();
+    starts.dedup();
+    starts
+}
+
+/// (m − 1)/se, the shortfall of a mean weight m below 1 in standard errors; 0 when m is 1 to
+/// within 10⁻⁹ (no practical shortfall, as on-policy), −∞ for a shortfall without spread.
+fn shortfall_z(mean: f64, std_error: f64) -> f64 {
+    if (mean - 1.0).abs() <= 1e-9 {
+        0.0
+    } else if std_error > 0.0 {
+        (mean - 1.0) / std_error
+    } else if mean < 1.0 {
+        f64::NEG_INFINITY
+    } else {
+        f64::INFINITY
+    }
+}
+
+/// A warning when the mean weight over the run, or over its last half, quarter or tenth of
+/// iterations, lies `criteria.mean_weight_z` standard errors or more below 1 (the most
+/// significant such window is reported). The test is over many batches, not one: a batch of k
+/// trajectories usually holds none of the rare large weights of a heavy-tailed weight
+/// distribution, so its own mean is often far below 1 with a small standard error even under a
+/// healthy behavior policy; over thousands of trajectories those weights are seen, unless the
+/// behavior policy really stopped sampling the paths that carry them.
+fn mean_weight_warning(
+    records: &[IterationRecord],
+    criteria: &CollapseCriteria,
+) -> Option<Warning> {
+    let (start, (mean, std_error), z) = mean_weight_windows(records.len())
+        .into_iter()
+        .map(|start| {
+            let previous = start
+                .checked_sub(1)
+                .map_or(0, |i| records[i].n_trajectories);
+            let (mean, std_error) = window_mean_weight(&records[start..], previous);
+            (start, (mean, std_error), shortfall_z(mean, std_error))
+        })
+        .min_by(|a, b| a.2.total_cmp(&b.2))?;
+    if z > -criteria.mean_weight_z {
+        return None;
+    }
+    let (first, last) = (
+        records[start].iteration,
+        records[records.len() - 1].iteration,
+    );
+    let over = if start == 0 {
+        "over the run".to_string()
+    } else {
+        format!("over iterations {first}–{last}")
+    };
+    Some(Warning {
+        kind: WarningKind::MeanWeightShortfall,
+        iteration: Some(first),
+        message: format!(
+            "the mean importance weight {over} is {mean:.6} ± {std_error:.2e}, {} standard \
+             errors below 1: under a behavior policy that covers the evaluation policy it is 1 \
+             in expectation, so the batches missed trajectories that carry part of the \
+             evaluation policy's probability, and the estimate leans towards the value of the \
+             paths that were sampled",
+            z_words(z)
+        ),
+    })
+}
+
+/// |z| in words, "infinitely many" for a shortfall without spread.
+fn z_words(z: f64) -> String {
+    if z.is_finite() {
+        format!("{:.1}", -z)
+    } else {
+        "infinitely many".into()
+    }
+}
+
+/// A warning when the run's Pareto k̂ exceeds [`PARETO_K_HEAVY`], stronger past
+/// [`PARETO_K_UNRELIABLE`].
+fn heavy_tail_warning(pareto_k: Option<f64>) -> Option<Warning> {
+    let k = pareto_k.filter(|&k| k > PARETO_K_HEAVY)?;
+    let message = if k > PARETO_K_UNRELIABLE {
+        format!(
+            "the importance weights have a heavy tail (Pareto k̂ = {k:.2}, over \
+             {PARETO_K_UNRELIABLE}): a few rare trajectories can decide the estimate, so its \
+             interval may be far too narrow"
+        )
+    } else {
+        format!(
+            "the importance weights have a heavy tail (Pareto k̂ = {k:.2}, over \
+             {PARETO_K_HEAVY}): their variance is likely infinite, so the estimate converges \
+             slowly and its interval may be too narrow"
+        )
+    };
+    Some(Warning {
+        kind: WarningKind::HeavyTail,
+        iteration: None,
+        message,
+    })
 }
 
 /// The first batch that breaks each collapse criterion (effective sample size, dominant
@@ -316,4 +497,115 @@ fn variance_collapse(
                 ),
             )
         })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use ope_core::OffPolicyStep;
+
+    /// A record of batch `iteration` of `k` trajectories whose weights have mean `mean_weight`
+    /// and standard error `std_error`, healthy in every other respect.
+    fn record(iteration: usize, k: usize, mean_weight: f64, std_error: f64) -> IterationRecord {
+        IterationRecord {
+            iteration,
+            n_trajectories: (iteration + 1) * k,
+            n_steps: 0,
+            n_extra_trajectories: 0,
+            n_extra_steps: 0,
+            batch_mean: 1.0,
+            estimate: 1.0,
+            std_error: 0.1,
+            uncentered_variance: 1.0,
+            gradient_norm: None,
+            kl_divergence: None,
+            update: Update::Applied,
+            kl_step: None,
+            trust_radius: None,
+            effective_sample_size: k as f64,
+            max_weight_share: 1.0 / k as f64,
+            mean_weight,
+            mean_weight_std_error: std_error,
+        }
+    }
+
+    #[test]
+    fn the_mean_weight_of_a_batch_matches_the_hand_computation() {
+        // Weights 2, 1/2, 1/2: mean 1, s² = (1 + 1/4 + 1/4)/2 = 3/4, se = √(3/4 / 3) = 1/2;
+        // ESS = 3² / (4 + 1/4 + 1/4) = 2; the largest share 2/3.
+        let mut data = OffPolicyData::new(1.0).unwrap();
+        for w in [2.0f64, 0.5, 0.5] {
+            data.push([OffPolicyStep {
+                reward: 1.0,
+                log_ratio: w.ln(),
+                ..Default::default()
+            }])
+            .unwrap();
+        }
+        let summary = WeightSummary::of(&data);
+        assert!((summary.mean_weight - 1.0).abs() < 1e-15);
+        assert!((summary.mean_weight_std_error - 0.5).abs() < 1e-15);
+        assert!((summary.effective_sample_size - 2.0).abs() < 1e-14);
+        assert!((summary.max_weight_share - 2.0 / 3.0).abs() < 1e-15);
+    }
+
+    #[test]
+    fn a_significant_shortfall_of_the_run_mean_weight_makes_it_unreliable() {
+        let criteria = CollapseCriteria::default();
+        let assess = |records: &[IterationRecord]| {
+            Diagnostics::assess(records, &Termination::MaxIterations, 100, &[], &criteria)
+        };
+        // Three batches of 100 at 0.999 ± 0.001: the run's mean weight is 0.999 with standard
+        // error √3 · 100 · 0.001 / 300 = 0.000577, 1.7 standard errors short: not flagged.
+        let noise: Vec<_> = (0..3).map(|i| record(i, 100, 0.999, 0.001)).collect();
+        let healthy = assess(&noise);
+        assert!(healthy.reliable, "{:?}", healthy.warnings);
+        assert!((healthy.mean_weight - 0.999).abs() < 1e-12);
+        assert!((healthy.mean_weight_std_error - 3f64.sqrt() / 3000.0).abs() < 1e-15);
+        // At 0.98 ± 0.001 it is 0.02 / 0.000577 = 34.6 standard errors short.
+        let short: Vec<_> = (0..3).map(|i| record(i, 100, 0.98, 0.001)).collect();
+        let collapsed = assess(&short);
+        assert!(!collapsed.reliable);
+        assert_eq!(collapsed.warnings.len(), 1);
+        let warning = &collapsed.warnings[0];
+        assert_eq!(warning.kind, WarningKind::MeanWeightShortfall);
+        assert!(
+            warning
+                .message
+                .contains("0.980000 ± 5.77e-4, 34.6 standard errors below 1")
+        );
+        // Weights without spread below 1 are infinitely many standard errors short; exactly 1,
+        // as on-policy, is no shortfall.
+        let constant: Vec<_> = (0..2).map(|i| record(i, 100, 0.9, 0.0)).collect();
+        assert!(
+            assess(&constant).warnings[0]
+                .message
+                .contains("infinitely many")
+        );
+        let on_policy: Vec<_> = (0..2).map(|i| record(i, 100, 1.0, 0.0)).collect();
+        assert!(assess(&on_policy).reliable);
+    }
+
+    #[test]
+    fn a_heavy_tail_is_reported_without_making_the_run_unreliable() {
+        // Pareto weights u^(−0.9), u evenly spread: k̂ near 0.9, over 0.7.
+        let n = 10_000;
+        let log_weights: Vec<f64> = (0..n)
+            .map(|i| -0.9 * ((i as f64 + 0.5) / n as f64).ln())
+            .collect();
+        let records: Vec<_> = (0..100).map(|i| record(i, 100, 1.0, 0.01)).collect();
+        let diagnostics = Diagnostics::assess(
+            &records,
+            &Termination::MaxIterations,
+            100,
+            &log_weights,
+            &CollapseCriteria::default(),
+        );
+        assert!(diagnostics.reliable);
+        let k = diagnostics.pareto_k.unwrap();
+        assert!(k > PARETO_K_UNRELIABLE, "{k}");
+        assert_eq!(diagnostics.warnings.len(), 1);
+        assert_eq!(diagnostics.warnings[0].kind, WarningKind::HeavyTail);
+        assert!(diagnostics.warnings[0].message.contains("far too narrow"));
+    }
 }

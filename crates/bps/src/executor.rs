@@ -1,6 +1,8 @@
 //! The executor: owns the iteration loop of a [`BehaviorSearch`] method, the stopping rules,
 //! the observers and the accounting, and turns what happened into a [`RunReport`].
 
+use ope_core::estimators::log_weight;
+use ope_core::intervals::{BatchedValues, ConfidenceBounds, IntervalMethod, IntervalOptions};
 use ope_core::space::check_compatible;
 use ope_core::stats::RunningMoments;
 use ope_core::{DifferentiablePolicy, Environment};
@@ -113,6 +115,11 @@ pub struct IterationRecord {
     pub effective_sample_size: f64,
     /// The largest share of this batch's importance weight carried by one trajectory.
     pub max_weight_share: f64,
+    /// The mean importance weight (1/k) Σ_j w_j of this batch: 1 in expectation under any
+    /// behavior policy that covers πe (SPEC §3.7).
+    pub mean_weight: f64,
+    /// Its standard error.
+    pub mean_weight_std_error: f64,
 }
 
 /// Sees every iteration's record as it is made (for progress bars, logs, files).
@@ -142,6 +149,12 @@ pub struct RunReport {
     pub behavior_parameters: Vec<f64>,
     /// Whether to trust the estimate: collapse of the behavior policy, refused steps.
     pub diagnostics: Diagnostics,
+    /// OPE(H_j, θ_i) of every counted trajectory, batch by batch: what the running estimate
+    /// averages, and what [`RunReport::confidence_bounds`] computes an interval from.
+    pub values: BatchedValues,
+    /// The run's seed ([`Problem::seed`]); the bootstrap of the final interval draws from a
+    /// stream of its own.
+    pub seed: u64,
 }
 
 impl RunReport {
@@ -150,6 +163,46 @@ impl RunReport {
         self.records
             .last()
             .expect("a report has at least one iteration")
+    }
+
+    /// The confidence bounds of the final estimate by `method` (SPEC §1.7), from the values of
+    /// every batch, with `bounds` on every value for the bounded methods (for Monte Carlo, the
+    /// range of the returns). The bootstrap resamples within each batch, which keeps it valid
+    /// for data whose behavior policy depends on earlier batches; it draws its
+    /// [`DEFAULT_BOOTSTRAP_RESAMPLES`](ope_core::intervals::DEFAULT_BOOTSTRAP_RESAMPLES)
+    /// resamples from a stream of the run's seed, so the interval is the same for any number of
+    /// threads.
+    ///
+    /// ```
+    /// use bps::{Executor, OnPolicy, Problem};
+    /// use ope_core::intervals::IntervalMethod;
+    /// use ope_envs::Gridworld;
+    /// use ope_policies::SoftmaxTable;
+    ///
+    /// let gridworld = Gridworld::deterministic();
+    /// let policy = SoftmaxTable::uniform(16, 4)?;
+    /// let problem = Problem { environment: &gridworld, evaluation_policy: &policy, batch_size: 50, seed: 3 };
+    /// let report = Executor::new(problem, OnPolicy::monte_carlo(&policy), 4).run()?;
+    /// let bounds = report.confidence_bounds(IntervalMethod::Bootstrap, None)?;
+    /// let [lo, hi] = bounds.interval(0.95)?;
+    /// assert!(lo < report.last().estimate && report.last().estimate < hi);
+    /// assert!(bounds.lower_bound(0.95)? > lo);
+    /// # Ok::<(), Box<dyn std::error::Error>>(())
+    /// ```
+    ///
+    /// # Errors
+    /// As [`ConfidenceBounds::new`]: a bounded method without bounds, or values outside them.
+    pub fn confidence_bounds(
+        &self,
+        method: IntervalMethod,
+        bounds: Option<[f64; 2]>,
+    ) -> Result<ConfidenceBounds<'_>> {
+        let options = IntervalOptions {
+            bounds,
+            seed: ope_core::seeding::derive_seed(self.seed, &[crate::method::stream::INTERVALS]),
+            ..IntervalOptions::default()
+        };
+        Ok(ConfidenceBounds::new(&self.values, method, &options)?)
     }
 
     /// The per-trajectory squared error of the run against a known value ρ,
@@ -196,6 +249,10 @@ struct Totals {
     n_steps: usize,
     n_extra_trajectories: usize,
     n_extra_steps: usize,
+    /// Every counted value, batch by batch.
+    values: BatchedValues,
+    /// The log-weight of every counted trajectory, for the Pareto k̂.
+    log_weights: Vec<f64>,
 }
 
 impl<'a, E, P, M> Executor<'a, E, P, M>
@@ -318,6 +375,7 @@ where
             &records,
             &termination,
             self.problem.batch_size,
+            &totals.log_weights,
             &self.criteria,
         );
         Ok(RunReport {
@@ -327,6 +385,8 @@ where
             frozen_at,
             behavior_parameters: self.method.behavior_policy().parameters().to_vec(),
             diagnostics,
+            values: totals.values,
+            seed: self.problem.seed,
         })
     }
 
@@ -353,6 +413,10 @@ where
         for &v in &outcome.values {
             totals.running.push(v);
         }
+        totals.values.push_batch(&outcome.values);
+        totals
+            .log_weights
+            .extend(context.batch.data.trajectories().map(log_weight));
         totals.n_steps += outcome.n_steps;
         totals.n_extra_trajectories += outcome.n_extra_trajectories;
         totals.n_extra_steps += outcome.n_extra_steps;
@@ -374,6 +438,8 @@ where
             trust_radius: outcome.step.and_then(|s| s.radius),
             effective_sample_size: weights.effective_sample_size,
             max_weight_share: weights.max_weight_share,
+            mean_weight: weights.mean_weight,
+            mean_weight_std_error: weights.mean_weight_std_error,
         })
     }
 

@@ -38,6 +38,9 @@ pub(crate) mod stream {
     /// DR's start-state control variate, the initial states drawn for trajectory j of an
     /// iteration: `[INITIAL_STATES, iteration, trajectory]`.
     pub(crate) const INITIAL_STATES: u64 = 3;
+    /// The bootstrap of the final interval ([`crate::RunReport::confidence_bounds`]):
+    /// `[INTERVALS]`, and resample b within it.
+    pub(crate) const INTERVALS: u64 = 4;
 }
 
 impl<'a, E, P> Context<'a, E, P>

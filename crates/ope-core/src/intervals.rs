@@ -50,7 +50,7 @@ use rand::RngExt;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use crate::stats::{RunningMoments, Summary, normal_quantile, student_t_quantile};
+use crate::stats::{Summary, normal_quantile, student_t_quantile};
 use crate::{Error, Result};
 
 /// Per-trajectory values grouped by the batch that collected them, in collection order.
@@ -422,23 +422,39 @@ impl<'a> ConfidenceBounds<'a> {
             return Ok(statistics);
         }
         let (mean, _) = stratified_mean_and_std_error(self.values.batches());
-        let batches: Vec<&[f64]> = self.values.batches().collect();
+        // Each batch's values less its mean: a resample's sums of these and of their squares
+        // give its mean and variance without cancellation, and without a division per draw.
+        let centred: Vec<(f64, Vec<f64>)> = self
+            .values
+            .batches()
+            .map(|batch| {
+                let centre = batch.iter().sum::<f64>() / batch.len() as f64;
+                (centre, batch.iter().map(|v| v - centre).collect())
+            })
+            .collect();
         let resamples = self.options.bootstrap_resamples;
         let seed = self.options.seed;
+        let n = self.values.len() as f64;
         let mut statistics: Vec<f64> = (0..resamples as u64)
             .into_par_iter()
             .filter_map(|b| {
                 let mut rng = crate::seeding::rng_for(seed, &[b]);
-                let (total, variance_sum) = batches.iter().fold((0.0, 0.0), |(t, v), batch| {
-                    let mut moments = RunningMoments::new();
-                    for _ in 0..batch.len() {
-                        moments.push(batch[rng.random_range(0..batch.len())]);
+                let (mut total, mut variance_sum) = (0.0, 0.0);
+                for (centre, deviations) in &centred {
+                    let k = deviations.len();
+                    let (mut sum, mut sum_sq) = (0.0, 0.0);
+                    for _ in 0..k {
+                        let d = deviations[rng.random_range(0..k)];
+                        sum += d;
+                        sum_sq += d * d;
                     }
-                    let k = batch.len() as f64;
-                    let s2 = moments.sample_variance().unwrap_or(0.0);
-                    (t + k * moments.mean(), v + k * s2)
-                });
-                let n = self.values.len() as f64;
+                    let kf = k as f64;
+                    total += kf * centre + sum;
+                    if k > 1 {
+                        // k s*² = k (Σd² − (Σd)²/k)/(k − 1).
+                        variance_sum += kf * ((sum_sq - sum * sum / kf) / (kf - 1.0)).max(0.0);
+                    }
+                }
                 let std_error = variance_sum.sqrt() / n;
                 // A resample without spread has no studentized statistic.
                 (std_error > 0.0).then(|| (total / n - mean) / std_error)

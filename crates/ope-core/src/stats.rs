@@ -160,6 +160,52 @@ impl RunningMoments {
     }
 }
 
+/// The Wilson score interval at `level` for a proportion of `successes` in `trials`: the
+/// values p for which |successes − trials·p| ≤ z √(trials·p(1 − p)), z the normal quantile at
+/// (1 + level)/2. Unlike p̂ ± z √(p̂(1 − p̂)/n) it stays inside [0, 1] and does not collapse to
+/// a point at p̂ = 0 or 1, which matters for a coverage near 1.
+///
+/// ```
+/// use ope_core::stats::wilson_interval;
+/// // 19 of 20 at 95%: centre (19 + z²/2)/(20 + z²) and half-width
+/// // z √(19·1/20 + z²/4)/(20 + z²) with z = 1.959964: [0.7639, 0.9911].
+/// let [lo, hi] = wilson_interval(19, 20, 0.95)?;
+/// assert!((lo - 0.7639).abs() < 1e-4 && (hi - 0.9911).abs() < 1e-4);
+/// assert_eq!(wilson_interval(0, 10, 0.95)?[0], 0.0);
+/// # Ok::<(), ope_core::Error>(())
+/// ```
+///
+/// # Errors
+/// [`Error::InvalidParameter`] for no trials, more successes than trials, or a level outside
+/// (0, 1).
+pub fn wilson_interval(successes: usize, trials: usize, level: f64) -> Result<[f64; 2]> {
+    if trials == 0 || successes > trials {
+        return Err(Error::InvalidParameter {
+            name: "trials",
+            reason: format!(
+                "need 0 ≤ successes ≤ trials and trials > 0, got {successes} of {trials}"
+            ),
+        });
+    }
+    let z = normal_quantile(0.5 + level / 2.0)?;
+    let (n, p) = (trials as f64, successes as f64 / trials as f64);
+    let z2 = z * z;
+    let centre = (p + z2 / (2.0 * n)) / (1.0 + z2 / n);
+    let half = z * (p * (1.0 - p) / n + z2 / (4.0 * n * n)).sqrt() / (1.0 + z2 / n);
+    // At p̂ = 0 (1) the lower (upper) end is exactly 0 (1); rounding would leave 1e-17.
+    let lower = if successes == 0 {
+        0.0
+    } else {
+        (centre - half).max(0.0)
+    };
+    let upper = if successes == trials {
+        1.0
+    } else {
+        (centre + half).min(1.0)
+    };
+    Ok([lower, upper])
+}
+
 /// The Pareto k̂ of importance weights given by their logarithms: the shape of a generalized
 /// Pareto distribution fitted to the largest weights, as in Pareto smoothed importance sampling
 /// (Vehtari, Simpson, Gelman, Yao and Gabry, *Pareto Smoothed Importance Sampling*, JMLR 2024).

@@ -230,6 +230,23 @@ impl Acrobot {
         &self.config
     }
 
+    /// [g_min, g_max], bounds on the return of any episode: the tip is within l1 + l2 of the
+    /// pivot and the target (0, l1 + l2) as far from it, so every reward lies in
+    /// [−2(l1 + l2), 0] and g in [−2(l1 + l2) Σ_t γ^t, 0]: [−200, 0] with the defaults. The
+    /// bounded interval methods (`ope_core::intervals`) need it for Monte Carlo.
+    ///
+    /// ```
+    /// use ope_envs::{Acrobot, AcrobotConfig};
+    /// let env = Acrobot::new(AcrobotConfig::default())?;
+    /// assert_eq!(env.return_range(), [-200.0, 0.0]);
+    /// # Ok::<(), ope_envs::Error>(())
+    /// ```
+    pub fn return_range(&self) -> [f64; 2] {
+        let c = &self.config;
+        let steps: f64 = (0..c.horizon).map(|t| c.discount.powi(t as i32)).sum();
+        [-2.0 * (c.link_length_1 + c.link_length_2) * steps, 0.0]
+    }
+
     /// The elbow torque τ = clip(torque_scale · a, −max_torque, max_torque) of action a.
     pub fn torque(&self, action: f64) -> f64 {
         (self.config.torque_scale * action).clamp(-self.config.max_torque, self.config.max_torque)

@@ -170,6 +170,25 @@ impl CartPoleSwingUp {
         &self.config
     }
 
+    /// [g_min, g_max], bounds on the return of any episode: every reward cos θ lies in
+    /// [−1, 1] except the one out-of-bounds reward, which ends the episode, so
+    /// g ∈ [−Σ_t γ^t + min(0, r_out + 1), Σ_t γ^t + max(0, r_out − 1)] (γ ≤ 1): [−149, 50] with
+    /// the defaults. The bounded interval methods (`ope_core::intervals`) need it for Monte
+    /// Carlo.
+    ///
+    /// ```
+    /// use ope_envs::{CartPoleSwingUp, CartPoleSwingUpConfig};
+    /// let env = CartPoleSwingUp::new(CartPoleSwingUpConfig::default())?;
+    /// assert_eq!(env.return_range(), [-149.0, 50.0]);
+    /// # Ok::<(), ope_envs::Error>(())
+    /// ```
+    pub fn return_range(&self) -> [f64; 2] {
+        let c = &self.config;
+        let steps: f64 = (0..c.horizon).map(|t| c.discount.powi(t as i32)).sum();
+        let out = c.out_of_bounds_reward;
+        [-steps + (out + 1.0).min(0.0), steps + (out - 1.0).max(0.0)]
+    }
+
     /// The force F = clip(force_scale · a, −max_force, max_force) of action a.
     pub fn force(&self, action: f64) -> f64 {
         (self.config.force_scale * action).clamp(-self.config.max_force, self.config.max_force)

@@ -134,6 +134,53 @@ where
 }
 
 impl TabularMdp {
+    /// [g_min, g_max], the smallest and the largest return of any episode any policy can
+    /// produce: backward induction over the outcomes of positive probability, with the max and
+    /// the min over actions in place of the policy's mean, from the start states of positive
+    /// probability. Every per-trajectory value of Monte Carlo lies in it, so it is the bound
+    /// the bounded interval methods (`ope_core::intervals`) need.
+    ///
+    /// ```
+    /// use ope_envs::Gridworld;
+    /// // SPEC §4.2: farm the +1 cell against the top wall and end on the goal at the last
+    /// // action: −3 + 1 + 94 − 1 + 10 = 101; alternate in and out of the −10 cell: −1 − 549.
+    /// assert_eq!(Gridworld::deterministic().mdp().return_range(), [-550.0, 101.0]);
+    /// ```
+    pub fn return_range(&self) -> [f64; 2] {
+        let (n_states, n_actions, discount) = (self.n_states(), self.n_actions(), self.discount());
+        let mut previous = vec![[0.0f64; 2]; n_states];
+        let mut current = previous.clone();
+        for _ in 1..=self.horizon() {
+            for state in 0..n_states {
+                if self.is_terminal(state) {
+                    current[state] = [0.0, 0.0];
+                    continue;
+                }
+                let mut range = [f64::INFINITY, f64::NEG_INFINITY];
+                for action in 0..n_actions {
+                    for o in self
+                        .outcomes(state, action)
+                        .iter()
+                        .filter(|o| o.probability > 0.0)
+                    {
+                        let [lo, hi] = previous[o.next_state];
+                        range[0] = range[0].min(o.reward + discount * lo);
+                        range[1] = range[1].max(o.reward + discount * hi);
+                    }
+                }
+                current[state] = range;
+            }
+            std::mem::swap(&mut previous, &mut current);
+        }
+        self.start_distribution()
+            .iter()
+            .zip(&previous)
+            .filter(|(p, _)| **p > 0.0)
+            .fold([f64::INFINITY, f64::NEG_INFINITY], |[lo, hi], (_, r)| {
+                [lo.min(r[0]), hi.max(r[1])]
+            })
+    }
+
     /// The row-major S×A table of π(a | s) = exp(log π(a | s)) of any tabular policy, checked
     /// to be a probability distribution at every state.
     ///

@@ -3,7 +3,7 @@
 
 use std::collections::BTreeMap;
 
-use ope_core::stats::{Summary, Z_95};
+use ope_core::stats::{Summary, Z_95, wilson_interval};
 use serde::{Deserialize, Serialize};
 
 use super::config::{Experiment, Purpose};
@@ -60,6 +60,82 @@ pub(crate) struct MethodResults {
     /// Per iteration: the mean over trials of KL(πe ‖ πb) over visited states, when the policy
     /// class has it.
     pub(crate) mean_kl_divergence: Vec<Option<f64>>,
+    /// With an exact truth: how often each interval method's final 95% interval and one-sided
+    /// 95% lower bound held ρ over the trials, by the interval method's name; `{}` when the
+    /// truth is a Monte Carlo estimate.
+    #[serde(default)]
+    pub(crate) coverage: BTreeMap<String, Coverage>,
+}
+
+/// How often one interval method's final interval held the exact ρ over a method's trials,
+/// with 95% Wilson intervals (SPEC §7.6).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub(crate) struct Coverage {
+    /// The trials.
+    pub(crate) n_trials: usize,
+    /// Trials whose 95% interval contains ρ.
+    pub(crate) covered: usize,
+    /// `covered / n_trials`.
+    pub(crate) coverage: f64,
+    /// Its 95% Wilson interval.
+    pub(crate) coverage_ci95: [f64; 2],
+    /// Whether that interval lies entirely below 0.95: the interval covers significantly less
+    /// often than it claims.
+    pub(crate) below_level: bool,
+    /// Trials whose one-sided 95% lower bound is at most ρ.
+    pub(crate) lower_bound_holds: usize,
+    /// `lower_bound_holds / n_trials`.
+    pub(crate) lower_bound_coverage: f64,
+    /// Its 95% Wilson interval.
+    pub(crate) lower_bound_ci95: [f64; 2],
+    /// Whether that interval lies entirely below 0.95.
+    pub(crate) lower_bound_below_level: bool,
+    /// The mean over trials of the 95% interval's width.
+    pub(crate) mean_width: f64,
+}
+
+/// The coverage of every interval method recorded in every trial, against an exact `truth`.
+fn coverage(records: &[TrialRecord], truth: f64) -> anyhow::Result<BTreeMap<String, Coverage>> {
+    let mut all = BTreeMap::new();
+    let Some(first) = records.first() else {
+        return Ok(all);
+    };
+    for name in first.intervals.keys() {
+        let intervals: Vec<_> = records
+            .iter()
+            .filter_map(|r| r.intervals.get(name))
+            .collect();
+        if intervals.len() != records.len() {
+            continue;
+        }
+        let n = intervals.len();
+        let covered = intervals
+            .iter()
+            .filter(|i| i.ci95[0] <= truth && truth <= i.ci95[1])
+            .count();
+        let holds = intervals
+            .iter()
+            .filter(|i| i.lower_bound_95 <= truth)
+            .count();
+        let coverage_ci95 = wilson_interval(covered, n, 0.95)?;
+        let lower_bound_ci95 = wilson_interval(holds, n, 0.95)?;
+        all.insert(
+            name.clone(),
+            Coverage {
+                n_trials: n,
+                covered,
+                coverage: covered as f64 / n as f64,
+                coverage_ci95,
+                below_level: coverage_ci95[1] < 0.95,
+                lower_bound_holds: holds,
+                lower_bound_coverage: holds as f64 / n as f64,
+                lower_bound_ci95,
+                lower_bound_below_level: lower_bound_ci95[1] < 0.95,
+                mean_width: intervals.iter().map(|i| i.ci95[1] - i.ci95[0]).sum::<f64>() / n as f64,
+            },
+        );
+    }
+    Ok(all)
 }
 
 /// The aggregated results of one experiment: the content of `results.json`.
@@ -182,6 +258,11 @@ pub(crate) fn aggregate(
             unreliable_trials: records.iter().filter(|r| !r.reliable).count(),
             refused_steps: records.iter().map(|r| r.refused_steps).sum(),
             mean_kl_divergence: Vec::with_capacity(iterations),
+            coverage: if truth.std_error == 0.0 {
+                coverage(records, truth.value)?
+            } else {
+                BTreeMap::new()
+            },
         };
         let paired_mc = mc.filter(|mc| mc.len() == records.len());
         per_trajectory(&mut results, records, paired_mc, truth, iterations);
@@ -357,6 +438,7 @@ mod tests {
             reliable: true,
             refused_steps: 0,
             warnings: Vec::new(),
+            intervals: BTreeMap::new(),
         }
     }
 

@@ -6,6 +6,8 @@ use std::path::Path;
 
 use anyhow::Result;
 
+use ope_core::intervals::IntervalMethod;
+
 use super::aggregate::{MethodResults, Results};
 use super::config::{MethodKind, Purpose};
 use super::store::write_atomically;
@@ -27,7 +29,10 @@ about 30%.\n\n\
 A method beat MC significantly when the interval of its ratio lies below 1. \"collapsed\" counts \
 the trials whose diagnostics flag a collapsed behavior policy (effective sample size far \
 below the batch, one trajectory carrying most of the weight, the uncentered variance far \
-below the on-policy squared mean, or a step of large KL).\n\n";
+below the on-policy squared mean, a step of large KL, or a mean importance weight \
+significantly below 1).\n\n\
+Where ρ is exact (the gridworlds), each section ends with the **coverage** of every interval \
+method: the share of trials whose final 95% interval contains ρ, which should be 0.95.\n\n";
 
 /// Writes `results.json` and `mse.csv` into `dir`.
 pub(crate) fn write_tables(dir: &Path, results: &Results) -> Result<()> {
@@ -214,6 +219,70 @@ pub(crate) fn final_table(results: &Results) -> String {
     table
 }
 
+/// The table of coverage of ρ by every interval method's final interval, per method, when
+/// the truth is exact (SPEC §7.6); empty otherwise.
+pub(crate) fn coverage_table(results: &Results) -> String {
+    let methods: Vec<&String> = results
+        .method_order
+        .iter()
+        .filter(|k| !results.methods[*k].coverage.is_empty())
+        .collect();
+    if methods.is_empty() {
+        return String::new();
+    }
+    let default = IntervalMethod::DEFAULT.name();
+    let mut text = format!(
+        "**Coverage of ρ.** The share of trials whose final 95% interval contains the exact ρ, with its 95% Wilson interval, per interval method (SPEC §1.7; ↓ marks a coverage significantly below 0.95); the one-sided 95% lower bound and the mean width of `{default}`, the default of `bps`, beside the normal interval's. The bounded methods need bounds on every value, which only MC has (the range of the returns).\n\n| method |"
+    );
+    for m in IntervalMethod::ALL {
+        let _ = write!(text, " {m} |");
+    }
+    let _ = writeln!(
+        text,
+        " lower bound ≤ ρ ({default}) | mean width, normal | mean width, {default} |"
+    );
+    text.push('|');
+    for _ in 0..IntervalMethod::ALL.len() + 4 {
+        text.push_str("---|");
+    }
+    text.push('\n');
+    let cell = |share: f64, ci: [f64; 2], below: bool| {
+        format!(
+            "{}{:.3} [{:.3}, {:.3}]{}",
+            if below { "**" } else { "" },
+            share,
+            ci[0],
+            ci[1],
+            if below { "** ↓" } else { "" }
+        )
+    };
+    for key in methods {
+        let coverage = &results.methods[key].coverage;
+        let _ = write!(text, "| {key} |");
+        for m in IntervalMethod::ALL {
+            let c = coverage.get(m.name()).map_or("—".into(), |c| {
+                cell(c.coverage, c.coverage_ci95, c.below_level)
+            });
+            let _ = write!(text, " {c} |");
+        }
+        let width = |name: &str| coverage.get(name).map_or("—".into(), |c| sig(c.mean_width));
+        let lower = coverage.get(default).map_or("—".into(), |c| {
+            cell(
+                c.lower_bound_coverage,
+                c.lower_bound_ci95,
+                c.lower_bound_below_level,
+            )
+        });
+        let _ = writeln!(
+            text,
+            " {lower} | {} | {} |",
+            width("normal"),
+            width(default)
+        );
+    }
+    text
+}
+
 /// The section of `REPORT.md` for one experiment; figures are linked relative to the report.
 pub(crate) fn section(results: &Results) -> String {
     let mut text = section_header(results);
@@ -221,6 +290,11 @@ pub(crate) fn section(results: &Results) -> String {
         Purpose::Comparison => comparison_section(results, &mut text),
         Purpose::StepSize => step_size_section(results, &mut text),
         Purpose::Unbiasedness => unbiasedness_section(results, &mut text),
+    }
+    let coverage = coverage_table(results);
+    if !coverage.is_empty() {
+        text.push('\n');
+        text.push_str(&coverage);
     }
     text.push('\n');
     text

@@ -1,9 +1,12 @@
 //! Running one trial of one method of an experiment, and the record it leaves.
 
+use std::collections::BTreeMap;
+
 use anyhow::{Context, Result};
 use bps::exact::ExactOracle;
 use bps_cli::search::{RunSpec, run_search};
 use ope_core::Estimator;
+use ope_core::intervals::IntervalMethod;
 use ope_envs::Gridworld;
 use ope_policies::SoftmaxTable;
 use serde::{Deserialize, Serialize};
@@ -53,6 +56,44 @@ pub(crate) struct TrialRecord {
     pub(crate) refused_steps: usize,
     /// The diagnostics' warnings, in words.
     pub(crate) warnings: Vec<String>,
+    /// The final estimate's 95% interval and one-sided 95% lower bound by every interval
+    /// method that applies to the method's values (SPEC §1.7), by the method's name.
+    #[serde(default)]
+    pub(crate) intervals: BTreeMap<String, TrialInterval>,
+}
+
+/// The final interval of a trial by one interval method.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub(crate) struct TrialInterval {
+    /// The two-sided 95% interval.
+    pub(crate) ci95: [f64; 2],
+    /// The one-sided 95% lower bound.
+    pub(crate) lower_bound_95: f64,
+}
+
+/// Every interval method's final interval of a run of `kind` on `loaded`: the bounded methods
+/// only where the values have known bounds (Monte Carlo).
+fn final_intervals(
+    loaded: &Loaded,
+    kind: &MethodKind,
+    report: &bps::RunReport,
+) -> Result<BTreeMap<String, TrialInterval>> {
+    let bounds = bps_cli::intervals::value_bounds(loaded, kind);
+    let mut intervals = BTreeMap::new();
+    for method in IntervalMethod::ALL {
+        if method.needs_bounds() && bounds.is_none() {
+            continue;
+        }
+        let confidence = report.confidence_bounds(method, bounds)?;
+        intervals.insert(
+            method.name().to_string(),
+            TrialInterval {
+                ci95: confidence.interval(0.95)?,
+                lower_bound_95: confidence.lower_bound(0.95)?,
+            },
+        );
+    }
+    Ok(intervals)
 }
 
 /// The ground truth ρ(πe) with its standard error (0 when exact).
@@ -184,6 +225,7 @@ pub(crate) fn run_trial(
         }
         Err(error) => return Err(error.into()),
     };
+    let intervals = final_intervals(loaded, &method.kind, &report)?;
     Ok(TrialRecord {
         experiment: experiment.name.clone(),
         method: method.key.clone(),
@@ -213,6 +255,7 @@ pub(crate) fn run_trial(
             .iter()
             .map(|w| w.message.clone())
             .collect(),
+        intervals,
     })
 }
 

@@ -28,7 +28,7 @@ use super::config::{Experiment, Method, fnv1a, trial_seed};
 use super::run::TrialRecord;
 
 /// The version of the trial-file format; bump it when [`TrialRecord`] changes meaning.
-const TRIAL_FORMAT: u32 = 2;
+const TRIAL_FORMAT: u32 = 3;
 
 /// xtask's source files (below `xtask/`) whose code decides a trial's numbers: the experiments'
 /// definitions, the trial runner and the loading of domains and policies. They are hashed into
@@ -43,8 +43,9 @@ const TRIAL_SOURCES: [&str; 3] = [
 /// finished trials, so changing them keeps finished trials valid. A test checks that every file
 /// of `xtask/src` is in exactly one of the two lists.
 #[cfg_attr(not(test), allow(dead_code))]
-const OTHER_SOURCES: [&str; 11] = [
+const OTHER_SOURCES: [&str; 12] = [
     "src/bench.rs",
+    "src/coverage.rs",
     "src/main.rs",
     "src/plot.rs",
     "src/progress.rs",
