@@ -1,7 +1,9 @@
 //! `bps bpg --domain D --policy P --method M [--iterations N] [--batch K]
 //! [--update sgd|natural] [--step-size A] [--kl-radius D] [--kappa K] [--initial-state-draws M]
-//! [--seed S] [--threads T] [--json]`: one behavior-policy-search run, with its final estimate, how the uncentered
-//! variance moved, and whether the run can be trusted.
+//! [--ci METHOD] [--lower-bound LEVEL] [--seed S] [--threads T] [--json]`: one
+//! behavior-policy-search run, with its final estimate and interval (by `--ci`, see
+//! [`crate::intervals`]), how the uncentered variance moved, and whether the run can be
+//! trusted.
 
 use anyhow::{Context, Result, bail};
 use bps::{NaturalConfig, SgdConfig, TrustRadius, UpdateConfig};
@@ -454,12 +456,13 @@ fn print_summary(
         None => {}
     }
     println!(
-        "{} on {} with πe = {}{rule}: estimate {:.6}, 95% interval [{lo:.6}, {hi:.6}] ({})",
+        "{} on {} with πe = {}{rule}: estimate {:.6}, 95% interval [{lo:.6}, {hi:.6}] ({}{})",
         args.method.name(),
         domain.name(),
         args.policy,
         last.estimate,
-        intervals.method
+        intervals.method,
+        crate::estimate::fallback_note(intervals)
     );
     if let Some(bound) = intervals.lower_bound {
         println!(

@@ -146,11 +146,11 @@ pub fn estimate_with_intervals(
         seed: spec.seed,
         ..IntervalOptions::default()
     };
-    let bounds = ConfidenceBounds::new(&values, method, &options)?;
-    Ok((
-        estimate,
-        Some(Intervals::of(&bounds, spec.flags.lower_bound)?),
-    ))
+    let intervals = Intervals::by_flags(&spec.flags, |method| {
+        let bounds = ConfidenceBounds::new(&values, method, &options)?;
+        Intervals::of(&bounds, spec.flags.lower_bound)
+    })?;
+    Ok((estimate, Some(intervals)))
 }
 
 /// Refuses a discount outside [0, 1] (before any data is read).
@@ -175,6 +175,15 @@ pub fn to_json(estimate: &Estimate, intervals: Option<&Intervals>) -> Result<Str
         n_trajectories: estimate.n_trajectories,
     };
     Ok(serde_json::to_string(&output)?)
+}
+
+/// Why the t interval stands in for the default bootstrap, or nothing.
+pub fn fallback_note(intervals: &Intervals) -> &'static str {
+    if intervals.fell_back {
+        ": too few distinct values for the bootstrap"
+    } else {
+        ""
+    }
 }
 
 /// Runs `bps estimate`.
@@ -203,8 +212,9 @@ pub fn run(args: &Args) -> Result<()> {
             (Some(se), Some(intervals)) => {
                 let [lo, hi] = intervals.ci95;
                 println!(
-                    "standard error {se:.6}, 95% interval [{lo:.6}, {hi:.6}] ({})",
-                    intervals.method
+                    "standard error {se:.6}, 95% interval [{lo:.6}, {hi:.6}] ({}{})",
+                    intervals.method,
+                    fallback_note(&intervals)
                 );
                 if let Some(bound) = intervals.lower_bound {
                     println!(

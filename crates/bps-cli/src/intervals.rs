@@ -97,6 +97,9 @@ pub struct Intervals {
     pub ci95: [f64; 2],
     /// The lower bound asked for.
     pub lower_bound: Option<LowerBound>,
+    /// Whether the default bootstrap could not bound the values and the t interval took its
+    /// place.
+    pub fell_back: bool,
 }
 
 impl Intervals {
@@ -113,6 +116,38 @@ impl Intervals {
                     })
                 })
                 .transpose()?,
+            fell_back: false,
+        })
+    }
+
+    /// Whether every end is finite.
+    fn is_finite(&self) -> bool {
+        self.ci95.iter().all(|x| x.is_finite())
+            && self.lower_bound.is_none_or(|b| b.value.is_finite())
+    }
+
+    /// The intervals by the method of `flags`, computed by `compute`. The bootstrap has
+    /// infinite ends when the values have too few distinct ones (two trajectories, or nearly
+    /// all equal): asked for by name that is an error; as the default, the t interval takes
+    /// its place and says so (`ci_method` "t").
+    pub fn by_flags(
+        flags: &IntervalFlags,
+        compute: impl Fn(IntervalMethod) -> Result<Self>,
+    ) -> Result<Self> {
+        let method = flags.method();
+        let intervals = compute(method)?;
+        if intervals.is_finite() {
+            return Ok(intervals);
+        }
+        if flags.ci.is_some() {
+            bail!(
+                "--ci {method} cannot bound the interval: the values have too few distinct ones \
+                 (more than 2.5% of the bootstrap's resamples have no spread); use --ci t"
+            );
+        }
+        Ok(Self {
+            fell_back: true,
+            ..compute(IntervalMethod::T)?
         })
     }
 }
@@ -141,10 +176,12 @@ pub fn of_run(
     method_name: &str,
 ) -> Result<Intervals> {
     check_bounds(flags, bounds, method_name)?;
-    Intervals::of(
-        &report.confidence_bounds(flags.method(), bounds)?,
-        flags.lower_bound,
-    )
+    Intervals::by_flags(flags, |method| {
+        Intervals::of(
+            &report.confidence_bounds(method, bounds)?,
+            flags.lower_bound,
+        )
+    })
 }
 
 /// Refuses a bounded method when the values have no bounds.

@@ -42,13 +42,29 @@ fn json_output_matches_the_hand_computation() {
 
     // DR with γ = 1: line 1: δ0 = 1 − 2 + 0.5 = −0.5, δ1 = 2 − 1 = 1;
     // DR = 1 + 2·(−0.5) + 1·1 = 1. Line 2: 2 + 1·(3 − 2) = 3. Mean 2, SE 1.
-    let out = json(&estimate(&path, &["--estimator", "dr", "--json"]));
+    let out = json(&estimate(
+        &path,
+        &["--estimator", "dr", "--ci", "normal", "--json"],
+    ));
     assert_eq!(out["estimate"], 2.0);
     assert_eq!(out["std_error"], 1.0);
+    assert_eq!(out["ci_method"], "normal");
     let [lo, hi] = [0, 1].map(|i| out["ci95"][i].as_f64().unwrap());
     assert!(
         (lo - (2.0 - 1.959963984540054)).abs() < 1e-12
             && (hi - (2.0 + 1.959963984540054)).abs() < 1e-12
+    );
+    // Two values have too few distinct ones for the default bootstrap (half its resamples
+    // repeat one value, so its ends are infinite): the t interval takes its place and says
+    // so, 2 ± t(0.975; 1) · 1 with t(0.975; 1) = 12.706205 (standard tables). Asked for by
+    // name, the bootstrap is refused.
+    let out = json(&estimate(&path, &["--estimator", "dr", "--json"]));
+    assert_eq!(out["ci_method"], "t");
+    let [lo, hi] = [0, 1].map(|i| out["ci95"][i].as_f64().unwrap());
+    assert!((lo - (2.0 - 12.706_205)).abs() < 1e-5 && (hi - (2.0 + 12.706_205)).abs() < 1e-5);
+    assert_refused(
+        &estimate(&path, &["--estimator", "dr", "--ci", "bootstrap"]),
+        &["--ci bootstrap cannot bound the interval", "use --ci t"],
     );
 
     // WIS is biased: no standard error or interval (null means "does not apply").
@@ -61,6 +77,8 @@ fn json_output_matches_the_hand_computation() {
         "estimate",
         "std_error",
         "ci95",
+        "ci_method",
+        "lower_bound",
         "n_trajectories",
     ]
     .iter()

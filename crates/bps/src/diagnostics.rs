@@ -104,7 +104,7 @@ pub const PARETO_K_UNRELIABLE: f64 = 0.7;
 
 impl Default for CollapseCriteria {
     /// ESS below 5% of the batch, one trajectory over half the weight, an uncentered variance
-    /// below 10% of the first batch's squared mean, a step of KL over 0.5, a mean weight 5
+    /// below 10% of the first batch's squared mean, a step of KL over 0.5, a mean weight 6
     /// standard errors below 1 (over the run or its last half, quarter or tenth).
     fn default() -> Self {
         Self {
@@ -112,7 +112,7 @@ impl Default for CollapseCriteria {
             max_weight_share: 0.5,
             min_uncentered_variance_ratio: 0.1,
             max_step_kl: 0.5,
-            mean_weight_z: 5.0,
+            mean_weight_z: 6.0,
         }
     }
 }

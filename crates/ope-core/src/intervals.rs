@@ -333,9 +333,12 @@ impl<'a> ConfidenceBounds<'a> {
     /// The two-sided interval at `level` (for example 0.95): each end is the one-sided bound
     /// at (1 + level)/2.
     ///
+    /// The bootstrap's ends are infinite when more than (1 − level)/2 of its resamples have no
+    /// spread and moved the mean that way: the values have too few distinct ones (for example
+    /// two trajectories) for the bootstrap to bound the interval.
+    ///
     /// # Errors
-    /// [`Error::InvalidParameter`] unless 0 < level < 1; for the bootstrap, when more than half
-    /// of the resamples have no spread (the values are nearly constant).
+    /// [`Error::InvalidParameter`] unless 0 < level < 1.
     pub fn interval(&self, level: f64) -> Result<[f64; 2]> {
         check_level(level)?;
         let delta = (1.0 - level) / 2.0;
@@ -377,7 +380,7 @@ impl<'a> ConfidenceBounds<'a> {
             IntervalMethod::T => {
                 self.mean + sign * student_t_quantile(1.0 - delta, n - 1.0)? * self.std_error
             }
-            IntervalMethod::Bootstrap => self.bootstrap_bound(side, delta)?,
+            IntervalMethod::Bootstrap => self.bootstrap_bound(side, delta),
             IntervalMethod::Bernstein => self.scaled(side, delta, empirical_bernstein),
             IntervalMethod::Betting => self.scaled(side, delta, |y, side, delta| {
                 betting(y, side, delta, Bets::FixedTime)
@@ -402,24 +405,25 @@ impl<'a> ConfidenceBounds<'a> {
     }
 
     /// The bootstrap-t bound: m − q*_{1−δ} · se_b below, m − q*_δ · se_b above.
-    fn bootstrap_bound(&self, side: Side, delta: f64) -> Result<f64> {
+    fn bootstrap_bound(&self, side: Side, delta: f64) -> f64 {
         let (mean, std_error) = stratified_mean_and_std_error(self.values.batches());
         if std_error == 0.0 {
             // Every batch is constant: no resample varies either.
-            return Ok(mean);
+            return mean;
         }
-        let statistics = self.bootstrap_statistics()?;
+        let statistics = self.bootstrap_statistics();
         let q = match side {
             Side::Lower => quantile_sorted(statistics, 1.0 - delta),
             Side::Upper => quantile_sorted(statistics, delta),
         };
-        Ok(mean - q * std_error)
+        mean - q * std_error
     }
 
-    /// The sorted statistics (m* − m)/se*_b of the resamples that vary.
-    fn bootstrap_statistics(&self) -> Result<&Vec<f64>> {
+    /// The sorted statistics (m* − m)/se*_b of the resamples: ±∞ for one without spread whose
+    /// mean moved, 0 for one that did not.
+    fn bootstrap_statistics(&self) -> &Vec<f64> {
         if let Some(statistics) = self.bootstrap.get() {
-            return Ok(statistics);
+            return statistics;
         }
         let (mean, _) = stratified_mean_and_std_error(self.values.batches());
         // Each batch's values less its mean: a resample's sums of these and of their squares
@@ -437,7 +441,7 @@ impl<'a> ConfidenceBounds<'a> {
         let n = self.values.len() as f64;
         let mut statistics: Vec<f64> = (0..resamples as u64)
             .into_par_iter()
-            .filter_map(|b| {
+            .map(|b| {
                 let mut rng = crate::seeding::rng_for(seed, &[b]);
                 let (mut total, mut variance_sum) = (0.0, 0.0);
                 for (centre, deviations) in &centred {
@@ -455,24 +459,21 @@ impl<'a> ConfidenceBounds<'a> {
                         variance_sum += kf * ((sum_sq - sum * sum / kf) / (kf - 1.0)).max(0.0);
                     }
                 }
-                let std_error = variance_sum.sqrt() / n;
-                // A resample without spread has no studentized statistic.
-                (std_error > 0.0).then(|| (total / n - mean) / std_error)
+                let (difference, std_error) = (total / n - mean, variance_sum.sqrt() / n);
+                if std_error > 0.0 {
+                    difference / std_error
+                } else if difference == 0.0 {
+                    0.0
+                } else {
+                    // A resample without spread that moved the mean: its statistic is infinite,
+                    // and it is kept, so that values with too few distinct ones give an
+                    // unbounded end rather than a falsely narrow one.
+                    f64::INFINITY.copysign(difference)
+                }
             })
             .collect();
-        if statistics.len() * 2 < resamples {
-            return Err(Error::InvalidParameter {
-                name: "values",
-                reason: format!(
-                    "only {} of {resamples} bootstrap resamples vary: the values are nearly \
-                     constant within their batches, so the bootstrap has no studentized \
-                     statistic",
-                    statistics.len()
-                ),
-            });
-        }
         statistics.sort_by(f64::total_cmp);
-        Ok(self.bootstrap.get_or_init(|| statistics))
+        self.bootstrap.get_or_init(|| statistics)
     }
 }
 
@@ -502,13 +503,23 @@ fn stratified_mean_and_std_error<'b>(batches: impl Iterator<Item = &'b [f64]>) -
     (total / n, variance_sum.sqrt() / n)
 }
 
-/// Linear interpolation between order statistics of a sorted sample.
+/// Linear interpolation between order statistics of a sorted sample; between a finite and an
+/// infinite one, the one on the side of the tail (q above or below 1/2).
 fn quantile_sorted(sorted: &[f64], q: f64) -> f64 {
     let position = q * (sorted.len() - 1) as f64;
     let lower = position.floor() as usize;
     let upper = position.ceil() as usize;
     let fraction = position - lower as f64;
-    sorted[lower] + fraction * (sorted[upper] - sorted[lower])
+    let (a, b) = (sorted[lower], sorted[upper]);
+    if fraction == 0.0 || a == b {
+        a
+    } else if a.is_finite() && b.is_finite() {
+        a + fraction * (b - a)
+    } else if q > 0.5 {
+        b
+    } else {
+        a
+    }
 }
 
 /// The largest bet, c in λ ∧ c: Waudby-Smith and Ramdas recommend 1/2 or 3/4.
@@ -773,6 +784,25 @@ mod tests {
         ConfidenceBounds::new(values, IntervalMethod::Bernstein, &options)
             .unwrap_err()
             .to_string()
+    }
+
+    #[test]
+    fn too_few_distinct_values_leave_the_bootstrap_unbounded() {
+        // Two values: a quarter of the resamples repeat the smaller one (t* = −∞), a quarter
+        // the larger (t* = +∞), so the 2.5% and 97.5% quantiles are infinite.
+        let values = BatchedValues::single_batch(vec![1.0, 3.0]);
+        let bootstrap = bounds(&values, IntervalMethod::Bootstrap);
+        assert_eq!(
+            bootstrap.interval(0.95).unwrap(),
+            [f64::NEG_INFINITY, f64::INFINITY]
+        );
+        // Quantiles between a finite and an infinite order statistic take the tail's.
+        assert_eq!(quantile_sorted(&[0.0, f64::INFINITY], 0.9), f64::INFINITY);
+        assert_eq!(
+            quantile_sorted(&[f64::NEG_INFINITY, 0.0], 0.1),
+            f64::NEG_INFINITY
+        );
+        assert_eq!(quantile_sorted(&[0.0, 1.0, f64::INFINITY], 0.25), 0.5); // position 0.5
     }
 
     #[test]

@@ -124,6 +124,45 @@ impl SpecGrid {
         }
         value
     }
+
+    /// The smallest and largest return of any path from `cell` with `steps_left` actions, by
+    /// enumerating every action and every outcome of positive probability.
+    fn return_range(&self, cell: (usize, usize), steps_left: usize) -> [f64; 2] {
+        if steps_left == 0 || cell == self.terminal {
+            return [0.0, 0.0];
+        }
+        let mut range = [f64::INFINITY, f64::NEG_INFINITY];
+        for action in 0..4 {
+            for (to, q) in self.moves(cell, action) {
+                if q > 0.0 {
+                    let [lo, hi] = self.return_range(to, steps_left - 1);
+                    range[0] = range[0].min(self.reward(to) + lo);
+                    range[1] = range[1].max(self.reward(to) + hi);
+                }
+            }
+        }
+        range
+    }
+}
+
+#[test]
+fn the_return_range_matches_brute_force_enumeration_on_short_horizons() {
+    for (gridworld, spec, horizon) in [
+        (Gridworld::deterministic(), SPEC_4X4, 8),
+        (Gridworld::stochastic(), SPEC_10X10, 4),
+    ] {
+        let mdp = gridworld.mdp().clone().with_horizon(horizon).unwrap();
+        assert_eq!(mdp.return_range(), spec.return_range((0, 0), horizon));
+    }
+    // Eight actions on the 4x4 grid, by hand: at best −3 to reach (0, 3), +1 into (1, 3), two
+    // bumps against the top wall there (+2), −1 into (2, 3) and +10 into the goal: 9; at worst
+    // out of (0, 0) and into the −10 cell and out again, alternating: 4 · (−1) + 4 · (−10).
+    let short = Gridworld::deterministic()
+        .mdp()
+        .clone()
+        .with_horizon(8)
+        .unwrap();
+    assert_eq!(short.return_range(), [-44.0, 9.0]);
 }
 
 #[test]

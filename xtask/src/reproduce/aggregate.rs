@@ -593,6 +593,74 @@ mod tests {
     }
 
     #[test]
+    fn coverage_counts_the_trials_whose_interval_holds_the_exact_truth() {
+        use crate::reproduce::run::TrialInterval;
+        let experiment = Experiment {
+            name: "test".into(),
+            purpose: Purpose::Comparison,
+            domain: Domain::Gridworld,
+            policy: "pi1".into(),
+            methods: vec![Method {
+                key: "mc".into(),
+                kind: MethodKind::Mc,
+            }],
+            trials: 4,
+            iterations: 1,
+            batch_size: 10,
+            seed: 0,
+            initial_state_share: None,
+        };
+        // ρ = 1. Intervals [0.5, 1.5], [0.9, 1.0], [1.1, 2.0], [0, 3]: three hold 1 (the second
+        // at its upper end), widths 1, 0.1, 0.9, 3 (mean 1.25). Lower bounds 0.6, 1.2, 1.0,
+        // 0.1: three are at most 1.
+        let with = |trial, ci95: [f64; 2], lower_bound_95| TrialRecord {
+            intervals: [(
+                "normal".to_string(),
+                TrialInterval {
+                    ci95,
+                    lower_bound_95,
+                },
+            )]
+            .into_iter()
+            .collect(),
+            ..record("mc", trial, &[1.0], "max_iterations")
+        };
+        let records = vec![
+            with(0, [0.5, 1.5], 0.6),
+            with(1, [0.9, 1.0], 1.2),
+            with(2, [1.1, 2.0], 1.0),
+            with(3, [0.0, 3.0], 0.1),
+        ];
+        let mut trials = BTreeMap::new();
+        trials.insert("mc".to_string(), records);
+        let exact = Truth {
+            value: 1.0,
+            std_error: 0.0,
+        };
+        let results = aggregate(&experiment, exact, None, None, &trials).unwrap();
+        let coverage = results.methods["mc"].coverage["normal"];
+        assert_eq!((coverage.n_trials, coverage.covered), (4, 3));
+        assert_eq!(coverage.coverage, 0.75);
+        assert_eq!(coverage.lower_bound_holds, 3);
+        assert!((coverage.mean_width - 1.25).abs() < 1e-15);
+        // Wilson at 3/4 with z = 1.959964: centre (0.75 + z²/8)/(1 + z²/4), half-width
+        // z √(0.75·0.25/4 + z²/64)/(1 + z²/4): [0.3006, 0.9544], which holds 0.95.
+        let [lo, hi] = coverage.coverage_ci95;
+        assert!(
+            (lo - 0.3006).abs() < 1e-4 && (hi - 0.9544).abs() < 1e-4,
+            "{lo} {hi}"
+        );
+        assert!(!coverage.below_level);
+        // A Monte Carlo truth (std_error > 0) gives no coverage.
+        let estimated = Truth {
+            value: 1.0,
+            std_error: 0.1,
+        };
+        let results = aggregate(&experiment, estimated, None, None, &trials).unwrap();
+        assert!(results.methods["mc"].coverage.is_empty());
+    }
+
+    #[test]
     fn paired_ratio_of_identical_samples_is_exactly_one() {
         let a = [1.0, 2.0, 4.0];
         let (ratio, interval) = paired_ratio(&a, &a);

@@ -85,13 +85,20 @@ fn final_intervals(
             continue;
         }
         let confidence = report.confidence_bounds(method, bounds)?;
-        intervals.insert(
-            method.name().to_string(),
-            TrialInterval {
-                ci95: confidence.interval(0.95)?,
-                lower_bound_95: confidence.lower_bound(0.95)?,
-            },
-        );
+        let interval = TrialInterval {
+            ci95: confidence.interval(0.95)?,
+            lower_bound_95: confidence.lower_bound(0.95)?,
+        };
+        // The bootstrap is unbounded on values with too few distinct ones (tiny batches); JSON
+        // has no infinity, and such a trial leaves that method out of the coverage.
+        if interval
+            .ci95
+            .iter()
+            .chain([&interval.lower_bound_95])
+            .all(|x| x.is_finite())
+        {
+            intervals.insert(method.name().to_string(), interval);
+        }
     }
     Ok(intervals)
 }
