@@ -630,7 +630,8 @@ fn betting(y: &[f64], side: Side, delta: f64, sizing: Bets) -> f64 {
     if rejected(inside) {
         return inside;
     }
-    for _ in 0..100 {
+    // Bisection to 10⁻¹² of the unit interval: far below any width the data can resolve.
+    while (inside - outside).abs() > 1e-12 {
         let middle = 0.5 * (inside + outside);
         if middle == inside || middle == outside {
             break;
