@@ -98,13 +98,13 @@ struct RunResult {
     pareto_k: Option<f64>,
     mean_weight: f64,
     mean_weight_std_error: f64,
-    /// (W̄ − 1)/se over the whole run, W̄ the mean weight.
-    mean_weight_z: f64,
-    /// The same over the second half of the run's batches.
-    late_mean_weight_z: f64,
+    /// The run's most significant shortfall of the mean weight below 1, in standard errors,
+    /// over the windows the diagnostics test (`bps::diagnostics::worst_mean_weight_window`).
+    mean_weight_z: Option<f64>,
     /// Per interval method that applies: the 95% interval and the 95% lower bound.
     intervals: Vec<(IntervalMethod, [f64; 2], f64)>,
-    /// Per batch: the mean weight, its standard error and the mean KL(πe ‖ πb).
+    /// Per batch, for further analysis: the mean weight, its standard error and the mean
+    /// KL(πe ‖ πb).
     batches: Vec<(f64, f64, Option<f64>)>,
 }
 
@@ -140,19 +140,6 @@ fn one_run(run: &RunType, loaded: &Loaded, seed: u64, iterations: usize) -> Resu
             confidence.lower_bound(0.95)?,
         ));
     }
-    let z = |records: &[bps::IterationRecord]| {
-        let (mut total, mut variance) = (0.0, 0.0);
-        for r in records {
-            total += r.mean_weight - 1.0;
-            variance += r.mean_weight_std_error * r.mean_weight_std_error;
-        }
-        if variance > 0.0 {
-            total / variance.sqrt()
-        } else {
-            0.0
-        }
-    };
-    let half = report.records.len() / 2;
     let diagnostics = &report.diagnostics;
     Ok(RunResult {
         run: run.name.clone(),
@@ -163,8 +150,7 @@ fn one_run(run: &RunType, loaded: &Loaded, seed: u64, iterations: usize) -> Resu
         pareto_k: diagnostics.pareto_k,
         mean_weight: diagnostics.mean_weight,
         mean_weight_std_error: diagnostics.mean_weight_std_error,
-        mean_weight_z: z(&report.records),
-        late_mean_weight_z: z(&report.records[half..]),
+        mean_weight_z: bps::diagnostics::worst_mean_weight_window(&report.records).map(|w| w.z),
         intervals,
         batches: report
             .records
@@ -244,7 +230,7 @@ pub(crate) fn run(args: &Args) -> Result<()> {
         "| run | runs | interval | covers ρ [95%] | lower bound ≤ ρ [95%] | mean width | width / normal |\n|---|---|---|---|---|---|---|\n",
     );
     let mut diagnostics = String::from(
-        "| run | runs | reliable | flagged by the mean weight | median k̂ | largest k̂ | smallest z of the mean weight |\n|---|---|---|---|---|---|---|\n",
+        "| run | runs | reliable | flagged by the mean weight | median k̂ | largest k̂ | most negative z of the mean weight (any window) |\n|---|---|---|---|---|---|---|\n",
     );
     let mut reliable_coverage = coverage.clone();
     for run in &types {
@@ -278,7 +264,10 @@ pub(crate) fn run(args: &Args) -> Result<()> {
         let mut ks: Vec<f64> = results.iter().filter_map(|r| r.pareto_k).collect();
         ks.sort_by(f64::total_cmp);
         let k_cell = |k: Option<&f64>| k.map_or("—".into(), |k| format!("{k:.2}"));
-        let smallest_z = results.iter().map(|r| r.mean_weight_z).reduce(f64::min);
+        let smallest_z = results
+            .iter()
+            .filter_map(|r| r.mean_weight_z)
+            .reduce(f64::min);
         let _ = writeln!(
             diagnostics,
             "| {} | {} | {} | {} | {} | {} | {} |",

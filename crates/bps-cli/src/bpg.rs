@@ -499,6 +499,8 @@ fn print_summary(
     let diagnostics = &report.diagnostics;
     if !diagnostics.reliable {
         println!("WARNING: this run is not reliable; do not trust its estimate or its interval:");
+    } else if !diagnostics.warnings.is_empty() {
+        println!("note:");
     }
     for warning in &diagnostics.warnings {
         println!("  - {warning}");

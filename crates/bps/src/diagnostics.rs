@@ -290,6 +290,42 @@ fn shortfall_z(mean: f64, std_error: f64) -> f64 {
     }
 }
 
+/// The mean weight over one window of a run's last iterations, and its shortfall below 1.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct MeanWeightWindow {
+    /// The window's first iteration; it runs to the last.
+    pub first_iteration: usize,
+    /// The mean weight over the window's trajectories.
+    pub mean_weight: f64,
+    /// Its standard error.
+    pub std_error: f64,
+    /// (mean − 1)/standard error: 0 for a mean of 1 (to 10⁻⁹), −∞ for a shortfall without
+    /// spread.
+    pub z: f64,
+}
+
+/// Of the whole run and its last half, quarter and tenth of iterations, the window whose mean
+/// weight lies the most standard errors below 1 (`None` for no records): what the
+/// mean-weight test of [`CollapseCriteria::mean_weight_z`] looks at. A behavior policy that
+/// collapses late leaves its early batches healthy, hence the later windows.
+pub fn worst_mean_weight_window(records: &[IterationRecord]) -> Option<MeanWeightWindow> {
+    mean_weight_windows(records.len())
+        .into_iter()
+        .map(|start| {
+            let previous = start
+                .checked_sub(1)
+                .map_or(0, |i| records[i].n_trajectories);
+            let (mean_weight, std_error) = window_mean_weight(&records[start..], previous);
+            MeanWeightWindow {
+                first_iteration: records[start].iteration,
+                mean_weight,
+                std_error,
+                z: shortfall_z(mean_weight, std_error),
+            }
+        })
+        .min_by(|a, b| a.z.total_cmp(&b.z))
+}
+
 /// A warning when the mean weight over the run, or over its last half, quarter or tenth of
 /// iterations, lies `criteria.mean_weight_z` standard errors or more below 1 (the most
 /// significant such window is reported). The test is over many batches, not one: a batch of k
@@ -301,24 +337,12 @@ fn mean_weight_warning(
     records: &[IterationRecord],
     criteria: &CollapseCriteria,
 ) -> Option<Warning> {
-    let (start, (mean, std_error), z) = mean_weight_windows(records.len())
-        .into_iter()
-        .map(|start| {
-            let previous = start
-                .checked_sub(1)
-                .map_or(0, |i| records[i].n_trajectories);
-            let (mean, std_error) = window_mean_weight(&records[start..], previous);
-            (start, (mean, std_error), shortfall_z(mean, std_error))
-        })
-        .min_by(|a, b| a.2.total_cmp(&b.2))?;
-    if z > -criteria.mean_weight_z {
+    let window = worst_mean_weight_window(records)?;
+    if window.z > -criteria.mean_weight_z {
         return None;
     }
-    let (first, last) = (
-        records[start].iteration,
-        records[records.len() - 1].iteration,
-    );
-    let over = if start == 0 {
+    let (first, last) = (window.first_iteration, records[records.len() - 1].iteration);
+    let over = if first == records[0].iteration {
         "over the run".to_string()
     } else {
         format!("over iterations {first}–{last}")
@@ -327,12 +351,14 @@ fn mean_weight_warning(
         kind: WarningKind::MeanWeightShortfall,
         iteration: Some(first),
         message: format!(
-            "the mean importance weight {over} is {mean:.6} ± {std_error:.2e}, {} standard \
-             errors below 1: under a behavior policy that covers the evaluation policy it is 1 \
-             in expectation, so the batches missed trajectories that carry part of the \
-             evaluation policy's probability, and the estimate leans towards the value of the \
-             paths that were sampled",
-            z_words(z)
+            "the mean importance weight {over} is {:.6} ± {:.2e}, {} standard errors below 1: \
+             under a behavior policy that covers the evaluation policy it is 1 in expectation, \
+             so the batches missed trajectories that carry part of the evaluation policy's \
+             probability, and the estimate leans towards the value of the paths that were \
+             sampled",
+            window.mean_weight,
+            window.std_error,
+            z_words(window.z)
         ),
     })
 }

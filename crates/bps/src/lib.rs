@@ -54,7 +54,7 @@ pub mod update;
 
 pub use bpg::{BaselineRule, Bpg, BpgConfig, BpgEstimator, OnPolicy};
 pub use cem::{OracleCem, OracleCemConfig};
-pub use diagnostics::{CollapseCriteria, Diagnostics, Warning, WarningKind};
+pub use diagnostics::{CollapseCriteria, Diagnostics, MeanWeightWindow, Warning, WarningKind};
 pub use error::{Error, Result};
 pub use executor::{Executor, IterationRecord, Observer, Problem, RunReport, Termination};
 pub use method::{BehaviorSearch, Context, IterationOutcome, Update};

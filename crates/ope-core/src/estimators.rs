@@ -25,6 +25,7 @@
 use rand::RngExt;
 use serde::{Deserialize, Serialize};
 
+use crate::intervals::quantile_sorted;
 use crate::stats::{Summary, Z_95};
 use crate::weighted::{self, td_error};
 use crate::{Dataset, Error, Policy, Result, Trajectory};
@@ -716,15 +717,6 @@ fn all_weights_zero() -> Error {
                  actions, so a self-normalised estimate is undefined"
             .into(),
     }
-}
-
-/// Linear interpolation between order statistics of a sorted sample.
-fn quantile_sorted(sorted: &[f64], q: f64) -> f64 {
-    let position = q * (sorted.len() - 1) as f64;
-    let lower = position.floor() as usize;
-    let upper = position.ceil() as usize;
-    let fraction = position - lower as f64;
-    sorted[lower] + fraction * (sorted[upper] - sorted[lower])
 }
 
 /// An estimate of ρ(πe) with its uncertainty.

@@ -505,7 +505,7 @@ fn stratified_mean_and_std_error<'b>(batches: impl Iterator<Item = &'b [f64]>) -
 
 /// Linear interpolation between order statistics of a sorted sample; between a finite and an
 /// infinite one, the one on the side of the tail (q above or below 1/2).
-fn quantile_sorted(sorted: &[f64], q: f64) -> f64 {
+pub(crate) fn quantile_sorted(sorted: &[f64], q: f64) -> f64 {
     let position = q * (sorted.len() - 1) as f64;
     let lower = position.floor() as usize;
     let upper = position.ceil() as usize;
