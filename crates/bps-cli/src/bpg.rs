@@ -1,13 +1,16 @@
 //! `bps bpg --domain D --policy P --method M [--iterations N] [--batch K]
 //! [--update sgd|natural] [--step-size A] [--kl-radius D] [--kappa K] [--initial-state-draws M]
-//! [--model state|action] [--seed S] [--threads T] [--json]`: one behavior-policy-search run, with its final estimate, how the uncentered
-//! variance moved, and whether the run can be trusted.
+//! [--model state|action] [--epsilon E] [--ci METHOD] [--lower-bound LEVEL] [--seed S]
+//! [--threads T] [--json]`: one behavior-policy-search run, with its final estimate and
+//! interval (by `--ci`, see [`crate::intervals`]), how the uncentered variance moved, and
+//! whether the run can be trusted.
 
 use anyhow::{Result, bail};
 use bps::{NaturalConfig, SgdConfig, TrustRadius, UpdateConfig};
 
 use crate::args::{parse_count, parse_seed};
 use crate::domains::{self, Domain, Loaded, ShippedPolicies};
+use crate::intervals::{self, IntervalFlags, Intervals, LowerBound};
 use crate::output::six;
 use crate::progress::with_progress;
 use crate::search::{
@@ -147,6 +150,9 @@ pub struct Args {
     /// Worker threads (default: all cores). The output does not depend on it.
     #[arg(long, value_parser = parse_count)]
     threads: Option<usize>,
+    /// How the final interval is computed, and a lower bound.
+    #[command(flatten)]
+    intervals: IntervalFlags,
     /// Print one JSON object instead of a summary.
     #[arg(long)]
     json: bool,
@@ -163,6 +169,7 @@ struct JsonIteration {
     kl_step: Option<f64>,
     trust_radius: Option<f64>,
     effective_sample_size: f64,
+    mean_weight: f64,
     update: bps::method::Update,
     model_r_squared: Option<f64>,
 }
@@ -182,6 +189,8 @@ struct JsonOutput<'a> {
     estimate: f64,
     std_error: f64,
     ci95: [f64; 2],
+    ci_method: &'a str,
+    lower_bound: Option<LowerBound>,
     n_trajectories: usize,
     n_steps: usize,
     termination: &'a str,
@@ -462,6 +471,7 @@ pub fn run(args: &Args) -> Result<()> {
     }
     let model = value_model(args.method, args.model, domain)?;
     let kind = method_kind_with_epsilon(args.method, update, draws, model, epsilon);
+    args.intervals.check()?;
     let batch = args.batch.unwrap_or_else(|| batch_size(domain));
     let iterations = args
         .iterations
@@ -471,6 +481,9 @@ pub fn run(args: &Args) -> Result<()> {
     let policy = domains::resolve_policy(domain, &args.policy, ShippedPolicies::Embedded)?;
     let loaded = Loaded::new(domain, policy)?;
     check_memory(batch, iterations, loaded.horizon())?;
+    let value_bounds = intervals::value_bounds(&loaded, &kind);
+    // Refused before the run, not after it.
+    intervals::check_bounds(&args.intervals, value_bounds, args.method.name())?;
     let spec = RunSpec {
         kind,
         iterations,
@@ -490,38 +503,25 @@ pub fn run(args: &Args) -> Result<()> {
             })
         })
     })?;
+    let labels = RunLabels {
+        method: args.method.name(),
+        domain: domain.name(),
+        policy: &args.policy,
+        update,
+        initial_state_draws: draws,
+        epsilon,
+        model: model_label(args.method, model),
+        seed: args.seed,
+        batch_size: batch,
+        intervals: args.intervals,
+        value_bounds,
+    };
     if args.json {
-        let labels = RunLabels {
-            method: args.method.name(),
-            domain: domain.name(),
-            policy: &args.policy,
-            update,
-            initial_state_draws: draws,
-            epsilon,
-            model: model_label(args.method, model),
-            seed: args.seed,
-            batch_size: batch,
-        };
         crate::outln!("{}", to_json(&labels, &report)?)?;
         return Ok(());
     }
-    let model = model_label(args.method, model);
-    print_summary(
-        args,
-        domain,
-        update,
-        draws,
-        epsilon,
-        model,
-        &report,
-        ci95(report.last()),
-    )
-}
-
-/// The naive 95% interval of a run's last estimate (its terms are not independent).
-fn ci95(last: &bps::IterationRecord) -> [f64; 2] {
-    let half = ope_core::stats::Z_95 * last.std_error;
-    [last.estimate - half, last.estimate + half]
+    let intervals = intervals::of_run(&report, &args.intervals, value_bounds, labels.method)?;
+    print_summary(&labels, &report, &intervals)
 }
 
 /// What a run was, as the `--json` output names it.
@@ -545,6 +545,11 @@ pub struct RunLabels<'a> {
     pub seed: u64,
     /// k, trajectories per iteration.
     pub batch_size: usize,
+    /// How the final interval is computed, and the lower bound asked for.
+    pub intervals: IntervalFlags,
+    /// Bounds on every per-trajectory value, for the bounded interval methods
+    /// ([`intervals::value_bounds`]).
+    pub value_bounds: Option<[f64; 2]>,
 }
 
 /// One iteration's record as in the `--json` output's `iterations`.
@@ -563,6 +568,7 @@ impl From<&bps::IterationRecord> for JsonIteration {
             kl_step: r.kl_step,
             trust_radius: r.trust_radius,
             effective_sample_size: r.effective_sample_size,
+            mean_weight: r.mean_weight,
             update: r.update,
             model_r_squared: r.model_r_squared,
         }
@@ -572,6 +578,12 @@ impl From<&bps::IterationRecord> for JsonIteration {
 /// The `--json` output of a run: one JSON object, fields in the documented order.
 pub fn to_json(labels: &RunLabels<'_>, report: &bps::RunReport) -> Result<String> {
     let last = report.last();
+    let intervals = intervals::of_run(
+        report,
+        &labels.intervals,
+        labels.value_bounds,
+        labels.method,
+    )?;
     let output = JsonOutput {
         method: labels.method,
         domain: labels.domain,
@@ -584,7 +596,9 @@ pub fn to_json(labels: &RunLabels<'_>, report: &bps::RunReport) -> Result<String
         batch_size: labels.batch_size,
         estimate: last.estimate,
         std_error: last.std_error,
-        ci95: ci95(last),
+        ci95: intervals.ci95,
+        ci_method: intervals.method.name(),
+        lower_bound: intervals.lower_bound,
         n_trajectories: last.n_trajectories,
         n_steps: last.n_steps,
         termination: report.termination.name(),
@@ -595,39 +609,48 @@ pub fn to_json(labels: &RunLabels<'_>, report: &bps::RunReport) -> Result<String
 }
 
 fn print_summary(
-    args: &Args,
-    domain: Domain,
-    update: Option<UpdateConfig>,
-    initial_state_draws: Option<usize>,
-    epsilon: Option<f64>,
-    model: Option<&str>,
+    labels: &RunLabels<'_>,
     report: &bps::RunReport,
-    [lo, hi]: [f64; 2],
+    intervals: &Intervals,
 ) -> Result<()> {
+    let [lo, hi] = intervals.ci95;
     let last = report.last();
-    let mut rule = update.map(|u| format!(", update {u}")).unwrap_or_default();
-    if let Some(model) = model {
+    let mut rule = labels
+        .update
+        .map(|u| format!(", update {u}"))
+        .unwrap_or_default();
+    if let Some(model) = labels.model {
         rule.push_str(&format!(", {model} value model"));
     }
-    match initial_state_draws {
+    match labels.initial_state_draws {
         Some(0) => rule.push_str(", no start-state control variate"),
         Some(m) => rule.push_str(&format!(
             ", start-state control variate over {m} initial states per trajectory"
         )),
         None => {}
     }
-    if let Some(epsilon) = epsilon {
+    if let Some(epsilon) = labels.epsilon {
         rule.push_str(&format!(", behavior (1 − {epsilon})·μ* + {epsilon}·πe"));
     }
     crate::outln!(
-        "{} on {} with πe = {}{rule}: estimate {}, 95% interval [{}, {}] (naive: the terms are unbiased but not independent)",
-        args.method.name(),
-        domain.name(),
-        args.policy,
+        "{} on {} with πe = {}{rule}: estimate {}, 95% interval [{}, {}] ({}{})",
+        labels.method,
+        labels.domain,
+        labels.policy,
         six(last.estimate),
         six(lo),
-        six(hi)
+        six(hi),
+        intervals.method,
+        crate::estimate::fallback_note(intervals)
     )?;
+    if let Some(bound) = intervals.lower_bound {
+        crate::outln!(
+            "one-sided lower bound at {}: {} ({})",
+            bound.level,
+            six(bound.value),
+            intervals.method
+        )?;
+    }
     crate::outln!(
         "{} trajectories, {} environment steps{}; {}",
         last.n_trajectories,
@@ -671,6 +694,8 @@ fn print_summary(
         crate::outln!(
             "WARNING: this run is not reliable; do not trust its estimate or its interval:"
         )?;
+    } else if !diagnostics.warnings.is_empty() {
+        crate::outln!("note:")?;
     }
     for warning in &diagnostics.warnings {
         crate::outln!("  - {warning}")?;

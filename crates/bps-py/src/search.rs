@@ -59,7 +59,8 @@ impl Callback {
 #[pyo3(signature = (
     env, policy, method = "bpg", iterations = None, batch = None, seed = None, *,
     horizon = None, gamma = None, callback = None,
-    update = None, step_size = None, kl_radius = None, kappa = None, epsilon = None, model = None
+    update = None, step_size = None, kl_radius = None, kappa = None, epsilon = None, model = None,
+    ci = None, lower_bound = None
 ))]
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn search<'py>(
@@ -79,8 +80,14 @@ pub(crate) fn search<'py>(
     kappa: Option<f64>,
     epsilon: Option<f64>,
     model: Option<&str>,
+    ci: Option<&str>,
+    lower_bound: Option<f64>,
 ) -> PyResult<Bound<'py, PyAny>> {
     let method: Method = parse_choice(method, "method")?;
+    let intervals = crate::interval_flags(ci, lower_bound)?;
+    intervals
+        .check()
+        .map_err(|e| rust_error(e).rename_flags())?;
     let epsilon = bpg::design_epsilon(method, epsilon).map_err(|e| rust_error(e).rename_flags())?;
     let model: Option<ValueModelKind> = model.map(|m| parse_choice(m, "model")).transpose()?;
     // Whole numbers are read here, so that a negative one is refused naming its argument.
@@ -136,6 +143,9 @@ pub(crate) fn search<'py>(
             Loaded::new(domain, domain_policy(policy, Some(domain))?).map_err(rust_error)?;
         bpg::check_memory(batch, iterations, loaded.horizon())
             .map_err(|e| rust_error(e).rename_flags())?;
+        let value_bounds = bps_cli::intervals::value_bounds(&loaded, &kind);
+        bps_cli::intervals::check_bounds(&intervals, value_bounds, method.name())
+            .map_err(|e| rust_error(e).rename_flags())?;
         let spec = RunSpec {
             kind,
             iterations,
@@ -173,6 +183,8 @@ pub(crate) fn search<'py>(
             model: bpg::model_label(method, model),
             seed,
             batch_size: batch,
+            intervals,
+            value_bounds,
         };
         bpg::to_json(&labels, &report?).map_err(rust_error)?
     } else {
@@ -226,6 +238,8 @@ pub(crate) fn search<'py>(
         }
         let batch = batch.unwrap_or(100);
         bpg::check_counts(batch, iterations).map_err(|e| rust_error(e).rename_flags())?;
+        bps_cli::intervals::check_bounds(&intervals, None, method.name())
+            .map_err(|e| rust_error(e).rename_flags())?;
         let horizon = match horizon {
             Some(0) => return Err(PyValueError::new_err("horizon must be at least 1")),
             Some(h) => h,
@@ -272,6 +286,8 @@ pub(crate) fn search<'py>(
             model: bpg::model_label(method, None),
             seed,
             batch_size: batch,
+            intervals,
+            value_bounds: None,
         };
         bpg::to_json(&labels, &report).map_err(rust_error)?
     };

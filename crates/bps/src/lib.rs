@@ -62,7 +62,7 @@ pub use design_method::{
     AdaptiveDesign, AdaptiveDesignConfig, DEFAULT_ADAPTIVE_EPSILON, DEFAULT_PRIOR_WEIGHT,
     DesignSource,
 };
-pub use diagnostics::{CollapseCriteria, Diagnostics, Warning, WarningKind};
+pub use diagnostics::{CollapseCriteria, Diagnostics, MeanWeightWindow, Warning, WarningKind};
 pub use error::{Error, Result};
 pub use executor::{Executor, IterationRecord, Observer, Problem, RunReport, Termination};
 pub use method::{BehaviorSearch, Context, IterationOutcome, ModelFit, RefitFailure, Update};

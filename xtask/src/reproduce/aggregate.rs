@@ -3,7 +3,7 @@
 
 use std::collections::BTreeMap;
 
-use ope_core::stats::{Summary, Z_95};
+use ope_core::stats::{Summary, Z_95, wilson_interval};
 use serde::{Deserialize, Serialize};
 
 use super::config::{Experiment, Purpose};
@@ -65,6 +65,82 @@ pub(crate) struct MethodResults {
     /// the first refit and for other methods.
     #[serde(default)]
     pub(crate) mean_model_r_squared: Vec<Option<f64>>,
+    /// With an exact truth: how often each interval method's final 95% interval and one-sided
+    /// 95% lower bound held ρ over the trials, by the interval method's name; `{}` when the
+    /// truth is a Monte Carlo estimate.
+    #[serde(default)]
+    pub(crate) coverage: BTreeMap<String, Coverage>,
+}
+
+/// How often one interval method's final interval held the exact ρ over a method's trials,
+/// with 95% Wilson intervals (SPEC §7.6).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub(crate) struct Coverage {
+    /// The trials.
+    pub(crate) n_trials: usize,
+    /// Trials whose 95% interval contains ρ.
+    pub(crate) covered: usize,
+    /// `covered / n_trials`.
+    pub(crate) coverage: f64,
+    /// Its 95% Wilson interval.
+    pub(crate) coverage_ci95: [f64; 2],
+    /// Whether that interval lies entirely below 0.95: the interval covers significantly less
+    /// often than it claims.
+    pub(crate) below_level: bool,
+    /// Trials whose one-sided 95% lower bound is at most ρ.
+    pub(crate) lower_bound_holds: usize,
+    /// `lower_bound_holds / n_trials`.
+    pub(crate) lower_bound_coverage: f64,
+    /// Its 95% Wilson interval.
+    pub(crate) lower_bound_ci95: [f64; 2],
+    /// Whether that interval lies entirely below 0.95.
+    pub(crate) lower_bound_below_level: bool,
+    /// The mean over trials of the 95% interval's width.
+    pub(crate) mean_width: f64,
+}
+
+/// The coverage of every interval method recorded in every trial, against an exact `truth`.
+fn coverage(records: &[TrialRecord], truth: f64) -> anyhow::Result<BTreeMap<String, Coverage>> {
+    let mut all = BTreeMap::new();
+    let Some(first) = records.first() else {
+        return Ok(all);
+    };
+    for name in first.intervals.keys() {
+        let intervals: Vec<_> = records
+            .iter()
+            .filter_map(|r| r.intervals.get(name))
+            .collect();
+        if intervals.len() != records.len() {
+            continue;
+        }
+        let n = intervals.len();
+        let covered = intervals
+            .iter()
+            .filter(|i| i.ci95[0] <= truth && truth <= i.ci95[1])
+            .count();
+        let holds = intervals
+            .iter()
+            .filter(|i| i.lower_bound_95 <= truth)
+            .count();
+        let coverage_ci95 = wilson_interval(covered, n, 0.95)?;
+        let lower_bound_ci95 = wilson_interval(holds, n, 0.95)?;
+        all.insert(
+            name.clone(),
+            Coverage {
+                n_trials: n,
+                covered,
+                coverage: covered as f64 / n as f64,
+                coverage_ci95,
+                below_level: coverage_ci95[1] < 0.95,
+                lower_bound_holds: holds,
+                lower_bound_coverage: holds as f64 / n as f64,
+                lower_bound_ci95,
+                lower_bound_below_level: lower_bound_ci95[1] < 0.95,
+                mean_width: intervals.iter().map(|i| i.ci95[1] - i.ci95[0]).sum::<f64>() / n as f64,
+            },
+        );
+    }
+    Ok(all)
 }
 
 /// The aggregated results of one experiment: the content of `results.json`.
@@ -188,6 +264,11 @@ pub(crate) fn aggregate(
             refused_steps: records.iter().map(|r| r.refused_steps).sum(),
             mean_kl_divergence: Vec::with_capacity(iterations),
             mean_model_r_squared: Vec::with_capacity(iterations),
+            coverage: if truth.std_error == 0.0 {
+                coverage(records, truth.value)?
+            } else {
+                BTreeMap::new()
+            },
         };
         let paired_mc = mc.filter(|mc| mc.len() == records.len());
         per_trajectory(&mut results, records, paired_mc, truth, iterations);
@@ -371,6 +452,7 @@ mod tests {
             refused_steps: 0,
             warnings: Vec::new(),
             model_r_squared: vec![None; estimates.len()],
+            intervals: BTreeMap::new(),
         }
     }
 
@@ -522,6 +604,74 @@ mod tests {
         // The final-estimate MSE less se² too: MC's estimates at iteration 1 are 3 and 2, so
         // ((3 − 2)² + 0 − 2·0.25)/2 = 0.25.
         assert!(close(mc.mse[1], 0.25));
+    }
+
+    #[test]
+    fn coverage_counts_the_trials_whose_interval_holds_the_exact_truth() {
+        use crate::reproduce::run::TrialInterval;
+        let experiment = Experiment {
+            name: "test".into(),
+            purpose: Purpose::Comparison,
+            domain: Domain::Gridworld,
+            policy: "pi1".into(),
+            methods: vec![Method {
+                key: "mc".into(),
+                kind: MethodKind::Mc,
+            }],
+            trials: 4,
+            iterations: 1,
+            batch_size: 10,
+            seed: 0,
+            initial_state_share: None,
+        };
+        // ρ = 1. Intervals [0.5, 1.5], [0.9, 1.0], [1.1, 2.0], [0, 3]: three hold 1 (the second
+        // at its upper end), widths 1, 0.1, 0.9, 3 (mean 1.25). Lower bounds 0.6, 1.2, 1.0,
+        // 0.1: three are at most 1.
+        let with = |trial, ci95: [f64; 2], lower_bound_95| TrialRecord {
+            intervals: [(
+                "normal".to_string(),
+                TrialInterval {
+                    ci95,
+                    lower_bound_95,
+                },
+            )]
+            .into_iter()
+            .collect(),
+            ..record("mc", trial, &[1.0], "max_iterations")
+        };
+        let records = vec![
+            with(0, [0.5, 1.5], 0.6),
+            with(1, [0.9, 1.0], 1.2),
+            with(2, [1.1, 2.0], 1.0),
+            with(3, [0.0, 3.0], 0.1),
+        ];
+        let mut trials = BTreeMap::new();
+        trials.insert("mc".to_string(), records);
+        let exact = Truth {
+            value: 1.0,
+            std_error: 0.0,
+        };
+        let results = aggregate(&experiment, exact, None, None, &trials).unwrap();
+        let coverage = results.methods["mc"].coverage["normal"];
+        assert_eq!((coverage.n_trials, coverage.covered), (4, 3));
+        assert_eq!(coverage.coverage, 0.75);
+        assert_eq!(coverage.lower_bound_holds, 3);
+        assert!((coverage.mean_width - 1.25).abs() < 1e-15);
+        // Wilson at 3/4 with z = 1.959964: centre (0.75 + z²/8)/(1 + z²/4), half-width
+        // z √(0.75·0.25/4 + z²/64)/(1 + z²/4): [0.3006, 0.9544], which holds 0.95.
+        let [lo, hi] = coverage.coverage_ci95;
+        assert!(
+            (lo - 0.3006).abs() < 1e-4 && (hi - 0.9544).abs() < 1e-4,
+            "{lo} {hi}"
+        );
+        assert!(!coverage.below_level);
+        // A Monte Carlo truth (std_error > 0) gives no coverage.
+        let estimated = Truth {
+            value: 1.0,
+            std_error: 0.1,
+        };
+        let results = aggregate(&experiment, estimated, None, None, &trials).unwrap();
+        assert!(results.methods["mc"].coverage.is_empty());
     }
 
     #[test]

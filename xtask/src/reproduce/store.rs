@@ -30,7 +30,8 @@ use super::run::TrialRecord;
 /// The version of the trial-file format; bump it when [`TrialRecord`] changes meaning.
 /// 3: files carry a checksum; the diagnostics test E\[OPE²\] ≥ ρ² batch by batch.
 /// 4: files carry each iteration's held-out R² of DR's model (`model_r_squared`).
-const TRIAL_FORMAT: u32 = 4;
+/// 5: files carry every interval method's final interval and lower bound (`intervals`).
+const TRIAL_FORMAT: u32 = 5;
 
 /// xtask's source files (below `xtask/`) whose code decides a trial's numbers: the experiments'
 /// definitions, the trial runner and the loading of domains and policies. They are hashed into
@@ -45,8 +46,9 @@ const TRIAL_SOURCES: [&str; 3] = [
 /// finished trials, so changing them keeps finished trials valid. A test checks that every file
 /// of `xtask/src` is in exactly one of the two lists.
 #[cfg_attr(not(test), allow(dead_code))]
-const OTHER_SOURCES: [&str; 11] = [
+const OTHER_SOURCES: [&str; 12] = [
     "src/bench.rs",
+    "src/coverage.rs",
     "src/main.rs",
     "src/plot.rs",
     "src/progress.rs",
