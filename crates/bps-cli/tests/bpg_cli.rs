@@ -1,7 +1,7 @@
 //! `bps bpg` end to end, run from a folder outside the checkout: every method runs on the
 //! shipped gridworld π1 and prints the documented JSON; the output does not depend on the
-//! number of threads; the update flags choose the rule; a collapsed run says so; bad flags are
-//! one clear message and no output.
+//! number of threads; the update flags choose the rule; a collapsed run says so (the collapse
+//! that looks healthy: tests/mean_weight.rs); bad flags are one clear message and no output.
 
 use std::process::{Command, Output};
 
@@ -283,43 +283,6 @@ fn the_interval_flags_choose_the_method_and_add_a_lower_bound() {
     assert_rejected(
         &[&SMALL[..], &["--ci", "wald"]].concat(),
         "invalid value 'wald'",
-    );
-}
-
-#[test]
-fn the_collapse_that_looks_healthy_is_flagged_by_the_mean_weight() {
-    // The case: the natural rule on π2 collapses onto πe's main path, so every batch's
-    // weights are nearly equal, its effective sample size near k, and the estimate 92.16 (the
-    // truth is 93.875, by dynamic programming). The mean weight over the run, 1 in expectation
-    // under a covering behavior policy, is 0.981 ± 0.00004: hundreds of standard errors short.
-    let json = json_of(&[
-        "--domain",
-        "gridworld",
-        "--policy",
-        "pi2",
-        "--update",
-        "natural",
-        "--seed",
-        "62",
-        "--json",
-    ]);
-    let diagnostics = &json["diagnostics"];
-    assert_eq!(diagnostics["reliable"], false, "{diagnostics}");
-    assert!(diagnostics["min_batch_ess"].as_f64().unwrap() > 50.0);
-    let mean_weight = diagnostics["mean_weight"].as_f64().unwrap();
-    let se = diagnostics["mean_weight_std_error"].as_f64().unwrap();
-    assert!((1.0 - mean_weight) / se > 100.0, "{mean_weight} ± {se}");
-    let warnings = diagnostics["warnings"].as_array().unwrap();
-    let shortfall = warnings
-        .iter()
-        .find(|w| w["kind"] == "mean_weight_shortfall")
-        .unwrap_or_else(|| panic!("{warnings:?}"));
-    assert!(
-        shortfall["message"]
-            .as_str()
-            .unwrap()
-            .contains("standard errors below 1"),
-        "{shortfall}"
     );
 }
 
