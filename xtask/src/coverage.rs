@@ -2,7 +2,8 @@
 //! 95% lower bound, holds the exact value ρ(πe) over many independent runs on the gridworlds,
 //! with the diagnostics of every run (the mean-weight test and the Pareto k̂). Run s of a run
 //! type is `bps bpg --domain D --policy P --method M [--update sgd] --seed s`, so any row
-//! can be checked by hand; ρ is exact, by dynamic programming.
+//! can be checked by hand (but for the sampled Fisher matrix, which the command no longer
+//! offers on tables); ρ is exact, by dynamic programming.
 //!
 //! It prints one table of coverage per run type and interval method, with 95% Wilson intervals
 //! and mean widths, and one of diagnostics per run type; `--out FILE` also writes one JSON
@@ -49,13 +50,26 @@ struct RunType {
     domain: Domain,
     policy: &'static str,
     method: Method,
-    /// Plain descent at the domain's default step size instead of the default natural rule.
-    sgd: bool,
+    /// The update rule of a BPG method.
+    rule: Rule,
+}
+
+/// A BPG method's update rule in a run type.
+#[derive(Clone, Copy, PartialEq)]
+enum Rule {
+    /// The default: the natural rule with its Fisher matrix on every step of the batch.
+    Default,
+    /// Plain descent at the domain's default step size.
+    Sgd,
+    /// The natural rule with its Fisher matrix on 2,500 evenly spaced states
+    /// ([`bps::NaturalConfig::sampled`]): the tables' default before, which collapses on π2.
+    Sampled,
 }
 
 /// The run types: on each gridworld experiment of `reproduce`, MC, BPG with its default
-/// (natural) rule and with sgd, and the adaptive designs; on the stochastic grid also on-policy
-/// DR, DR-BPG and PDIS-BPG.
+/// (natural) rule and with sgd, and the adaptive designs; on π2 also BPG with the sampled
+/// Fisher matrix, whose collapses the diagnostics must catch; on the stochastic grid also
+/// on-policy DR, DR-BPG and PDIS-BPG.
 fn run_types() -> Vec<RunType> {
     let mut types = Vec::new();
     for (domain, policy) in [
@@ -64,27 +78,34 @@ fn run_types() -> Vec<RunType> {
         (Domain::StochasticGridworld, "pi1"),
     ] {
         let mut methods = vec![
-            (Method::Mc, false),
-            (Method::Bpg, false),
-            (Method::Bpg, true),
-            (Method::Design, false),
-            (Method::DrDesign, false),
+            (Method::Mc, Rule::Default),
+            (Method::Bpg, Rule::Default),
+            (Method::Bpg, Rule::Sgd),
+            (Method::Design, Rule::Default),
+            (Method::DrDesign, Rule::Default),
         ];
+        if policy == "pi2" {
+            methods.push((Method::Bpg, Rule::Sampled));
+        }
         if domain == Domain::StochasticGridworld {
             methods.extend([
-                (Method::Dr, false),
-                (Method::DrBpg, false),
-                (Method::PdisBpg, false),
+                (Method::Dr, Rule::Default),
+                (Method::DrBpg, Rule::Default),
+                (Method::PdisBpg, Rule::Default),
             ]);
         }
-        for (method, sgd) in methods {
-            let rule = if sgd { "-sgd" } else { "" };
+        for (method, rule) in methods {
+            let suffix = match rule {
+                Rule::Default => "",
+                Rule::Sgd => "-sgd",
+                Rule::Sampled => "-sampled-fisher",
+            };
             types.push(RunType {
-                name: format!("{} {policy} {}{rule}", domain.name(), method.name()),
+                name: format!("{} {policy} {}{suffix}", domain.name(), method.name()),
                 domain,
                 policy,
                 method,
-                sgd,
+                rule,
             });
         }
     }
@@ -115,12 +136,10 @@ struct RunResult {
 /// Runs `run` with seed `seed` and computes every interval that applies.
 fn one_run(run: &RunType, loaded: &Loaded, seed: u64, iterations: usize) -> Result<RunResult> {
     let per_decision = matches!(run.method, Method::PdisBpg | Method::DrBpg);
-    let update = run.method.has_update_rule().then(|| {
-        if run.sgd {
-            UpdateConfig::sgd(default_step_size(run.domain, run.policy, per_decision))
-        } else {
-            default_update(run.domain)
-        }
+    let update = run.method.has_update_rule().then(|| match run.rule {
+        Rule::Default => default_update(run.domain),
+        Rule::Sgd => UpdateConfig::sgd(default_step_size(run.domain, run.policy, per_decision)),
+        Rule::Sampled => UpdateConfig::Natural(bps::NaturalConfig::sampled()),
     });
     let draws = matches!(run.method, Method::Dr | Method::DrBpg).then_some(0);
     let kind = method_kind(run.method, update, draws, None);

@@ -1,42 +1,57 @@
-"""The README's Python example runs as written (from the checkout's root, as a user would)."""
+"""The READMEs' Python examples run as written (from the checkout's root, as a user would)."""
 
-import os
 import re
 import subprocess
 import sys
 
+import pytest
+
 from conftest import ROOT
 
 
-def test_the_readme_python_example_runs(tmp_path):
-    readme = (ROOT / "README.md").read_text()
-    section = readme.split("\n## Python\n", 1)[1].split("\n## ", 1)[0]
-    blocks = re.findall(r"```python\n(.*?)```", section, re.S)
+def python_block(readme, heading=None):
+    """The one ```python block of a README, or of its section under `heading`."""
+    text = readme.read_text()
+    if heading is not None:
+        text = text.split(f"\n## {heading}\n", 1)[1].split("\n## ", 1)[0]
+    blocks = re.findall(r"```python\n(.*?)```", text, re.S)
     assert len(blocks) == 1
+    return blocks[0]
+
+
+def run(block, tmp_path):
     script = tmp_path / "example.py"
-    script.write_text(blocks[0])
+    script.write_text(block)
     done = subprocess.run([sys.executable, str(script)], cwd=ROOT, capture_output=True, text=True)
     assert done.returncode == 0, done.stderr
-    lines = done.stdout.splitlines()
+    return done.stdout.splitlines()
+
+
+def test_the_workspace_readme_python_example_runs(tmp_path):
+    lines = run(python_block(ROOT / "README.md", "Install"), tmp_path)
+    estimate, lo, hi, reliable = lines[0].replace("[", " ").replace("]", " ").replace(",", " ").split()
+    # ρ(π1) = 10.870021 by dynamic programming; 50 × 100 trajectories of the default BPG.
+    assert float(lo) < float(estimate) < float(hi)
+    assert abs(float(estimate) - 10.870021) < 1.0
+    assert reliable == "True"
+
+
+def test_the_python_readme_environment_example_runs(tmp_path):
+    block = python_block(ROOT / "crates" / "bps-py" / "README.md",
+                         "Evaluating a policy in your own environment")
+    lines = run(block, tmp_path)
     assert lines[0].startswith("{'estimator': 'pdis'")
     # The corridor's value is 1 whenever the policy reaches cell 4 within 10 steps.
     estimate = float(lines[1].split()[0])
     assert 0.0 < estimate <= 1.5
 
 
-def test_the_python_readme_example_runs(tmp_path):
+def test_the_python_readme_frozen_lake_example_runs(tmp_path):
     """crates/bps-py/README.md's FrozenLake example prints the issue's 0.941 and 0.942."""
-    import pytest
-
     pytest.importorskip("gymnasium")
-    readme = (ROOT / "crates" / "bps-py" / "README.md").read_text()
-    blocks = re.findall(r"```python\n(.*?)```", readme, re.S)
-    assert len(blocks) == 1
-    script = tmp_path / "design.py"
-    script.write_text(blocks[0])
-    done = subprocess.run([sys.executable, str(script)], cwd=ROOT, capture_output=True, text=True)
-    assert done.returncode == 0, done.stderr
-    lines = done.stdout.splitlines()
+    block = python_block(ROOT / "crates" / "bps-py" / "README.md",
+                         "A tabular MDP of your own, and the best behavior policy for it")
+    lines = run(block, tmp_path)
     design, stationary = (float(x) for x in lines[0].split())
     assert (round(design, 3), round(stationary, 3)) == (0.941, 0.942)
     # exact_mse of the behavior returned: 0.941 of MC's ρ(1 − ρ), ρ = 0.307.

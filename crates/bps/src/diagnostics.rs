@@ -104,6 +104,10 @@ pub struct CollapseCriteria {
     /// significant shortfall means the batches missed trajectories that carry πe's
     /// probability.
     pub mean_weight_z: f64,
+    /// ... and at least this far below 1 (a share of πe's probability). Under a healthy but
+    /// very heavy-tailed behavior (the time-dependent designs on π2, Pareto k̂ 2–3) the
+    /// standard error understates the spread and a window can sit 0.1% below 1 by 6 of them.
+    pub mean_weight_margin: f64,
 }
 
 /// The Pareto k̂ above which the weights' variance is likely infinite, so the estimate
@@ -118,7 +122,7 @@ impl Default for CollapseCriteria {
     /// ESS below 5% of the batch, one trajectory over half the weight, an uncentered variance
     /// below 10% of the first batch's squared mean or, in 10% of the batches, 5 standard
     /// errors and 2% below its lower bound, a step of KL over 0.5, a mean weight 6 standard
-    /// errors below 1 (over the run or its last half, quarter or tenth).
+    /// errors and 0.2% below 1 (over the run or its last half, quarter or tenth).
     fn default() -> Self {
         Self {
             min_ess_fraction: 0.05,
@@ -129,6 +133,7 @@ impl Default for CollapseCriteria {
             variance_collapse_margin: 0.02,
             max_collapsed_batch_share: 0.1,
             mean_weight_z: 6.0,
+            mean_weight_margin: 0.002,
         }
     }
 }
@@ -348,6 +353,13 @@ pub struct MeanWeightWindow {
 /// mean-weight test of [`CollapseCriteria::mean_weight_z`] looks at. A behavior policy that
 /// collapses late leaves its early batches healthy, hence the later windows.
 pub fn worst_mean_weight_window(records: &[IterationRecord]) -> Option<MeanWeightWindow> {
+    mean_weight_window_list(records)
+        .into_iter()
+        .min_by(|a, b| a.z.total_cmp(&b.z))
+}
+
+/// The mean weight over the whole run and its last half, quarter and tenth of iterations.
+fn mean_weight_window_list(records: &[IterationRecord]) -> Vec<MeanWeightWindow> {
     mean_weight_windows(records.len())
         .into_iter()
         .map(|start| {
@@ -362,12 +374,13 @@ pub fn worst_mean_weight_window(records: &[IterationRecord]) -> Option<MeanWeigh
                 z: shortfall_z(mean_weight, std_error),
             }
         })
-        .min_by(|a, b| a.z.total_cmp(&b.z))
+        .collect()
 }
 
 /// A warning when the mean weight over the run, or over its last half, quarter or tenth of
-/// iterations, lies `criteria.mean_weight_z` standard errors or more below 1 (the most
-/// significant such window is reported). The test is over many batches, not one: a batch of k
+/// iterations, lies `criteria.mean_weight_z` standard errors or more, and
+/// `criteria.mean_weight_margin` or more, below 1 (the most significant such window is
+/// reported). The test is over many batches, not one: a batch of k
 /// trajectories usually holds none of the rare large weights of a heavy-tailed weight
 /// distribution, so its own mean is often far below 1 with a small standard error even under a
 /// healthy behavior policy; over thousands of trajectories those weights are seen, unless the
@@ -376,10 +389,12 @@ fn mean_weight_warning(
     records: &[IterationRecord],
     criteria: &CollapseCriteria,
 ) -> Option<Warning> {
-    let window = worst_mean_weight_window(records)?;
-    if window.z > -criteria.mean_weight_z {
-        return None;
-    }
+    let window = mean_weight_window_list(records)
+        .into_iter()
+        .filter(|w| {
+            w.z <= -criteria.mean_weight_z && 1.0 - w.mean_weight >= criteria.mean_weight_margin
+        })
+        .min_by(|a, b| a.z.total_cmp(&b.z))?;
     let (first, last) = (window.first_iteration, records[records.len() - 1].iteration);
     let over = if first == records[0].iteration {
         "over the run".to_string()
@@ -791,6 +806,13 @@ mod mean_weight_tests {
         );
         let on_policy: Vec<_> = (0..2).map(|i| record(i, 100, 1.0, 0.0)).collect();
         assert!(assess(&on_policy).reliable);
+        // 0.999 ± 0.0001 per batch over 100 batches: (0.999 − 1)/(10 · 0.0001 / 100) = −100
+        // standard errors, but only 0.1% below 1, under the 0.2% margin (a heavy-tailed healthy
+        // design looks like this); 0.997 is 0.3% below and flagged.
+        let slight: Vec<_> = (0..100).map(|i| record(i, 100, 0.999, 0.0001)).collect();
+        assert!(assess(&slight).reliable, "{:?}", assess(&slight).warnings);
+        let beyond: Vec<_> = (0..100).map(|i| record(i, 100, 0.997, 0.0001)).collect();
+        assert!(!assess(&beyond).reliable);
     }
 
     #[test]
