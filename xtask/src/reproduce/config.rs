@@ -91,7 +91,7 @@ impl Profile {
     fn comparison_budget(self, domain: Domain) -> (usize, usize) {
         match (self, domain.is_tabular()) {
             (Profile::Quick, true) => (40, 100),
-            (Profile::Quick, false) => (10, 30),
+            (Profile::Quick, false) => (6, 30),
             (Profile::Full, true) => (200, 300),
             (Profile::Full, false) => (50, 150),
         }
