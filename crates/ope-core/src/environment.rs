@@ -63,6 +63,42 @@ pub trait Environment: Send + Sync {
     fn action_space(&self) -> Option<Space> {
         None
     }
+
+    /// `Some(n)` for a vectorised simulator that advances up to n episodes in one call of
+    /// [`Environment::step_many`] (a gymnasium vector environment of n copies): a collector then
+    /// rolls trajectories out in lock-step groups of at most n. `None` (the default): episodes
+    /// are stepped one at a time.
+    fn episodes_per_call(&self) -> Option<usize> {
+        None
+    }
+
+    /// Draws the initial states of several episodes, episode i from `rngs[i]`, appending them
+    /// to `states` in order. The default calls [`Environment::reset`] for each; an override
+    /// must give the same states.
+    fn reset_many<R: Rng>(&self, rngs: &mut [R], states: &mut Vec<Self::State>) {
+        for rng in rngs {
+            states.push(self.reset(rng));
+        }
+    }
+
+    /// Steps several episodes at once, `states[i]` with `actions[i]` and `rngs[i]`, appending
+    /// each transition to `transitions` in order. The default calls [`Environment::step`] for
+    /// each; an override must give the same transitions.
+    ///
+    /// # Errors
+    /// The first error of [`Environment::step`].
+    fn step_many<R: Rng>(
+        &self,
+        states: &mut [Self::State],
+        actions: &[Self::Action],
+        rngs: &mut [R],
+        transitions: &mut Vec<Transition>,
+    ) -> Result<()> {
+        for ((state, action), rng) in states.iter_mut().zip(actions).zip(rngs) {
+            transitions.push(self.step(state, action, rng)?);
+        }
+        Ok(())
+    }
 }
 
 /// A shared reference to an environment is the environment: wrappers such as
@@ -103,6 +139,24 @@ impl<E: Environment> Environment for &E {
 
     fn action_space(&self) -> Option<Space> {
         (**self).action_space()
+    }
+
+    fn episodes_per_call(&self) -> Option<usize> {
+        (**self).episodes_per_call()
+    }
+
+    fn reset_many<R: Rng>(&self, rngs: &mut [R], states: &mut Vec<Self::State>) {
+        (**self).reset_many(rngs, states)
+    }
+
+    fn step_many<R: Rng>(
+        &self,
+        states: &mut [Self::State],
+        actions: &[Self::Action],
+        rngs: &mut [R],
+        transitions: &mut Vec<Transition>,
+    ) -> Result<()> {
+        (**self).step_many(states, actions, rngs, transitions)
     }
 }
 

@@ -19,6 +19,8 @@ pub(super) struct Chunk<E: Environment, W> {
     observations: Vec<E::Observation>,
     actions: Vec<E::Action>,
     log_probs: Vec<f64>,
+    /// The transitions of one lock-step time step, in active positions.
+    transitions: Vec<ope_core::Transition>,
     /// Every step of the chunk in the order the behavior policy sampled it (time step by time
     /// step in lock-step, trajectory by trajectory otherwise): the rows of its recorded forward
     /// passes, of πe's batched log-probabilities and of the gradient pass.
@@ -70,6 +72,7 @@ impl<E: Environment, W> Chunk<E, W> {
             observations: Vec::new(),
             actions: Vec::new(),
             log_probs: Vec::new(),
+            transitions: Vec::new(),
             row_observations: Vec::new(),
             row_actions: Vec::new(),
             row_trajectories: Vec::new(),
@@ -141,7 +144,9 @@ where
 }
 
 /// The roll-out of a chunk, recorded by the behavior policy for the gradient pass: in
-/// lock-step for a policy that prefers batches, one trajectory at a time otherwise.
+/// lock-step for a policy that prefers batches, in lock-step groups of at most n trajectories
+/// for an environment that steps n episodes per call
+/// ([`Environment::episodes_per_call`]), one trajectory at a time otherwise.
 fn roll_out<E, P>(
     spec: BatchSpec<'_, E, P>,
     first_index: usize,
@@ -161,14 +166,22 @@ where
     path.push(0);
     let behavior = spec.behavior;
     behavior.start_recording(&mut chunk.behavior_workspace);
-    let rolled_out = if behavior.prefers_batches() {
-        roll_out_lock_step(spec, &mut path, first_index, chunk, trajectories)
+    let width = spec.environment.episodes_per_call();
+    let lock_step = behavior.prefers_batches() || width.is_some();
+    let rolled_out = if lock_step {
+        let group = width.unwrap_or(trajectories.len()).max(1);
+        (0..trajectories.len())
+            .step_by(group)
+            .try_for_each(|start| {
+                let range = start..(start + group).min(trajectories.len());
+                roll_out_lock_step(spec, &mut path, first_index, chunk, trajectories, range)
+            })
     } else {
         roll_out_one_by_one(spec, &mut path, first_index, chunk, trajectories)
     };
     behavior.stop_recording(&mut chunk.behavior_workspace);
     rolled_out?;
-    chunk.rows_in_order = !behavior.prefers_batches();
+    chunk.rows_in_order = !lock_step;
     if !chunk.rows_in_order {
         index_rows(chunk, trajectories);
     }
@@ -349,7 +362,7 @@ where
     Ok(())
 }
 
-/// Runs the trajectories of one chunk in lock-step until each terminates or reaches the
+/// Runs the chunk's trajectories `range` in lock-step until each terminates or reaches the
 /// horizon. Active trajectories are kept in positions 0..n_active so that the policy sees one
 /// contiguous batch per time step.
 fn roll_out_lock_step<E, P>(
@@ -358,6 +371,7 @@ fn roll_out_lock_step<E, P>(
     first_index: usize,
     chunk: &mut Chunk<E, P::Workspace>,
     trajectories: &mut [Trajectory<E::Observation, E::Action>],
+    range: std::ops::Range<usize>,
 ) -> Result<()>
 where
     E: Environment,
@@ -367,14 +381,13 @@ where
     chunk.states.clear();
     chunk.rngs.clear();
     chunk.slots.clear();
-    for (c, trajectory) in trajectories.iter_mut().enumerate() {
-        trajectory.clear();
-        let mut rng = trajectory_rng(spec.seed, path, first_index + c);
-        chunk.states.push(environment.reset(&mut rng));
-        chunk.rngs.push(rng);
+    for c in range.clone() {
+        trajectories[c].clear();
+        chunk.rngs.push(trajectory_rng(spec.seed, path, first_index + c));
         chunk.slots.push(c);
     }
-    let mut n_active = trajectories.len();
+    environment.reset_many(&mut chunk.rngs, &mut chunk.states);
+    let mut n_active = range.len();
     for _ in 0..environment.horizon() {
         if n_active == 0 {
             break;
@@ -437,10 +450,16 @@ fn step_active<E: Environment, W>(
     trajectories: &mut [Trajectory<E::Observation, E::Action>],
     mut n_active: usize,
 ) -> Result<usize> {
+    chunk.transitions.clear();
+    environment.step_many(
+        &mut chunk.states[..n_active],
+        &chunk.actions[..n_active],
+        &mut chunk.rngs[..n_active],
+        &mut chunk.transitions,
+    )?;
     let mut p = 0;
     while p < n_active {
-        let transition =
-            environment.step(&mut chunk.states[p], &chunk.actions[p], &mut chunk.rngs[p])?;
+        let transition = chunk.transitions[p];
         let trajectory = &mut trajectories[chunk.slots[p]];
         trajectory.steps.push(Step {
             observation: chunk.observations[p].clone(),
@@ -451,7 +470,7 @@ fn step_active<E: Environment, W>(
         if transition.terminated {
             trajectory.terminated = true;
             trajectory.final_observation = Some(environment.observe(&chunk.states[p]));
-            // Move the last active trajectory into this position; it has not stepped yet.
+            // Move the last active trajectory into this position; its step is next to record.
             n_active -= 1;
             chunk.states.swap(p, n_active);
             chunk.rngs.swap(p, n_active);
@@ -459,6 +478,7 @@ fn step_active<E: Environment, W>(
             chunk.observations.swap(p, n_active);
             chunk.actions.swap(p, n_active);
             chunk.log_probs.swap(p, n_active);
+            chunk.transitions.swap(p, n_active);
         } else {
             p += 1;
         }
