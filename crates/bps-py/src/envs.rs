@@ -25,6 +25,8 @@ pub(crate) trait PyValue: Clone + Default + Send + Sync + Sized {
     fn extract(value: &Bound<'_, PyAny>, size: usize, what: &str) -> PyResult<Self>;
     /// The value for Python.
     fn to_python<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyAny>>;
+    /// Values for a vector environment's `step`: one NumPy array whose first axis is the copy.
+    fn batch_to_python<'py>(py: Python<'py>, values: &[Self]) -> PyResult<Bound<'py, PyAny>>;
     /// A stand-in observation for an episode whose `reset` raised (it is never stepped).
     fn placeholder(size: usize) -> Self;
 }
@@ -56,6 +58,10 @@ impl PyValue for usize {
         Ok(PyInt::new(py, *self).into_any())
     }
 
+    fn batch_to_python<'py>(py: Python<'py>, values: &[Self]) -> PyResult<Bound<'py, PyAny>> {
+        numpy_array_of(py, PyList::new(py, values)?.into_any(), "int64")
+    }
+
     fn placeholder(_size: usize) -> Self {
         0
     }
@@ -75,6 +81,14 @@ impl PyValue for Vec<f64> {
 
     fn to_python<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyAny>> {
         numpy_array(py, self)
+    }
+
+    fn batch_to_python<'py>(py: Python<'py>, values: &[Self]) -> PyResult<Bound<'py, PyAny>> {
+        let rows = values
+            .iter()
+            .map(|v| PyList::new(py, v))
+            .collect::<PyResult<Vec<_>>>()?;
+        numpy_array_of(py, PyList::new(py, rows)?.into_any(), "float64")
     }
 
     fn placeholder(size: usize) -> Self {
@@ -101,10 +115,15 @@ pub(crate) fn float_vector(value: &Bound<'_, PyAny>, what: &str) -> PyResult<Vec
     if value.is_instance_of::<PyInt>() || value.is_instance_of::<PyFloat>() {
         return Err(wrong());
     }
-    // `tolist` turns a NumPy array into Python floats in one call (much faster than iterating).
-    let list = match value.getattr("tolist") {
-        Ok(tolist) => tolist.call0()?,
-        Err(_) => value.clone(),
+    // `tolist` turns a NumPy array into Python floats in one call (much faster than iterating);
+    // a list is read as it is (a failed attribute lookup would build an exception).
+    let list = if value.is_instance_of::<PyList>() || value.is_instance_of::<PyTuple>() {
+        value.clone()
+    } else {
+        match value.getattr(pyo3::intern!(value.py(), "tolist")) {
+            Ok(tolist) => tolist.call0()?,
+            Err(_) => value.clone(),
+        }
     };
     let vector: Vec<f64> = list.extract().map_err(|_| wrong())?;
     if let Some(bad) = vector.iter().find(|v| !v.is_finite()) {
@@ -117,15 +136,24 @@ pub(crate) fn float_vector(value: &Bound<'_, PyAny>, what: &str) -> PyResult<Vec
 
 /// A float64 NumPy array holding `values`.
 pub(crate) fn numpy_array<'py>(py: Python<'py>, values: &[f64]) -> PyResult<Bound<'py, PyAny>> {
+    numpy_array_of(py, PyList::new(py, values)?.into_any(), "float64")
+}
+
+/// `numpy.array(list, dtype)`, with `numpy.array` looked up once.
+fn numpy_array_of<'py>(
+    py: Python<'py>,
+    list: Bound<'py, PyAny>,
+    dtype: &str,
+) -> PyResult<Bound<'py, PyAny>> {
     static ARRAY: PyOnceLock<Py<PyAny>> = PyOnceLock::new();
     let array = ARRAY.get_or_try_init(py, || -> PyResult<_> {
         Ok(py.import("numpy")?.getattr("array")?.unbind())
     })?;
-    array.bind(py).call1((PyList::new(py, values)?, "float64"))
+    array.bind(py).call1((list, dtype))
 }
 
 /// A returned value for a message: its type, and its length when it is a tuple or list.
-fn describe_result(result: &Bound<'_, PyAny>) -> String {
+pub(crate) fn describe_result(result: &Bound<'_, PyAny>) -> String {
     match result.len() {
         Ok(n) if result.is_instance_of::<PyTuple>() || result.is_instance_of::<PyList>() => {
             format!("a {} of {n} values", type_name(result))
@@ -185,7 +213,7 @@ fn step_result<'py>(result: &Bound<'py, PyAny>) -> PyResult<(Bound<'py, PyAny>, 
 }
 
 /// `repr(value)` cut to 60 characters, with its type.
-fn short_repr(value: &Bound<'_, PyAny>) -> String {
+pub(crate) fn short_repr(value: &Bound<'_, PyAny>) -> String {
     let text = value
         .repr()
         .map_or_else(|_| "?".to_string(), |r| r.to_string());
@@ -195,6 +223,35 @@ fn short_repr(value: &Bound<'_, PyAny>) -> String {
         text
     };
     format!("{text} ({})", type_name(value))
+}
+
+/// An environment whose steps call Python and keep the first exception to raise when the run
+/// stops: [`PyEnv`] and [`crate::vector::PyVecEnv`].
+pub(crate) trait PythonEnvironment: Environment {
+    /// Keeps `error` (a signal's, or Python's) unless one is kept already: the next step fails.
+    fn keep_error(&self, error: PyErr);
+    /// The exception that stopped the run, if one did.
+    fn take_python_error(&self) -> Option<PyErr>;
+}
+
+impl<O: PyValue, A: PyValue> PythonEnvironment for PyEnv<O, A> {
+    fn keep_error(&self, error: PyErr) {
+        self.keep(error)
+    }
+
+    fn take_python_error(&self) -> Option<PyErr> {
+        self.take_error()
+    }
+}
+
+impl<O: PyValue, A: PyValue> PythonEnvironment for crate::vector::PyVecEnv<O, A> {
+    fn keep_error(&self, error: PyErr) {
+        self.keep(error)
+    }
+
+    fn take_python_error(&self) -> Option<PyErr> {
+        self.take_error()
+    }
 }
 
 /// One episode's state: the last observation, or a failed `reset`.
@@ -255,8 +312,11 @@ impl<O: PyValue, A: PyValue> PyEnv<O, A> {
     fn call_reset(&self, seed: u64) -> PyResult<O> {
         Python::attach(|py| {
             let kwargs = PyDict::new(py);
-            kwargs.set_item("seed", seed)?;
-            let result = self.env.bind(py).call_method("reset", (), Some(&kwargs))?;
+            kwargs.set_item(pyo3::intern!(py, "seed"), seed)?;
+            let result =
+                self.env
+                    .bind(py)
+                    .call_method(pyo3::intern!(py, "reset"), (), Some(&kwargs))?;
             let (observation, _info): (Bound<'_, PyAny>, Bound<'_, PyAny>) =
                 result.extract().map_err(|_| {
                     PyTypeError::new_err(format!(
@@ -278,7 +338,7 @@ impl<O: PyValue, A: PyValue> PyEnv<O, A> {
             let result = self
                 .env
                 .bind(py)
-                .call_method1("step", (action.to_python(py)?,))?;
+                .call_method1(pyo3::intern!(py, "step"), (action.to_python(py)?,))?;
             let (observation, reward, terminated, truncated) = step_result(&result)?;
             if !reward.is_finite() {
                 return Err(PyValueError::new_err(format!(

@@ -16,6 +16,7 @@ mod policies;
 mod search;
 mod sequential;
 mod tabular;
+mod vector;
 
 use std::io::Cursor;
 

@@ -17,8 +17,9 @@ use pyo3::exceptions::PyRuntimeError;
 use pyo3::exceptions::{PyTypeError, PyValueError};
 use pyo3::prelude::*;
 
-use crate::envs::{PyEnv, PyValue};
+use crate::envs::{PyEnv, PyValue, PythonEnvironment};
 use crate::sequential::Sequential;
+use crate::vector::PyVecEnv;
 use crate::{RenameFlags, domain_policy, json_to_python, optional_whole, parse_choice, rust_error};
 
 /// A callback of each iteration's record, and the first exception it raised (after which it
@@ -240,10 +241,11 @@ pub(crate) fn search<'py>(
         bpg::check_counts(batch, iterations).map_err(|e| rust_error(e).rename_flags())?;
         bps_cli::intervals::check_bounds(&intervals, None, method.name())
             .map_err(|e| rust_error(e).rename_flags())?;
+        let copies = crate::vector::vector_width(env)?;
         let horizon = match horizon {
             Some(0) => return Err(PyValueError::new_err("horizon must be at least 1")),
             Some(h) => h,
-            None => spec_horizon(env)?,
+            None => spec_horizon(env, copies.is_some())?,
         };
         bpg::check_memory(batch, iterations, horizon).map_err(|e| rust_error(e).rename_flags())?;
         let gamma = gamma.unwrap_or(1.0);
@@ -258,7 +260,7 @@ pub(crate) fn search<'py>(
             batch_size: batch,
             seed,
         };
-        check_spaces(env, &policy)?;
+        check_spaces(env, &policy, copies.is_some())?;
         let _in_use = InUse::claim(env)?;
         let run = PythonRun {
             env: env.clone().unbind(),
@@ -266,6 +268,7 @@ pub(crate) fn search<'py>(
             gamma,
             spec,
             callback: &callback,
+            copies,
         };
         let report = match policy {
             DomainPolicy::Table(table) => run.run_table(py, table),
@@ -295,17 +298,28 @@ pub(crate) fn search<'py>(
 }
 
 /// The episode cap of a gymnasium environment made with `gymnasium.make`:
-/// `env.spec.max_episode_steps`.
-pub(crate) fn spec_horizon(env: &Bound<'_, PyAny>) -> PyResult<usize> {
+/// `env.spec.max_episode_steps`; for a vector environment without a spec (a `SyncVectorEnv`
+/// built from functions), its first copy's, `env.get_attr("spec")[0].max_episode_steps`.
+pub(crate) fn spec_horizon(env: &Bound<'_, PyAny>, vector: bool) -> PyResult<usize> {
     let missing = || {
         PyValueError::new_err(
             "horizon= is required for a Python environment without spec.max_episode_steps",
         )
     };
-    let steps = env
+    let own = env
         .getattr("spec")
         .and_then(|spec| spec.getattr("max_episode_steps"))
-        .map_err(|_| missing())?;
+        .ok()
+        .filter(|steps| !steps.is_none());
+    let steps = match own {
+        Some(steps) => steps,
+        None if vector => env
+            .call_method1("get_attr", ("spec",))
+            .and_then(|specs| specs.get_item(0))
+            .and_then(|spec| spec.getattr("max_episode_steps"))
+            .map_err(|_| missing())?,
+        None => return Err(missing()),
+    };
     match steps.extract::<usize>() {
         Ok(h) if h > 0 => Ok(h),
         _ => Err(missing()),
@@ -319,6 +333,8 @@ struct PythonRun<'a> {
     gamma: f64,
     spec: RunSpec,
     callback: &'a Callback,
+    /// The number of copies of a gymnasium vector environment, `None` for a single one.
+    copies: Option<usize>,
 }
 
 impl PythonRun<'_> {
@@ -334,7 +350,30 @@ impl PythonRun<'_> {
         if self.spec.kind.design_config().is_none() && !uses_model {
             return self.run::<usize, usize, _>(py, table, size);
         }
-        let environment = PyEnv::<usize, usize>::new(self.env, self.horizon, self.gamma, size);
+        match self.copies {
+            None => {
+                let environment =
+                    PyEnv::new(self.env.clone_ref(py), self.horizon, self.gamma, size);
+                self.run_table_in(py, environment, table)
+            }
+            Some(n) => {
+                let environment =
+                    PyVecEnv::new(self.env.clone_ref(py), n, self.horizon, self.gamma, size);
+                self.run_table_in(py, environment, table)
+            }
+        }
+    }
+
+    /// [`PythonRun::run_table`]'s design and DR methods in `environment`.
+    fn run_table_in<E>(
+        self,
+        py: Python<'_>,
+        environment: E,
+        table: SoftmaxTable,
+    ) -> PyResult<bps::RunReport>
+    where
+        E: PythonEnvironment<Observation = usize, Action = usize>,
+    {
         let pool = rayon::ThreadPoolBuilder::new()
             .num_threads(1)
             .build()
@@ -350,7 +389,7 @@ impl PythonRun<'_> {
         let (report, _) = interruptible(
             py,
             &interrupt,
-            |signal| environment.keep(signal),
+            |signal| environment.keep_error(signal),
             || {
                 pool.install(|| {
                     Python::attach(|py| {
@@ -385,7 +424,7 @@ impl PythonRun<'_> {
                 })
             },
         );
-        if let Some(error) = environment.take_error() {
+        if let Some(error) = environment.take_python_error() {
             return Err(error);
         }
         if let Some(error) = callback.take_error() {
@@ -407,7 +446,28 @@ impl PythonRun<'_> {
         A: PyValue + 'static,
         P: DifferentiablePolicy<O, A> + Clone + 'static,
     {
-        let environment = PyEnv::<O, A>::new(self.env, self.horizon, self.gamma, observation_size);
+        let (env, horizon, gamma) = (self.env.clone_ref(py), self.horizon, self.gamma);
+        match self.copies {
+            None => {
+                let environment = PyEnv::<O, A>::new(env, horizon, gamma, observation_size);
+                self.run_in(py, environment, policy)
+            }
+            Some(n) => {
+                let environment = PyVecEnv::<O, A>::new(env, n, horizon, gamma, observation_size);
+                self.run_in(py, environment, policy)
+            }
+        }
+    }
+
+    /// [`PythonRun::run`] in `environment` (a single or a vector environment): a vector
+    /// environment's copies advance in lock-step groups, one `step` call per time step.
+    fn run_in<E, P>(self, py: Python<'_>, environment: E, policy: P) -> PyResult<bps::RunReport>
+    where
+        E: PythonEnvironment,
+        E::Observation: 'static,
+        E::Action: 'static,
+        P: DifferentiablePolicy<E::Observation, E::Action> + Clone + 'static,
+    {
         let policy = Sequential(policy);
         let pool = rayon::ThreadPoolBuilder::new()
             .num_threads(1)
@@ -423,7 +483,7 @@ impl PythonRun<'_> {
         let (report, _) = interruptible(
             py,
             &interrupt,
-            |signal| environment.keep(signal),
+            |signal| environment.keep_error(signal),
             || {
                 pool.install(|| {
                     Python::attach(|py| {
@@ -441,7 +501,7 @@ impl PythonRun<'_> {
                 })
             },
         );
-        if let Some(error) = environment.take_error() {
+        if let Some(error) = environment.take_python_error() {
             return Err(error);
         }
         if let Some(error) = callback.take_error() {
@@ -537,8 +597,14 @@ impl Drop for InUse {
 /// step: otherwise the environment fails on the first wrong action, inside its own code
 /// (`KeyError: 4`, an `AssertionError` of gymnasium's checker). An environment without the
 /// attributes is not checked.
-fn check_spaces(env: &Bound<'_, PyAny>, policy: &DomainPolicy) -> PyResult<()> {
-    let space = |name: &str| env.getattr(name).ok().filter(|s| !s.is_none());
+fn check_spaces(env: &Bound<'_, PyAny>, policy: &DomainPolicy, vector: bool) -> PyResult<()> {
+    // A vector environment's own spaces are batched; one copy's are `single_*`.
+    let prefix = if vector { "single_" } else { "" };
+    let space = |name: &str| {
+        env.getattr(format!("{prefix}{name}"))
+            .ok()
+            .filter(|s| !s.is_none())
+    };
     let discrete = |space: &Bound<'_, PyAny>| -> PyResult<Option<(usize, i64)>> {
         let Ok(n) = space.getattr("n") else {
             return Ok(None);
@@ -565,7 +631,7 @@ fn check_spaces(env: &Bound<'_, PyAny>, policy: &DomainPolicy) -> PyResult<()> {
                 match discrete(&actions)? {
                     Some((_, start)) if start != 0 => {
                         return refuse(format!(
-                            "env.action_space is {}, whose actions start at {start}; a \
+                            "env.{prefix}action_space is {}, whose actions start at {start}; a \
                              SoftmaxTable's actions are 0..{}",
                             describe(&actions),
                             table.n_actions()
@@ -573,7 +639,7 @@ fn check_spaces(env: &Bound<'_, PyAny>, policy: &DomainPolicy) -> PyResult<()> {
                     }
                     Some((n, _)) if n != table.n_actions() => {
                         return refuse(format!(
-                            "the policy has {} actions, but env.action_space is {} ({n} \
+                            "the policy has {} actions, but env.{prefix}action_space is {} ({n} \
                              actions): give a SoftmaxTable of shape (n_states, {n})",
                             table.n_actions(),
                             describe(&actions)
@@ -582,7 +648,7 @@ fn check_spaces(env: &Bound<'_, PyAny>, policy: &DomainPolicy) -> PyResult<()> {
                     Some(_) => {}
                     None => {
                         return refuse(format!(
-                            "env.action_space is {}, not Discrete: a SoftmaxTable takes \
+                            "env.{prefix}action_space is {}, not Discrete: a SoftmaxTable takes \
                              integer actions; use a GaussianMlp for continuous actions",
                             describe(&actions)
                         ));
@@ -593,7 +659,7 @@ fn check_spaces(env: &Bound<'_, PyAny>, policy: &DomainPolicy) -> PyResult<()> {
                 if let Some((n, start)) = discrete(&observations)? {
                     if start != 0 || n > table.n_states() {
                         return refuse(format!(
-                            "env.observation_space is {}, but the policy has states \
+                            "env.{prefix}observation_space is {}, but the policy has states \
                              0..{}: give a SoftmaxTable with a row for every state",
                             describe(&observations),
                             table.n_states()
@@ -612,7 +678,7 @@ fn check_spaces(env: &Bound<'_, PyAny>, policy: &DomainPolicy) -> PyResult<()> {
                 };
                 if discrete(&declared)?.is_some() {
                     return refuse(format!(
-                        "env.{name} is {}, which is discrete: a GaussianMlp takes and gives \
+                        "env.{prefix}{name} is {}, which is discrete: a GaussianMlp takes and gives \
                          vectors of floats; use a SoftmaxTable for discrete spaces",
                         describe(&declared)
                     ));
@@ -620,7 +686,7 @@ fn check_spaces(env: &Bound<'_, PyAny>, policy: &DomainPolicy) -> PyResult<()> {
                 if let Some(width) = width(&declared) {
                     if width != dim {
                         return refuse(format!(
-                            "the policy's {what} is {dim}, but env.{name} is {} ({width} \
+                            "the policy's {what} is {dim}, but env.{prefix}{name} is {} ({width} \
                              value{})",
                             describe(&declared),
                             if width == 1 { "" } else { "s" }

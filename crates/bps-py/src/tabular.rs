@@ -452,7 +452,7 @@ pub(crate) fn mdp_from_gymnasium<'py>(
             ));
         }
         Some(h) => h,
-        None => crate::search::spec_horizon(env)?,
+        None => crate::search::spec_horizon(env, false)?,
     };
     let unwrapped = env.getattr("unwrapped").unwrap_or_else(|_| env.clone());
     let table = unwrapped.getattr("P").map_err(|_| {

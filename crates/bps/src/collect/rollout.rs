@@ -383,7 +383,9 @@ where
     chunk.slots.clear();
     for c in range.clone() {
         trajectories[c].clear();
-        chunk.rngs.push(trajectory_rng(spec.seed, path, first_index + c));
+        chunk
+            .rngs
+            .push(trajectory_rng(spec.seed, path, first_index + c));
         chunk.slots.push(c);
     }
     environment.reset_many(&mut chunk.rngs, &mut chunk.states);
