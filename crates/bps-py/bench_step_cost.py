@@ -60,17 +60,17 @@ def loop_time(env, make_action, batch, horizon):
     return time.perf_counter() - t
 
 
-def compare(name, env, policy, make_action, batch, horizon):
+def compare(name, env, policy, make_action, batch, horizon, pairs=REPEATS):
     through_bps, alone = [], []
-    for _ in range(REPEATS):
+    for _ in range(pairs):
         dt, steps = bps_time(env, policy, batch, horizon)
         through_bps.append(dt / steps * 1e6)
         alone.append(loop_time(env, make_action, batch, horizon) / (batch * horizon) * 1e6)
     share = [b - a for b, a in zip(through_bps, alone)]
-    print(f"{name:<28} bps.search {statistics.median(through_bps):6.2f} us/step   "
-          f"Python loop {statistics.median(alone):6.2f} us/step   "
-          f"binding's share {statistics.median(share):5.2f} us/step "
-          f"(range {min(share):.2f} to {max(share):.2f}, {REPEATS} pairs)")
+    print(f"{name:<26} bps.search {statistics.median(through_bps):6.2f} us/step, "
+          f"Python loop {statistics.median(alone):6.2f}; binding's share: median of "
+          f"{pairs} pairs {statistics.median(share):5.2f} us/step (range {min(share):.2f} to "
+          f"{max(share):.2f}), best against best {min(through_bps) - min(alone):5.2f}")
 
 
 table = bps.SoftmaxTable(np.zeros((1, 4)))
@@ -81,23 +81,71 @@ compare("float env, GaussianMlp", ConstantVec(), mlp, lambda: np.array([0.0]), 1
 import gymnasium  # noqa: E402
 
 pendulum = gymnasium.make("Pendulum-v1")
-compare("Pendulum-v1, GaussianMlp", pendulum, mlp, lambda: np.array([0.0]), 100, 200)
+# Shorter timings, more pairs: Pendulum's own 10-25 us per step make the difference noisy.
+compare("Pendulum-v1, GaussianMlp", pendulum, mlp, lambda: np.array([0.0]), 20, 200, 4 * REPEATS)
 
-# A vector environment of 8 copies: one step call advances 8 trajectories.
+
+
+class PendulumVector(gymnasium.vector.VectorEnv):
+    """Pendulum-v1's equations for n copies at once in NumPy arrays (what a vectorised simulator
+    gains; gymnasium's own SyncVectorEnv steps its copies in a Python loop), 200-step episodes,
+    next-step autoreset."""
+
+    def __init__(self, n):
+        self.num_envs = n
+        self.single_observation_space = gymnasium.spaces.Box(-8.0, 8.0, (3,), np.float32)
+        self.single_action_space = gymnasium.spaces.Box(-2.0, 2.0, (1,), np.float32)
+        self.metadata = {"autoreset_mode": gymnasium.vector.AutoresetMode.NEXT_STEP}
+        self.rng = np.random.default_rng(0)
+
+    def _observations(self):
+        return np.stack([np.cos(self.th), np.sin(self.th), self.thdot], axis=1).astype(np.float32)
+
+    def reset(self, *, seed=None, options=None):
+        self.rng = np.random.default_rng(seed)
+        self.th = self.rng.uniform(-np.pi, np.pi, self.num_envs)
+        self.thdot = self.rng.uniform(-1.0, 1.0, self.num_envs)
+        self.t = np.zeros(self.num_envs, dtype=np.int64)
+        self.done = np.zeros(self.num_envs, dtype=bool)
+        return self._observations(), {}
+
+    def step(self, actions):
+        u = np.clip(np.asarray(actions, dtype=np.float64)[:, 0], -2.0, 2.0)
+        th = ((self.th + np.pi) % (2 * np.pi)) - np.pi
+        costs = th**2 + 0.1 * self.thdot**2 + 0.001 * u**2
+        self.thdot = np.clip(self.thdot + (15.0 * np.sin(self.th) + 3.0 * u) * 0.05, -8.0, 8.0)
+        self.th = self.th + self.thdot * 0.05
+        self.t += 1
+        # Next-step autoreset: a copy that ended on the last call starts a new episode.
+        n = int(self.done.sum())
+        if n:
+            self.th[self.done] = self.rng.uniform(-np.pi, np.pi, n)
+            self.thdot[self.done] = self.rng.uniform(-1.0, 1.0, n)
+            self.t[self.done] = 0
+            costs[self.done] = 0.0
+        truncations = self.t >= 200
+        self.done = truncations.copy()
+        return self._observations(), -costs, np.zeros(self.num_envs, dtype=bool), truncations, {}
+
+
+def steps_per_second(env, batch):
+    dt, steps = bps_time(env, mlp, batch, 200)
+    return steps / dt
+
+
+# Vector environments of 8 copies beside the single environment, alternating, through bps.search.
 copies = 8
-vector = gymnasium.make_vec("Pendulum-v1", num_envs=copies, vectorization_mode="sync")
-single_rate, vector_rate, vector_alone = [], [], []
+cases = [
+    ("Pendulum-v1", pendulum),
+    ("SyncVectorEnv of 8 Pendulum-v1", gymnasium.make_vec("Pendulum-v1", num_envs=copies,
+                                                          vectorization_mode="sync")),
+    ("NumPy Pendulum, 8 copies", PendulumVector(copies)),
+]
+rates = {name: [] for name, _ in cases}
 for _ in range(REPEATS):
-    dt, steps = bps_time(pendulum, mlp, 64, 200)
-    single_rate.append(steps / dt)
-    dt, steps = bps_time(vector, mlp, 64, 200)
-    vector_rate.append(steps / dt)
-    t = time.perf_counter()
-    for episode in range(64 // copies):
-        vector.reset(seed=list(range(copies)))
-        for _ in range(200):
-            vector.step(np.zeros((copies, 1)))
-    vector_alone.append(64 * 200 / (time.perf_counter() - t))
-print(f"Pendulum-v1 through bps.search: single env {statistics.median(single_rate):8.0f} "
-      f"steps/s, SyncVectorEnv of {copies} {statistics.median(vector_rate):8.0f} steps/s "
-      f"(its step calls alone from Python: {statistics.median(vector_alone):8.0f} steps/s)")
+    for name, env in cases:
+        # 8 chunks of 16 trajectories: one lock-step group of 8 copies twice per chunk.
+        rates[name].append(steps_per_second(env, 128))
+for name, _ in cases:
+    print(f"{name:<32} {statistics.median(rates[name]):9.0f} env steps/s through bps.search "
+          f"(median of {REPEATS})")

@@ -139,17 +139,27 @@ pub(crate) fn numpy_array<'py>(py: Python<'py>, values: &[f64]) -> PyResult<Boun
     numpy_array_of(py, PyList::new(py, values)?.into_any(), "float64")
 }
 
-/// `numpy.array(list, dtype)`, with `numpy.array` looked up once.
+/// `numpy.array(list, dtype)` for dtype `"float64"` or `"int64"`, with `numpy.array` and the
+/// dtype objects looked up once (NumPy parses a dtype given as a string on every call).
 fn numpy_array_of<'py>(
     py: Python<'py>,
     list: Bound<'py, PyAny>,
-    dtype: &str,
+    dtype: &'static str,
 ) -> PyResult<Bound<'py, PyAny>> {
     static ARRAY: PyOnceLock<Py<PyAny>> = PyOnceLock::new();
+    static FLOAT64: PyOnceLock<Py<PyAny>> = PyOnceLock::new();
+    static INT64: PyOnceLock<Py<PyAny>> = PyOnceLock::new();
     let array = ARRAY.get_or_try_init(py, || -> PyResult<_> {
         Ok(py.import("numpy")?.getattr("array")?.unbind())
     })?;
-    array.bind(py).call1((list, dtype))
+    let cell = if dtype == "int64" { &INT64 } else { &FLOAT64 };
+    let dtype = cell.get_or_try_init(py, || -> PyResult<_> {
+        Ok(py
+            .import("numpy")?
+            .call_method1("dtype", (dtype,))?
+            .unbind())
+    })?;
+    array.bind(py).call1((list, dtype.bind(py)))
 }
 
 /// A returned value for a message: its type, and its length when it is a tuple or list.

@@ -241,7 +241,7 @@ fn to_list<'py>(value: &Bound<'py, PyAny>) -> PyResult<Bound<'py, PyList>> {
         return Ok(list.clone());
     }
     if let Ok(tuple) = value.cast::<PyTuple>() {
-        return Ok(PyList::new(py, tuple.iter())?);
+        return PyList::new(py, tuple.iter());
     }
     let list = value.call_method0(intern!(py, "tolist")).map_err(|_| {
         PyTypeError::new_err(format!(

@@ -98,7 +98,7 @@ fn batch<E: Environment<Observation = usize, Action = usize>>(
 
 #[test]
 fn lock_step_groups_of_a_vectorised_environment_give_the_one_by_one_trajectories() {
-    let policy = SoftmaxTable::uniform(16, 4).unwrap();
+    let policy = SoftmaxTable::uniform(100, 4).unwrap();
     let vectorised = Vectorised {
         inner: Gridworld::stochastic(),
         width: 5,
