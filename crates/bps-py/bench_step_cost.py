@@ -6,7 +6,8 @@ Each case times bps.search (Monte Carlo, one batch) and, right after it, a plain
 makes the same calls to the same environment (a reset per episode, a step per step, a fresh
 action array per step as bps passes one); the difference per step is the binding's share
 (bps's Rust side included: the policy's sampling, the trajectory's recording, the estimate).
-The two alternate REPEATS times (default 5) so that a loaded machine slows both alike; the
+The two alternate REPEATS times (default 5) and are timed in CPU time of the process (all its
+threads: time.process_time), which a loaded machine inflates far less than wall-clock time; the
 medians are printed."""
 import statistics
 import sys
@@ -45,19 +46,19 @@ class ConstantVec:
 
 
 def bps_time(env, policy, batch, horizon):
-    t = time.perf_counter()
+    t = time.process_time()
     r = bps.search(env, policy, method="mc", iterations=1, batch=batch, horizon=horizon)
-    return time.perf_counter() - t, r["n_steps"]
+    return time.process_time() - t, r["n_steps"]
 
 
 def loop_time(env, make_action, batch, horizon):
     """The same calls from Python: reset(seed=...) per episode, step(action) per step."""
-    t = time.perf_counter()
+    t = time.process_time()
     for episode in range(batch):
         env.reset(seed=episode)
         for _ in range(horizon):
             env.step(make_action())
-    return time.perf_counter() - t
+    return time.process_time() - t
 
 
 def compare(name, env, policy, make_action, batch, horizon, pairs=REPEATS):
@@ -142,10 +143,22 @@ cases = [
     ("NumPy Pendulum, 8 copies", PendulumVector(copies)),
 ]
 rates = {name: [] for name, _ in cases}
+shares = []
+numpy_pendulum = cases[-1][1]
 for _ in range(REPEATS):
     for name, env in cases:
         # 8 chunks of 16 trajectories: one lock-step group of 8 copies twice per chunk.
         rates[name].append(steps_per_second(env, 128))
+    # The same step calls on the NumPy Pendulum from Python: 16 groups of 200 steps.
+    t = time.process_time()
+    for group in range(128 // copies):
+        numpy_pendulum.reset(seed=list(range(copies)))
+        for _ in range(200):
+            numpy_pendulum.step(np.zeros((copies, 1)))
+    alone = (time.process_time() - t) / (128 * 200)
+    shares.append(1e6 / rates[cases[-1][0]][-1] - 1e6 * alone)
 for name, _ in cases:
     print(f"{name:<32} {statistics.median(rates[name]):9.0f} env steps/s through bps.search "
           f"(median of {REPEATS})")
+print(f"NumPy Pendulum, 8 copies: binding's share {statistics.median(shares):.2f} us per env step "
+      f"(range {min(shares):.2f} to {max(shares):.2f}) against its step calls from a Python loop")

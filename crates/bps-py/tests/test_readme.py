@@ -56,3 +56,13 @@ def test_the_python_readme_frozen_lake_example_runs(tmp_path):
     assert (round(design, 3), round(stationary, 3)) == (0.941, 0.942)
     # exact_mse of the behavior returned: 0.941 of MC's ρ(1 − ρ), ρ = 0.307.
     assert float(lines[1]) == pytest.approx(design * 0.307 * (1 - 0.307), rel=2e-3)
+
+
+def test_the_python_readme_vector_environment_example_runs(tmp_path):
+    """crates/bps-py/README.md's vector environment example: 2 batches of 128 Pendulum-v1
+    episodes of 200 steps, each reward in [−(π² + 0.1·8² + 0.001·2²), 0] = [−16.27, 0]."""
+    pytest.importorskip("gymnasium")
+    block = python_block(ROOT / "crates" / "bps-py" / "README.md", "Vector environments")
+    n_steps, estimate = run(block, tmp_path)[0].split()
+    assert int(n_steps) == 2 * 128 * 200
+    assert -16.28 * 200 < float(estimate) < 0.0
