@@ -2,7 +2,8 @@
 //!
 //! A Python environment is one stateful object, so it can hold one episode at a time; the
 //! collector's lock-step roll-outs (for policies that [prefer batches](Policy::prefers_batches))
-//! would interleave episodes. Everything else is delegated, so the numbers are the policy's own
+//! would interleave episodes. (A gymnasium vector environment holds one episode per copy and
+//! asks for lock-step groups itself, `Environment::episodes_per_call`.) Everything else is delegated, so the numbers are the policy's own
 //! (the `Policy` contract: batched and single-sample methods agree).
 
 use ope_core::{DifferentiablePolicy, Policy, Result};

@@ -112,3 +112,34 @@ def test_vector_env_modes_and_spaces_that_do_not_fit_are_refused(frozen_lake):
     with pytest.raises(ValueError, match=r"env.single_action_space is Discrete\(4\)"):
         bps.search(vector_lake(2), bps.SoftmaxTable(np.zeros((16, 3))), method="mc",
                    iterations=1, batch=4)
+
+
+class OldStyleVector:
+    """A vector environment of 2 copies whose step returns gym's old 4-tuple."""
+
+    num_envs = 2
+    single_action_space = gymnasium.spaces.Discrete(4)
+    single_observation_space = gymnasium.spaces.Discrete(16)
+    metadata = {}
+
+    def reset(self, *, seed=None, options=None):
+        return np.zeros(2, dtype=np.int64), {}
+
+    def step(self, actions):
+        return np.zeros(2, dtype=np.int64), np.zeros(2), np.zeros(2, dtype=bool), {}
+
+
+class ShortVector(OldStyleVector):
+    """Its reset returns one observation for its 2 copies."""
+
+    def reset(self, *, seed=None, options=None):
+        return np.zeros(1, dtype=np.int64), {}
+
+
+def test_a_vector_env_returning_the_wrong_shapes_is_named(frozen_lake):
+    _, policy, _ = frozen_lake
+    with pytest.raises(TypeError, match=r"step\(actions\) must return \(observations, rewards, "
+                                        r"terminations, truncations, infos\), got a tuple of 4"):
+        bps.search(OldStyleVector(), policy, method="mc", iterations=1, batch=16, horizon=5)
+    with pytest.raises(ValueError, match="reset returned 1 observations for its 2 copies"):
+        bps.search(ShortVector(), policy, method="mc", iterations=1, batch=16, horizon=5)
