@@ -157,13 +157,15 @@ def search(
     ``env`` is a built-in domain by name, or any object with gymnasium's ``reset(seed=...)``
     and ``step(action)``: integer observations and actions for a SoftmaxTable, float arrays
     for a GaussianMlp. Rust drives the episode and calls Python once per step (the GIL is held
-    only for the call; trajectories run one at a time, about 0.3–2 µs of the binding's own per
-    step: ``crates/bps-py/bench_step_cost.py``); each episode's ``reset`` seed is drawn
+    only for the call; trajectories run one at a time; the binding's own share of a step is about
+    0.3–2 µs: ``crates/bps-py/bench_step_cost.py``); each episode's ``reset`` seed is drawn
     from that trajectory's own random stream. ``horizon`` caps an episode (default
     ``env.spec.max_episode_steps``), ``gamma`` is the discount (default 1); a truncation at the
     horizon ends the episode without making its last state terminal, an earlier one ends it like
     a terminal state. ``batch`` defaults to 100 (500 on the continuous built-in
-    domains).
+    domains). ``callback`` receives each iteration's record (an element of "iterations"); an
+    exception it raises is raised when the run ends, and it is not called again. An exception
+    raised by the environment stops the run at that step and propagates with its traceback.
 
     ``env`` may also be a gymnasium vector environment (``gymnasium.vector.SyncVectorEnv``,
     ``AsyncVectorEnv``, ``gymnasium.make_vec``, or any object with ``num_envs`` and
@@ -171,12 +173,11 @@ def search(
     a lock-step group of trajectories, one per copy (spaces are checked against
     ``single_observation_space``/``single_action_space``). Copy i of a group is reset with the
     seed its trajectory would get on a single environment (``reset(seed=[...])``), so the run
-    has the single environment's trajectories and is deterministic for ``seed`` whatever
+    has the single environment's trajectories (for an environment whose episode depends only
+    on its reset seed and the actions) and is deterministic for ``seed`` whatever
     ``num_envs``. A batch is rolled out in 8 chunks, so a group holds at most ``batch / 8``
     trajectories: use ``batch >= 8 * num_envs``. Only gymnasium's default next-step autoreset
-    is accepted. ``callback`` receives each iteration's record (an element of "iterations"); an
-    exception it raises is raised when the run ends, and it is not called again. An exception
-    raised by the environment stops the run at that step and propagates with its traceback.
+    is accepted.
 
     The update rule of the BPG methods: ``update="sgd"`` with ``step_size`` (α), or
     ``update="natural"`` with ``kl_radius`` (a fixed δ) or ``kappa`` (the automatic radius);
