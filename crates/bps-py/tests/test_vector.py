@@ -55,7 +55,8 @@ def test_a_vector_env_of_8_copies_is_deterministic_for_a_seed(frozen_lake, metho
 
 def test_a_vector_env_runs_the_single_envs_trajectories(frozen_lake):
     env, policy, _ = frozen_lake
-    for method in ("mc", "bpg"):
+    # design rolls out in the time-indexed environment, which passes the copies on.
+    for method in ("mc", "bpg", "design"):
         single = bps.search(env, policy, method=method, iterations=3, batch=40, seed=9)
         vector = bps.search(vector_lake(), policy, method=method, iterations=3, batch=40, seed=9)
         assert vector["n_steps"] == single["n_steps"]
@@ -63,7 +64,8 @@ def test_a_vector_env_runs_the_single_envs_trajectories(frozen_lake):
             # The same trajectories in the same order: the same mean, bit for bit.
             assert vector["estimate"] == single["estimate"]
         else:
-            # The gradient sums the same terms in another order: last-bit differences only.
+            # The gradient (bpg) and the model's counts (design) sum the same terms in another
+            # order: last-bit differences only.
             assert vector["estimate"] == pytest.approx(single["estimate"], rel=1e-9, abs=1e-12)
 
 

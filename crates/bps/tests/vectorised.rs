@@ -106,7 +106,12 @@ fn lock_step_groups_of_a_vectorised_environment_give_the_one_by_one_trajectories
         steps: Mutex::new(Vec::new()),
     };
     let one_by_one = batch(&Gridworld::stochastic(), &policy);
-    let grouped = batch(&vectorised, &policy);
+    // One thread, so that the chunks' calls are recorded in chunk order.
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(1)
+        .build()
+        .unwrap();
+    let grouped = pool.install(|| batch(&vectorised, &policy));
     assert_eq!(grouped.n_steps(), one_by_one.n_steps());
     for (g, o) in grouped.trajectories.iter().zip(&one_by_one.trajectories) {
         assert_eq!(g.len(), o.len());

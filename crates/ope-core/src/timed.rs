@@ -124,6 +124,41 @@ impl<E: Environment> Environment for TimeIndexed<E> {
     fn action_space(&self) -> Option<Space> {
         self.inner.action_space()
     }
+
+    fn episodes_per_call(&self) -> Option<usize> {
+        self.inner.episodes_per_call()
+    }
+
+    fn reset_many<R: Rng>(&self, rngs: &mut [R], states: &mut Vec<Self::State>) {
+        let mut inner = Vec::with_capacity(rngs.len());
+        self.inner.reset_many(rngs, &mut inner);
+        states.extend(inner.into_iter().map(|state| (0, state)));
+    }
+
+    fn step_many<R: Rng>(
+        &self,
+        states: &mut [Self::State],
+        actions: &[Self::Action],
+        rngs: &mut [R],
+        transitions: &mut Vec<Transition>,
+    ) -> Result<()> {
+        if self.inner.episodes_per_call().is_none() {
+            for ((state, action), rng) in states.iter_mut().zip(actions).zip(rngs) {
+                transitions.push(self.step(state, action, rng)?);
+            }
+            return Ok(());
+        }
+        // A vectorised inner environment steps a slice of its own states: the pairs' inner
+        // states go through a copy.
+        let mut inner: Vec<E::State> = states.iter().map(|state| state.1.clone()).collect();
+        self.inner
+            .step_many(&mut inner, actions, rngs, transitions)?;
+        for (state, stepped) in states.iter_mut().zip(inner) {
+            state.1 = stepped;
+            state.0 += 1;
+        }
+        Ok(())
+    }
 }
 
 /// The trajectory without its time steps: the inner environment's observations, for a model
