@@ -71,6 +71,8 @@ pub enum PolicyKind {
     GaussianMlp,
     /// A [`crate::TimeDependentTable`].
     TimeDependentTable,
+    /// A [`crate::CategoricalMlp`].
+    CategoricalMlp,
 }
 
 impl PolicyKind {
@@ -80,6 +82,7 @@ impl PolicyKind {
             Self::SoftmaxTable => 1,
             Self::GaussianMlp => 2,
             Self::TimeDependentTable => 3,
+            Self::CategoricalMlp => 4,
         }
     }
 
@@ -89,6 +92,7 @@ impl PolicyKind {
             1 => Some(Self::SoftmaxTable),
             2 => Some(Self::GaussianMlp),
             3 => Some(Self::TimeDependentTable),
+            4 => Some(Self::CategoricalMlp),
             _ => None,
         }
     }
@@ -99,6 +103,7 @@ impl PolicyKind {
             Self::SoftmaxTable => crate::SOFTMAX_TABLE_KIND,
             Self::GaussianMlp => crate::GAUSSIAN_MLP_KIND,
             Self::TimeDependentTable => crate::TIME_DEPENDENT_TABLE_KIND,
+            Self::CategoricalMlp => crate::CATEGORICAL_MLP_KIND,
         }
     }
 }
@@ -120,6 +125,10 @@ impl Checkpoint for GaussianMlp {
 
 impl Checkpoint for crate::TimeDependentTable {
     const KIND: PolicyKind = PolicyKind::TimeDependentTable;
+}
+
+impl Checkpoint for crate::CategoricalMlp {
+    const KIND: PolicyKind = PolicyKind::CategoricalMlp;
 }
 
 /// The unvalidated serde form of a table has the same encoding as the table: writing one is

@@ -10,6 +10,9 @@
 //!   hidden layers of 32 tanh units) and whose log standard deviation is a learnable vector;
 //!   gradients by hand-written backpropagation, batched over many observations, plus what
 //!   TRPO needs (means, the closed-form KL and its gradient, Fisher-vector products).
+//! - [`CategoricalMlp`]: π(·|o) = softmax(MLP(o)) over a finite set of actions for continuous
+//!   observations (gymnasium's CartPole-v1), on the Gaussian MLP's network: the same batched
+//!   passes, plus the softmax head's score, exact Fisher-vector product and KL.
 //! - [`checkpoint`]: compact binary files (a versioned header and a bincode payload) for every
 //!   policy.
 //! - [`training`]: REINFORCE for softmax tables and TRPO (with rllab's linear feature
@@ -35,6 +38,7 @@
 //! ```
 
 mod action;
+mod categorical_mlp;
 pub mod checkpoint;
 mod error;
 mod gaussian_mlp;
@@ -44,6 +48,9 @@ mod time_dependent_table;
 pub mod training;
 
 pub use action::ContinuousAction;
+pub use categorical_mlp::{
+    CATEGORICAL_MLP_KIND, CategoricalMlp, CategoricalMlpConfig, CategoricalMlpFile,
+};
 pub use error::{Error, Result};
 pub use gaussian_mlp::{
     Activation, GAUSSIAN_MLP_KIND, GaussianMlp, GaussianMlpFile, MlpConfig, MlpWorkspace,

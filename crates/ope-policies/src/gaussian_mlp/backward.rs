@@ -92,8 +92,7 @@ impl GaussianMlp {
     }
 
     /// grad += Σ_i w_i ∇θ log π(a_i|o_i): the Gaussian head's scores, then one backward pass
-    /// for the whole batch. The forward pass is the tape's when it holds exactly these rows
-    /// (the same numbers as a new one), else a new one.
+    /// for the whole batch ([`Self::add_weighted_head_scores`]).
     ///
     /// # Panics
     /// If the lengths disagree or an observation or action has the wrong length.
@@ -112,6 +111,31 @@ impl GaussianMlp {
         assert_eq!(n, actions.len(), "one action per observation");
         assert_eq!(n, weights.len(), "one weight per observation");
         assert_eq!(grad.len(), self.parameters.len(), "gradient buffer length");
+        let (grad_network, grad_log_std) = grad.split_at_mut(self.log_std_offset);
+        self.add_weighted_head_scores(observations, grad_network, workspace, |means, upstream| {
+            self.add_head_scores(means, actions, weights, upstream, grad_log_std);
+        });
+    }
+
+    /// The backward pass of any output head: `head(outputs, upstream)` gets the network's
+    /// outputs of the n rows (n × action_dim) and writes the gradient of the rows' weighted
+    /// objective with respect to them into `upstream` (n × action_dim); that is then
+    /// back-propagated into `grad_network`, the weights and biases (θ without log σ). The
+    /// forward pass is the tape's when it holds exactly these rows (the same numbers as a new
+    /// one), else a new one. Nothing happens for no rows.
+    pub(crate) fn add_weighted_head_scores<O: AsRef<[f64]>>(
+        &self,
+        observations: &[O],
+        grad_network: &mut [f64],
+        workspace: &mut MlpWorkspace,
+        head: impl FnOnce(&[f64], &mut [f64]),
+    ) {
+        let n = observations.len();
+        assert_eq!(
+            grad_network.len(),
+            self.log_std_offset,
+            "gradient buffer length"
+        );
         if n == 0 {
             return;
         }
@@ -122,18 +146,12 @@ impl GaussianMlp {
             self.forward(observations, workspace);
         }
         let d = self.config.action_dim;
-        let means = if taped {
+        let outputs = if taped {
             &workspace.tape.mean
         } else {
             &workspace.mean
         };
-        self.add_head_scores(
-            means,
-            actions,
-            weights,
-            &mut workspace.upstream[..n * d],
-            &mut grad[self.log_std_offset..],
-        );
+        head(&outputs[..n * d], &mut workspace.upstream[..n * d]);
         if taped {
             let MlpWorkspace {
                 tape,
@@ -146,9 +164,9 @@ impl GaussianMlp {
                 observations: &tape.input,
                 hidden: &tape.hidden,
             };
-            self.backward_from(n, inputs, upstream, delta, delta_below, grad);
+            self.backward_from(n, inputs, upstream, delta, delta_below, grad_network);
         } else {
-            self.backward(n, workspace, grad);
+            self.backward(n, workspace, grad_network);
         }
     }
 

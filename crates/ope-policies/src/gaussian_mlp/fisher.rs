@@ -62,7 +62,7 @@ impl GaussianMlp {
     /// Forward mode, after [`Self::forward`] on the n rows: `workspace.tangent[l]` becomes the
     /// tangent of layer l's output in the direction `vector` (θ's layout),
     /// ẏ = ẋ·W + x·Ẇ + ḃ, then through the non-linearity ȧ = f′(z) ẏ; the last layer's is μ̇.
-    fn forward_tangents(&self, n: usize, vector: &[f64], workspace: &mut MlpWorkspace) {
+    pub(super) fn forward_tangents(&self, n: usize, vector: &[f64], workspace: &mut MlpWorkspace) {
         let n_layers = self.layers.len();
         if workspace.tangent.len() < n_layers {
             workspace.tangent.resize_with(n_layers, Vec::new);

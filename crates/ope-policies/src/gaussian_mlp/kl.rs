@@ -55,7 +55,7 @@ impl GaussianMlp {
 
     /// Panics unless both policies map the same observations to the same actions; returns
     /// action_dim.
-    fn check_same_io(&self, other: &Self) -> usize {
+    pub(super) fn check_same_io(&self, other: &Self) -> usize {
         assert!(
             self.config.observation_dim == other.config.observation_dim
                 && self.config.action_dim == other.config.action_dim,

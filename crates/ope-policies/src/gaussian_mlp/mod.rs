@@ -19,6 +19,7 @@ mod backward;
 mod config;
 mod fisher;
 mod forward;
+mod head;
 mod kl;
 mod network;
 mod serialization;
