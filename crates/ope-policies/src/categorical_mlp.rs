@@ -340,14 +340,11 @@ impl CategoricalMlp {
         workspace: &mut MlpWorkspace,
     ) -> Result<Vec<f64>> {
         self.check_observation(observation)?;
-        let logits = self
-            .network
-            .head_outputs(std::slice::from_ref(&observation), workspace, false);
+        let logits =
+            self.network
+                .head_outputs(std::slice::from_ref(&observation), workspace, false);
         let normaliser = log_sum_exp(logits);
-        Ok(logits
-            .iter()
-            .map(|&l| libm::exp(l - normaliser))
-            .collect())
+        Ok(logits.iter().map(|&l| libm::exp(l - normaliser)).collect())
     }
 
     /// log π(a|o), with the observation and the action checked.
