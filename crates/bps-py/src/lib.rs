@@ -11,6 +11,7 @@
 //! exception raised by a Python environment or callback propagates as itself, with its
 //! traceback.
 
+mod categorical;
 mod envs;
 mod policies;
 mod search;
@@ -143,6 +144,13 @@ pub(crate) fn domain_policy(
             })?;
         }
         return Ok(object);
+    }
+    if policy.extract::<categorical::PyCategoricalMlp>().is_ok() {
+        return Err(PyTypeError::new_err(
+            "a CategoricalMlp runs on Python environments with a Box observation space and a \
+             Discrete action space (gymnasium's CartPole-v1); the built-in domains take a \
+             SoftmaxTable, a GaussianMlp or a policy name",
+        ));
     }
     match (policy.extract::<String>(), domain) {
         (Ok(name), Some(domain)) => {
@@ -413,6 +421,7 @@ fn bps_module(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     m.add_class::<PySoftmaxTable>()?;
     m.add_class::<PyGaussianMlp>()?;
+    m.add_class::<categorical::PyCategoricalMlp>()?;
     m.add_function(wrap_pyfunction!(estimate, m)?)?;
     m.add_function(wrap_pyfunction!(load_policy, m)?)?;
     m.add_function(wrap_pyfunction!(search::search, m)?)?;

@@ -19,7 +19,7 @@ pub(crate) struct PySoftmaxTable {
     pub(crate) inner: SoftmaxTable,
 }
 
-fn check_index(index: &Bound<'_, PyAny>, size: usize, what: &str) -> PyResult<usize> {
+pub(crate) fn check_index(index: &Bound<'_, PyAny>, size: usize, what: &str) -> PyResult<usize> {
     let index: usize = whole(index, what)?;
     if index >= size {
         return Err(PyValueError::new_err(format!(
@@ -150,7 +150,7 @@ pub(crate) struct PyGaussianMlp {
     pub(crate) inner: GaussianMlp,
 }
 
-fn activation(name: &str) -> PyResult<Activation> {
+pub(crate) fn activation(name: &str) -> PyResult<Activation> {
     match name {
         "tanh" => Ok(Activation::Tanh),
         "relu" => Ok(Activation::Relu),
@@ -203,37 +203,9 @@ impl PyGaussianMlp {
         let obs_dim: usize = whole(obs_dim, "obs_dim")?;
         let action_dim: usize = whole(action_dim, "action_dim")?;
         let seed: u64 = optional_whole(seed, "seed")?.unwrap_or(0);
-        let hidden: Vec<usize> = match hidden.filter(|h| !h.is_none()) {
-            None => vec![32, 32],
-            Some(hidden) => hidden
-                .try_iter()
-                .map_err(|_| {
-                    PyTypeError::new_err(format!(
-                        "hidden must be a sequence of layer widths, got {}",
-                        type_name(hidden)
-                    ))
-                })?
-                .enumerate()
-                .map(|(l, width)| whole(&width?, &format!("hidden[{l}]")))
-                .collect::<PyResult<_>>()?,
-        };
-        // Refused before allocating: Σ (in + 1)·out weights and biases, and log σ, 8 bytes each.
-        let mut widths = vec![obs_dim];
-        widths.extend(&hidden);
-        widths.push(action_dim);
-        let n_parameters: f64 = widths
-            .windows(2)
-            .map(|w| (w[0] as f64 + 1.0) * w[1] as f64)
-            .sum::<f64>()
-            + action_dim as f64;
-        bps_cli::args::check_memory(
-            &format!(
-                "a GaussianMlp of widths {widths:?} ({} parameters)",
-                compact(n_parameters)
-            ),
-            8.0 * n_parameters,
-        )
-        .map_err(rust_error)?;
+        let hidden = hidden_sizes(hidden)?;
+        // log σ: action_dim more parameters.
+        check_network_memory("GaussianMlp", obs_dim, &hidden, action_dim, action_dim)?;
         let config = MlpConfig::new(obs_dim, action_dim)
             .with_hidden_sizes(hidden)
             .with_activation(self::activation(activation)?)
@@ -251,99 +223,11 @@ impl PyGaussianMlp {
     #[staticmethod]
     #[pyo3(signature = (state_dict, activation = "tanh"))]
     fn from_state_dict(state_dict: &Bound<'_, PyDict>, activation: &str) -> PyResult<Self> {
-        let get = |key: &str| -> PyResult<Bound<'_, PyAny>> {
-            state_dict
-                .get_item(key)?
-                .ok_or_else(|| PyKeyError::new_err(format!("state_dict has no {key:?}")))
-        };
-        let mut sizes: Vec<usize> = Vec::new();
-        let mut parameters = Vec::new();
-        let mut l = 0;
-        while state_dict.contains(format!("layers.{l}.weight"))? {
-            let key = format!("layers.{l}.weight");
-            let weight: Vec<Vec<f64>> = get(&key)?
-                .try_iter()?
-                .enumerate()
-                .map(|(j, row)| float_vector(&row?, &format!("{key}[{j}]")))
-                .collect::<PyResult<_>>()?;
-            let d_out = weight.len();
-            let d_in = weight.first().map_or(0, Vec::len);
-            if weight.iter().any(|row| row.len() != d_in) || d_out == 0 || d_in == 0 {
-                return Err(PyValueError::new_err(format!(
-                    "{key} must be a non-empty 2-D array of shape (out, in)"
-                )));
-            }
-            match sizes.last() {
-                None => sizes.push(d_in),
-                Some(&previous) if previous != d_in => {
-                    return Err(PyValueError::new_err(format!(
-                        "{key} has {d_in} inputs, but layer {} has {previous} outputs",
-                        l - 1
-                    )));
-                }
-                Some(_) => {}
-            }
-            sizes.push(d_out);
-            // Our layout is input-major: W[i·out + j] is PyTorch's weight[j][i].
-            for i in 0..d_in {
-                parameters.extend(weight.iter().map(|row| row[i]));
-            }
-            let bias_key = format!("layers.{l}.bias");
-            let bias = float_vector(&get(&bias_key)?, &bias_key)?;
-            if bias.len() != d_out {
-                return Err(PyValueError::new_err(format!(
-                    "{bias_key} has {} values, but {key} has {d_out} outputs",
-                    bias.len()
-                )));
-            }
-            parameters.extend(bias);
-            l += 1;
-        }
-        // Every key must be one the layers read: a misspelt "layers.1.weigth" would otherwise
-        // end the layers there and give a smaller network without a word.
-        let mut unknown = Vec::new();
-        for key in state_dict.keys() {
-            let name: String = key.str()?.extract()?;
-            let known = name == "log_std"
-                || (0..l).any(|i| {
-                    name == format!("layers.{i}.weight") || name == format!("layers.{i}.bias")
-                });
-            if !known {
-                unknown.push(format!("{name:?}"));
-            }
-        }
-        // layers.{l}.bias without its weight: the weight's key is the one missing.
-        let orphan_bias = format!("layers.{l}.bias");
-        if state_dict.contains(&orphan_bias)? {
-            unknown.retain(|key| key != &format!("{orphan_bias:?}"));
-            let mut message =
-                format!("state_dict has {orphan_bias:?} but no \"layers.{l}.weight\"");
-            if !unknown.is_empty() {
-                message.push_str(&format!(" (unknown: {})", unknown.join(", ")));
-            }
-            return Err(PyKeyError::new_err(message));
-        }
-        if !unknown.is_empty() {
-            let expected = if l == 0 {
-                "layers.0.weight, layers.0.bias, ..., log_std".to_string()
-            } else if l == 1 {
-                "layers.0.weight, layers.0.bias and log_std".to_string()
-            } else {
-                format!("layers.0 to layers.{} (weight and bias) and log_std", l - 1)
-            };
-            return Err(PyKeyError::new_err(format!(
-                "state_dict has unknown key{} {}: expected {expected}",
-                if unknown.len() == 1 { "" } else { "s" },
-                unknown.join(", ")
-            )));
-        }
-        if sizes.is_empty() {
-            return Err(PyKeyError::new_err(
-                "state_dict has no \"layers.0.weight\": expected layers.{l}.weight, \
-                 layers.{l}.bias and log_std",
-            ));
-        }
-        let log_std = float_vector(&get("log_std")?, "log_std")?;
+        let (sizes, mut parameters) = linear_layers(state_dict, &["log_std"])?;
+        let log_std = state_dict
+            .get_item("log_std")?
+            .ok_or_else(|| PyKeyError::new_err("state_dict has no \"log_std\""))?;
+        let log_std = float_vector(&log_std, "log_std")?;
         let action_dim = *sizes.last().expect("at least one layer");
         if log_std.len() != action_dim {
             return Err(PyValueError::new_err(format!(
@@ -430,4 +314,171 @@ impl PyGaussianMlp {
             self.inner.config().hidden_sizes
         )
     }
+}
+
+/// The hidden layers' widths of a network class's constructor (default two of 32).
+pub(crate) fn hidden_sizes(hidden: Option<&Bound<'_, PyAny>>) -> PyResult<Vec<usize>> {
+    match hidden.filter(|h| !h.is_none()) {
+        None => Ok(vec![32, 32]),
+        Some(hidden) => hidden
+            .try_iter()
+            .map_err(|_| {
+                PyTypeError::new_err(format!(
+                    "hidden must be a sequence of layer widths, got {}",
+                    type_name(hidden)
+                ))
+            })?
+            .enumerate()
+            .map(|(l, width)| whole(&width?, &format!("hidden[{l}]")))
+            .collect(),
+    }
+}
+
+/// Refuses, before allocating, a network of these widths whose Σ (in + 1)·out weights and
+/// biases and `extra` further parameters (8 bytes each) would not fit in memory.
+pub(crate) fn check_network_memory(
+    class: &str,
+    obs_dim: usize,
+    hidden: &[usize],
+    outputs: usize,
+    extra: usize,
+) -> PyResult<()> {
+    let mut widths = vec![obs_dim];
+    widths.extend(hidden);
+    widths.push(outputs);
+    let n_parameters: f64 = widths
+        .windows(2)
+        .map(|w| (w[0] as f64 + 1.0) * w[1] as f64)
+        .sum::<f64>()
+        + extra as f64;
+    bps_cli::args::check_memory(
+        &format!(
+            "a {class} of widths {widths:?} ({} parameters)",
+            compact(n_parameters)
+        ),
+        8.0 * n_parameters,
+    )
+    .map_err(rust_error)
+}
+
+/// The dense layers of a PyTorch state dict of `layers = nn.ModuleList([nn.Linear, ...])`:
+/// `"layers.{l}.weight"` of shape (out, in) and `"layers.{l}.bias"` of shape (out,) for
+/// l = 0, 1, ... from the observation side, as the layer widths (observation first) and θ's
+/// weights and biases in our input-major layout. `extra` are the other keys the class reads
+/// (`"log_std"`); any other key, a bias without its weight and shapes that do not chain are
+/// errors naming them.
+pub(crate) fn linear_layers(
+    state_dict: &Bound<'_, PyDict>,
+    extra: &[&str],
+) -> PyResult<(Vec<usize>, Vec<f64>)> {
+    let get = |key: &str| -> PyResult<Bound<'_, PyAny>> {
+        state_dict
+            .get_item(key)?
+            .ok_or_else(|| PyKeyError::new_err(format!("state_dict has no {key:?}")))
+    };
+    let mut sizes: Vec<usize> = Vec::new();
+    let mut parameters = Vec::new();
+    let mut l = 0;
+    while state_dict.contains(format!("layers.{l}.weight"))? {
+        let key = format!("layers.{l}.weight");
+        let weight: Vec<Vec<f64>> = get(&key)?
+            .try_iter()?
+            .enumerate()
+            .map(|(j, row)| float_vector(&row?, &format!("{key}[{j}]")))
+            .collect::<PyResult<_>>()?;
+        let d_out = weight.len();
+        let d_in = weight.first().map_or(0, Vec::len);
+        if weight.iter().any(|row| row.len() != d_in) || d_out == 0 || d_in == 0 {
+            return Err(PyValueError::new_err(format!(
+                "{key} must be a non-empty 2-D array of shape (out, in)"
+            )));
+        }
+        match sizes.last() {
+            None => sizes.push(d_in),
+            Some(&previous) if previous != d_in => {
+                return Err(PyValueError::new_err(format!(
+                    "{key} has {d_in} inputs, but layer {} has {previous} outputs",
+                    l - 1
+                )));
+            }
+            Some(_) => {}
+        }
+        sizes.push(d_out);
+        // Our layout is input-major: W[i·out + j] is PyTorch's weight[j][i].
+        for i in 0..d_in {
+            parameters.extend(weight.iter().map(|row| row[i]));
+        }
+        let bias_key = format!("layers.{l}.bias");
+        let bias = float_vector(&get(&bias_key)?, &bias_key)?;
+        if bias.len() != d_out {
+            return Err(PyValueError::new_err(format!(
+                "{bias_key} has {} values, but {key} has {d_out} outputs",
+                bias.len()
+            )));
+        }
+        parameters.extend(bias);
+        l += 1;
+    }
+    // Every key must be one the layers read: a misspelt "layers.1.weigth" would otherwise
+    // end the layers there and give a smaller network without a word.
+    let mut unknown = Vec::new();
+    for key in state_dict.keys() {
+        let name: String = key.str()?.extract()?;
+        let known = extra.contains(&name.as_str())
+            || (0..l).any(|i| {
+                name == format!("layers.{i}.weight") || name == format!("layers.{i}.bias")
+            });
+        if !known {
+            unknown.push(format!("{name:?}"));
+        }
+    }
+    // layers.{l}.bias without its weight: the weight's key is the one missing.
+    let orphan_bias = format!("layers.{l}.bias");
+    if state_dict.contains(&orphan_bias)? {
+        unknown.retain(|key| key != &format!("{orphan_bias:?}"));
+        let mut message = format!("state_dict has {orphan_bias:?} but no \"layers.{l}.weight\"");
+        if !unknown.is_empty() {
+            message.push_str(&format!(" (unknown: {})", unknown.join(", ")));
+        }
+        return Err(PyKeyError::new_err(message));
+    }
+    let and_extra: String = match extra {
+        [] => String::new(),
+        [.., last] => {
+            let init = &extra[..extra.len() - 1];
+            let mut text: String = init.iter().map(|k| format!(", {k}")).collect();
+            text.push_str(&format!(" and {last}"));
+            text
+        }
+    };
+    if !unknown.is_empty() {
+        let expected = if l == 0 {
+            let tail: String = extra.iter().map(|k| format!(", {k}")).collect();
+            format!("layers.0.weight, layers.0.bias, ...{tail}")
+        } else if l == 1 {
+            if extra.is_empty() {
+                "layers.0.weight and layers.0.bias".to_string()
+            } else {
+                format!("layers.0.weight, layers.0.bias{and_extra}")
+            }
+        } else {
+            format!("layers.0 to layers.{} (weight and bias){and_extra}", l - 1)
+        };
+        return Err(PyKeyError::new_err(format!(
+            "state_dict has unknown key{} {}: expected {expected}",
+            if unknown.len() == 1 { "" } else { "s" },
+            unknown.join(", ")
+        )));
+    }
+    if sizes.is_empty() {
+        let expected = if extra.is_empty() {
+            "layers.{l}.weight and layers.{l}.bias".to_string()
+        } else {
+            format!("layers.{{l}}.weight, layers.{{l}}.bias{and_extra}")
+        };
+        return Err(PyKeyError::new_err(format!(
+            "state_dict has no \"layers.0.weight\": expected {expected}"
+        )));
+    }
+    Ok((sizes, parameters))
 }

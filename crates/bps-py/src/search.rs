@@ -12,11 +12,12 @@ use bps_cli::search::{
 };
 use ope_core::DifferentiablePolicy;
 use ope_models::{MaximumLikelihoodConfig, MaximumLikelihoodModel};
-use ope_policies::SoftmaxTable;
+use ope_policies::{CategoricalMlp, SoftmaxTable};
 use pyo3::exceptions::PyRuntimeError;
 use pyo3::exceptions::{PyTypeError, PyValueError};
 use pyo3::prelude::*;
 
+use crate::categorical::PyCategoricalMlp;
 use crate::envs::{PyEnv, PyValue};
 use crate::sequential::Sequential;
 use crate::{RenameFlags, domain_policy, json_to_python, optional_whole, parse_choice, rust_error};
@@ -188,11 +189,12 @@ pub(crate) fn search<'py>(
         };
         bpg::to_json(&labels, &report?).map_err(rust_error)?
     } else {
-        let policy = domain_policy(policy, None)?;
-        // A Python environment gets the defaults of the built-in domains of its policy class.
+        let policy = env_policy(policy)?;
+        // A Python environment gets the defaults of the built-in domains of its policy class
+        // (a categorical MLP the neural ones).
         let like = match policy {
-            DomainPolicy::Table(_) => Domain::Gridworld,
-            DomainPolicy::Gaussian(_) => Domain::CartPoleSwingUp,
+            EnvPolicy::Domain(DomainPolicy::Table(_)) => Domain::Gridworld,
+            _ => Domain::CartPoleSwingUp,
         };
         let update = bpg::update_rule(
             &flags,
@@ -215,7 +217,7 @@ pub(crate) fn search<'py>(
             )));
         }
         let kind = bpg::method_kind_with_epsilon(method, update, None, None, epsilon);
-        let tabular = matches!(policy, DomainPolicy::Table(_));
+        let tabular = matches!(policy, EnvPolicy::Domain(DomainPolicy::Table(_)));
         if !tabular && matches!(kind, MethodKind::DrBpg { .. } | MethodKind::Dr { .. }) {
             return Err(PyValueError::new_err(format!(
                 "{} needs a model of the environment: on a Python environment only with a \
@@ -268,10 +270,14 @@ pub(crate) fn search<'py>(
             callback: &callback,
         };
         let report = match policy {
-            DomainPolicy::Table(table) => run.run_table(py, table),
-            DomainPolicy::Gaussian(mlp) => {
+            EnvPolicy::Domain(DomainPolicy::Table(table)) => run.run_table(py, table),
+            EnvPolicy::Domain(DomainPolicy::Gaussian(mlp)) => {
                 let size = mlp.observation_dim();
                 run.run::<Vec<f64>, Vec<f64>, _>(py, mlp, size)
+            }
+            EnvPolicy::Categorical(mlp) => {
+                let size = mlp.observation_dim();
+                run.run::<Vec<f64>, usize, _>(py, mlp, size)
             }
         }?;
         let class = crate::envs::type_name(env);
@@ -292,6 +298,21 @@ pub(crate) fn search<'py>(
         bpg::to_json(&labels, &report).map_err(rust_error)?
     };
     json_to_python(py, &json)
+}
+
+/// The policy of a search on a Python environment: a class the built-in domains take too, or
+/// a categorical MLP (continuous observations, discrete actions), which only Python
+/// environments take.
+enum EnvPolicy {
+    Domain(DomainPolicy),
+    Categorical(CategoricalMlp),
+}
+
+fn env_policy(policy: &Bound<'_, PyAny>) -> PyResult<EnvPolicy> {
+    match policy.extract::<PyCategoricalMlp>() {
+        Ok(categorical) => Ok(EnvPolicy::Categorical(categorical.inner)),
+        Err(_) => Ok(EnvPolicy::Domain(domain_policy(policy, None)?)),
+    }
 }
 
 /// The episode cap of a gymnasium environment made with `gymnasium.make`:
@@ -537,7 +558,7 @@ impl Drop for InUse {
 /// step: otherwise the environment fails on the first wrong action, inside its own code
 /// (`KeyError: 4`, an `AssertionError` of gymnasium's checker). An environment without the
 /// attributes is not checked.
-fn check_spaces(env: &Bound<'_, PyAny>, policy: &DomainPolicy) -> PyResult<()> {
+fn check_spaces(env: &Bound<'_, PyAny>, policy: &EnvPolicy) -> PyResult<()> {
     let space = |name: &str| env.getattr(name).ok().filter(|s| !s.is_none());
     let discrete = |space: &Bound<'_, PyAny>| -> PyResult<Option<(usize, i64)>> {
         let Ok(n) = space.getattr("n") else {
@@ -560,7 +581,7 @@ fn check_spaces(env: &Bound<'_, PyAny>, policy: &DomainPolicy) -> PyResult<()> {
     };
     let refuse = |message: String| Err(PyValueError::new_err(message));
     match policy {
-        DomainPolicy::Table(table) => {
+        EnvPolicy::Domain(DomainPolicy::Table(table)) => {
             if let Some(actions) = space("action_space") {
                 match discrete(&actions)? {
                     Some((_, start)) if start != 0 => {
@@ -602,7 +623,57 @@ fn check_spaces(env: &Bound<'_, PyAny>, policy: &DomainPolicy) -> PyResult<()> {
                 }
             }
         }
-        DomainPolicy::Gaussian(mlp) => {
+        EnvPolicy::Categorical(mlp) => {
+            if let Some(actions) = space("action_space") {
+                match discrete(&actions)? {
+                    Some((_, start)) if start != 0 => {
+                        return refuse(format!(
+                            "env.action_space is {}, whose actions start at {start}; a \
+                             CategoricalMlp's actions are 0..{}",
+                            describe(&actions),
+                            mlp.n_actions()
+                        ));
+                    }
+                    Some((n, _)) if n != mlp.n_actions() => {
+                        return refuse(format!(
+                            "the policy has {} actions, but env.action_space is {} ({n} \
+                             actions): give a CategoricalMlp with n_actions={n}",
+                            mlp.n_actions(),
+                            describe(&actions)
+                        ));
+                    }
+                    Some(_) => {}
+                    None => {
+                        return refuse(format!(
+                            "env.action_space is {}, not Discrete: a CategoricalMlp gives \
+                             integer actions; use a GaussianMlp for continuous actions",
+                            describe(&actions)
+                        ));
+                    }
+                }
+            }
+            if let Some(observations) = space("observation_space") {
+                if discrete(&observations)?.is_some() {
+                    return refuse(format!(
+                        "env.observation_space is {}, which is discrete: a CategoricalMlp \
+                         reads vectors of floats; use a SoftmaxTable for discrete states",
+                        describe(&observations)
+                    ));
+                }
+                if let Some(width) = width(&observations) {
+                    if width != mlp.observation_dim() {
+                        return refuse(format!(
+                            "the policy's obs_dim is {}, but env.observation_space is {} \
+                             ({width} value{})",
+                            mlp.observation_dim(),
+                            describe(&observations),
+                            if width == 1 { "" } else { "s" }
+                        ));
+                    }
+                }
+            }
+        }
+        EnvPolicy::Domain(DomainPolicy::Gaussian(mlp)) => {
             for (name, dim, what) in [
                 ("action_space", mlp.action_dim(), "action_dim"),
                 ("observation_space", mlp.observation_dim(), "obs_dim"),
@@ -611,9 +682,14 @@ fn check_spaces(env: &Bound<'_, PyAny>, policy: &DomainPolicy) -> PyResult<()> {
                     continue;
                 };
                 if discrete(&declared)?.is_some() {
+                    let instead = if name == "action_space" {
+                        "a CategoricalMlp for Discrete actions"
+                    } else {
+                        "a SoftmaxTable for discrete spaces"
+                    };
                     return refuse(format!(
                         "env.{name} is {}, which is discrete: a GaussianMlp takes and gives \
-                         vectors of floats; use a SoftmaxTable for discrete spaces",
+                         vectors of floats; use {instead}",
                         describe(&declared)
                     ));
                 }
