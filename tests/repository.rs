@@ -440,6 +440,14 @@ fn the_file_format_examples_of_the_spec_are_what_the_code_reads_and_writes() {
         "{log_prob} against {expected}"
     );
 
+    // §8.2: the categorical MLP's logits are (o, −o), so π(0|o) = 1 / (1 + e^(−2o)).
+    let categorical: ope_policies::CategoricalMlp =
+        serde_json::from_str(example("categorical-mlp")).unwrap();
+    assert_eq!(categorical.n_parameters(), 4);
+    let probabilities = categorical.probabilities(&[0.3], &mut workspace).unwrap();
+    let expected = 1.0 / (1.0 + (-0.6f64).exp());
+    assert!((probabilities[0] - expected).abs() < 1e-15);
+
     // §8.3: the hex dump, byte for byte, is the checkpoint of θ = [[0.5, −0.25]].
     let bytes: Vec<u8> = example("checkpoint")
         .lines()

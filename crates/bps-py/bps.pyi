@@ -92,7 +92,54 @@ class GaussianMlp:
     def prob(self, obs: ArrayLike, action: ArrayLike) -> float:
         """π(a|o), a density."""
 
-Policy = Union[SoftmaxTable, GaussianMlp]
+class CategoricalMlp:
+    """π(·|o) = softmax(ℓ(o)) over n_actions actions: the logits ℓ a multilayer perceptron of a
+    continuous observation, for gymnasium environments with a Box observation space and a
+    Discrete action space (CartPole-v1). Hand-written backpropagation, the exact Fisher-vector
+    product and KL of the softmax (SPEC §5.3)."""
+
+    def __init__(
+        self,
+        obs_dim: int,
+        n_actions: int,
+        hidden: Sequence[int] = (32, 32),
+        seed: int = 0,
+        activation: Literal["tanh", "relu"] = "tanh",
+    ) -> None:
+        """Glorot-uniform weights drawn from seed, zero biases; ``hidden=[]`` is a linear
+        softmax policy. A network that would not fit in memory is refused before anything is
+        allocated."""
+    @staticmethod
+    def from_state_dict(
+        state_dict: Mapping[str, ArrayLike], activation: Literal["tanh", "relu"] = "tanh"
+    ) -> "CategoricalMlp":
+        """A network from arrays named as the state_dict() of a PyTorch module with
+        ``layers = nn.ModuleList([nn.Linear, ...])``: ``layers.{l}.weight`` (out, in) and
+        ``layers.{l}.bias`` (out,) from the observation side, the last layer's out being
+        n_actions. Shapes that do not chain are a ``ValueError``; any other key and a bias
+        without its weight a ``KeyError``, naming them."""
+    @property
+    def obs_dim(self) -> int: ...
+    @property
+    def n_actions(self) -> int: ...
+    @property
+    def hidden(self) -> list[int]: ...
+    @property
+    def n_params(self) -> int: ...
+    def get_params(self) -> npt.NDArray[np.float64]:
+        """θ = [W_0, b_0, W_1, b_1, ...]; W_l input-major (PyTorch's weight[j][i] at i·out + j)."""
+    def set_params(self, params: ArrayLike) -> None:
+        """Replaces θ (layout of get_params); a wrong length or a non-finite value is an error."""
+    def probs(self, obs: ArrayLike) -> npt.NDArray[np.float64]:
+        """π(·|o), n_actions probabilities summing to 1."""
+    def log_prob(self, obs: ArrayLike, action: int) -> float:
+        """log π(a|o); an action outside 0..n_actions is a ValueError."""
+    def prob(self, obs: ArrayLike, action: int) -> float:
+        """π(a|o)."""
+    def to_json(self) -> str:
+        """The serde form: {"kind": "categorical-mlp", "config": ..., "parameters": ...}."""
+
+Policy = Union[SoftmaxTable, GaussianMlp, CategoricalMlp]
 
 class GymEnv(Protocol):
     """gymnasium's API: what a Python environment must have."""
@@ -125,7 +172,9 @@ def estimate(
     with probability 0.95 (one-sided, by the ``ci`` method).
     """
 
-def load_policy(path: Union[str, os.PathLike[str]], domain: Optional[Domain] = None) -> Policy:
+def load_policy(
+    path: Union[str, os.PathLike[str]], domain: Optional[Domain] = None
+) -> Union[SoftmaxTable, GaussianMlp]:
     """A policy file (softmax-table or Gaussian-MLP JSON, or a .bin checkpoint). With domain,
     also a shipped policy by name (uniform, pi1, pi2 for the gridworlds, pie otherwise)."""
 
@@ -156,7 +205,8 @@ def search(
 
     ``env`` is a built-in domain by name, or any object with gymnasium's ``reset(seed=...)``
     and ``step(action)``: integer observations and actions for a SoftmaxTable, float arrays
-    for a GaussianMlp. Rust drives the episode and calls Python once per step (the GIL is held
+    for a GaussianMlp, float observations and integer actions for a CategoricalMlp (Python
+    environments only). Rust drives the episode and calls Python once per step (the GIL is held
     only for the call; trajectories run one at a time); each episode's ``reset`` seed is drawn
     from that trajectory's own random stream. ``horizon`` caps an episode (default
     ``env.spec.max_episode_steps``), ``gamma`` is the discount (default 1); a truncation at the
@@ -170,7 +220,8 @@ def search(
     ``update="natural"`` with ``kl_radius`` (a fixed δ) or ``kappa`` (the automatic radius);
     the default is ``bps bpg``'s: natural with the automatic radius κ = 0.005, which is
     scale-free (no step size to tune to the rewards), its Fisher matrix on every step of the
-    batch for a SoftmaxTable and on 2,500 evenly spaced steps for a GaussianMlp.
+    batch for a SoftmaxTable and on 2,500 evenly spaced steps for a GaussianMlp or a
+    CategoricalMlp.
     ``update="sgd"`` alone takes α = 1e-4 on a table (tuned to the gridworlds' rewards) and
     1e-8 on an MLP.
     ``dr`` and ``dr-bpg`` take their model from a built-in domain (the gridworlds'

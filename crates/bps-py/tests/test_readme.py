@@ -1,5 +1,6 @@
 """The READMEs' Python examples run as written (from the checkout's root, as a user would)."""
 
+import math
 import re
 import subprocess
 import sys
@@ -56,3 +57,16 @@ def test_the_python_readme_frozen_lake_example_runs(tmp_path):
     assert (round(design, 3), round(stationary, 3)) == (0.941, 0.942)
     # exact_mse of the behavior returned: 0.941 of MC's ρ(1 − ρ), ρ = 0.307.
     assert float(lines[1]) == pytest.approx(design * 0.307 * (1 - 0.307), rel=2e-3)
+
+
+def test_the_python_readme_cartpole_example_runs(tmp_path):
+    pytest.importorskip("gymnasium")
+    block = python_block(ROOT / "crates" / "bps-py" / "README.md",
+                         "Discrete actions from continuous observations: CartPole-v1")
+    lines = run(block, tmp_path)
+    left, right = (float(x) for x in lines[0].strip("[]").split())
+    # logits (0, 3·0.05) = (0, 0.15): π(right) = 1 / (1 + e^−0.15), printed to 8 digits.
+    assert right == pytest.approx(1 / (1 + math.exp(-0.15)), rel=1e-7)
+    assert left + right == pytest.approx(1.0, rel=1e-7)
+    # ρ ≈ 68.2 (crates/bps-py/cartpole.py); 500 trajectories give a standard error of about 2.
+    assert abs(float(lines[1].split()[0]) - 68.2) < 15
