@@ -226,7 +226,9 @@ def search(
     has the single environment's trajectories (for an environment whose episode depends only
     on its reset seed and the actions) and is deterministic for ``seed`` whatever
     ``num_envs``. A batch is rolled out in 8 chunks, so a group holds at most ``batch / 8``
-    trajectories: use ``batch >= 8 * num_envs``. Only gymnasium's default next-step autoreset
+    trajectories: use ``batch >= 8 * num_envs``. A vector environment whose ``reset`` takes one
+    integer seed (gymnasium's ``CartPoleVectorEnv``) gets the seed of the group's first
+    trajectory: still deterministic, but not the single environment's trajectories. Only gymnasium's default next-step autoreset
     is accepted.
 
     The update rule of the BPG methods: ``update="sgd"`` with ``step_size`` (α), or

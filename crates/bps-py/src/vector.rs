@@ -7,7 +7,11 @@
 //! trajectory i, and s_i is the first draw of that trajectory's own generator, the seed a single
 //! environment's `reset` gets for the same trajectory (SPEC §3.11). Trajectory j of a run is
 //! therefore the same episode whether it runs on a single environment or on any copy of a
-//! vector environment of any width, and the results depend on the run's seed only. A group
+//! vector environment of any width, and the results depend on the run's seed only. A vector
+//! environment whose `reset` takes one integer seed for all its copies (gymnasium's
+//! `CartPoleVectorEnv`, which raises on a list) gets the seed of the group's first trajectory:
+//! the run is still deterministic for its seed, but its trajectories are not the single
+//! environment's. A group
 //! smaller than n (the end of a chunk) leaves the extra copies idle: they are reset with the
 //! group's seeds again and stepped with an action of the group, and what they return is not
 //! used.
@@ -20,6 +24,7 @@
 
 use std::marker::PhantomData;
 use std::sync::Mutex;
+use std::sync::atomic::{AtomicU8, Ordering};
 
 use ope_core::{Environment, Transition};
 use pyo3::exceptions::{PyTypeError, PyValueError};
@@ -90,8 +95,15 @@ pub(crate) struct PyVecEnv<O, A> {
     observation_size: usize,
     /// The first Python exception of the run.
     error: Mutex<Option<PyErr>>,
+    /// How `reset` takes its seed: [`SEEDS_UNKNOWN`] before the first call, then
+    /// [`SEED_PER_COPY`] (a list) or [`ONE_SEED`] (an integer, for the whole vector).
+    seeding: AtomicU8,
     values: PhantomData<fn() -> (O, A)>,
 }
+
+const SEEDS_UNKNOWN: u8 = 0;
+const SEED_PER_COPY: u8 = 1;
+const ONE_SEED: u8 = 2;
 
 impl<O: PyValue, A: PyValue> PyVecEnv<O, A> {
     /// `env` with `n_copies` copies, capped at `horizon` steps, with discount γ, for
@@ -110,6 +122,7 @@ impl<O: PyValue, A: PyValue> PyVecEnv<O, A> {
             discount,
             observation_size,
             error: Mutex::new(None),
+            seeding: AtomicU8::new(SEEDS_UNKNOWN),
             values: PhantomData,
         }
     }
@@ -130,15 +143,36 @@ impl<O: PyValue, A: PyValue> PyVecEnv<O, A> {
         }
     }
 
-    /// `reset(seed=seeds)`: the first observation of every copy.
+    /// `reset(seed=seeds)`: the first observation of every copy. A vector environment whose
+    /// `reset` takes one integer seed (gymnasium's `CartPoleVectorEnv`: a list raises there)
+    /// gets the first copy's seed, from its first call on.
     fn call_reset(&self, seeds: &[u64]) -> PyResult<Vec<O>> {
         Python::attach(|py| {
-            let kwargs = PyDict::new(py);
-            kwargs.set_item(intern!(py, "seed"), PyList::new(py, seeds)?)?;
-            let result = self
-                .env
-                .bind(py)
-                .call_method(intern!(py, "reset"), (), Some(&kwargs))?;
+            let env = self.env.bind(py);
+            let reset = |seed: Bound<'_, PyAny>| {
+                let kwargs = PyDict::new(py);
+                kwargs.set_item(intern!(py, "seed"), seed)?;
+                env.call_method(intern!(py, "reset"), (), Some(&kwargs))
+            };
+            let list = || PyList::new(py, seeds).map(|l| l.into_any());
+            let one = || seeds[0].into_pyobject(py).map(|s| s.into_any());
+            let result = match self.seeding.load(Ordering::Relaxed) {
+                SEED_PER_COPY => reset(list()?)?,
+                ONE_SEED => reset(one()?)?,
+                _ => match reset(list()?) {
+                    Ok(result) => {
+                        self.seeding.store(SEED_PER_COPY, Ordering::Relaxed);
+                        result
+                    }
+                    Err(error) => match reset(one()?) {
+                        Ok(result) => {
+                            self.seeding.store(ONE_SEED, Ordering::Relaxed);
+                            result
+                        }
+                        Err(_) => return Err(error),
+                    },
+                },
+            };
             let wrong = || {
                 PyTypeError::new_err(format!(
                     "the vector environment's reset(seed=[...]) must return (observations, \

@@ -145,3 +145,19 @@ def test_a_vector_env_returning_the_wrong_shapes_is_named(frozen_lake):
         bps.search(OldStyleVector(), policy, method="mc", iterations=1, batch=16, horizon=5)
     with pytest.raises(ValueError, match="reset returned 1 observations for its 2 copies"):
         bps.search(ShortVector(), policy, method="mc", iterations=1, batch=16, horizon=5)
+
+
+def test_a_vector_env_with_one_reset_seed_is_deterministic_for_a_seed():
+    # gymnasium's CartPoleVectorEnv takes one integer seed for all its copies (a list raises):
+    # each group gets its first trajectory's seed, so the run is deterministic, though its
+    # trajectories are not the single environment's.
+    policy = bps.CategoricalMlp(4, 2, hidden=[8])
+
+    def run():
+        env = gymnasium.make_vec("CartPole-v1", num_envs=COPIES,
+                                 vectorization_mode="vector_entry_point")
+        return bps.search(env, policy, method="bpg", iterations=2, batch=64, seed=2)
+
+    first, second = run(), run()
+    assert first["domain"] == "CartPoleVectorEnv"
+    assert json.dumps(first) == json.dumps(second)
