@@ -395,10 +395,6 @@ impl PythonRun<'_> {
     where
         E: PythonEnvironment<Observation = usize, Action = usize>,
     {
-        let pool = rayon::ThreadPoolBuilder::new()
-            .num_threads(1)
-            .build()
-            .map_err(rust_error)?;
         let (callback, spec) = (self.callback, self.spec);
         let config = MaximumLikelihoodConfig::new(
             table.n_states(),
@@ -406,52 +402,33 @@ impl PythonRun<'_> {
             self.horizon,
             self.gamma,
         );
-        let interrupt = AtomicBool::new(false);
-        let (report, _) = interruptible(
-            py,
-            &interrupt,
-            |signal| environment.keep_error(signal),
-            || {
-                pool.install(|| {
-                    Python::attach(|py| {
-                        py.detach(|| {
-                            if spec.kind.design_config().is_some() {
-                                bps_cli::search::run_design_until(
-                                    &environment,
-                                    &table,
-                                    &spec,
-                                    None,
-                                    &mut |r| callback.call(r),
-                                    &interrupt,
-                                )
-                            } else {
-                                let model = || {
-                                    Ok(Box::new(MaximumLikelihoodModel::with_policy(
-                                        config, &table,
-                                    )?)
-                                        as bps_cli::search::BoxedModel<usize, usize>)
-                                };
-                                bps_cli::search::run_generic_until(
-                                    &environment,
-                                    &Sequential(table.clone()),
-                                    &spec,
-                                    model,
-                                    &mut |r| callback.call(r),
-                                    &interrupt,
-                                )
-                            }
-                        })
-                    })
-                })
-            },
-        );
-        if let Some(error) = environment.take_python_error() {
-            return Err(error);
-        }
-        if let Some(error) = callback.take_error() {
-            return Err(error);
-        }
-        report.map_err(rust_error)
+        self.on_worker(py, &environment, |interrupt| {
+            if spec.kind.design_config().is_some() {
+                bps_cli::search::run_design_until(
+                    &environment,
+                    &table,
+                    &spec,
+                    None,
+                    &mut |r| callback.call(r),
+                    interrupt,
+                )
+            } else {
+                let model = || {
+                    Ok(
+                        Box::new(MaximumLikelihoodModel::with_policy(config, &table)?)
+                            as bps_cli::search::BoxedModel<usize, usize>,
+                    )
+                };
+                bps_cli::search::run_generic_until(
+                    &environment,
+                    &Sequential(table.clone()),
+                    &spec,
+                    model,
+                    &mut |r| callback.call(r),
+                    interrupt,
+                )
+            }
+        })
     }
 
     /// Runs on one worker thread (one Python object holds one episode at a time), with the
@@ -490,42 +467,46 @@ impl PythonRun<'_> {
         P: DifferentiablePolicy<E::Observation, E::Action> + Clone + 'static,
     {
         let policy = Sequential(policy);
+        let (callback, spec) = (self.callback, self.spec);
+        self.on_worker(py, &environment, |interrupt| {
+            bps_cli::search::run_generic_until(
+                &environment,
+                &policy,
+                &spec,
+                no_model,
+                &mut |r| callback.call(r),
+                interrupt,
+            )
+        })
+    }
+
+    /// Runs `work` on one worker thread, in a one-thread pool (one Python object holds one
+    /// episode at a time), with the interpreter released except inside each call to Python.
+    /// The worker attaches once and detaches for the run, so that it keeps its Python thread
+    /// state: each step's attach then only takes the GIL (an attach from a thread without one
+    /// creates and destroys a thread state, several times the cost of a step). Ctrl-C is kept
+    /// by `environment`, so the step under way is the last. A Python error of the environment,
+    /// then one of the callback, comes before the run's own result.
+    fn on_worker<E, W>(&self, py: Python<'_>, environment: &E, work: W) -> PyResult<bps::RunReport>
+    where
+        E: PythonEnvironment,
+        W: FnOnce(&AtomicBool) -> anyhow::Result<bps::RunReport> + Send,
+    {
         let pool = rayon::ThreadPoolBuilder::new()
             .num_threads(1)
             .build()
             .map_err(rust_error)?;
-        let callback = self.callback;
-        let spec = self.spec;
         let interrupt = AtomicBool::new(false);
-        // The worker attaches once and detaches for the run, so that it keeps its Python
-        // thread state: each step's attach then only takes the GIL (an attach from a thread
-        // without one creates and destroys a thread state, several times the cost of a step).
-        // Ctrl-C is kept by the environment, so the step under way is the last.
         let (report, _) = interruptible(
             py,
             &interrupt,
             |signal| environment.keep_error(signal),
-            || {
-                pool.install(|| {
-                    Python::attach(|py| {
-                        py.detach(|| {
-                            bps_cli::search::run_generic_until(
-                                &environment,
-                                &policy,
-                                &spec,
-                                no_model,
-                                &mut |r| callback.call(r),
-                                &interrupt,
-                            )
-                        })
-                    })
-                })
-            },
+            || pool.install(|| Python::attach(|py| py.detach(|| work(&interrupt)))),
         );
         if let Some(error) = environment.take_python_error() {
             return Err(error);
         }
-        if let Some(error) = callback.take_error() {
+        if let Some(error) = self.callback.take_error() {
             return Err(error);
         }
         report.map_err(rust_error)
