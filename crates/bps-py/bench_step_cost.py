@@ -129,26 +129,32 @@ class PendulumVector(gymnasium.vector.VectorEnv):
         return self._observations(), -costs, np.zeros(self.num_envs, dtype=bool), truncations, {}
 
 
-def steps_per_second(env, batch):
-    dt, steps = bps_time(env, mlp, batch, 200)
+def steps_per_second(env, policy, batch):
+    dt, steps = bps_time(env, policy, batch, 200)
     return steps / dt
 
 
 # Vector environments of 8 copies beside the single environment, alternating, through bps.search.
 copies = 8
+categorical = bps.CategoricalMlp(4, 2, hidden=[8])
 cases = [
-    ("Pendulum-v1", pendulum),
+    ("Pendulum-v1", pendulum, mlp),
     ("SyncVectorEnv of 8 Pendulum-v1", gymnasium.make_vec("Pendulum-v1", num_envs=copies,
-                                                          vectorization_mode="sync")),
-    ("NumPy Pendulum, 8 copies", PendulumVector(copies)),
+                                                          vectorization_mode="sync"), mlp),
+    ("CartPole-v1 (CategoricalMlp)", gymnasium.make("CartPole-v1"), categorical),
+    # gymnasium's own NumPy CartPole for n copies (one reset seed for all).
+    ("CartPoleVectorEnv of 8", gymnasium.make_vec("CartPole-v1", num_envs=copies,
+                                                  vectorization_mode="vector_entry_point"),
+     categorical),
+    ("NumPy Pendulum, 8 copies", PendulumVector(copies), mlp),
 ]
-rates = {name: [] for name, _ in cases}
+rates = {case[0]: [] for case in cases}
 shares = []
 numpy_pendulum = cases[-1][1]
 for _ in range(REPEATS):
-    for name, env in cases:
+    for name, env, policy in cases:
         # 8 chunks of 16 trajectories: one lock-step group of 8 copies twice per chunk.
-        rates[name].append(steps_per_second(env, 128))
+        rates[name].append(steps_per_second(env, policy, 128))
     # The same step calls on the NumPy Pendulum from Python: 16 groups of 200 steps.
     t = time.process_time()
     for group in range(128 // copies):
@@ -157,7 +163,7 @@ for _ in range(REPEATS):
             numpy_pendulum.step(np.zeros((copies, 1)))
     alone = (time.process_time() - t) / (128 * 200)
     shares.append(1e6 / rates[cases[-1][0]][-1] - 1e6 * alone)
-for name, _ in cases:
+for name, _, _ in cases:
     print(f"{name:<32} {statistics.median(rates[name]):9.0f} env steps/s through bps.search "
           f"(median of {REPEATS})")
 print(f"NumPy Pendulum, 8 copies: binding's share {statistics.median(shares):.2f} us per env step "
