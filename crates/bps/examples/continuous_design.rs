@@ -202,6 +202,9 @@ impl<O: AsRef<[f64]> + Send + Sync> Policy<(O, usize), [f64; 1]> for Designed<'_
     }
 }
 
+/// The trajectories of an environment with one continuous action.
+type Batch<E> = Vec<Trajectory<<E as Environment>::Observation, [f64; 1]>>;
+
 /// Trajectories of `behavior` (time in the observation, stripped from the result).
 fn rollouts<E>(
     environment: &E,
@@ -209,7 +212,7 @@ fn rollouts<E>(
     seed: u64,
     stream: u64,
     n: u64,
-) -> Result<Vec<Trajectory<E::Observation, [f64; 1]>>, String>
+) -> Result<Batch<E>, String>
 where
     E: Environment<Action = [f64; 1]>,
     E::Observation: AsRef<[f64]>,
