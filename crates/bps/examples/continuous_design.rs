@@ -342,12 +342,11 @@ where
 }
 
 fn mean(values: &[f64]) -> f64 {
-    values.iter().sum::<f64>() / values.len() as f64
+    ope_core::stats::mean(values).unwrap_or(f64::NAN)
 }
 
 fn variance(values: &[f64]) -> f64 {
-    let m = mean(values);
-    values.iter().map(|v| (v - m) * (v - m)).sum::<f64>() / (values.len() as f64 - 1.0)
+    ope_core::stats::sample_variance(values).unwrap_or(f64::NAN)
 }
 
 /// Var(estimates) / Var(reference), 95% percentile bootstrap (1,000 resamples), paired or not.
