@@ -69,7 +69,9 @@ class GaussianMlp:
     ) -> "GaussianMlp":
         """A network from arrays named as a PyTorch module's state_dict():
         ``layers.{l}.weight`` (out, in) and ``layers.{l}.bias`` (out,) for l = 0, 1, ... from
-        the observation side, and ``log_std`` (action_dim,). Convert tensors with
+        the observation side (an ``nn.ModuleList``), or ``0.weight``, ``2.weight``, ... (an
+        ``nn.Sequential`` with activations between its ``nn.Linear`` layers; any one prefix,
+        such as ``net.``), and ``log_std`` (action_dim,). Convert tensors with
         ``.detach().numpy()``. Any other key (a misspelt ``layers.1.weigth``, an optimiser's
         entry) and a bias without its weight are a ``KeyError`` naming them."""
     @property
@@ -115,8 +117,10 @@ class CategoricalMlp:
     ) -> "CategoricalMlp":
         """A network from arrays named as the state_dict() of a PyTorch module with
         ``layers = nn.ModuleList([nn.Linear, ...])``: ``layers.{l}.weight`` (out, in) and
-        ``layers.{l}.bias`` (out,) from the observation side, the last layer's out being
-        n_actions. Shapes that do not chain are a ``ValueError``; any other key and a bias
+        ``layers.{l}.bias`` (out,) from the observation side, or ``0.weight``, ``2.weight``,
+        ... of an ``nn.Sequential`` of linear layers and activations (any one prefix, such as
+        ``net.``), the last layer's out being n_actions. Shapes that do not chain and a layer
+        that is not ``nn.Linear`` are a ``ValueError``; any other key, two prefixes and a bias
         without its weight a ``KeyError``, naming them."""
     @property
     def obs_dim(self) -> int: ...

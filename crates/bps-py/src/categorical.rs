@@ -7,7 +7,8 @@ use pyo3::prelude::*;
 use pyo3::types::PyDict;
 
 use crate::envs::{float_vector, numpy_array};
-use crate::policies::{activation, check_index, check_network_memory, hidden_sizes, linear_layers};
+use crate::policies::{activation, check_index, check_network_memory, hidden_sizes};
+use crate::state_dict::linear_layers;
 use crate::{optional_whole, rust_error, whole};
 
 /// A softmax policy over n_actions actions whose logits are a multilayer perceptron of a
@@ -51,11 +52,12 @@ impl PyCategoricalMlp {
         Ok(Self { inner })
     }
 
-    /// A network from a dict of arrays named like the `state_dict()` of a PyTorch module with
-    /// `layers = nn.ModuleList([nn.Linear, ...])`: `"layers.{l}.weight"` of shape (out, in) and
-    /// `"layers.{l}.bias"` of shape (out,) for l = 0, 1, ... from the observation side, the
-    /// last layer giving the n_actions logits. The hidden sizes are read from the shapes; the
-    /// hidden layers use `activation`.
+    /// A network from a dict of arrays named like the `state_dict()` of a PyTorch module: its
+    /// `nn.Linear` layers from the observation side, `"layers.{l}.weight"` of shape (out, in) and
+    /// `"layers.{l}.bias"` of shape (out,) for `layers = nn.ModuleList([...])`, or `"0.weight"`,
+    /// `"2.weight"`, ... for an `nn.Sequential` of linear layers and activations (any one prefix,
+    /// increasing indices), the last layer giving the n_actions logits. The hidden sizes are
+    /// read from the shapes; the hidden layers use `activation`.
     #[staticmethod]
     #[pyo3(signature = (state_dict, activation = "tanh"))]
     fn from_state_dict(state_dict: &Bound<'_, PyDict>, activation: &str) -> PyResult<Self> {

@@ -16,6 +16,7 @@ mod envs;
 mod policies;
 mod search;
 mod sequential;
+mod state_dict;
 mod tabular;
 mod vector;
 

@@ -9,6 +9,7 @@ use pyo3::prelude::*;
 use pyo3::types::PyDict;
 
 use crate::envs::{float_vector, numpy_array, type_name};
+use crate::state_dict::linear_layers;
 use crate::{optional_whole, rust_error, whole};
 use ope_core::stats::compact;
 
@@ -215,11 +216,12 @@ impl PyGaussianMlp {
         Ok(Self { inner })
     }
 
-    /// A network from a dict of arrays named like the `state_dict()` of a PyTorch module with
-    /// `layers = nn.ModuleList([nn.Linear, ...])` and `log_std = nn.Parameter`:
-    /// `"layers.{l}.weight"` of shape (out, in) and `"layers.{l}.bias"` of shape (out,) for
-    /// l = 0, 1, ... from the observation side, and `"log_std"` of shape (action_dim,). The
-    /// hidden sizes are read from the shapes; the hidden layers use `activation`.
+    /// A network from a dict of arrays named like the `state_dict()` of a PyTorch module: its
+    /// `nn.Linear` layers from the observation side, `"layers.{l}.weight"` of shape (out, in) and
+    /// `"layers.{l}.bias"` of shape (out,) for `layers = nn.ModuleList([...])`, or `"0.weight"`,
+    /// `"2.weight"`, ... for an `nn.Sequential` of linear layers and activations (any one prefix,
+    /// increasing indices), and `"log_std"` of shape (action_dim,) for `log_std = nn.Parameter`.
+    /// The hidden sizes are read from the shapes; the hidden layers use `activation`.
     #[staticmethod]
     #[pyo3(signature = (state_dict, activation = "tanh"))]
     fn from_state_dict(state_dict: &Bound<'_, PyDict>, activation: &str) -> PyResult<Self> {
@@ -359,126 +361,4 @@ pub(crate) fn check_network_memory(
         8.0 * n_parameters,
     )
     .map_err(rust_error)
-}
-
-/// The dense layers of a PyTorch state dict of `layers = nn.ModuleList([nn.Linear, ...])`:
-/// `"layers.{l}.weight"` of shape (out, in) and `"layers.{l}.bias"` of shape (out,) for
-/// l = 0, 1, ... from the observation side, as the layer widths (observation first) and θ's
-/// weights and biases in our input-major layout. `extra` are the other keys the class reads
-/// (`"log_std"`); any other key, a bias without its weight and shapes that do not chain are
-/// errors naming them.
-pub(crate) fn linear_layers(
-    state_dict: &Bound<'_, PyDict>,
-    extra: &[&str],
-) -> PyResult<(Vec<usize>, Vec<f64>)> {
-    let get = |key: &str| -> PyResult<Bound<'_, PyAny>> {
-        state_dict
-            .get_item(key)?
-            .ok_or_else(|| PyKeyError::new_err(format!("state_dict has no {key:?}")))
-    };
-    let mut sizes: Vec<usize> = Vec::new();
-    let mut parameters = Vec::new();
-    let mut l = 0;
-    while state_dict.contains(format!("layers.{l}.weight"))? {
-        let key = format!("layers.{l}.weight");
-        let weight: Vec<Vec<f64>> = get(&key)?
-            .try_iter()?
-            .enumerate()
-            .map(|(j, row)| float_vector(&row?, &format!("{key}[{j}]")))
-            .collect::<PyResult<_>>()?;
-        let d_out = weight.len();
-        let d_in = weight.first().map_or(0, Vec::len);
-        if weight.iter().any(|row| row.len() != d_in) || d_out == 0 || d_in == 0 {
-            return Err(PyValueError::new_err(format!(
-                "{key} must be a non-empty 2-D array of shape (out, in)"
-            )));
-        }
-        match sizes.last() {
-            None => sizes.push(d_in),
-            Some(&previous) if previous != d_in => {
-                return Err(PyValueError::new_err(format!(
-                    "{key} has {d_in} inputs, but layer {} has {previous} outputs",
-                    l - 1
-                )));
-            }
-            Some(_) => {}
-        }
-        sizes.push(d_out);
-        // Our layout is input-major: W[i·out + j] is PyTorch's weight[j][i].
-        for i in 0..d_in {
-            parameters.extend(weight.iter().map(|row| row[i]));
-        }
-        let bias_key = format!("layers.{l}.bias");
-        let bias = float_vector(&get(&bias_key)?, &bias_key)?;
-        if bias.len() != d_out {
-            return Err(PyValueError::new_err(format!(
-                "{bias_key} has {} values, but {key} has {d_out} outputs",
-                bias.len()
-            )));
-        }
-        parameters.extend(bias);
-        l += 1;
-    }
-    // Every key must be one the layers read: a misspelt "layers.1.weigth" would otherwise
-    // end the layers there and give a smaller network without a word.
-    let mut unknown = Vec::new();
-    for key in state_dict.keys() {
-        let name: String = key.str()?.extract()?;
-        let known = extra.contains(&name.as_str())
-            || (0..l).any(|i| {
-                name == format!("layers.{i}.weight") || name == format!("layers.{i}.bias")
-            });
-        if !known {
-            unknown.push(format!("{name:?}"));
-        }
-    }
-    // layers.{l}.bias without its weight: the weight's key is the one missing.
-    let orphan_bias = format!("layers.{l}.bias");
-    if state_dict.contains(&orphan_bias)? {
-        unknown.retain(|key| key != &format!("{orphan_bias:?}"));
-        let mut message = format!("state_dict has {orphan_bias:?} but no \"layers.{l}.weight\"");
-        if !unknown.is_empty() {
-            message.push_str(&format!(" (unknown: {})", unknown.join(", ")));
-        }
-        return Err(PyKeyError::new_err(message));
-    }
-    let and_extra: String = match extra {
-        [] => String::new(),
-        [.., last] => {
-            let init = &extra[..extra.len() - 1];
-            let mut text: String = init.iter().map(|k| format!(", {k}")).collect();
-            text.push_str(&format!(" and {last}"));
-            text
-        }
-    };
-    if !unknown.is_empty() {
-        let expected = if l == 0 {
-            let tail: String = extra.iter().map(|k| format!(", {k}")).collect();
-            format!("layers.0.weight, layers.0.bias, ...{tail}")
-        } else if l == 1 {
-            if extra.is_empty() {
-                "layers.0.weight and layers.0.bias".to_string()
-            } else {
-                format!("layers.0.weight, layers.0.bias{and_extra}")
-            }
-        } else {
-            format!("layers.0 to layers.{} (weight and bias){and_extra}", l - 1)
-        };
-        return Err(PyKeyError::new_err(format!(
-            "state_dict has unknown key{} {}: expected {expected}",
-            if unknown.len() == 1 { "" } else { "s" },
-            unknown.join(", ")
-        )));
-    }
-    if sizes.is_empty() {
-        let expected = if extra.is_empty() {
-            "layers.{l}.weight and layers.{l}.bias".to_string()
-        } else {
-            format!("layers.{{l}}.weight, layers.{{l}}.bias{and_extra}")
-        };
-        return Err(PyKeyError::new_err(format!(
-            "state_dict has no \"layers.0.weight\": expected {expected}"
-        )));
-    }
-    Ok((sizes, parameters))
 }
