@@ -23,6 +23,11 @@
 //!   variate, run as the reproduce experiments run them (the shipped πe, k = 500, `run_search`),
 //!   measured in interleaved rounds, with their ratios to MC and BPG.
 //!
+//! - **Python's per-step cost**: crates/bps-py/bench_step_cost.py (`bps.search` on a trivial
+//!   environment, gymnasium's Pendulum-v1 and CartPole-v1, vector environments, and the
+//!   binding's share per step), with the interpreter of `--python` (default `python3`) when it
+//!   can import `bps` and `gymnasium`; otherwise the output says why it was skipped.
+//!
 //! `--scaling` prints instead the time per iteration against the batch size (100 to 10⁵) and
 //! the horizon, on one thread and on all threads.
 //!
@@ -77,6 +82,10 @@ pub(crate) struct Args {
     /// Print the time per iteration against batch size and horizon instead.
     #[arg(long)]
     scaling: bool,
+    /// The Python interpreter of the Python part (crates/bps-py/bench_step_cost.py), which
+    /// runs when it can import `bps` and `gymnasium` and is skipped, saying why, otherwise.
+    #[arg(long, default_value = "python3")]
+    python: std::path::PathBuf,
 }
 
 /// One domain's measurements, as printed by `--json`.
@@ -132,6 +141,63 @@ struct JsonOutput {
     process: ProcessRates,
     update: UpdateCost,
     dr_cost: Vec<DrCost>,
+    python: PythonBench,
+}
+
+/// The Python part: bench_step_cost.py's output, or why it did not run.
+#[derive(Serialize)]
+struct PythonBench {
+    /// Its printed lines (steps per second through `bps.search`, the binding's share).
+    output: Option<String>,
+    /// Why it was skipped (no interpreter, `bps` or `gymnasium` not importable, it failed).
+    skipped: Option<String>,
+}
+
+/// Python's repetitions in `cargo xtask bench` (the script's own default is 5).
+const PYTHON_REPEATS: &str = "3";
+
+/// Runs crates/bps-py/bench_step_cost.py with `python` if it can import `bps` and `gymnasium`.
+fn python_bench(python: &std::path::Path) -> PythonBench {
+    let skipped = |reason: String| PythonBench {
+        output: None,
+        skipped: Some(reason),
+    };
+    let importable = Command::new(python)
+        .args(["-c", "import bps, gymnasium"])
+        .output();
+    match importable {
+        Err(error) => {
+            return skipped(format!("{} could not be run: {error}", python.display()));
+        }
+        Ok(out) if !out.status.success() => {
+            return skipped(format!(
+                "{} cannot import bps and gymnasium (pip install ./crates/bps-py gymnasium, \
+                 or --python PATH for another interpreter)",
+                python.display()
+            ));
+        }
+        Ok(_) => {}
+    }
+    let script = crate::domains::workspace_root()
+        .join("crates")
+        .join("bps-py")
+        .join("bench_step_cost.py");
+    match Command::new(python)
+        .arg(&script)
+        .arg(PYTHON_REPEATS)
+        .output()
+    {
+        Ok(out) if out.status.success() => PythonBench {
+            output: Some(String::from_utf8_lossy(&out.stdout).into_owned()),
+            skipped: None,
+        },
+        Ok(out) => skipped(format!(
+            "{} failed: {}",
+            script.display(),
+            String::from_utf8_lossy(&out.stderr).trim()
+        )),
+        Err(error) => skipped(format!("{} could not be run: {error}", script.display())),
+    }
 }
 
 /// A domain to measure: its name, k, and how to run BPG and the loops once.
@@ -202,6 +268,10 @@ pub(crate) fn run(args: &Args) -> Result<()> {
         eprintln!("measuring DR's cost ...");
     }
     let dr_cost = one.install(dr_costs)?;
+    if !args.json {
+        eprintln!("measuring Python's per-step cost ...");
+    }
+    let python = python_bench(&args.python);
     if args.json {
         let mut domains = serde_json::Map::new();
         for (name, rates) in &results {
@@ -212,11 +282,18 @@ pub(crate) fn run(args: &Args) -> Result<()> {
             process,
             update,
             dr_cost,
+            python,
         };
         println!("{}", serde_json::to_string(&output)?);
     } else {
         print_table(&results, &process, &update);
         print_dr_costs(&dr_cost);
+        println!("\nPython environments through bps.search (crates/bps-py/bench_step_cost.py):");
+        match (&python.output, &python.skipped) {
+            (Some(output), _) => print!("{output}"),
+            (None, Some(reason)) => println!("skipped: {reason}"),
+            (None, None) => {}
+        }
     }
     Ok(())
 }
@@ -952,4 +1029,22 @@ where
     }
     black_box((total_return, total_log_ratio, &lengths));
     n_steps
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_python_part_says_why_it_was_skipped() {
+        let missing = python_bench(std::path::Path::new("/nonexistent/python3"));
+        assert!(missing.output.is_none());
+        let reason = missing.skipped.expect("a reason");
+        assert!(reason.starts_with("/nonexistent/python3 could not be run"), "{reason}");
+        // An interpreter that cannot import bps (`false` exits with status 1 whatever it is
+        // given) is skipped with the install command.
+        let failing = python_bench(std::path::Path::new("false"));
+        let reason = failing.skipped.expect("a reason");
+        assert!(reason.contains("pip install ./crates/bps-py gymnasium"), "{reason}");
+    }
 }
