@@ -194,8 +194,9 @@ impl FieldLayout {
 #[derive(Debug, Clone, PartialEq, Default)]
 pub struct LoggedData {
     trajectories: Vec<LoggedTrajectory>,
-    /// The 1-based line of each trajectory in the file it was read from.
-    lines: Vec<usize>,
+    /// Where each trajectory came from: its 1-based line in the file it was read from, and for
+    /// columnar data its episode's rows.
+    origins: Vec<Location>,
     layout: Layout,
 }
 
@@ -226,7 +227,15 @@ impl LoggedData {
     /// # Panics
     /// If `index >= self.len()`.
     pub fn line(&self, index: usize) -> usize {
-        self.lines[index]
+        self.origins[index].line
+    }
+
+    /// Where trajectory `index` came from: its line, or for columnar data its episode's rows.
+    ///
+    /// # Panics
+    /// If `index >= self.len()`.
+    pub fn location(&self, index: usize) -> Location {
+        self.origins[index]
     }
 
     /// The shape of the states, if any step gives one.
@@ -247,24 +256,23 @@ impl LoggedData {
     /// # Errors
     /// [`Error::Field`] naming the line the trajectory would have once written.
     pub fn push(&mut self, trajectory: LoggedTrajectory) -> Result<()> {
-        let line = self.lines.last().map_or(1, |&last| last + 1);
-        self.push_at(trajectory, line)
+        let line = self.origins.last().map_or(1, |last| last.line + 1);
+        self.push_at(trajectory, Location::line(line))
     }
 
-    /// [`LoggedData::push`] for a trajectory read from line `line`.
-    pub(crate) fn push_at(&mut self, trajectory: LoggedTrajectory, line: usize) -> Result<()> {
+    /// [`LoggedData::push`] for a trajectory read from `origin` (a line, or an episode's rows):
+    /// the one validator of both the JSON Lines reader and [`LoggedData::from_columns`].
+    pub(crate) fn push_at(&mut self, trajectory: LoggedTrajectory, origin: Location) -> Result<()> {
         let mut layout = self.layout;
         for (t, step) in trajectory.steps.iter().enumerate() {
-            check_step(step, Location::step(line, t), &mut layout)?;
+            check_step(step, origin.at_step(t), &mut layout)?;
         }
         if let Some(state) = &trajectory.final_state {
-            layout
-                .state
-                .check_shape(state, Location::line(line), "final_state")?;
+            layout.state.check_shape(state, origin, "final_state")?;
         }
         self.layout = layout;
         self.trajectories.push(trajectory);
-        self.lines.push(line);
+        self.origins.push(origin);
         Ok(())
     }
 
@@ -384,14 +392,14 @@ impl LoggedData {
     pub fn to_dataset<O: Loggable, A: Loggable>(&self) -> Result<Dataset<O, A>> {
         self.trajectories
             .iter()
-            .zip(&self.lines)
-            .map(|(trajectory, &line)| {
+            .zip(&self.origins)
+            .map(|(trajectory, &origin)| {
                 let steps = trajectory
                     .steps
                     .iter()
                     .enumerate()
                     .map(|(t, step)| {
-                        let at = Location::step(line, t);
+                        let at = origin.at_step(t);
                         Ok(Step {
                             observation: typed(step.state.as_ref(), at, "state")?,
                             action: typed(step.action.as_ref(), at, "action")?,
@@ -405,7 +413,7 @@ impl LoggedData {
                 let final_observation = trajectory
                     .final_state
                     .as_ref()
-                    .map(|state| typed(Some(state), Location::line(line), "final_state"))
+                    .map(|state| typed(Some(state), origin, "final_state"))
                     .transpose()?;
                 Ok(Trajectory {
                     steps,
@@ -431,10 +439,10 @@ impl LoggedData {
         }
         let who = estimator.name().to_uppercase();
         let mut steps = Vec::new();
-        for (trajectory, &line) in self.trajectories.iter().zip(&self.lines) {
+        for (trajectory, &origin) in self.trajectories.iter().zip(&self.origins) {
             steps.clear();
             for (t, step) in trajectory.steps.iter().enumerate() {
-                let at = Location::step(line, t);
+                let at = origin.at_step(t);
                 // MC never reads the probabilities: they cannot make it fail.
                 let log_ratio = if estimator == Estimator::Mc {
                     0.0
@@ -465,7 +473,7 @@ impl LoggedData {
                 });
             }
             data.push(steps.iter().copied())
-                .map_err(|e| locate_core_error(e, line))?;
+                .map_err(|e| locate_core_error(e, origin))?;
         }
         Ok(data)
     }
@@ -498,10 +506,7 @@ impl LoggedData {
             let values = estimator.per_trajectory_values(&data)?;
             if let Some(j) = values.iter().position(|v| !v.is_finite()) {
                 return Err(Error::NotFinite {
-                    what: format!(
-                        "the {name} value of the trajectory on line {}",
-                        self.lines[j]
-                    ),
+                    what: format!("the {name} value of the trajectory on {}", self.origins[j]),
                     value: values[j],
                     reason: format!("it overflows f64; {rescale}"),
                 });
@@ -624,21 +629,21 @@ fn typed<T: Loggable>(value: Option<&LoggedValue>, at: Location, field: &'static
     })
 }
 
-/// An error of `OffPolicyData::push` for the trajectory on `line`: its 0-based trajectory
-/// index becomes the line.
-fn locate_core_error(error: ope_core::Error, line: usize) -> Error {
+/// An error of `OffPolicyData::push` for the trajectory from `origin`: its 0-based trajectory
+/// index becomes the line (or the rows).
+fn locate_core_error(error: ope_core::Error, origin: Location) -> Error {
     match error {
         ope_core::Error::WeightOverflow {
             step, log_weight, ..
         } => Error::WeightOverflow {
-            at: Location::step(line, step),
+            at: origin.at_step(step),
             log_weight,
             limit: MAX_LOG_WEIGHT,
         },
         ope_core::Error::NonFinite {
             what, value, step, ..
         } => Error::Invalid {
-            at: Location::step(line, step),
+            at: origin.at_step(step),
             reason: format!("{what} is not finite ({value})"),
         },
         other => Error::Core(other),

@@ -6,19 +6,35 @@ use thiserror::Error;
 
 /// Where in logged data something is: a 1-based line of the file (for data built in memory,
 /// the line it would have when written: trajectory i is line i + 1) and, inside it, a 0-based
-/// index into the line's `steps` array.
+/// index into the line's `steps` array; for columnar data ([`crate::Columns`]), also the
+/// episode's id and first row, so that messages name the row.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Location {
-    /// The line, from 1.
+    /// The line, from 1 (for columnar data, the episode's position among the episodes, from 1).
     pub line: usize,
     /// The index into `steps`, from 0, when the problem is inside a step.
     pub step: Option<usize>,
+    /// For columnar data: the episode's rows.
+    pub rows: Option<EpisodeRows>,
+}
+
+/// Where an episode of columnar data lies: its id in the `episode` column and its first row.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct EpisodeRows {
+    /// The episode's id, as given in the `episode` column.
+    pub episode: i64,
+    /// Its first row, from 0 (step t is row `first_row + t`).
+    pub first_row: usize,
 }
 
 impl Location {
     /// A whole line.
     pub fn line(line: usize) -> Self {
-        Self { line, step: None }
+        Self {
+            line,
+            step: None,
+            rows: None,
+        }
     }
 
     /// One step of a line.
@@ -26,16 +42,35 @@ impl Location {
         Self {
             line,
             step: Some(step),
+            rows: None,
+        }
+    }
+
+    /// The same trajectory's step `step`.
+    pub fn at_step(self, step: usize) -> Self {
+        Self {
+            step: Some(step),
+            ..self
         }
     }
 }
 
-/// `line 3` or `line 3, steps[0]`.
+/// `line 3` or `line 3, steps[0]`; for columnar data `episode 7 (rows from 12)` or
+/// `row 13 (episode 7, step 1)`.
 impl fmt::Display for Location {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        match self.step {
-            None => write!(f, "line {}", self.line),
-            Some(step) => write!(f, "line {}, steps[{step}]", self.line),
+        match (self.rows, self.step) {
+            (None, None) => write!(f, "line {}", self.line),
+            (None, Some(step)) => write!(f, "line {}, steps[{step}]", self.line),
+            (Some(rows), None) => {
+                write!(f, "episode {} (rows from {})", rows.episode, rows.first_row)
+            }
+            (Some(rows), Some(step)) => write!(
+                f,
+                "row {} (episode {}, step {step})",
+                rows.first_row + step,
+                rows.episode
+            ),
         }
     }
 }
@@ -56,7 +91,11 @@ pub enum Error {
     },
 
     /// A field is missing, of the wrong type, out of range, or disagrees with earlier lines.
-    #[error("{at}: field \"{field}\" {reason}")]
+    /// For columnar data the field is a column, and the message says so.
+    #[error(
+        "{at}: {} \"{field}\" {reason}",
+        if at.rows.is_some() { "column" } else { "field" }
+    )]
     Field {
         /// Where.
         at: Location,
@@ -113,6 +152,16 @@ pub enum Error {
     Utf16 {
         /// The line.
         line: usize,
+    },
+
+    /// Columnar data is malformed as a whole: a column missing, unknown, or of another length
+    /// than `episode`.
+    #[error("column \"{column}\" {reason}")]
+    Column {
+        /// The column's name.
+        column: String,
+        /// What is wrong, as the rest of a sentence that starts with the column.
+        reason: String,
     },
 
     /// The data holds no trajectory.

@@ -9,6 +9,9 @@
 //!   [`LoggedData::write`] / [`LoggedData::save`];
 //!   [`LoggedData::from_dataset`] / [`LoggedData::to_dataset`];
 //!   [`LoggedData::estimate`] for any [`ope_core::Estimator`].
+//! - [`Columns`]: the same data as columns of equal length, one row per step (NumPy arrays,
+//!   data frames), read by [`LoggedData::from_columns`] through the same checks, every message
+//!   naming the row and the column.
 //! - [`LoggedTrajectory`], [`LoggedStep`], [`LoggedValue`]: one line, one step, one state or
 //!   action; [`Loggable`] links them to `ope-core`'s observation and action types.
 //! - [`Error`]: every message names the line (1-based) and, inside a line, the step
@@ -98,14 +101,16 @@
 //! # Ok::<(), ope_data::Error>(())
 //! ```
 
+mod columns;
 mod data;
 mod error;
 mod read;
 mod value;
 mod write;
 
+pub use columns::{Columns, ValueColumn};
 pub use data::{LoggedData, LoggedStep, LoggedTrajectory};
-pub use error::{Error, Location, Result};
+pub use error::{EpisodeRows, Error, Location, Result};
 pub use read::MAX_LINE_BYTES;
 pub use value::{Loggable, LoggedValue, Shape};
 

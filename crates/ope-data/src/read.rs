@@ -110,7 +110,7 @@ fn read_lines(mut reader: impl BufRead, source: &str) -> Result<LoggedData> {
         if text.trim().is_empty() {
             continue;
         }
-        data.push_at(parse_line(text, line)?, line)?;
+        data.push_at(parse_line(text, line)?, Location::line(line))?;
     }
     if data.is_empty() {
         return Err(Error::Empty);
