@@ -148,7 +148,7 @@ class GymEnv(Protocol):
     def step(self, action: Any) -> tuple[Any, float, bool, bool, Any]: ...
 
 def estimate(
-    trajectories: Union[str, os.PathLike[str], Sequence[Mapping[str, Any]]],
+    trajectories: Union[str, os.PathLike[str], Sequence[Mapping[str, Any]], Mapping[str, npt.ArrayLike]],
     estimator: Estimator = "is",
     gamma: float = 1.0,
     *,
@@ -162,7 +162,13 @@ def estimate(
     n_trajectories}.
 
     ``trajectories`` is the path of a JSON Lines file or a list of ``{"steps": [...]}`` dicts
-    in the same schema (the n-th dict is "line n" in messages). std_error, ci95, ci_method and
+    in the same schema (the n-th dict is "line n" in messages), or a dict of equal-length
+    arrays, one row per step: ``episode`` (integer ids, each episode's rows contiguous and in
+    step order), ``reward``, ``behavior_log_prob`` and ``target_log_prob`` (all but mc),
+    ``v_hat`` and ``q_hat`` (dr, wdr), optionally ``state`` and ``action`` (integers:
+    discrete; floats or an (n, d) array: continuous). Columns get the JSON Lines checks and
+    give the same estimate to the bit; messages name the row (from 0) and the column.
+    Contiguous float64/int64 arrays are read in place, others converted once. std_error, ci95, ci_method and
     lower_bound are None for self-normalised estimators and for a single trajectory.
 
     ``ci`` chooses how ci95 is computed (default "bootstrap", the studentized bootstrap with

@@ -12,6 +12,7 @@
 //! traceback.
 
 mod categorical;
+mod columnar;
 mod envs;
 mod policies;
 mod search;
@@ -176,10 +177,14 @@ fn policy_to_python(py: Python<'_>, policy: DomainPolicy) -> PyResult<Py<PyAny>>
     })
 }
 
-/// Logged trajectories from a path or from a list of `{"steps": [...]}` dicts, read by the
-/// same reader as a JSON Lines file (the n-th dict is line n).
-fn logged_data(trajectories: &Bound<'_, PyAny>) -> PyResult<LoggedData> {
+/// Logged trajectories from a path, from a list of `{"steps": [...]}` dicts, read by the
+/// same reader as a JSON Lines file (the n-th dict is line n), or from a dict of columns (one
+/// row per step), checked for what `estimator` reads.
+fn logged_data(trajectories: &Bound<'_, PyAny>, estimator: Estimator) -> PyResult<LoggedData> {
     let py = trajectories.py();
+    if let Ok(columns) = trajectories.cast::<PyDict>() {
+        return columnar::columnar_data(columns, estimator);
+    }
     let os = py.import("os")?;
     if trajectories.is_instance_of::<PyString>()
         || trajectories.is_instance(&os.getattr("PathLike")?)?
@@ -189,8 +194,8 @@ fn logged_data(trajectories: &Bound<'_, PyAny>) -> PyResult<LoggedData> {
     }
     let Ok(list) = trajectories.cast::<PyList>() else {
         return Err(PyTypeError::new_err(format!(
-            "trajectories must be a list of {{\"steps\": [...]}} dicts or the path of a JSON \
-             Lines file, got {}",
+            "trajectories must be a list of {{\"steps\": [...]}} dicts, a dict of columns (one \
+             row per step) or the path of a JSON Lines file, got {}",
             envs::type_name(trajectories)
         )));
     };
@@ -260,7 +265,7 @@ fn estimate<'py>(
     spec.flags
         .check()
         .map_err(|e| rust_error(e).rename_flags())?;
-    let data = logged_data(trajectories)?;
+    let data = logged_data(trajectories, estimator)?;
     let (estimate, intervals) = py
         .detach(|| bps_cli::estimate::estimate_with_intervals(&data, estimator, gamma, &spec))
         .map_err(|e| rust_error(e).rename_flags())?;

@@ -80,3 +80,12 @@ def test_the_python_readme_cartpole_example_runs(tmp_path):
     assert left + right == pytest.approx(1.0, rel=1e-7)
     # ρ ≈ 68.2 (crates/bps-py/cartpole.py); 500 trajectories give a standard error of about 2.
     assert abs(float(lines[1].split()[0]) - 68.2) < 15
+
+
+def test_the_python_readme_columnar_example_runs(tmp_path):
+    block = python_block(ROOT / "crates" / "bps-py" / "README.md", "Logged data as NumPy columns")
+    estimate, n = run(block, tmp_path)[0].split()
+    # PDIS by hand, ratios 1.6 (action 1) and 0.4 (action 0): episode 0: 1·1.6 + 0·(1.6·0.4)
+    # = 1.6; episode 1: 2·1.6 = 3.2; episode 2: 0.5·1.6 + 0.5·1.6² + 1·1.6²·0.4 = 3.104.
+    assert float(estimate) == pytest.approx((1.6 + 3.2 + 3.104) / 3, abs=1e-12)
+    assert n == "3"
