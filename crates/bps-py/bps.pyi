@@ -207,7 +207,11 @@ def search(
     """One behavior-policy-search run evaluating ``policy``; the dict of ``bps bpg --json``
     (method, domain, policy, update, initial_state_draws, epsilon, model, seed, batch_size,
     estimate, std_error, ci95, ci_method, lower_bound, n_trajectories, n_steps, termination,
-    diagnostics, iterations). Deterministic for a seed.
+    diagnostics, iterations), and under "behavior" the behavior policy the run ended with (the
+    parameters after its last update, which would collect the next batch): an object of
+    ``policy``'s class (``policy`` itself for mc and dr), usable in a further search; for
+    ``design`` and ``dr-design`` its probabilities as an array of shape (n_steps, n_states,
+    n_actions), as :func:`optimal_behavior` gives them. Deterministic for a seed.
 
     ``env`` is a built-in domain by name, or any object with gymnasium's ``reset(seed=...)``
     and ``step(action)``: integer observations and actions for a SoftmaxTable, float arrays

@@ -12,8 +12,9 @@ use crate::{optional_whole, rust_error, whole};
 
 /// A softmax policy over n_actions actions whose logits are a multilayer perceptron of a
 /// continuous observation: π(·|o) = softmax(MLP(o)).
-#[pyclass(name = "CategoricalMlp", module = "bps", from_py_object)]
-#[derive(Debug, Clone)]
+// `==` compares the class and every parameter exactly (as `bps.search`'s results are compared).
+#[pyclass(name = "CategoricalMlp", module = "bps", from_py_object, eq)]
+#[derive(Debug, Clone, PartialEq)]
 pub(crate) struct PyCategoricalMlp {
     pub(crate) inner: CategoricalMlp,
 }

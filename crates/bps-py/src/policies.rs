@@ -13,8 +13,9 @@ use crate::{optional_whole, rust_error, whole};
 use ope_core::stats::compact;
 
 /// A softmax policy over a finite state and action space: π(a|s) = softmax(θ_s / τ)_a.
-#[pyclass(name = "SoftmaxTable", module = "bps", from_py_object)]
-#[derive(Debug, Clone)]
+// `==` compares the class and every parameter exactly (as `bps.search`'s results are compared).
+#[pyclass(name = "SoftmaxTable", module = "bps", from_py_object, eq)]
+#[derive(Debug, Clone, PartialEq)]
 pub(crate) struct PySoftmaxTable {
     pub(crate) inner: SoftmaxTable,
 }
@@ -144,8 +145,9 @@ impl PySoftmaxTable {
 
 /// A Gaussian policy whose mean is a multilayer perceptron: a ~ N(μ(o), diag(σ²)), log σ a
 /// learned vector independent of the observation.
-#[pyclass(name = "GaussianMlp", module = "bps", from_py_object)]
-#[derive(Debug, Clone)]
+// `==` compares the class and every parameter exactly (as `bps.search`'s results are compared).
+#[pyclass(name = "GaussianMlp", module = "bps", from_py_object, eq)]
+#[derive(Debug, Clone, PartialEq)]
 pub(crate) struct PyGaussianMlp {
     pub(crate) inner: GaussianMlp,
 }

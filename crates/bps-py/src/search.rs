@@ -12,7 +12,7 @@ use bps_cli::search::{
 };
 use ope_core::DifferentiablePolicy;
 use ope_models::{MaximumLikelihoodConfig, MaximumLikelihoodModel};
-use ope_policies::{CategoricalMlp, SoftmaxTable};
+use ope_policies::{CategoricalMlp, SoftmaxTable, TimeDependentTable};
 use pyo3::exceptions::PyRuntimeError;
 use pyo3::exceptions::{PyTypeError, PyValueError};
 use pyo3::prelude::*;
@@ -115,7 +115,7 @@ pub(crate) fn search<'py>(
         error: Mutex::new(None),
     };
     let per_decision = matches!(method, Method::PdisBpg | Method::DrBpg);
-    let json = if let Ok(name) = env.extract::<String>() {
+    let (json, behavior) = if let Ok(name) = env.extract::<String>() {
         let domain = Domain::from_name(&name).map_err(rust_error)?;
         for (given, what) in [(horizon.is_some(), "horizon"), (gamma.is_some(), "gamma")] {
             if given {
@@ -141,8 +141,8 @@ pub(crate) fn search<'py>(
         let kind = bpg::method_kind_with_epsilon(method, update, draws, model, epsilon);
         let batch = batch.unwrap_or_else(|| bps_cli::search::batch_size(domain));
         bpg::check_counts(batch, iterations).map_err(|e| rust_error(e).rename_flags())?;
-        let loaded =
-            Loaded::new(domain, domain_policy(policy, Some(domain))?).map_err(rust_error)?;
+        let evaluation = domain_policy(policy, Some(domain))?;
+        let loaded = Loaded::new(domain, evaluation.clone()).map_err(rust_error)?;
         bpg::check_memory(batch, iterations, loaded.horizon())
             .map_err(|e| rust_error(e).rename_flags())?;
         let value_bounds = bps_cli::intervals::value_bounds(&loaded, &kind);
@@ -188,7 +188,14 @@ pub(crate) fn search<'py>(
             intervals,
             value_bounds,
         };
-        bpg::to_json(&labels, &report?).map_err(rust_error)?
+        let report = report?;
+        let json = bpg::to_json(&labels, &report).map_err(rust_error)?;
+        let behavior = final_behavior(
+            py,
+            &EnvPolicy::Domain(evaluation),
+            &report.behavior_parameters,
+        )?;
+        (json, behavior)
     } else {
         let policy = env_policy(policy)?;
         // A Python environment gets the defaults of the built-in domains of its policy class
@@ -272,6 +279,7 @@ pub(crate) fn search<'py>(
             callback: &callback,
             copies,
         };
+        let evaluation = policy.clone();
         let report = match policy {
             EnvPolicy::Domain(DomainPolicy::Table(table)) => run.run_table(py, table),
             EnvPolicy::Domain(DomainPolicy::Gaussian(mlp)) => {
@@ -298,14 +306,71 @@ pub(crate) fn search<'py>(
             intervals,
             value_bounds: None,
         };
-        bpg::to_json(&labels, &report).map_err(rust_error)?
+        let json = bpg::to_json(&labels, &report).map_err(rust_error)?;
+        (
+            json,
+            final_behavior(py, &evaluation, &report.behavior_parameters)?,
+        )
     };
-    json_to_python(py, &json)
+    let result = json_to_python(py, &json)?;
+    result.set_item("behavior", behavior)?;
+    Ok(result)
+}
+
+/// The behavior policy a run ended with, from its parameters: an object of the evaluation
+/// policy's class (the evaluation policy itself for the on-policy methods), or for the design
+/// methods, whose behavior is a time-dependent table of the evaluation table's temperature,
+/// its probabilities as a NumPy array of shape (n_steps, n_states, n_actions), as
+/// `bps.optimal_behavior` gives them.
+fn final_behavior(
+    py: Python<'_>,
+    evaluation: &EnvPolicy,
+    parameters: &[f64],
+) -> PyResult<Py<PyAny>> {
+    fn with<P: DifferentiablePolicy<O, A> + Clone, O, A>(
+        policy: &P,
+        parameters: &[f64],
+    ) -> PyResult<P> {
+        let mut behavior = policy.clone();
+        behavior.set_parameters(parameters).map_err(rust_error)?;
+        Ok(behavior)
+    }
+    Ok(match evaluation {
+        EnvPolicy::Domain(DomainPolicy::Table(table)) => {
+            let cells = table.n_states() * table.n_actions();
+            if parameters.len() == cells {
+                let inner: SoftmaxTable = with::<_, usize, usize>(table, parameters)?;
+                Py::new(py, crate::policies::PySoftmaxTable { inner })?.into_any()
+            } else {
+                let n_steps = parameters.len() / cells;
+                let design = TimeDependentTable::new(
+                    n_steps,
+                    table.n_states(),
+                    table.n_actions(),
+                    table.temperature(),
+                    parameters.to_vec(),
+                )
+                .map_err(rust_error)?;
+                crate::envs::numpy_array(py, design.probability_layers())?
+                    .call_method1("reshape", ((n_steps, table.n_states(), table.n_actions()),))?
+                    .unbind()
+            }
+        }
+        EnvPolicy::Domain(DomainPolicy::Gaussian(mlp)) => {
+            let inner = with::<_, Vec<f64>, Vec<f64>>(mlp, parameters)?;
+            Py::new(py, crate::policies::PyGaussianMlp { inner })?.into_any()
+        }
+        EnvPolicy::Categorical(mlp) => {
+            let inner = with::<_, Vec<f64>, usize>(mlp, parameters)?;
+            Py::new(py, PyCategoricalMlp { inner })?.into_any()
+        }
+    })
 }
 
 /// The policy of a search on a Python environment: a class the built-in domains take too, or
 /// a categorical MLP (continuous observations, discrete actions), which only Python
 /// environments take.
+#[derive(Clone)]
 enum EnvPolicy {
     Domain(DomainPolicy),
     Categorical(CategoricalMlp),

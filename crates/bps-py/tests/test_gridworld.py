@@ -49,6 +49,8 @@ def test_the_interval_arguments_of_search_equal_the_command_line_flags():
     for method, ci in [("bpg", "t"), ("mc", "betting")]:
         expected = cli_json("bpg", *args, "--method", method, "--ci", ci, "--lower-bound", "0.9")
         result = bps.search("gridworld", "pi1", method=method, iterations=3, batch=20, ci=ci, lower_bound=0.9)
+        # The command line writes the behavior to --out instead.
+        assert isinstance(result.pop("behavior"), bps.SoftmaxTable)
         assert result == expected
         assert result["ci_method"] == ci and result["lower_bound"]["level"] == 0.9
     with pytest.raises(bps.BpsError, match="ci= bernstein needs bounds"):

@@ -17,6 +17,7 @@ def test_model_equals_the_command_line(model):
         "bpg", "--domain", "cartpole-swingup", "--policy", "pie", "--method", "dr-bpg",
         "--model", model, "--iterations", "2", "--batch", "30", "--seed", "3",
     )
+    assert isinstance(result.pop("behavior"), bps.GaussianMlp)
     assert result == expected
     assert result["model"] == model
     # No model before the first refit; the second batch records its model's held-out R².

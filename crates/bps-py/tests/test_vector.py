@@ -45,10 +45,12 @@ def vector_lake(copies=COPIES):
 @pytest.mark.parametrize("method", ["mc", "bpg"])
 def test_a_vector_env_of_8_copies_is_deterministic_for_a_seed(frozen_lake, method):
     _, policy, _ = frozen_lake
-    runs = [
-        json.dumps(bps.search(vector_lake(), policy, method=method, iterations=3, batch=40, seed=5))
+    results = [
+        bps.search(vector_lake(), policy, method=method, iterations=3, batch=40, seed=5)
         for _ in range(2)
     ]
+    assert results[0]["behavior"] == results[1]["behavior"]
+    runs = [json.dumps({k: v for k, v in r.items() if k != "behavior"}) for r in results]
     assert runs[0] == runs[1]
     assert json.loads(runs[0])["domain"] == "SyncVectorEnv"
 
@@ -160,4 +162,5 @@ def test_a_vector_env_with_one_reset_seed_is_deterministic_for_a_seed():
 
     first, second = run(), run()
     assert first["domain"] == "CartPoleVectorEnv"
+    assert first.pop("behavior") == second.pop("behavior")
     assert json.dumps(first) == json.dumps(second)
