@@ -5,7 +5,7 @@ exception raised by a Python environment or callback propagates as itself, with 
 """
 
 import os
-from typing import Any, Callable, Literal, Mapping, Optional, Protocol, Sequence, TypedDict, Union
+from typing import Any, Callable, Literal, Mapping, Optional, Protocol, Sequence, TypedDict, Union, overload
 
 import numpy as np
 import numpy.typing as npt
@@ -32,12 +32,24 @@ class SoftmaxTable:
     def n_actions(self) -> int: ...
     @property
     def temperature(self) -> float: ...
-    def prob(self, state: int, action: int) -> float:
-        """π(a|s)."""
-    def log_prob(self, state: int, action: int) -> float:
-        """log π(a|s)."""
-    def probs(self, state: int) -> npt.NDArray[np.float64]:
-        """π(·|s)."""
+    @overload
+    def prob(self, state: int, action: int) -> float: ...
+    @overload
+    def prob(self, state: ArrayLike, action: ArrayLike) -> npt.NDArray[np.float64]:
+        """π(a|s); with arrays of n states and n actions, the n values π(a_i|s_i)."""
+    @overload
+    def log_prob(self, state: int, action: int) -> float: ...
+    @overload
+    def log_prob(self, state: ArrayLike, action: ArrayLike) -> npt.NDArray[np.float64]:
+        """log π(a|s); batched as prob."""
+    def probs(self, state: Union[int, ArrayLike]) -> npt.NDArray[np.float64]:
+        """π(·|s), shape (n_actions,); with an array of n states, shape (n, n_actions)."""
+    @property
+    def parameters(self) -> npt.NDArray[np.float64]:
+        """θ as a float64 array (the layout of get_params); assigning an array replaces it
+        (as set_params, with the same checks)."""
+    @parameters.setter
+    def parameters(self, params: ArrayLike) -> None: ...
     def get_params(self) -> npt.NDArray[np.float64]:
         """θ flattened state-major: θ[s·n_actions + a]."""
     def set_params(self, params: ArrayLike) -> None:
@@ -86,11 +98,18 @@ class GaussianMlp:
     def set_params(self, params: ArrayLike) -> None:
         """Replaces θ (layout of get_params)."""
     def mean(self, obs: ArrayLike) -> npt.NDArray[np.float64]:
-        """μ(o)."""
-    def log_prob(self, obs: ArrayLike, action: ArrayLike) -> float:
-        """log π(a|o), a log-density."""
-    def prob(self, obs: ArrayLike, action: ArrayLike) -> float:
-        """π(a|o), a density."""
+        """μ(o), shape (action_dim,); with a 2-D array of n observations, shape (n, action_dim)."""
+    def log_prob(self, obs: ArrayLike, action: ArrayLike) -> Union[float, npt.NDArray[np.float64]]:
+        """log π(a|o), a log-density; with 2-D arrays of n observations and n actions, an array
+        of n."""
+    def prob(self, obs: ArrayLike, action: ArrayLike) -> Union[float, npt.NDArray[np.float64]]:
+        """π(a|o), a density; batched as log_prob."""
+    @property
+    def parameters(self) -> npt.NDArray[np.float64]:
+        """θ as a float64 array (the layout of get_params); assigning an array replaces it
+        (as set_params, with the same checks)."""
+    @parameters.setter
+    def parameters(self, params: ArrayLike) -> None: ...
 
 class CategoricalMlp:
     """π(·|o) = softmax(ℓ(o)) over n_actions actions: the logits ℓ a multilayer perceptron of a
@@ -131,11 +150,22 @@ class CategoricalMlp:
     def set_params(self, params: ArrayLike) -> None:
         """Replaces θ (layout of get_params); a wrong length or a non-finite value is an error."""
     def probs(self, obs: ArrayLike) -> npt.NDArray[np.float64]:
-        """π(·|o), n_actions probabilities summing to 1."""
-    def log_prob(self, obs: ArrayLike, action: int) -> float:
-        """log π(a|o); an action outside 0..n_actions is a ValueError."""
-    def prob(self, obs: ArrayLike, action: int) -> float:
-        """π(a|o)."""
+        """π(·|o), n_actions probabilities summing to 1; with a 2-D array of n observations,
+        shape (n, n_actions)."""
+    @overload
+    def log_prob(self, obs: ArrayLike, action: int) -> float: ...
+    @overload
+    def log_prob(self, obs: ArrayLike, action: ArrayLike) -> npt.NDArray[np.float64]:
+        """log π(a|o); an action outside 0..n_actions is a ValueError. With a 2-D array of n
+        observations and an array of n actions, an array of n."""
+    def prob(self, obs: ArrayLike, action: Union[int, ArrayLike]) -> Union[float, npt.NDArray[np.float64]]:
+        """π(a|o); batched as log_prob."""
+    @property
+    def parameters(self) -> npt.NDArray[np.float64]:
+        """θ as a float64 array (the layout of get_params); assigning an array replaces it
+        (as set_params, with the same checks)."""
+    @parameters.setter
+    def parameters(self, params: ArrayLike) -> None: ...
     def to_json(self) -> str:
         """The serde form: {"kind": "categorical-mlp", "config": ..., "parameters": ...}."""
 

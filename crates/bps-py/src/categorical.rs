@@ -6,6 +6,7 @@ use ope_policies::{CategoricalMlp, CategoricalMlpConfig, MlpWorkspace};
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
 
+use crate::batch;
 use crate::envs::{float_vector, numpy_array};
 use crate::policies::{activation, check_index, check_network_memory, hidden_sizes, linear_layers};
 use crate::{optional_whole, rust_error, whole};
@@ -20,6 +21,41 @@ pub(crate) struct PyCategoricalMlp {
 }
 
 impl PyCategoricalMlp {
+    /// `map(log π(a|o))` of one (observation, action) or of arrays of them.
+    fn log_probs<'py>(
+        &self,
+        obs: &Bound<'py, PyAny>,
+        action: &Bound<'py, PyAny>,
+        map: fn(f64) -> f64,
+    ) -> PyResult<Bound<'py, PyAny>> {
+        let py = obs.py();
+        let mut workspace = MlpWorkspace::default();
+        if batch::is_batch(obs, 2) || batch::is_batch(action, 1) {
+            let dim = self.inner.observation_dim();
+            let (observations, n) = batch::float_rows(obs, dim, "obs")?;
+            let actions = batch::index_batch(action, self.inner.n_actions(), "action")?;
+            batch::same_length(n, actions.len(), "obs", "action")?;
+            let values = actions
+                .iter()
+                .enumerate()
+                .map(|(i, &a)| {
+                    self.inner
+                        .try_log_prob(&observations[i * dim..(i + 1) * dim], a, &mut workspace)
+                        .map(map)
+                        .map_err(rust_error)
+                })
+                .collect::<PyResult<Vec<f64>>>()?;
+            return batch::array_out(py, values, None);
+        }
+        let o = self.observation(obs)?;
+        let action = check_index(action, self.inner.n_actions(), "action")?;
+        let log_prob = self
+            .inner
+            .try_log_prob(&o, action, &mut workspace)
+            .map_err(rust_error)?;
+        Ok(pyo3::types::PyFloat::new(py, map(log_prob)).into_any())
+    }
+
     fn observation(&self, observation: &Bound<'_, PyAny>) -> PyResult<Vec<f64>> {
         let o = float_vector(observation, "obs")?;
         self.inner.check_observation(&o).map_err(rust_error)?;
@@ -105,8 +141,34 @@ impl PyCategoricalMlp {
         self.inner.set_parameters(&theta).map_err(rust_error)
     }
 
-    /// π(·|o), a NumPy array of n_actions probabilities.
+    /// θ as a flat NumPy array (the layout of `get_params`); assigning one replaces it.
+    #[getter]
+    fn parameters<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyAny>> {
+        batch::array_out(py, self.inner.parameters().to_vec(), None)
+    }
+
+    #[setter(parameters)]
+    fn set_parameters(&mut self, params: &Bound<'_, PyAny>) -> PyResult<()> {
+        self.set_params(params)
+    }
+
+    /// π(·|o), a NumPy array of n_actions probabilities; with a 2-D array of n observations,
+    /// one of shape (n, n_actions).
     fn probs<'py>(&self, py: Python<'py>, obs: &Bound<'py, PyAny>) -> PyResult<Bound<'py, PyAny>> {
+        if batch::is_batch(obs, 2) {
+            let dim = self.inner.observation_dim();
+            let (observations, n) = batch::float_rows(obs, dim, "obs")?;
+            let mut workspace = MlpWorkspace::default();
+            let mut values = Vec::with_capacity(n * self.inner.n_actions());
+            for o in observations.chunks(dim.max(1)).take(n) {
+                values.extend(
+                    self.inner
+                        .probabilities(o, &mut workspace)
+                        .map_err(rust_error)?,
+                );
+            }
+            return batch::array_out(py, values, Some(self.inner.n_actions()));
+        }
         let o = self.observation(obs)?;
         let probabilities = self
             .inner
@@ -115,18 +177,23 @@ impl PyCategoricalMlp {
         numpy_array(py, &probabilities)
     }
 
-    /// log π(a|o).
-    fn log_prob(&self, obs: &Bound<'_, PyAny>, action: &Bound<'_, PyAny>) -> PyResult<f64> {
-        let o = self.observation(obs)?;
-        let action = check_index(action, self.inner.n_actions(), "action")?;
-        self.inner
-            .try_log_prob(&o, action, &mut MlpWorkspace::default())
-            .map_err(rust_error)
+    /// log π(a|o); with a 2-D array of n observations and an array of n actions, a NumPy
+    /// array of n log-probabilities.
+    fn log_prob<'py>(
+        &self,
+        obs: &Bound<'py, PyAny>,
+        action: &Bound<'py, PyAny>,
+    ) -> PyResult<Bound<'py, PyAny>> {
+        self.log_probs(obs, action, |x| x)
     }
 
-    /// π(a|o).
-    fn prob(&self, obs: &Bound<'_, PyAny>, action: &Bound<'_, PyAny>) -> PyResult<f64> {
-        Ok(self.log_prob(obs, action)?.exp())
+    /// π(a|o); batched as `log_prob`.
+    fn prob<'py>(
+        &self,
+        obs: &Bound<'py, PyAny>,
+        action: &Bound<'py, PyAny>,
+    ) -> PyResult<Bound<'py, PyAny>> {
+        self.log_probs(obs, action, f64::exp)
     }
 
     /// The policy as JSON (`{"kind": "categorical-mlp", "config": ..., "parameters": ...}`).

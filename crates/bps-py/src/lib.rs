@@ -11,6 +11,7 @@
 //! exception raised by a Python environment or callback propagates as itself, with its
 //! traceback.
 
+mod batch;
 mod categorical;
 mod columnar;
 mod envs;

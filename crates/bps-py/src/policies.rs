@@ -8,6 +8,7 @@ use pyo3::exceptions::{PyKeyError, PyTypeError, PyValueError};
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
 
+use crate::batch;
 use crate::envs::{float_vector, numpy_array, type_name};
 use crate::{optional_whole, rust_error, whole};
 use ope_core::stats::compact;
@@ -28,6 +29,34 @@ pub(crate) fn check_index(index: &Bound<'_, PyAny>, size: usize, what: &str) -> 
         )));
     }
     Ok(index)
+}
+
+impl PySoftmaxTable {
+    /// One entry of `row(table, s)` at the action, for one (state, action) or for arrays of
+    /// them.
+    fn lookup<'py>(
+        &self,
+        state: &Bound<'py, PyAny>,
+        action: &Bound<'py, PyAny>,
+        row: impl Fn(&SoftmaxTable, usize) -> &[f64],
+    ) -> PyResult<Bound<'py, PyAny>> {
+        let py = state.py();
+        let (n_states, n_actions) = (self.inner.n_states(), self.inner.n_actions());
+        if batch::is_batch(state, 1) || batch::is_batch(action, 1) {
+            let states = batch::index_batch(state, n_states, "state")?;
+            let actions = batch::index_batch(action, n_actions, "action")?;
+            batch::same_length(states.len(), actions.len(), "state", "action")?;
+            let values = states
+                .iter()
+                .zip(&actions)
+                .map(|(&s, &a)| row(&self.inner, s)[a])
+                .collect();
+            return batch::array_out(py, values, None);
+        }
+        let state = check_index(state, n_states, "state")?;
+        let action = check_index(action, n_actions, "action")?;
+        Ok(pyo3::types::PyFloat::new(py, row(&self.inner, state)[action]).into_any())
+    }
 }
 
 #[pymethods]
@@ -85,28 +114,53 @@ impl PySoftmaxTable {
         self.inner.temperature()
     }
 
-    /// π(a|s).
-    fn prob(&self, state: &Bound<'_, PyAny>, action: &Bound<'_, PyAny>) -> PyResult<f64> {
-        let state = check_index(state, self.inner.n_states(), "state")?;
-        let action = check_index(action, self.inner.n_actions(), "action")?;
-        Ok(self.inner.probabilities(state)[action])
+    /// π(a|s); with arrays of states and actions, a NumPy array of π(a_i|s_i).
+    fn prob<'py>(
+        &self,
+        state: &Bound<'py, PyAny>,
+        action: &Bound<'py, PyAny>,
+    ) -> PyResult<Bound<'py, PyAny>> {
+        self.lookup(state, action, |table, s| table.probabilities(s))
     }
 
-    /// log π(a|s).
-    fn log_prob(&self, state: &Bound<'_, PyAny>, action: &Bound<'_, PyAny>) -> PyResult<f64> {
-        let state = check_index(state, self.inner.n_states(), "state")?;
-        let action = check_index(action, self.inner.n_actions(), "action")?;
-        Ok(self.inner.log_probabilities(state)[action])
+    /// log π(a|s); with arrays of states and actions, a NumPy array of log π(a_i|s_i).
+    fn log_prob<'py>(
+        &self,
+        state: &Bound<'py, PyAny>,
+        action: &Bound<'py, PyAny>,
+    ) -> PyResult<Bound<'py, PyAny>> {
+        self.lookup(state, action, |table, s| table.log_probabilities(s))
     }
 
-    /// π(·|s), a NumPy array of n_actions probabilities.
+    /// π(·|s), a NumPy array of n_actions probabilities; with an array of n states, one of
+    /// shape (n, n_actions).
     fn probs<'py>(
         &self,
         py: Python<'py>,
         state: &Bound<'py, PyAny>,
     ) -> PyResult<Bound<'py, PyAny>> {
+        if batch::is_batch(state, 1) {
+            let states = batch::index_batch(state, self.inner.n_states(), "state")?;
+            let values = states
+                .iter()
+                .flat_map(|&s| self.inner.probabilities(s).iter().copied())
+                .collect();
+            return batch::array_out(py, values, Some(self.inner.n_actions()));
+        }
         let state = check_index(state, self.inner.n_states(), "state")?;
         numpy_array(py, self.inner.probabilities(state))
+    }
+
+    /// θ flattened state-major (θ[s·n_actions + a]) as a NumPy array; assigning an array of
+    /// n_states·n_actions logits replaces it (as `set_params`).
+    #[getter]
+    fn parameters<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyAny>> {
+        batch::array_out(py, self.inner.theta().to_vec(), None)
+    }
+
+    #[setter(parameters)]
+    fn set_parameters(&mut self, params: &Bound<'_, PyAny>) -> PyResult<()> {
+        self.set_params(params)
     }
 
     /// θ flattened state-major (θ[s·n_actions + a]), a NumPy array.
@@ -173,6 +227,38 @@ impl PyGaussianMlp {
             )));
         }
         Ok(o)
+    }
+
+    /// `map(log π(a|o))` of one (observation, action) or of 2-D arrays of them.
+    fn log_densities<'py>(
+        &self,
+        obs: &Bound<'py, PyAny>,
+        action: &Bound<'py, PyAny>,
+        map: fn(f64) -> f64,
+    ) -> PyResult<Bound<'py, PyAny>> {
+        let py = obs.py();
+        let mut workspace = MlpWorkspace::default();
+        let mut log_prob = |o: &[f64], a: &[f64]| {
+            Policy::<&[f64], Vec<f64>>::log_prob(&self.inner, &o, &a.to_vec(), &mut workspace)
+        };
+        if batch::is_batch(obs, 2) || batch::is_batch(action, 2) {
+            let (obs_dim, action_dim) = (self.inner.observation_dim(), self.inner.action_dim());
+            let (observations, n) = batch::float_rows(obs, obs_dim, "obs")?;
+            let (actions, m) = batch::float_rows(action, action_dim, "action")?;
+            batch::same_length(n, m, "obs", "action")?;
+            let values = (0..n)
+                .map(|i| {
+                    map(log_prob(
+                        &observations[i * obs_dim..(i + 1) * obs_dim],
+                        &actions[i * action_dim..(i + 1) * action_dim],
+                    ))
+                })
+                .collect();
+            return batch::array_out(py, values, None);
+        }
+        let o = self.observation(obs)?;
+        let a = self.action(action)?;
+        Ok(pyo3::types::PyFloat::new(py, map(log_prob(&o, &a))).into_any())
     }
 
     fn action(&self, action: &Bound<'_, PyAny>) -> PyResult<Vec<f64>> {
@@ -282,8 +368,31 @@ impl PyGaussianMlp {
         self.inner.set_parameters(&theta).map_err(rust_error)
     }
 
-    /// μ(o), a NumPy array of action_dim values.
+    /// θ as a flat NumPy array (the layout of `get_params`); assigning one replaces it.
+    #[getter]
+    fn parameters<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyAny>> {
+        batch::array_out(py, self.inner.parameters().to_vec(), None)
+    }
+
+    #[setter(parameters)]
+    fn set_parameters(&mut self, params: &Bound<'_, PyAny>) -> PyResult<()> {
+        self.set_params(params)
+    }
+
+    /// μ(o), a NumPy array of action_dim values; with a 2-D array of n observations, one of
+    /// shape (n, action_dim).
     fn mean<'py>(&self, py: Python<'py>, obs: &Bound<'py, PyAny>) -> PyResult<Bound<'py, PyAny>> {
+        if batch::is_batch(obs, 2) {
+            let (observations, n) = batch::float_rows(obs, self.inner.observation_dim(), "obs")?;
+            let rows: Vec<&[f64]> = observations
+                .chunks(self.inner.observation_dim().max(1))
+                .take(n)
+                .collect();
+            let mut mean = vec![0.0; n * self.inner.action_dim()];
+            self.inner
+                .mean_batch(&rows, &mut mean, &mut MlpWorkspace::default());
+            return batch::array_out(py, mean, Some(self.inner.action_dim()));
+        }
         let o = self.observation(obs)?;
         let mut mean = vec![0.0; self.inner.action_dim()];
         self.inner
@@ -291,21 +400,23 @@ impl PyGaussianMlp {
         numpy_array(py, &mean)
     }
 
-    /// log π(a|o), the log-density Σ_j [−½((a_j − μ_j)/σ_j)² − log σ_j − ½ ln 2π].
-    fn log_prob(&self, obs: &Bound<'_, PyAny>, action: &Bound<'_, PyAny>) -> PyResult<f64> {
-        let o = self.observation(obs)?;
-        let a = self.action(action)?;
-        Ok(Policy::<Vec<f64>, Vec<f64>>::log_prob(
-            &self.inner,
-            &o,
-            &a,
-            &mut MlpWorkspace::default(),
-        ))
+    /// log π(a|o), the log-density Σ_j [−½((a_j − μ_j)/σ_j)² − log σ_j − ½ ln 2π]; with 2-D
+    /// arrays of n observations and n actions, a NumPy array of n log-densities.
+    fn log_prob<'py>(
+        &self,
+        obs: &Bound<'py, PyAny>,
+        action: &Bound<'py, PyAny>,
+    ) -> PyResult<Bound<'py, PyAny>> {
+        self.log_densities(obs, action, |x| x)
     }
 
-    /// π(a|o), the density exp(log_prob).
-    fn prob(&self, obs: &Bound<'_, PyAny>, action: &Bound<'_, PyAny>) -> PyResult<f64> {
-        Ok(self.log_prob(obs, action)?.exp())
+    /// π(a|o), the density exp(log_prob); batched as `log_prob`.
+    fn prob<'py>(
+        &self,
+        obs: &Bound<'py, PyAny>,
+        action: &Bound<'py, PyAny>,
+    ) -> PyResult<Bound<'py, PyAny>> {
+        self.log_densities(obs, action, f64::exp)
     }
 
     fn __repr__(&self) -> String {
