@@ -69,6 +69,7 @@ fn bench_domain<E, P>(
         seed: SEED,
         collector: Collector::new(bps::collect::DEFAULT_N_CHUNKS),
         batch: Batch::new(),
+        logged: None,
     };
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(1)

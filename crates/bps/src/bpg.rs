@@ -271,6 +271,7 @@ where
                     n_trajectories: context.batch_size,
                     seed: context.seed,
                     stream: &[stream::BATCH, iteration as u64],
+                    logged: context.logged,
                 };
                 context.collector.collect_with_gradient(
                     spec,

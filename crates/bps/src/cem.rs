@@ -170,6 +170,7 @@ where
                 n_trajectories: self.config.scoring_trajectories,
                 seed: context.seed,
                 stream: &[stream::CEM_SCORE, iteration as u64],
+                logged: None,
             };
             let score = match context.collector.collect(spec, scoring) {
                 Ok(()) => {

@@ -42,6 +42,46 @@ pub enum Error {
         reason: String,
     },
 
+    /// A told trajectory was not logged under the behavior policy handed out
+    /// ([`crate::ask_tell`]): its logged log-probability differs from the behavior's by more
+    /// than [`crate::ask_tell::LOG_PROB_TOLERANCE`].
+    #[error(
+        "trajectory {trajectory}, step {step}: the logged behavior log-probability {logged} is \
+         not the handed-out behavior's {expected} (was the batch run with another policy?)"
+    )]
+    BehaviorMismatch {
+        /// The trajectory's index in the batch, from 0.
+        trajectory: usize,
+        /// The step within it, from 0.
+        step: usize,
+        /// The logged `behavior_log_prob`.
+        logged: f64,
+        /// log πb(A|S) of the behavior handed out.
+        expected: f64,
+    },
+
+    /// A told trajectory cannot be used ([`crate::ask_tell`]): a non-finite reward, a state or
+    /// action outside the policy's spaces, more steps than the horizon.
+    #[error("trajectory {trajectory}, step {step}: {reason}")]
+    InvalidBatch {
+        /// The trajectory's index in the batch, from 0.
+        trajectory: usize,
+        /// The step within it, from 0.
+        step: usize,
+        /// What is wrong.
+        reason: String,
+    },
+
+    /// A batch was refused as a whole ([`crate::ask_tell`]): empty, told before, of a size
+    /// the method does not accept.
+    #[error("batch refused: {0}")]
+    BatchRefused(String),
+
+    /// A saved ask/tell state could not be read: not JSON, truncated, a checksum that does not
+    /// match, another format version, or contents that do not fit together.
+    #[error("saved search state: {0}")]
+    State(String),
+
     /// The doubly robust model rejected data or could not be refitted (`ope-models`).
     #[error("DR model: {0}")]
     Model(#[from] ope_models::Error),

@@ -10,7 +10,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::collect::{Batch, Collector, DEFAULT_N_CHUNKS};
 use crate::diagnostics::{CollapseCriteria, Diagnostics, WeightSummary};
-use crate::method::{BehaviorSearch, Context, Update};
+use crate::method::{BehaviorSearch, Context, IterationOutcome, Update};
 use crate::stopping::{Decision, StoppingRule};
 use crate::{Error, Result};
 
@@ -50,6 +50,9 @@ pub enum Termination {
         /// The error.
         message: String,
     },
+    /// The run has not ended: an ask/tell search ([`crate::ask_tell`]) goes on as long as its
+    /// user tells it batches.
+    Open,
 }
 
 impl Termination {
@@ -61,6 +64,7 @@ impl Termination {
             Termination::VarianceStalled => "variance_stalled",
             Termination::Interrupted => "interrupted",
             Termination::NumericalOverflow { .. } => "numerical_overflow",
+            Termination::Open => "open",
         }
     }
 }
@@ -77,6 +81,7 @@ impl std::fmt::Display for Termination {
             Termination::NumericalOverflow { iteration, message } => {
                 write!(f, "iteration {iteration}: {message}; the batch was dropped")
             }
+            Termination::Open => write!(f, "open: waiting for the next batch"),
         }
     }
 }
@@ -260,8 +265,8 @@ where
 }
 
 /// The running totals of a run.
-#[derive(Default)]
-struct Totals {
+#[derive(Default, Clone)]
+pub(crate) struct Totals {
     running: RunningMoments,
     n_steps: usize,
     n_extra_trajectories: usize,
@@ -270,6 +275,77 @@ struct Totals {
     values: BatchedValues,
     /// The log-weight of every counted trajectory, for the Pareto k̂.
     log_weights: Vec<f64>,
+}
+
+impl Totals {
+    /// The log-weight of every counted trajectory so far.
+    pub(crate) fn log_weights(&self) -> &[f64] {
+        &self.log_weights
+    }
+
+    /// Every counted value so far, batch by batch.
+    pub(crate) fn values(&self) -> &BatchedValues {
+        &self.values
+    }
+
+    /// Adds an iteration's outcome to the totals and turns it into its record; `data` is the
+    /// batch's estimator inputs. The totals are unchanged when it fails.
+    pub(crate) fn record(
+        &mut self,
+        iteration: usize,
+        outcome: IterationOutcome,
+        data: &ope_core::OffPolicyData,
+    ) -> Result<IterationRecord> {
+        let k = outcome.values.len();
+        let batch_sum: f64 = outcome.values.iter().sum();
+        let batch_sum_sq: f64 = outcome.values.iter().map(|v| v * v).sum();
+        let mut squares = ope_core::stats::RunningMoments::default();
+        for &v in &outcome.values {
+            squares.push(v * v);
+        }
+        let uncentered_variance_std_error = squares.std_error().unwrap_or(0.0);
+        if !(batch_sum.is_finite() && batch_sum_sq.is_finite()) {
+            return Err(ope_core::Error::NonFinite {
+                what: "sum of squared estimates of the batch",
+                value: batch_sum_sq,
+                trajectory: 0,
+                step: 0,
+            }
+            .into());
+        }
+        for &v in &outcome.values {
+            self.running.push(v);
+        }
+        self.values.push_batch(&outcome.values);
+        self.log_weights.extend(data.trajectories().map(log_weight));
+        self.n_steps += outcome.n_steps;
+        self.n_extra_trajectories += outcome.n_extra_trajectories;
+        self.n_extra_steps += outcome.n_extra_steps;
+        let weights = WeightSummary::of(data);
+        Ok(IterationRecord {
+            iteration,
+            n_trajectories: self.running.count() as usize,
+            n_steps: self.n_steps,
+            n_extra_trajectories: self.n_extra_trajectories,
+            n_extra_steps: self.n_extra_steps,
+            batch_mean: batch_sum / k as f64,
+            estimate: self.running.mean(),
+            std_error: self.running.std_error().unwrap_or(0.0),
+            uncentered_variance: batch_sum_sq / k as f64,
+            uncentered_variance_std_error,
+            gradient_norm: outcome.gradient_norm,
+            kl_divergence: outcome.kl_divergence,
+            update: outcome.update,
+            kl_step: outcome.step.and_then(|s| s.kl),
+            trust_radius: outcome.step.and_then(|s| s.radius),
+            effective_sample_size: weights.effective_sample_size,
+            max_weight_share: weights.max_weight_share,
+            model_r_squared: outcome.model.as_ref().and_then(|m| m.held_out_r_squared),
+            model_refit_failure: outcome.model.and_then(|m| m.refit_failure),
+            mean_weight: weights.mean_weight,
+            mean_weight_std_error: weights.mean_weight_std_error,
+        })
+    }
 }
 
 impl<'a, E, P, M> Executor<'a, E, P, M>
@@ -358,6 +434,7 @@ where
             seed: self.problem.seed,
             collector: Collector::new(DEFAULT_N_CHUNKS),
             batch: Batch::new(),
+            logged: None,
         };
         let mut totals = Totals::default();
         // Reserved up to a bound: a huge iteration limit must not allocate before it runs.
@@ -416,57 +493,7 @@ where
         totals: &mut Totals,
     ) -> Result<IterationRecord> {
         let outcome = self.method.iterate(context, iteration)?;
-        let k = outcome.values.len();
-        let batch_sum: f64 = outcome.values.iter().sum();
-        let batch_sum_sq: f64 = outcome.values.iter().map(|v| v * v).sum();
-        let mut squares = ope_core::stats::RunningMoments::default();
-        for &v in &outcome.values {
-            squares.push(v * v);
-        }
-        let uncentered_variance_std_error = squares.std_error().unwrap_or(0.0);
-        if !(batch_sum.is_finite() && batch_sum_sq.is_finite()) {
-            return Err(ope_core::Error::NonFinite {
-                what: "sum of squared estimates of the batch",
-                value: batch_sum_sq,
-                trajectory: 0,
-                step: 0,
-            }
-            .into());
-        }
-        for &v in &outcome.values {
-            totals.running.push(v);
-        }
-        totals.values.push_batch(&outcome.values);
-        totals
-            .log_weights
-            .extend(context.batch.data.trajectories().map(log_weight));
-        totals.n_steps += outcome.n_steps;
-        totals.n_extra_trajectories += outcome.n_extra_trajectories;
-        totals.n_extra_steps += outcome.n_extra_steps;
-        let weights = WeightSummary::of(&context.batch.data);
-        Ok(IterationRecord {
-            iteration,
-            n_trajectories: totals.running.count() as usize,
-            n_steps: totals.n_steps,
-            n_extra_trajectories: totals.n_extra_trajectories,
-            n_extra_steps: totals.n_extra_steps,
-            batch_mean: batch_sum / k as f64,
-            estimate: totals.running.mean(),
-            std_error: totals.running.std_error().unwrap_or(0.0),
-            uncentered_variance: batch_sum_sq / k as f64,
-            uncentered_variance_std_error,
-            gradient_norm: outcome.gradient_norm,
-            kl_divergence: outcome.kl_divergence,
-            update: outcome.update,
-            kl_step: outcome.step.and_then(|s| s.kl),
-            trust_radius: outcome.step.and_then(|s| s.radius),
-            effective_sample_size: weights.effective_sample_size,
-            max_weight_share: weights.max_weight_share,
-            model_r_squared: outcome.model.as_ref().and_then(|m| m.held_out_r_squared),
-            model_refit_failure: outcome.model.and_then(|m| m.refit_failure),
-            mean_weight: weights.mean_weight,
-            mean_weight_std_error: weights.mean_weight_std_error,
-        })
+        totals.record(iteration, outcome, &context.batch.data)
     }
 
     /// Consults the stopping rules after an iteration; returns the termination if one ends

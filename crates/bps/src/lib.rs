@@ -9,6 +9,8 @@
 //!   and [`Observer`]s, and returns a [`RunReport`] with one [`IterationRecord`] per iteration.
 //! - Methods: [`Bpg`] (IS, PDIS or DR), [`OnPolicy`] (Monte Carlo, on-policy DR) and
 //!   [`OracleCem`].
+//! - [`AskTell`] ([`ask_tell`]): the same methods driven from outside, for batches run in the
+//!   user's own system: `behavior()` to run, `tell(batch)`, `estimate()`, `save`/`load`.
 //! - [`collect`]: reproducible parallel collection; trajectory j of iteration i draws from its
 //!   own generator, so results do not depend on the number of threads.
 //! - [`exact`]: on tabular domains, the exact MSE of any behavior policy (stationary or
@@ -42,6 +44,7 @@
 //! # Ok::<(), Box<dyn std::error::Error>>(())
 //! ```
 
+pub mod ask_tell;
 pub mod bpg;
 pub mod cem;
 pub mod collect;
@@ -56,6 +59,7 @@ pub mod stopping;
 pub mod unbiasedness;
 pub mod update;
 
+pub use ask_tell::{AskTell, LoggedSystem, SearchEstimate, SearchMethod};
 pub use bpg::{BaselineRule, Bpg, BpgConfig, BpgEstimator, OnPolicy};
 pub use cem::{OracleCem, OracleCemConfig};
 pub use design_method::{

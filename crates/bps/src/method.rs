@@ -2,7 +2,7 @@
 //! of argmin's solvers: a method advances one iteration at a time, and the executor owns the
 //! loop, the stopping rules, the observers and the accounting.
 
-use ope_core::{DifferentiablePolicy, Environment, ValueModel};
+use ope_core::{DifferentiablePolicy, Environment, Trajectory, ValueModel};
 use serde::{Deserialize, Serialize};
 
 use crate::Result;
@@ -23,6 +23,9 @@ pub struct Context<'a, E: Environment, P: DifferentiablePolicy<E::Observation, E
     pub collector: Collector<E, P>,
     /// The last batch collected.
     pub batch: Batch<E::Observation, E::Action>,
+    /// A batch already run, that the next collection takes instead of rolling one out
+    /// ([`BatchSpec::logged`]); `None` for in-process runs.
+    pub logged: Option<&'a [Trajectory<E::Observation, E::Action>]>,
 }
 
 /// Seed streams: the first coordinate of every generator path, so that no two uses of the
@@ -71,6 +74,7 @@ where
             n_trajectories: self.batch_size,
             seed: self.seed,
             stream: &[stream::BATCH, iteration as u64],
+            logged: self.logged,
         };
         self.collector.collect(spec, &mut self.batch)
     }

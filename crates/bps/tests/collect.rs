@@ -132,6 +132,7 @@ fn collect(behavior: &LogTable, evaluation: &LogTable, on_overflow: OnOverflow) 
         n_trajectories: K,
         seed: 3,
         stream: &[0, 0],
+        logged: None,
     };
     let request = GradientRequest {
         estimator: &ImportanceSampling,

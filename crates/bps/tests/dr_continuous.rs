@@ -125,6 +125,7 @@ fn collect(
         n_trajectories: n,
         seed: SEED,
         stream: &[0, 0],
+        logged: None,
     };
     Collector::new(4).collect(spec, &mut batch).unwrap();
     batch
@@ -266,6 +267,7 @@ fn on_policy_dr_uses_a_model_fitted_on_earlier_batches_only() {
             n_trajectories: k,
             seed,
             stream: &[0, i],
+            logged: None,
         };
         Collector::new(8).collect(spec, &mut batch).unwrap();
         batch
@@ -572,6 +574,7 @@ fn the_collectors_dr_gradient_with_the_action_value_model_is_lemma_1s() {
                 n_trajectories: k,
                 seed: SEED,
                 stream: &[5, i],
+                logged: None,
             };
             let request = GradientRequest {
                 estimator: &DoublyRobust,
@@ -630,6 +633,7 @@ fn each_batch_records_the_held_out_r_squared_of_the_earlier_batches_model() {
             n_trajectories: k,
             seed,
             stream: &[0, i],
+            logged: None,
         };
         Collector::new(8).collect(spec, &mut batch).unwrap();
         batch
@@ -756,6 +760,7 @@ fn a_failed_refit_keeps_the_last_good_model_with_a_warning() {
             n_trajectories: k,
             seed,
             stream: &[0, i],
+            logged: None,
         };
         Collector::new(8).collect(spec, &mut batch).unwrap();
         batch

@@ -91,6 +91,7 @@ fn batch<E: Environment<Observation = usize, Action = usize>>(
         n_trajectories: 23,
         seed: 7,
         stream: &[1],
+        logged: None,
     };
     collector.collect(spec, &mut batch).unwrap();
     batch

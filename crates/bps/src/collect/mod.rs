@@ -80,6 +80,15 @@ pub struct BatchSpec<'a, E: Environment, P> {
     pub seed: u64,
     /// The generator path of the batch: trajectory j uses `[stream.., j]`.
     pub stream: &'a [u64],
+    /// Trajectories already run, to take the batch from instead of sampling and stepping
+    /// `environment` (ask/tell, [`crate::ask_tell`]): `None` rolls out as usual. A logged batch
+    /// is reduced exactly as a rolled-out one: the same chunks, the same lock-step row order (a
+    /// trajectory leaves the active positions after its last step, as a terminated one does),
+    /// so the same batched policy calls run on the same rows; each step's logged
+    /// `behavior_log_prob` is what the estimators read, after it has been checked against
+    /// `behavior` ([`crate::Error::BehaviorMismatch`]). It must hold `n_trajectories`
+    /// trajectories of at most the horizon's steps.
+    pub logged: Option<&'a [Trajectory<E::Observation, E::Action>]>,
 }
 
 /// The start-state control variate of DR (SPEC §3.12): the leading term v̂(S₀) of trajectory
@@ -212,6 +221,9 @@ where
         batch: &mut Batch<E::Observation, E::Action>,
         request: Option<GradientRequest<'_>>,
     ) -> Result<()> {
+        if let Some(logged) = spec.logged {
+            check_logged_shape(logged, spec.n_trajectories, spec.environment.horizon())?;
+        }
         let chunk_size = self.chunk_size(spec.n_trajectories);
         let n_chunks = self.n_chunks_of(spec.n_trajectories);
         while self.chunks.len() < n_chunks {
@@ -284,4 +296,33 @@ where
         }
         Ok(())
     }
+}
+
+/// Refuses a logged batch of the wrong size or with a trajectory longer than the horizon,
+/// before any chunk indexes into it.
+fn check_logged_shape<O, A>(
+    logged: &[Trajectory<O, A>],
+    n_trajectories: usize,
+    horizon: usize,
+) -> Result<()> {
+    if logged.len() != n_trajectories {
+        return Err(crate::Error::InvalidConfig {
+            name: "logged",
+            reason: format!(
+                "the batch is of {n_trajectories} trajectories, {} were given",
+                logged.len()
+            ),
+        });
+    }
+    if let Some(j) = logged.iter().position(|h| h.len() > horizon) {
+        return Err(crate::Error::InvalidBatch {
+            trajectory: j,
+            step: horizon,
+            reason: format!(
+                "it has {} steps, more than the horizon of {horizon}",
+                logged[j].len()
+            ),
+        });
+    }
+    Ok(())
 }

@@ -189,6 +189,7 @@ mod tests {
             n_trajectories: 7,
             seed: 5,
             stream: &[9],
+            logged: None,
         };
         collector.collect(spec, &mut batch).unwrap();
         let all = all_observations(&batch);
@@ -220,6 +221,7 @@ mod tests {
             n_trajectories: 3,
             seed: 1,
             stream: &[],
+            logged: None,
         };
         collector.collect(spec, &mut batch).unwrap();
         let all = all_observations(&batch);

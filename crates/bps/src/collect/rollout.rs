@@ -130,6 +130,9 @@ where
     P: DifferentiablePolicy<E::Observation, E::Action>,
 {
     roll_out(spec, first_index, chunk, trajectories)?;
+    if spec.logged.is_some() {
+        check_logged_behavior(spec.behavior, first_index, chunk, trajectories)?;
+    }
     // The roll-out stored the behavior policy's log-probabilities; πe's replace them unless
     // they are the same.
     if !same_distribution {
@@ -168,7 +171,11 @@ where
     behavior.start_recording(&mut chunk.behavior_workspace);
     let width = spec.environment.episodes_per_call();
     let lock_step = behavior.prefers_batches() || width.is_some();
-    let rolled_out = if lock_step {
+    let rolled_out = if let Some(logged) = spec.logged {
+        let group = lock_step.then(|| width.unwrap_or(trajectories.len()).max(1));
+        replay(logged, group, first_index, chunk, trajectories);
+        Ok(())
+    } else if lock_step {
         let group = width.unwrap_or(trajectories.len()).max(1);
         (0..trajectories.len())
             .step_by(group)
@@ -327,6 +334,129 @@ fn trajectory_rng(seed: u64, path: &mut [u64], index: usize) -> SeedRng {
     let last = path.len() - 1;
     path[last] = index as u64;
     rng_for(seed, path)
+}
+
+/// Takes the chunk's trajectories from `logged` (from index `first_index`) and records their
+/// steps as rows in the order a roll-out would have sampled them: trajectory by trajectory
+/// when `group` is `None`, otherwise in lock-step groups of `group` trajectories, time step by
+/// time step, a trajectory leaving the active positions after its last step exactly as a
+/// terminated one does in [`step_active`] (the last active one moves into its place). A
+/// roll-out that reached the horizon keeps its trajectories in place, but no row follows, so
+/// the order of the rows is the same.
+fn replay<E: Environment, W>(
+    logged: &[Trajectory<E::Observation, E::Action>],
+    group: Option<usize>,
+    first_index: usize,
+    chunk: &mut Chunk<E, W>,
+    trajectories: &mut [Trajectory<E::Observation, E::Action>],
+) {
+    for (c, trajectory) in trajectories.iter_mut().enumerate() {
+        trajectory.clone_from(&logged[first_index + c]);
+    }
+    let Some(group) = group else {
+        for (c, trajectory) in trajectories.iter().enumerate() {
+            for step in &trajectory.steps {
+                push_row(chunk, step, c);
+            }
+        }
+        return;
+    };
+    for start in (0..trajectories.len()).step_by(group) {
+        let range = start..(start + group).min(trajectories.len());
+        chunk.slots.clear();
+        chunk.slots.extend(range.clone());
+        let mut n_active = range.len();
+        // An episode that began in a terminal state has no step to sample.
+        remove_finished(chunk, trajectories, &mut n_active, 0);
+        let mut t = 0;
+        while n_active > 0 {
+            for p in 0..n_active {
+                let c = chunk.slots[p];
+                push_row(chunk, &trajectories[c].steps[t], c);
+            }
+            t += 1;
+            remove_finished(chunk, trajectories, &mut n_active, t);
+        }
+    }
+}
+
+/// Moves every active trajectory of `t` steps out of the active positions, in the order of
+/// [`step_active`].
+fn remove_finished<E: Environment, W>(
+    chunk: &mut Chunk<E, W>,
+    trajectories: &[Trajectory<E::Observation, E::Action>],
+    n_active: &mut usize,
+    t: usize,
+) {
+    let mut p = 0;
+    while p < *n_active {
+        if trajectories[chunk.slots[p]].len() == t {
+            *n_active -= 1;
+            chunk.slots.swap(p, *n_active);
+        } else {
+            p += 1;
+        }
+    }
+}
+
+/// Records one logged step as the next row of the chunk.
+fn push_row<E: Environment, W>(
+    chunk: &mut Chunk<E, W>,
+    step: &Step<E::Observation, E::Action>,
+    c: usize,
+) {
+    chunk.row_observations.push(step.observation.clone());
+    chunk.row_actions.push(step.action.clone());
+    chunk.row_trajectories.push(c);
+    chunk.row_target_log_probs.push(step.behavior_log_prob);
+}
+
+/// Whether a logged log-probability is the behavior's: within [`LOG_PROB_TOLERANCE`] of it,
+/// relative to its size (absolute below 1).
+///
+/// [`LOG_PROB_TOLERANCE`]: crate::ask_tell::LOG_PROB_TOLERANCE
+pub(crate) fn log_probs_agree(logged: f64, expected: f64) -> bool {
+    logged.is_finite()
+        && expected.is_finite()
+        && (logged - expected).abs()
+            <= crate::ask_tell::LOG_PROB_TOLERANCE * expected.abs().max(1.0)
+}
+
+/// Checks every logged step's `behavior_log_prob` against the behavior policy's, in one
+/// batched call over the chunk's rows; the first disagreement in trajectory order is the error.
+fn check_logged_behavior<E, P>(
+    behavior: &P,
+    first_index: usize,
+    chunk: &mut Chunk<E, P::Workspace>,
+    trajectories: &[Trajectory<E::Observation, E::Action>],
+) -> Result<()>
+where
+    E: Environment,
+    P: Policy<E::Observation, E::Action>,
+{
+    chunk.log_probs.resize(chunk.n_rows(), 0.0);
+    behavior.log_prob_batch(
+        &chunk.row_observations,
+        &chunk.row_actions,
+        &mut chunk.log_probs,
+        &mut chunk.behavior_workspace,
+    );
+    let mut offset = 0;
+    for (c, trajectory) in trajectories.iter().enumerate() {
+        for (t, step) in trajectory.steps.iter().enumerate() {
+            let expected = chunk.log_probs[chunk.row(offset + t)];
+            if !log_probs_agree(step.behavior_log_prob, expected) {
+                return Err(Error::BehaviorMismatch {
+                    trajectory: first_index + c,
+                    step: t,
+                    logged: step.behavior_log_prob,
+                    expected,
+                });
+            }
+        }
+        offset += trajectory.len();
+    }
+    Ok(())
 }
 
 /// Rolls out the trajectories of one chunk one after the other, for policies that gain nothing
