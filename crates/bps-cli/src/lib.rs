@@ -15,6 +15,7 @@
 //!   their evaluation, exact or by Monte Carlo; [`shipped`]: the evaluation policies, embedded.
 //! - [`tabular`]: the tabular problems of the exact commands (`--domain` or `--mdp FILE`) and
 //!   the policies that fit them.
+//! - [`ask_tell`]: `bps ask` and `bps tell`, a search whose batches run in the user's system.
 //! - [`report`]: prints an error as one line, each cause once.
 
 /// `println!` that returns a [`output::StdoutError`] instead of panicking when standard output
@@ -30,6 +31,7 @@ macro_rules! outln {
 }
 
 pub mod args;
+pub mod ask_tell;
 pub mod bpg;
 pub mod design;
 pub mod domains;
@@ -62,6 +64,12 @@ pub enum Command {
     Design(design::Args),
     /// One behavior policy search run (BPG, PDIS-BPG, DR-BPG, Oracle-CEM or MC).
     Bpg(bpg::Args),
+    /// Ask/tell, step 1: write the behavior policy to run next in your own system (--init
+    /// creates the search's state file).
+    Ask(ask_tell::AskArgs),
+    /// Ask/tell, step 2: tell the search the batch you ran (JSON Lines) and print the
+    /// estimate so far.
+    Tell(ask_tell::TellArgs),
 }
 
 impl Command {
@@ -74,6 +82,8 @@ impl Command {
             Self::BestBehavior(args) => exact_mse::best(args),
             Self::Design(args) => design::run(args),
             Self::Bpg(args) => bpg::run(args),
+            Self::Ask(args) => ask_tell::ask(args),
+            Self::Tell(args) => ask_tell::tell(args),
         }
     }
 }

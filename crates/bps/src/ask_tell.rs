@@ -640,39 +640,10 @@ where
     /// [`Error::State`] for a file that is not a state, is truncated, is of another version or
     /// whose checksum does not match; any error of [`AskTell::new`] or [`AskTell::tell`] for
     /// contents that do not fit together.
-    pub fn load(mut reader: impl Read, environment: E) -> Result<Self> {
-        let mut text = String::new();
-        reader
-            .read_to_string(&mut text)
-            .map_err(|e| Error::State(format!("cannot read the state: {e}")))?;
-        let file: StateFile = serde_json::from_str(&text).map_err(|e| {
-            Error::State(format!(
-                "not a saved search (truncated or corrupt JSON?): {e}"
-            ))
-        })?;
-        if file.format != STATE_FORMAT {
-            return Err(Error::State(format!(
-                "format {:?} is not {STATE_FORMAT:?}",
-                file.format
-            )));
-        }
-        if file.version != STATE_VERSION {
-            return Err(Error::State(format!(
-                "format version {} is not this version's {STATE_VERSION}",
-                file.version
-            )));
-        }
-        let computed = crc32fast::hash(file.payload.as_bytes());
-        if computed != file.crc32 {
-            return Err(Error::State(format!(
-                "checksum mismatch (the file records CRC-32 {:#010x}, its payload has {computed:#010x}): \
-                 the file was changed or damaged",
-                file.crc32
-            )));
-        }
-        let payload: OwnedPayload<E::Observation, E::Action, P> =
-            serde_json::from_str(&file.payload)
-                .map_err(|e| Error::State(format!("the payload does not parse: {e}")))?;
+    pub fn load(reader: impl Read, environment: E) -> Result<Self> {
+        let text = read_payload(reader)?;
+        let payload: OwnedPayload<E::Observation, E::Action, P> = serde_json::from_str(&text)
+            .map_err(|e| Error::State(format!("the payload does not parse: {e}")))?;
         let mut search = Self::new(
             environment,
             payload.evaluation_policy,
@@ -688,6 +659,56 @@ where
         }
         Ok(search)
     }
+}
+
+/// The metadata of a saved state ([`AskTell::with_metadata`]), after the same checks of the
+/// format, version and checksum as [`AskTell::load`]: what a caller reads to know which
+/// environment and policy types to load it with.
+///
+/// # Errors
+/// As [`AskTell::load`]'s [`Error::State`].
+pub fn saved_metadata(reader: impl Read) -> Result<serde_json::Value> {
+    let payload = read_payload(reader)?;
+    let mut value: serde_json::Value = serde_json::from_str(&payload)
+        .map_err(|e| Error::State(format!("the payload does not parse: {e}")))?;
+    Ok(value
+        .get_mut("metadata")
+        .map(serde_json::Value::take)
+        .unwrap_or_default())
+}
+
+/// The payload of a saved state, its format, version and checksum checked.
+fn read_payload(mut reader: impl Read) -> Result<String> {
+    let mut text = String::new();
+    reader
+        .read_to_string(&mut text)
+        .map_err(|e| Error::State(format!("cannot read the state: {e}")))?;
+    let file: StateFile = serde_json::from_str(&text).map_err(|e| {
+        Error::State(format!(
+            "not a saved search (truncated or corrupt JSON?): {e}"
+        ))
+    })?;
+    if file.format != STATE_FORMAT {
+        return Err(Error::State(format!(
+            "format {:?} is not {STATE_FORMAT:?}",
+            file.format
+        )));
+    }
+    if file.version != STATE_VERSION {
+        return Err(Error::State(format!(
+            "format version {} is not this version's {STATE_VERSION}",
+            file.version
+        )));
+    }
+    let computed = crc32fast::hash(file.payload.as_bytes());
+    if computed != file.crc32 {
+        return Err(Error::State(format!(
+            "checksum mismatch (the file records CRC-32 {:#010x}, its payload has \
+             {computed:#010x}): the file was changed or damaged",
+            file.crc32
+        )));
+    }
+    Ok(file.payload)
 }
 
 impl<E, P> Progress<E, P>

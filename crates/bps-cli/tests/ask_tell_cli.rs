@@ -1,0 +1,241 @@
+//! `bps ask` and `bps tell` round-trip a search through files: the test is the user's system
+//! (it samples each batch with the behavior file `bps ask` wrote), and the estimate and the
+//! final behavior are those of the in-process `bps::AskTell` told the same trajectories.
+
+use std::path::Path;
+use std::process::{Command, Output, Stdio};
+
+use bps::ask_tell::{AskTell, SearchMethod};
+use bps::{BpgConfig, BpgEstimator};
+use bps_cli::domains::{Domain, DomainPolicy, ShippedPolicies, resolve_policy};
+use ope_core::seeding::rng_for;
+use ope_core::{Dataset, DifferentiablePolicy, Policy, Trajectory, rollout};
+use ope_data::LoggedData;
+use ope_envs::Gridworld;
+use ope_policies::SoftmaxTable;
+
+fn run(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_bps"))
+        .args(args)
+        .stdin(Stdio::null())
+        .output()
+        .unwrap()
+}
+
+fn ok(args: &[&str]) -> String {
+    let output = run(args);
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(output.status.success(), "{args:?}: {stderr}");
+    String::from_utf8(output.stdout).unwrap()
+}
+
+/// The stderr of a command that fails with status 1.
+fn refused(args: &[&str]) -> String {
+    let output = run(args);
+    let stderr = String::from_utf8_lossy(&output.stderr).into_owned();
+    assert_eq!(output.status.code(), Some(1), "{args:?}: {stderr}");
+    assert!(!stderr.contains("panicked"), "{stderr}");
+    stderr
+}
+
+fn pi1() -> SoftmaxTable {
+    match resolve_policy(Domain::Gridworld, "pi1", ShippedPolicies::Embedded).unwrap() {
+        DomainPolicy::Table(table) => table,
+        DomainPolicy::Gaussian(_) => unreachable!(),
+    }
+}
+
+/// The user's system: 20 gridworld episodes of `behavior`, from the test's own generator.
+fn run_batch(behavior: &SoftmaxTable, batch: u64) -> Vec<Trajectory<usize, usize>> {
+    let gridworld = Gridworld::deterministic();
+    let mut workspace = behavior.workspace();
+    (0..20)
+        .map(|j| {
+            rollout(
+                &gridworld,
+                behavior,
+                &mut rng_for(1234, &[batch, j]),
+                &mut workspace,
+            )
+            .unwrap()
+        })
+        .collect()
+}
+
+fn write_jsonl(path: &Path, trajectories: &[Trajectory<usize, usize>]) {
+    let dataset: Dataset<usize, usize> = trajectories.iter().cloned().collect();
+    LoggedData::from_dataset(&dataset, &pi1())
+        .unwrap()
+        .save(path)
+        .unwrap();
+}
+
+fn read_behavior(path: &Path) -> SoftmaxTable {
+    SoftmaxTable::from_json(&std::fs::read_to_string(path).unwrap()).unwrap()
+}
+
+#[test]
+fn ask_and_tell_round_trip_a_search_through_files_with_the_in_process_estimate() {
+    let dir = tempfile::tempdir().unwrap();
+    let at = |name: &str| dir.path().join(name).to_str().unwrap().to_string();
+    let state = at("search.json");
+    ok(&[
+        "ask",
+        "--init",
+        "--state",
+        &state,
+        "--domain",
+        "gridworld",
+        "--policy",
+        "pi1",
+        "--method",
+        "bpg",
+        "--batch",
+        "20",
+        "--seed",
+        "4",
+        "--out",
+        &at("behavior-0.json"),
+    ]);
+    let method = SearchMethod::Bpg(BpgConfig {
+        estimator: BpgEstimator::Is,
+        update: bps_cli::search::default_update(Domain::Gridworld),
+        ..BpgConfig::default()
+    });
+    let mut in_process = AskTell::new(Gridworld::deterministic(), pi1(), method, 20, 4).unwrap();
+    let mut told = String::new();
+    for i in 0..3u64 {
+        let behavior = read_behavior(Path::new(&at(&format!("behavior-{i}.json"))));
+        assert_eq!(
+            behavior.parameters(),
+            in_process.behavior().parameters(),
+            "batch {i}"
+        );
+        let batch = run_batch(&behavior, i);
+        let data = at(&format!("batch-{i}.jsonl"));
+        write_jsonl(Path::new(&data), &batch);
+        told = ok(&["tell", "--state", &state, "--data", &data, "--json"]);
+        in_process.tell(batch).unwrap();
+        ok(&[
+            "ask",
+            "--state",
+            &state,
+            "--out",
+            &at(&format!("behavior-{}.json", i + 1)),
+        ]);
+    }
+    let json: serde_json::Value = serde_json::from_str(&told).unwrap();
+    let estimate = in_process.estimate().unwrap();
+    assert_eq!(
+        json["estimate"].as_f64().unwrap().to_bits(),
+        estimate.estimate.to_bits()
+    );
+    assert_eq!(
+        json["ci95"][0].as_f64().unwrap().to_bits(),
+        estimate.ci95[0].to_bits()
+    );
+    assert_eq!(
+        json["ci95"][1].as_f64().unwrap().to_bits(),
+        estimate.ci95[1].to_bits()
+    );
+    assert_eq!(json["n_trajectories"], 60);
+    assert_eq!(json["termination"], "open");
+    assert_eq!(json["iterations"].as_array().unwrap().len(), 3);
+    // The behavior it ended with, bit for bit, and it moved away from πe.
+    let last = read_behavior(Path::new(&at("behavior-3.json")));
+    let bits = |p: &SoftmaxTable| {
+        p.parameters()
+            .iter()
+            .map(|x| x.to_bits())
+            .collect::<Vec<_>>()
+    };
+    assert_eq!(bits(&last), bits(in_process.behavior()));
+    assert_ne!(last.parameters(), pi1().parameters());
+    // Without --data, tell only prints the estimate.
+    let summary = ok(&["tell", "--state", &state]);
+    assert!(
+        summary.contains("after 3 batches, 60 trajectories"),
+        "{summary}"
+    );
+}
+
+#[test]
+fn bad_batches_and_overwrites_are_refused_and_the_state_is_unchanged() {
+    let dir = tempfile::tempdir().unwrap();
+    let at = |name: &str| dir.path().join(name).to_str().unwrap().to_string();
+    let state = at("search.json");
+    let behavior = at("behavior.json");
+    ok(&[
+        "ask",
+        "--init",
+        "--state",
+        &state,
+        "--domain",
+        "gridworld",
+        "--policy",
+        "pi1",
+        "--batch",
+        "20",
+        "--out",
+        &behavior,
+    ]);
+    let message = refused(&[
+        "ask",
+        "--init",
+        "--state",
+        &state,
+        "--domain",
+        "gridworld",
+        "--policy",
+        "pi1",
+        "--out",
+        &at("other.json"),
+    ]);
+    assert!(message.contains("never overwrites"), "{message}");
+    let message = refused(&["ask", "--state", &state, "--out", &behavior]);
+    assert!(message.contains("give --force"), "{message}");
+    let message = refused(&[
+        "ask",
+        "--init",
+        "--state",
+        &at("cem.json"),
+        "--domain",
+        "gridworld",
+        "--policy",
+        "pi1",
+        "--method",
+        "oracle-cem",
+        "--out",
+        &at("x.json"),
+    ]);
+    assert!(message.contains("not available in ask/tell"), "{message}");
+    // The first batch, told; then told again.
+    let first = run_batch(&read_behavior(Path::new(&behavior)), 0);
+    let data = at("batch.jsonl");
+    write_jsonl(Path::new(&data), &first);
+    ok(&["tell", "--state", &state, "--data", &data]);
+    let before = std::fs::read(&state).unwrap();
+    let message = refused(&["tell", "--state", &state, "--data", &data]);
+    assert!(
+        message.contains("batch 0 again") && message.contains("is unchanged"),
+        "{message}"
+    );
+    assert_eq!(std::fs::read(&state).unwrap(), before);
+    // A batch run with πe after the behavior moved: another policy's data, named by line.
+    let stale = run_batch(&pi1(), 1);
+    let data = at("stale.jsonl");
+    write_jsonl(Path::new(&data), &stale);
+    let message = refused(&["tell", "--state", &state, "--data", &data]);
+    assert!(
+        message.contains("trajectory 0, step 0") && message.contains("is line 1"),
+        "{message}"
+    );
+    assert_eq!(std::fs::read(&state).unwrap(), before);
+    // A damaged state file is refused, not used.
+    let mut damaged = before.clone();
+    let n = damaged.len();
+    damaged.truncate(n - 10);
+    std::fs::write(&state, &damaged).unwrap();
+    let message = refused(&["tell", "--state", &state]);
+    assert!(message.contains("truncated or corrupt"), "{message}");
+}
