@@ -277,6 +277,89 @@ def search(
     concurrent search its own environment.
     """
 
+class Generator:
+    """The random stream ``bps.search`` gives one trajectory (``rng_for(seed, [0, batch, j])``):
+    ``search.generator(j)``. Draw the episode's reset seed first, then each action."""
+
+    def reset_seed(self) -> int:
+        """The seed ``bps.search`` passes to ``env.reset(seed=...)``: the next 64 bits >> 1."""
+
+class Behavior:
+    """The policy a ``BehaviorSearch`` hands out for batch ``batch``."""
+
+    @property
+    def batch(self) -> int:
+        """The batch it is to run, from 0."""
+    def policy(self) -> Policy:
+        """It as its class (SoftmaxTable, GaussianMlp or CategoricalMlp)."""
+    def sample(self, obs: Any, generator: Generator) -> tuple[Any, float]:
+        """An action for ``obs`` drawn with ``generator``, and its log-probability (an int for
+        discrete actions, a float array for a GaussianMlp)."""
+    def log_prob(self, obs: Any, action: Any) -> float:
+        """log π(a|o): what ``tell`` checks each step's ``behavior_log_prob`` against."""
+    def probs(self, obs: Any) -> npt.NDArray[np.float64]:
+        """π(·|o), for discrete actions (a GaussianMlp raises TypeError)."""
+    def get_params(self) -> npt.NDArray[np.float64]:
+        """θ, in the layout of its class's get_params."""
+
+class BehaviorSearch:
+    """Ask/tell behavior search for batches run in your own system (SPEC §3.15): ``behavior()``
+    is the policy to run, ``tell(batch)`` takes the batch as it was run, ``estimate()`` the
+    estimate so far. Methods ``mc``, ``bpg`` and ``pdis-bpg`` (others need a simulator or a
+    model and are refused), with ``bps.search``'s defaults for the update rule.
+
+    A client that runs trajectory j of each batch with ``generator(j)`` (``reset_seed()``, then
+    ``behavior.sample(obs, generator)`` for each action) on the environment ``bps.search`` would
+    have run gets ``bps.search``'s result for the same seed to the bit; any other generator
+    gives an equally valid (unbiased) search."""
+
+    def __init__(
+        self,
+        policy: Policy,
+        method: Literal["mc", "bpg", "pdis-bpg"] = "bpg",
+        batch: int = 100,
+        seed: int = 0,
+        *,
+        horizon: Optional[int] = None,
+        gamma: float = 1.0,
+        update: Optional[Literal["sgd", "natural"]] = None,
+        step_size: Optional[float] = None,
+        kl_radius: Optional[float] = None,
+        kappa: Optional[float] = None,
+    ) -> None:
+        """``policy`` is πe; ``batch`` is k (BPG takes batches of exactly k, MC of any size
+        from 2); ``horizon`` the most steps a told episode may have (default: no limit);
+        ``gamma`` the discount; the update flags as in ``search``."""
+    def behavior(self) -> Behavior:
+        """The policy to run next; after the last batch, the behavior the search ended with."""
+    def generator(self, j: int) -> Generator:
+        """The generator ``bps.search`` gives trajectory ``j`` of the next batch."""
+    @property
+    def n_batches(self) -> int:
+        """Batches told so far."""
+    @property
+    def batch(self) -> int:
+        """k."""
+    def tell(self, trajectories: list[dict[str, Any]]) -> dict[str, Any]:
+        """Runs the method's iteration on the batch as it was run (``{"steps": [{"state",
+        "action", "reward", "behavior_log_prob" or "behavior_prob"}, ...]}`` dicts, the
+        ``estimate`` schema; NumPy values are accepted) and returns its record (an element of
+        ``search``'s "iterations"). A ``BpsError`` names the trajectory (list index) and step
+        of a log-probability that is not the handed-out behavior's (relative tolerance 1e-9,
+        absolute below 1), a non-finite reward, a state or action outside the policy's spaces,
+        or refuses an empty batch, a batch told before, or one of another size than the method
+        takes; after any error the search is unchanged."""
+    def estimate(self) -> dict[str, Any]:
+        """The estimate so far, as ``search`` returns it (termination "open"), with
+        ``"behavior"``: the policy to run next as its class."""
+    def save(self, path: Union[str, os.PathLike[str]]) -> None:
+        """Writes the state (JSON with a format version and a CRC-32 of its payload, every batch
+        told included) to a temporary file beside ``path`` and renames it over ``path``."""
+    @staticmethod
+    def load(path: Union[str, os.PathLike[str]]) -> "BehaviorSearch":
+        """A saved search, its batches told again (bit-identical); a damaged, truncated or
+        other-version file is a ``BpsError``."""
+
 class MdpDict(TypedDict, total=False):
     """A tabular MDP as arrays: the fields of the dense MDP file (SPEC §8.7).
 

@@ -9,7 +9,7 @@ use bps::ask_tell::{AskTell, SearchMethod};
 use bps::{BpgConfig, BpgEstimator};
 use bps_cli::domains::{Domain, DomainPolicy, ShippedPolicies, resolve_policy};
 use ope_core::seeding::rng_for;
-use ope_core::{Dataset, DifferentiablePolicy, Policy, Trajectory, rollout};
+use ope_core::{Dataset, DifferentiablePolicy, Trajectory, rollout};
 use ope_data::LoggedData;
 use ope_envs::Gridworld;
 use ope_policies::SoftmaxTable;
@@ -48,14 +48,13 @@ fn pi1() -> SoftmaxTable {
 /// The user's system: 20 gridworld episodes of `behavior`, from the test's own generator.
 fn run_batch(behavior: &SoftmaxTable, batch: u64) -> Vec<Trajectory<usize, usize>> {
     let gridworld = Gridworld::deterministic();
-    let mut workspace = behavior.workspace();
     (0..20)
         .map(|j| {
             rollout(
                 &gridworld,
                 behavior,
                 &mut rng_for(1234, &[batch, j]),
-                &mut workspace,
+                &mut (),
             )
             .unwrap()
         })

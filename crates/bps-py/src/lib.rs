@@ -11,6 +11,7 @@
 //! exception raised by a Python environment or callback propagates as itself, with its
 //! traceback.
 
+mod ask_tell;
 mod categorical;
 mod envs;
 mod policies;
@@ -178,7 +179,7 @@ fn policy_to_python(py: Python<'_>, policy: DomainPolicy) -> PyResult<Py<PyAny>>
 
 /// Logged trajectories from a path or from a list of `{"steps": [...]}` dicts, read by the
 /// same reader as a JSON Lines file (the n-th dict is line n).
-fn logged_data(trajectories: &Bound<'_, PyAny>) -> PyResult<LoggedData> {
+pub(crate) fn logged_data(trajectories: &Bound<'_, PyAny>) -> PyResult<LoggedData> {
     let py = trajectories.py();
     let os = py.import("os")?;
     if trajectories.is_instance_of::<PyString>()
@@ -423,6 +424,9 @@ fn bps_module(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<PySoftmaxTable>()?;
     m.add_class::<PyGaussianMlp>()?;
     m.add_class::<categorical::PyCategoricalMlp>()?;
+    m.add_class::<ask_tell::PyBehaviorSearch>()?;
+    m.add_class::<ask_tell::PyBehavior>()?;
+    m.add_class::<ask_tell::PyGenerator>()?;
     m.add_function(wrap_pyfunction!(estimate, m)?)?;
     m.add_function(wrap_pyfunction!(load_policy, m)?)?;
     m.add_function(wrap_pyfunction!(search::search, m)?)?;

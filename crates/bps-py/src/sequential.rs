@@ -9,8 +9,9 @@
 use ope_core::{DifferentiablePolicy, Policy, Result};
 use rand::Rng;
 
-/// `P`, with [`Policy::prefers_batches`] false.
-#[derive(Debug, Clone)]
+/// `P`, with [`Policy::prefers_batches`] false; saved as `P` is (an ask/tell state).
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
+#[serde(transparent)]
 pub(crate) struct Sequential<P>(pub(crate) P);
 
 impl<O, A, P: Policy<O, A>> Policy<O, A> for Sequential<P> {

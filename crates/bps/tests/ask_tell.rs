@@ -5,7 +5,7 @@
 use bps::ask_tell::{AskTell, STATE_VERSION, SearchMethod};
 use bps::{BpgConfig, BpgEstimator, Error, Executor, OnPolicy, Problem, RunReport};
 use ope_core::seeding::rng_for;
-use ope_core::{DifferentiablePolicy, Environment, Policy, Trajectory, rollout};
+use ope_core::{DifferentiablePolicy, Environment, Trajectory, rollout};
 use ope_envs::{CartPoleSwingUp, Gridworld};
 use ope_policies::{GaussianMlp, MlpConfig, SoftmaxTable};
 use serde::Serialize;
@@ -259,14 +259,13 @@ fn client_batch_of(
     offset: u64,
 ) -> Vec<Trajectory<usize, usize>> {
     let policy = search.evaluation_policy();
-    let mut workspace = policy.workspace();
     (0..search.batch_size())
         .map(|j| {
             rollout(
                 &Gridworld::deterministic(),
                 policy,
                 &mut rng_for(77 + offset, &[j as u64]),
-                &mut workspace,
+                &mut (),
             )
             .unwrap()
         })
