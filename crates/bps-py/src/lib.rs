@@ -2,7 +2,7 @@
 //!
 //! The Python module `bps` (`pip install ./crates/bps-py`): off-policy estimates from logged
 //! trajectories, the softmax-table and Gaussian-MLP policies, behavior policy search on the
-//! built-in domains or on any Python object with gymnasium's API, the exact MSE oracle and the
+//! built-in domains or on any Python object with gymnasium's API, ask/tell for batches the user runs (`BehaviorSearch`), the exact MSE oracle and the
 //! closed-form variance-optimal behavior of the gridworlds or of a user's tabular MDP (NumPy
 //! arrays, an MDP file, or a gymnasium toy-text environment's `env.unwrapped.P`). Every function is a thin layer over the `bps` command line's library
 //! (`bps_cli`), so results and messages are the command line's; `bps.pyi` documents the API.

@@ -221,3 +221,27 @@ def test_methods_that_need_a_simulator_are_refused():
         bps.BehaviorSearch(bps.SoftmaxTable(np.zeros((5, 2))), method="oracle-cem")
     with pytest.raises(bps.BpsError, match="batch_size"):
         bps.BehaviorSearch(bps.SoftmaxTable(np.zeros((5, 2))), batch=1)
+
+
+def test_the_readme_ask_tell_examples_run(tmp_path):
+    from conftest import ROOT
+    from test_readme import python_block, run
+
+    lines = run(python_block(ROOT / "README.md", "Your own system: ask/tell"), tmp_path)
+    estimate, lo, hi, reliable = lines[0].replace("[", " ").replace("]", " ").replace(",", " ").split()
+    # The corridor's value by dynamic programming: −E[min(T, 10)], T the steps to reach cell 4
+    # moving right with probability e/(1+e).
+    p = math.e / (1 + math.e)
+    value = [0.0] * 5  # value[c]: expected return from cell c with t steps left
+    for _ in range(10):
+        value = [0.0 if c == 4 else -1.0 + p * value[min(c + 1, 4)] + (1 - p) * value[max(c - 1, 0)]
+                 for c in range(5)]
+    truth = value[0]
+    # 500 trajectories; the interval's half-width is about 0.16: 4 half-widths is far outside
+    # what chance gives (normal approximation, level < 1e-4).
+    half_width = (float(hi) - float(lo)) / 2
+    assert abs(float(estimate) - truth) < 4 * half_width, (estimate, truth)
+    assert reliable == "True"
+    pytest.importorskip("gymnasium")
+    block = python_block(ROOT / "crates" / "bps-py" / "README.md", "Your own system: ask/tell")
+    assert run(block, tmp_path)[0].startswith("True ")
