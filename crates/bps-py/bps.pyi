@@ -303,7 +303,7 @@ class Behavior:
         """θ, in the layout of its class's get_params."""
 
 class BehaviorSearch:
-    """Ask/tell behavior search for batches run in your own system (SPEC §3.15): ``behavior()``
+    """Ask/tell behavior search for batches run in your own system (SPEC §3.14): ``behavior()``
     is the policy to run, ``tell(batch)`` takes the batch as it was run, ``estimate()`` the
     estimate so far. Methods ``mc``, ``bpg`` and ``pdis-bpg`` (others need a simulator or a
     model and are refused), with ``bps.search``'s defaults for the update rule.
