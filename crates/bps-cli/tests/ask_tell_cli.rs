@@ -238,3 +238,36 @@ fn bad_batches_and_overwrites_are_refused_and_the_state_is_unchanged() {
     let message = refused(&["tell", "--state", &state]);
     assert!(message.contains("truncated or corrupt"), "{message}");
 }
+
+#[test]
+fn on_a_continuous_domain_ask_writes_a_gaussian_mlp_policy_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let at = |name: &str| dir.path().join(name).to_str().unwrap().to_string();
+    let out = at("behavior.json");
+    let said = ok(&[
+        "ask",
+        "--init",
+        "--state",
+        &at("s.json"),
+        "--domain",
+        "cartpole-swingup",
+        "--policy",
+        "pie",
+        "--method",
+        "pdis-bpg",
+        "--batch",
+        "4",
+        "--out",
+        &out,
+    ]);
+    assert!(said.starts_with("batch 0: run 4 trajectories"), "{said}");
+    // The behavior of batch 0 is πe itself, readable as a policy file.
+    let behavior = bps_cli::domains::read_policy_file(Path::new(&out)).unwrap();
+    let pie = resolve_policy(Domain::CartPoleSwingUp, "pie", ShippedPolicies::Embedded).unwrap();
+    match (behavior, pie) {
+        (DomainPolicy::Gaussian(a), DomainPolicy::Gaussian(b)) => {
+            assert_eq!(a.parameters(), b.parameters())
+        }
+        _ => panic!("not a Gaussian MLP"),
+    }
+}

@@ -215,12 +215,14 @@ fn refused(
     words: &[&str],
 ) -> Error {
     let before = saved(search);
+    let report = bits(&search.report().unwrap());
     let error = search.tell(batch).unwrap_err();
     let message = error.to_string();
     for word in words {
         assert!(message.contains(word), "{word:?} not in {message:?}");
     }
     assert_eq!(saved(search), before, "the state changed after: {message}");
+    assert_eq!(bits(&search.report().unwrap()), report, "{message}");
     error
 }
 
@@ -251,6 +253,14 @@ fn data_from_another_behavior_is_refused_naming_the_trajectory_and_step() {
     // The previous behavior's batch, told after the behavior moved, is refused too.
     let stale = client_batch_of(&search, 0);
     refused(&mut search, stale, &["trajectory 0", "another policy"]);
+    // A mismatch is found inside the method's iteration, so the search was rebuilt from its
+    // batches: it goes on as one that never saw the refused batches.
+    let (mut untouched, _) = gridworld_search();
+    untouched.tell(search.batches()[2].clone()).unwrap();
+    let next = client_batch(&search, &Gridworld::deterministic());
+    let a = serde_json::to_string(search.tell(next.clone()).unwrap()).unwrap();
+    let b = serde_json::to_string(untouched.tell(next).unwrap()).unwrap();
+    assert_eq!(a, b);
 }
 
 /// A batch run with πe (the first behavior of BPG) rather than the current behavior.
@@ -331,8 +341,17 @@ fn bad_batches_are_refused_and_leave_the_search_unchanged() {
         long,
         &["trajectory 0", "more than the horizon"],
     );
-    // And the good batch still goes in, as the third.
-    search.tell(batch).unwrap();
+    // And the good batch still goes in, as the third, exactly as into a search that never saw
+    // the refused ones: a refusal changed nothing inside the method either.
+    let (mut untouched, same) = gridworld_search();
+    assert_eq!(same, batch);
+    let expected = serde_json::to_string(untouched.tell(same).unwrap()).unwrap();
+    let told = serde_json::to_string(search.tell(batch).unwrap()).unwrap();
+    assert_eq!(told, expected);
+    assert_eq!(
+        bits(&search.report().unwrap()),
+        bits(&untouched.report().unwrap())
+    );
     assert_eq!(search.n_batches(), 3);
 }
 
