@@ -5,7 +5,7 @@ exception raised by a Python environment or callback propagates as itself, with 
 """
 
 import os
-from typing import Any, Callable, Literal, Mapping, Optional, Protocol, Sequence, TypedDict, Union
+from typing import Any, Callable, Literal, Mapping, Optional, Protocol, Sequence, TypedDict, Union, overload
 
 import numpy as np
 import numpy.typing as npt
@@ -32,12 +32,24 @@ class SoftmaxTable:
     def n_actions(self) -> int: ...
     @property
     def temperature(self) -> float: ...
-    def prob(self, state: int, action: int) -> float:
-        """π(a|s)."""
-    def log_prob(self, state: int, action: int) -> float:
-        """log π(a|s)."""
-    def probs(self, state: int) -> npt.NDArray[np.float64]:
-        """π(·|s)."""
+    @overload
+    def prob(self, state: int, action: int) -> float: ...
+    @overload
+    def prob(self, state: ArrayLike, action: ArrayLike) -> npt.NDArray[np.float64]:
+        """π(a|s); with arrays of n states and n actions, the n values π(a_i|s_i)."""
+    @overload
+    def log_prob(self, state: int, action: int) -> float: ...
+    @overload
+    def log_prob(self, state: ArrayLike, action: ArrayLike) -> npt.NDArray[np.float64]:
+        """log π(a|s); batched as prob."""
+    def probs(self, state: Union[int, ArrayLike]) -> npt.NDArray[np.float64]:
+        """π(·|s), shape (n_actions,); with an array of n states, shape (n, n_actions)."""
+    @property
+    def parameters(self) -> npt.NDArray[np.float64]:
+        """θ as a float64 array (the layout of get_params); assigning an array replaces it
+        (as set_params, with the same checks)."""
+    @parameters.setter
+    def parameters(self, params: ArrayLike) -> None: ...
     def get_params(self) -> npt.NDArray[np.float64]:
         """θ flattened state-major: θ[s·n_actions + a]."""
     def set_params(self, params: ArrayLike) -> None:
@@ -69,7 +81,9 @@ class GaussianMlp:
     ) -> "GaussianMlp":
         """A network from arrays named as a PyTorch module's state_dict():
         ``layers.{l}.weight`` (out, in) and ``layers.{l}.bias`` (out,) for l = 0, 1, ... from
-        the observation side, and ``log_std`` (action_dim,). Convert tensors with
+        the observation side (an ``nn.ModuleList``), or ``0.weight``, ``2.weight``, ... (an
+        ``nn.Sequential`` with activations between its ``nn.Linear`` layers; any one prefix,
+        such as ``net.``), and ``log_std`` (action_dim,). Convert tensors with
         ``.detach().numpy()``. Any other key (a misspelt ``layers.1.weigth``, an optimiser's
         entry) and a bias without its weight are a ``KeyError`` naming them."""
     @property
@@ -86,11 +100,18 @@ class GaussianMlp:
     def set_params(self, params: ArrayLike) -> None:
         """Replaces θ (layout of get_params)."""
     def mean(self, obs: ArrayLike) -> npt.NDArray[np.float64]:
-        """μ(o)."""
-    def log_prob(self, obs: ArrayLike, action: ArrayLike) -> float:
-        """log π(a|o), a log-density."""
-    def prob(self, obs: ArrayLike, action: ArrayLike) -> float:
-        """π(a|o), a density."""
+        """μ(o), shape (action_dim,); with a 2-D array of n observations, shape (n, action_dim)."""
+    def log_prob(self, obs: ArrayLike, action: ArrayLike) -> Union[float, npt.NDArray[np.float64]]:
+        """log π(a|o), a log-density; with 2-D arrays of n observations and n actions, an array
+        of n."""
+    def prob(self, obs: ArrayLike, action: ArrayLike) -> Union[float, npt.NDArray[np.float64]]:
+        """π(a|o), a density; batched as log_prob."""
+    @property
+    def parameters(self) -> npt.NDArray[np.float64]:
+        """θ as a float64 array (the layout of get_params); assigning an array replaces it
+        (as set_params, with the same checks)."""
+    @parameters.setter
+    def parameters(self, params: ArrayLike) -> None: ...
 
 class CategoricalMlp:
     """π(·|o) = softmax(ℓ(o)) over n_actions actions: the logits ℓ a multilayer perceptron of a
@@ -115,8 +136,10 @@ class CategoricalMlp:
     ) -> "CategoricalMlp":
         """A network from arrays named as the state_dict() of a PyTorch module with
         ``layers = nn.ModuleList([nn.Linear, ...])``: ``layers.{l}.weight`` (out, in) and
-        ``layers.{l}.bias`` (out,) from the observation side, the last layer's out being
-        n_actions. Shapes that do not chain are a ``ValueError``; any other key and a bias
+        ``layers.{l}.bias`` (out,) from the observation side, or ``0.weight``, ``2.weight``,
+        ... of an ``nn.Sequential`` of linear layers and activations (any one prefix, such as
+        ``net.``), the last layer's out being n_actions. Shapes that do not chain and a layer
+        that is not ``nn.Linear`` are a ``ValueError``; any other key, two prefixes and a bias
         without its weight a ``KeyError``, naming them."""
     @property
     def obs_dim(self) -> int: ...
@@ -131,11 +154,22 @@ class CategoricalMlp:
     def set_params(self, params: ArrayLike) -> None:
         """Replaces θ (layout of get_params); a wrong length or a non-finite value is an error."""
     def probs(self, obs: ArrayLike) -> npt.NDArray[np.float64]:
-        """π(·|o), n_actions probabilities summing to 1."""
-    def log_prob(self, obs: ArrayLike, action: int) -> float:
-        """log π(a|o); an action outside 0..n_actions is a ValueError."""
-    def prob(self, obs: ArrayLike, action: int) -> float:
-        """π(a|o)."""
+        """π(·|o), n_actions probabilities summing to 1; with a 2-D array of n observations,
+        shape (n, n_actions)."""
+    @overload
+    def log_prob(self, obs: ArrayLike, action: int) -> float: ...
+    @overload
+    def log_prob(self, obs: ArrayLike, action: ArrayLike) -> npt.NDArray[np.float64]:
+        """log π(a|o); an action outside 0..n_actions is a ValueError. With a 2-D array of n
+        observations and an array of n actions, an array of n."""
+    def prob(self, obs: ArrayLike, action: Union[int, ArrayLike]) -> Union[float, npt.NDArray[np.float64]]:
+        """π(a|o); batched as log_prob."""
+    @property
+    def parameters(self) -> npt.NDArray[np.float64]:
+        """θ as a float64 array (the layout of get_params); assigning an array replaces it
+        (as set_params, with the same checks)."""
+    @parameters.setter
+    def parameters(self, params: ArrayLike) -> None: ...
     def to_json(self) -> str:
         """The serde form: {"kind": "categorical-mlp", "config": ..., "parameters": ...}."""
 
@@ -148,7 +182,7 @@ class GymEnv(Protocol):
     def step(self, action: Any) -> tuple[Any, float, bool, bool, Any]: ...
 
 def estimate(
-    trajectories: Union[str, os.PathLike[str], Sequence[Mapping[str, Any]]],
+    trajectories: Union[str, os.PathLike[str], Sequence[Mapping[str, Any]], Mapping[str, npt.ArrayLike]],
     estimator: Estimator = "is",
     gamma: float = 1.0,
     *,
@@ -162,7 +196,13 @@ def estimate(
     n_trajectories}.
 
     ``trajectories`` is the path of a JSON Lines file or a list of ``{"steps": [...]}`` dicts
-    in the same schema (the n-th dict is "line n" in messages). std_error, ci95, ci_method and
+    in the same schema (the n-th dict is "line n" in messages), or a dict of equal-length
+    arrays, one row per step: ``episode`` (integer ids, each episode's rows contiguous and in
+    step order), ``reward``, ``behavior_log_prob`` and ``target_log_prob`` (all but mc),
+    ``v_hat`` and ``q_hat`` (dr, wdr), optionally ``state`` and ``action`` (integers:
+    discrete; floats or an (n, d) array: continuous). Columns get the JSON Lines checks and
+    give the same estimate to the bit; messages name the row (from 0) and the column.
+    Contiguous float64/int64 arrays are read in place, others converted once. std_error, ci95, ci_method and
     lower_bound are None for self-normalised estimators and for a single trajectory.
 
     ``ci`` chooses how ci95 is computed (default "bootstrap", the studentized bootstrap with
@@ -201,7 +241,11 @@ def search(
     """One behavior-policy-search run evaluating ``policy``; the dict of ``bps bpg --json``
     (method, domain, policy, update, initial_state_draws, epsilon, model, seed, batch_size,
     estimate, std_error, ci95, ci_method, lower_bound, n_trajectories, n_steps, termination,
-    diagnostics, iterations). Deterministic for a seed.
+    diagnostics, iterations), and under "behavior" the behavior policy the run ended with (the
+    parameters after its last update, which would collect the next batch): an object of
+    ``policy``'s class (``policy`` itself for mc and dr), usable in a further search; for
+    ``design`` and ``dr-design`` its probabilities as an array of shape (n_steps, n_states,
+    n_actions), as :func:`optimal_behavior` gives them. Deterministic for a seed.
 
     ``env`` is a built-in domain by name, or any object with gymnasium's ``reset(seed=...)``
     and ``step(action)``: integer observations and actions for a SoftmaxTable, float arrays
@@ -299,6 +343,9 @@ class Behavior:
         """log π(a|o): what ``tell`` checks each step's ``behavior_log_prob`` against."""
     def probs(self, obs: Any) -> npt.NDArray[np.float64]:
         """π(·|o), for discrete actions (a GaussianMlp raises TypeError)."""
+    @property
+    def parameters(self) -> npt.NDArray[np.float64]:
+        """θ, in the layout of its class's parameters (read-only here)."""
     def get_params(self) -> npt.NDArray[np.float64]:
         """θ, in the layout of its class's get_params."""
 

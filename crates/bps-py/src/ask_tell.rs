@@ -19,7 +19,7 @@ use ope_core::{DifferentiablePolicy, Policy};
 use ope_policies::{CategoricalMlp, GaussianMlp, SoftmaxTable};
 use pyo3::exceptions::{PyTypeError, PyValueError};
 use pyo3::prelude::*;
-use pyo3::types::PyList;
+use pyo3::types::{PyDict, PyList};
 use rand::RngExt;
 use serde::{Deserialize, Serialize};
 
@@ -246,13 +246,16 @@ impl PyBehaviorSearch {
         py: Python<'py>,
         trajectories: &Bound<'py, PyAny>,
     ) -> PyResult<Bound<'py, PyAny>> {
-        if !trajectories.is_instance_of::<PyList>() {
+        if !(trajectories.is_instance_of::<PyList>() || trajectories.is_instance_of::<PyDict>()) {
             return Err(PyTypeError::new_err(format!(
-                "trajectories must be a list of {{\"steps\": [...]}} dicts, got {}",
+                "trajectories must be a list of {{\"steps\": [...]}} dicts or a dict of \
+                 columns, got {}",
                 type_name(trajectories)
             )));
         }
-        let logged = crate::logged_data(trajectories)?;
+        // Every step's state, action and behavior log-probability are required by the
+        // conversion below, which names the first step without one; MC's check reads rewards.
+        let logged = crate::logged_data(trajectories, ope_core::Estimator::Mc)?;
         let mut search = self.lock()?;
         let record = each!(&mut *search, s => {
             let dataset = logged.to_dataset().map_err(rust_error)?;
@@ -479,9 +482,15 @@ impl PyBehavior {
         self.probabilities(obs)?.to_python(py)
     }
 
+    /// θ as a NumPy array, in its class's `parameters` layout.
+    #[getter]
+    fn parameters<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyAny>> {
+        self.parameters_vec().to_python(py)
+    }
+
     /// θ, the policy's parameters, in its class's `get_params` layout.
     fn get_params<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyAny>> {
-        self.parameters().to_python(py)
+        self.parameters_vec().to_python(py)
     }
 
     fn __repr__(&self) -> String {
@@ -512,7 +521,7 @@ impl PyBehavior {
         }
     }
 
-    fn parameters(&self) -> Vec<f64> {
+    fn parameters_vec(&self) -> Vec<f64> {
         match &self.policy {
             BehaviorPolicy::Table(p) => p.parameters().to_vec(),
             BehaviorPolicy::Gaussian(p) => p.parameters().to_vec(),

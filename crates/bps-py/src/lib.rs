@@ -12,11 +12,14 @@
 //! traceback.
 
 mod ask_tell;
+mod batch;
 mod categorical;
+mod columnar;
 mod envs;
 mod policies;
 mod search;
 mod sequential;
+mod state_dict;
 mod tabular;
 mod vector;
 
@@ -177,10 +180,17 @@ fn policy_to_python(py: Python<'_>, policy: DomainPolicy) -> PyResult<Py<PyAny>>
     })
 }
 
-/// Logged trajectories from a path or from a list of `{"steps": [...]}` dicts, read by the
-/// same reader as a JSON Lines file (the n-th dict is line n).
-pub(crate) fn logged_data(trajectories: &Bound<'_, PyAny>) -> PyResult<LoggedData> {
+/// Logged trajectories from a path, from a list of `{"steps": [...]}` dicts, read by the
+/// same reader as a JSON Lines file (the n-th dict is line n), or from a dict of columns (one
+/// row per step), checked for what `estimator` reads.
+pub(crate) fn logged_data(
+    trajectories: &Bound<'_, PyAny>,
+    estimator: Estimator,
+) -> PyResult<LoggedData> {
     let py = trajectories.py();
+    if let Ok(columns) = trajectories.cast::<PyDict>() {
+        return columnar::columnar_data(columns, estimator);
+    }
     let os = py.import("os")?;
     if trajectories.is_instance_of::<PyString>()
         || trajectories.is_instance(&os.getattr("PathLike")?)?
@@ -190,8 +200,8 @@ pub(crate) fn logged_data(trajectories: &Bound<'_, PyAny>) -> PyResult<LoggedDat
     }
     let Ok(list) = trajectories.cast::<PyList>() else {
         return Err(PyTypeError::new_err(format!(
-            "trajectories must be a list of {{\"steps\": [...]}} dicts or the path of a JSON \
-             Lines file, got {}",
+            "trajectories must be a list of {{\"steps\": [...]}} dicts, a dict of columns (one \
+             row per step) or the path of a JSON Lines file, got {}",
             envs::type_name(trajectories)
         )));
     };
@@ -261,7 +271,7 @@ fn estimate<'py>(
     spec.flags
         .check()
         .map_err(|e| rust_error(e).rename_flags())?;
-    let data = logged_data(trajectories)?;
+    let data = logged_data(trajectories, estimator)?;
     let (estimate, intervals) = py
         .detach(|| bps_cli::estimate::estimate_with_intervals(&data, estimator, gamma, &spec))
         .map_err(|e| rust_error(e).rename_flags())?;

@@ -8,13 +8,16 @@ use pyo3::exceptions::{PyKeyError, PyTypeError, PyValueError};
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
 
+use crate::batch;
 use crate::envs::{float_vector, numpy_array, type_name};
+use crate::state_dict::linear_layers;
 use crate::{optional_whole, rust_error, whole};
 use ope_core::stats::compact;
 
 /// A softmax policy over a finite state and action space: π(a|s) = softmax(θ_s / τ)_a.
-#[pyclass(name = "SoftmaxTable", module = "bps", from_py_object)]
-#[derive(Debug, Clone)]
+// `==` compares the class and every parameter exactly (as `bps.search`'s results are compared).
+#[pyclass(name = "SoftmaxTable", module = "bps", from_py_object, eq)]
+#[derive(Debug, Clone, PartialEq)]
 pub(crate) struct PySoftmaxTable {
     pub(crate) inner: SoftmaxTable,
 }
@@ -27,6 +30,34 @@ pub(crate) fn check_index(index: &Bound<'_, PyAny>, size: usize, what: &str) -> 
         )));
     }
     Ok(index)
+}
+
+impl PySoftmaxTable {
+    /// One entry of `row(table, s)` at the action, for one (state, action) or for arrays of
+    /// them.
+    fn lookup<'py>(
+        &self,
+        state: &Bound<'py, PyAny>,
+        action: &Bound<'py, PyAny>,
+        row: impl Fn(&SoftmaxTable, usize) -> &[f64],
+    ) -> PyResult<Bound<'py, PyAny>> {
+        let py = state.py();
+        let (n_states, n_actions) = (self.inner.n_states(), self.inner.n_actions());
+        if batch::is_batch(state, 1) || batch::is_batch(action, 1) {
+            let states = batch::index_batch(state, n_states, "state")?;
+            let actions = batch::index_batch(action, n_actions, "action")?;
+            batch::same_length(states.len(), actions.len(), "state", "action")?;
+            let values = states
+                .iter()
+                .zip(&actions)
+                .map(|(&s, &a)| row(&self.inner, s)[a])
+                .collect();
+            return batch::array_out(py, values, None);
+        }
+        let state = check_index(state, n_states, "state")?;
+        let action = check_index(action, n_actions, "action")?;
+        Ok(pyo3::types::PyFloat::new(py, row(&self.inner, state)[action]).into_any())
+    }
 }
 
 #[pymethods]
@@ -84,28 +115,53 @@ impl PySoftmaxTable {
         self.inner.temperature()
     }
 
-    /// π(a|s).
-    fn prob(&self, state: &Bound<'_, PyAny>, action: &Bound<'_, PyAny>) -> PyResult<f64> {
-        let state = check_index(state, self.inner.n_states(), "state")?;
-        let action = check_index(action, self.inner.n_actions(), "action")?;
-        Ok(self.inner.probabilities(state)[action])
+    /// π(a|s); with arrays of states and actions, a NumPy array of π(a_i|s_i).
+    fn prob<'py>(
+        &self,
+        state: &Bound<'py, PyAny>,
+        action: &Bound<'py, PyAny>,
+    ) -> PyResult<Bound<'py, PyAny>> {
+        self.lookup(state, action, |table, s| table.probabilities(s))
     }
 
-    /// log π(a|s).
-    fn log_prob(&self, state: &Bound<'_, PyAny>, action: &Bound<'_, PyAny>) -> PyResult<f64> {
-        let state = check_index(state, self.inner.n_states(), "state")?;
-        let action = check_index(action, self.inner.n_actions(), "action")?;
-        Ok(self.inner.log_probabilities(state)[action])
+    /// log π(a|s); with arrays of states and actions, a NumPy array of log π(a_i|s_i).
+    fn log_prob<'py>(
+        &self,
+        state: &Bound<'py, PyAny>,
+        action: &Bound<'py, PyAny>,
+    ) -> PyResult<Bound<'py, PyAny>> {
+        self.lookup(state, action, |table, s| table.log_probabilities(s))
     }
 
-    /// π(·|s), a NumPy array of n_actions probabilities.
+    /// π(·|s), a NumPy array of n_actions probabilities; with an array of n states, one of
+    /// shape (n, n_actions).
     fn probs<'py>(
         &self,
         py: Python<'py>,
         state: &Bound<'py, PyAny>,
     ) -> PyResult<Bound<'py, PyAny>> {
+        if batch::is_batch(state, 1) {
+            let states = batch::index_batch(state, self.inner.n_states(), "state")?;
+            let values = states
+                .iter()
+                .flat_map(|&s| self.inner.probabilities(s).iter().copied())
+                .collect();
+            return batch::array_out(py, values, Some(self.inner.n_actions()));
+        }
         let state = check_index(state, self.inner.n_states(), "state")?;
         numpy_array(py, self.inner.probabilities(state))
+    }
+
+    /// θ flattened state-major (θ[s·n_actions + a]) as a NumPy array; assigning an array of
+    /// n_states·n_actions logits replaces it (as `set_params`).
+    #[getter]
+    fn parameters<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyAny>> {
+        batch::array_out(py, self.inner.theta().to_vec(), None)
+    }
+
+    #[setter(parameters)]
+    fn set_parameters(&mut self, params: &Bound<'_, PyAny>) -> PyResult<()> {
+        self.set_params(params)
     }
 
     /// θ flattened state-major (θ[s·n_actions + a]), a NumPy array.
@@ -144,8 +200,9 @@ impl PySoftmaxTable {
 
 /// A Gaussian policy whose mean is a multilayer perceptron: a ~ N(μ(o), diag(σ²)), log σ a
 /// learned vector independent of the observation.
-#[pyclass(name = "GaussianMlp", module = "bps", from_py_object)]
-#[derive(Debug, Clone)]
+// `==` compares the class and every parameter exactly (as `bps.search`'s results are compared).
+#[pyclass(name = "GaussianMlp", module = "bps", from_py_object, eq)]
+#[derive(Debug, Clone, PartialEq)]
 pub(crate) struct PyGaussianMlp {
     pub(crate) inner: GaussianMlp,
 }
@@ -171,6 +228,38 @@ impl PyGaussianMlp {
             )));
         }
         Ok(o)
+    }
+
+    /// `map(log π(a|o))` of one (observation, action) or of 2-D arrays of them.
+    fn log_densities<'py>(
+        &self,
+        obs: &Bound<'py, PyAny>,
+        action: &Bound<'py, PyAny>,
+        map: fn(f64) -> f64,
+    ) -> PyResult<Bound<'py, PyAny>> {
+        let py = obs.py();
+        let mut workspace = MlpWorkspace::default();
+        let mut log_prob = |o: &[f64], a: &[f64]| {
+            Policy::<&[f64], Vec<f64>>::log_prob(&self.inner, &o, &a.to_vec(), &mut workspace)
+        };
+        if batch::is_batch(obs, 2) || batch::is_batch(action, 2) {
+            let (obs_dim, action_dim) = (self.inner.observation_dim(), self.inner.action_dim());
+            let (observations, n) = batch::float_rows(obs, obs_dim, "obs")?;
+            let (actions, m) = batch::float_rows(action, action_dim, "action")?;
+            batch::same_length(n, m, "obs", "action")?;
+            let values = (0..n)
+                .map(|i| {
+                    map(log_prob(
+                        &observations[i * obs_dim..(i + 1) * obs_dim],
+                        &actions[i * action_dim..(i + 1) * action_dim],
+                    ))
+                })
+                .collect();
+            return batch::array_out(py, values, None);
+        }
+        let o = self.observation(obs)?;
+        let a = self.action(action)?;
+        Ok(pyo3::types::PyFloat::new(py, map(log_prob(&o, &a))).into_any())
     }
 
     fn action(&self, action: &Bound<'_, PyAny>) -> PyResult<Vec<f64>> {
@@ -215,11 +304,12 @@ impl PyGaussianMlp {
         Ok(Self { inner })
     }
 
-    /// A network from a dict of arrays named like the `state_dict()` of a PyTorch module with
-    /// `layers = nn.ModuleList([nn.Linear, ...])` and `log_std = nn.Parameter`:
-    /// `"layers.{l}.weight"` of shape (out, in) and `"layers.{l}.bias"` of shape (out,) for
-    /// l = 0, 1, ... from the observation side, and `"log_std"` of shape (action_dim,). The
-    /// hidden sizes are read from the shapes; the hidden layers use `activation`.
+    /// A network from a dict of arrays named like the `state_dict()` of a PyTorch module: its
+    /// `nn.Linear` layers from the observation side, `"layers.{l}.weight"` of shape (out, in) and
+    /// `"layers.{l}.bias"` of shape (out,) for `layers = nn.ModuleList([...])`, or `"0.weight"`,
+    /// `"2.weight"`, ... for an `nn.Sequential` of linear layers and activations (any one prefix,
+    /// increasing indices), and `"log_std"` of shape (action_dim,) for `log_std = nn.Parameter`.
+    /// The hidden sizes are read from the shapes; the hidden layers use `activation`.
     #[staticmethod]
     #[pyo3(signature = (state_dict, activation = "tanh"))]
     fn from_state_dict(state_dict: &Bound<'_, PyDict>, activation: &str) -> PyResult<Self> {
@@ -280,8 +370,31 @@ impl PyGaussianMlp {
         self.inner.set_parameters(&theta).map_err(rust_error)
     }
 
-    /// μ(o), a NumPy array of action_dim values.
+    /// θ as a flat NumPy array (the layout of `get_params`); assigning one replaces it.
+    #[getter]
+    fn parameters<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyAny>> {
+        batch::array_out(py, self.inner.parameters().to_vec(), None)
+    }
+
+    #[setter(parameters)]
+    fn set_parameters(&mut self, params: &Bound<'_, PyAny>) -> PyResult<()> {
+        self.set_params(params)
+    }
+
+    /// μ(o), a NumPy array of action_dim values; with a 2-D array of n observations, one of
+    /// shape (n, action_dim).
     fn mean<'py>(&self, py: Python<'py>, obs: &Bound<'py, PyAny>) -> PyResult<Bound<'py, PyAny>> {
+        if batch::is_batch(obs, 2) {
+            let (observations, n) = batch::float_rows(obs, self.inner.observation_dim(), "obs")?;
+            let rows: Vec<&[f64]> = observations
+                .chunks(self.inner.observation_dim().max(1))
+                .take(n)
+                .collect();
+            let mut mean = vec![0.0; n * self.inner.action_dim()];
+            self.inner
+                .mean_batch(&rows, &mut mean, &mut MlpWorkspace::default());
+            return batch::array_out(py, mean, Some(self.inner.action_dim()));
+        }
         let o = self.observation(obs)?;
         let mut mean = vec![0.0; self.inner.action_dim()];
         self.inner
@@ -289,21 +402,23 @@ impl PyGaussianMlp {
         numpy_array(py, &mean)
     }
 
-    /// log π(a|o), the log-density Σ_j [−½((a_j − μ_j)/σ_j)² − log σ_j − ½ ln 2π].
-    fn log_prob(&self, obs: &Bound<'_, PyAny>, action: &Bound<'_, PyAny>) -> PyResult<f64> {
-        let o = self.observation(obs)?;
-        let a = self.action(action)?;
-        Ok(Policy::<Vec<f64>, Vec<f64>>::log_prob(
-            &self.inner,
-            &o,
-            &a,
-            &mut MlpWorkspace::default(),
-        ))
+    /// log π(a|o), the log-density Σ_j [−½((a_j − μ_j)/σ_j)² − log σ_j − ½ ln 2π]; with 2-D
+    /// arrays of n observations and n actions, a NumPy array of n log-densities.
+    fn log_prob<'py>(
+        &self,
+        obs: &Bound<'py, PyAny>,
+        action: &Bound<'py, PyAny>,
+    ) -> PyResult<Bound<'py, PyAny>> {
+        self.log_densities(obs, action, |x| x)
     }
 
-    /// π(a|o), the density exp(log_prob).
-    fn prob(&self, obs: &Bound<'_, PyAny>, action: &Bound<'_, PyAny>) -> PyResult<f64> {
-        Ok(self.log_prob(obs, action)?.exp())
+    /// π(a|o), the density exp(log_prob); batched as `log_prob`.
+    fn prob<'py>(
+        &self,
+        obs: &Bound<'py, PyAny>,
+        action: &Bound<'py, PyAny>,
+    ) -> PyResult<Bound<'py, PyAny>> {
+        self.log_densities(obs, action, f64::exp)
     }
 
     fn __repr__(&self) -> String {
@@ -359,126 +474,4 @@ pub(crate) fn check_network_memory(
         8.0 * n_parameters,
     )
     .map_err(rust_error)
-}
-
-/// The dense layers of a PyTorch state dict of `layers = nn.ModuleList([nn.Linear, ...])`:
-/// `"layers.{l}.weight"` of shape (out, in) and `"layers.{l}.bias"` of shape (out,) for
-/// l = 0, 1, ... from the observation side, as the layer widths (observation first) and θ's
-/// weights and biases in our input-major layout. `extra` are the other keys the class reads
-/// (`"log_std"`); any other key, a bias without its weight and shapes that do not chain are
-/// errors naming them.
-pub(crate) fn linear_layers(
-    state_dict: &Bound<'_, PyDict>,
-    extra: &[&str],
-) -> PyResult<(Vec<usize>, Vec<f64>)> {
-    let get = |key: &str| -> PyResult<Bound<'_, PyAny>> {
-        state_dict
-            .get_item(key)?
-            .ok_or_else(|| PyKeyError::new_err(format!("state_dict has no {key:?}")))
-    };
-    let mut sizes: Vec<usize> = Vec::new();
-    let mut parameters = Vec::new();
-    let mut l = 0;
-    while state_dict.contains(format!("layers.{l}.weight"))? {
-        let key = format!("layers.{l}.weight");
-        let weight: Vec<Vec<f64>> = get(&key)?
-            .try_iter()?
-            .enumerate()
-            .map(|(j, row)| float_vector(&row?, &format!("{key}[{j}]")))
-            .collect::<PyResult<_>>()?;
-        let d_out = weight.len();
-        let d_in = weight.first().map_or(0, Vec::len);
-        if weight.iter().any(|row| row.len() != d_in) || d_out == 0 || d_in == 0 {
-            return Err(PyValueError::new_err(format!(
-                "{key} must be a non-empty 2-D array of shape (out, in)"
-            )));
-        }
-        match sizes.last() {
-            None => sizes.push(d_in),
-            Some(&previous) if previous != d_in => {
-                return Err(PyValueError::new_err(format!(
-                    "{key} has {d_in} inputs, but layer {} has {previous} outputs",
-                    l - 1
-                )));
-            }
-            Some(_) => {}
-        }
-        sizes.push(d_out);
-        // Our layout is input-major: W[i·out + j] is PyTorch's weight[j][i].
-        for i in 0..d_in {
-            parameters.extend(weight.iter().map(|row| row[i]));
-        }
-        let bias_key = format!("layers.{l}.bias");
-        let bias = float_vector(&get(&bias_key)?, &bias_key)?;
-        if bias.len() != d_out {
-            return Err(PyValueError::new_err(format!(
-                "{bias_key} has {} values, but {key} has {d_out} outputs",
-                bias.len()
-            )));
-        }
-        parameters.extend(bias);
-        l += 1;
-    }
-    // Every key must be one the layers read: a misspelt "layers.1.weigth" would otherwise
-    // end the layers there and give a smaller network without a word.
-    let mut unknown = Vec::new();
-    for key in state_dict.keys() {
-        let name: String = key.str()?.extract()?;
-        let known = extra.contains(&name.as_str())
-            || (0..l).any(|i| {
-                name == format!("layers.{i}.weight") || name == format!("layers.{i}.bias")
-            });
-        if !known {
-            unknown.push(format!("{name:?}"));
-        }
-    }
-    // layers.{l}.bias without its weight: the weight's key is the one missing.
-    let orphan_bias = format!("layers.{l}.bias");
-    if state_dict.contains(&orphan_bias)? {
-        unknown.retain(|key| key != &format!("{orphan_bias:?}"));
-        let mut message = format!("state_dict has {orphan_bias:?} but no \"layers.{l}.weight\"");
-        if !unknown.is_empty() {
-            message.push_str(&format!(" (unknown: {})", unknown.join(", ")));
-        }
-        return Err(PyKeyError::new_err(message));
-    }
-    let and_extra: String = match extra {
-        [] => String::new(),
-        [.., last] => {
-            let init = &extra[..extra.len() - 1];
-            let mut text: String = init.iter().map(|k| format!(", {k}")).collect();
-            text.push_str(&format!(" and {last}"));
-            text
-        }
-    };
-    if !unknown.is_empty() {
-        let expected = if l == 0 {
-            let tail: String = extra.iter().map(|k| format!(", {k}")).collect();
-            format!("layers.0.weight, layers.0.bias, ...{tail}")
-        } else if l == 1 {
-            if extra.is_empty() {
-                "layers.0.weight and layers.0.bias".to_string()
-            } else {
-                format!("layers.0.weight, layers.0.bias{and_extra}")
-            }
-        } else {
-            format!("layers.0 to layers.{} (weight and bias){and_extra}", l - 1)
-        };
-        return Err(PyKeyError::new_err(format!(
-            "state_dict has unknown key{} {}: expected {expected}",
-            if unknown.len() == 1 { "" } else { "s" },
-            unknown.join(", ")
-        )));
-    }
-    if sizes.is_empty() {
-        let expected = if extra.is_empty() {
-            "layers.{l}.weight and layers.{l}.bias".to_string()
-        } else {
-            format!("layers.{{l}}.weight, layers.{{l}}.bias{and_extra}")
-        };
-        return Err(PyKeyError::new_err(format!(
-            "state_dict has no \"layers.0.weight\": expected {expected}"
-        )));
-    }
-    Ok((sizes, parameters))
 }

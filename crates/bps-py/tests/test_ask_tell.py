@@ -245,3 +245,18 @@ def test_the_readme_ask_tell_examples_run(tmp_path):
     pytest.importorskip("gymnasium")
     block = python_block(ROOT / "crates" / "bps-py" / "README.md", "Your own system: ask/tell")
     assert run(block, tmp_path)[0].startswith("True ")
+
+
+def test_a_batch_told_as_columns_is_the_batch_told_as_dicts():
+    a, b = corridor_search(), corridor_search()
+    batch = next_batch(a)
+    rows = [(j, s) for j, t in enumerate(batch) for s in t["steps"]]
+    columns = {
+        "episode": np.array([j for j, _ in rows]),
+        "state": np.array([s["state"] for _, s in rows]),
+        "action": np.array([s["action"] for _, s in rows]),
+        "reward": np.array([s["reward"] for _, s in rows]),
+        "behavior_log_prob": np.array([s["behavior_log_prob"] for _, s in rows]),
+    }
+    assert a.tell(batch) == b.tell(columns)
+    assert np.array_equal(a.behavior().parameters, b.behavior().parameters)
