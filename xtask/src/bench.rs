@@ -1040,11 +1040,17 @@ mod tests {
         let missing = python_bench(std::path::Path::new("/nonexistent/python3"));
         assert!(missing.output.is_none());
         let reason = missing.skipped.expect("a reason");
-        assert!(reason.starts_with("/nonexistent/python3 could not be run"), "{reason}");
+        assert!(
+            reason.starts_with("/nonexistent/python3 could not be run"),
+            "{reason}"
+        );
         // An interpreter that cannot import bps (`false` exits with status 1 whatever it is
         // given) is skipped with the install command.
         let failing = python_bench(std::path::Path::new("false"));
         let reason = failing.skipped.expect("a reason");
-        assert!(reason.contains("pip install ./crates/bps-py gymnasium"), "{reason}");
+        assert!(
+            reason.contains("pip install ./crates/bps-py gymnasium"),
+            "{reason}"
+        );
     }
 }

@@ -2,7 +2,7 @@
 //!
 //! The Python module `bps` (`pip install ./crates/bps-py`): off-policy estimates from logged
 //! trajectories, the softmax-table and Gaussian-MLP policies, behavior policy search on the
-//! built-in domains or on any Python object with gymnasium's API, the exact MSE oracle and the
+//! built-in domains or on any Python object with gymnasium's API, ask/tell for batches the user runs (`BehaviorSearch`), the exact MSE oracle and the
 //! closed-form variance-optimal behavior of the gridworlds or of a user's tabular MDP (NumPy
 //! arrays, an MDP file, or a gymnasium toy-text environment's `env.unwrapped.P`). Every function is a thin layer over the `bps` command line's library
 //! (`bps_cli`), so results and messages are the command line's; `bps.pyi` documents the API.
@@ -11,6 +11,7 @@
 //! exception raised by a Python environment or callback propagates as itself, with its
 //! traceback.
 
+mod ask_tell;
 mod batch;
 mod categorical;
 mod columnar;
@@ -182,7 +183,10 @@ fn policy_to_python(py: Python<'_>, policy: DomainPolicy) -> PyResult<Py<PyAny>>
 /// Logged trajectories from a path, from a list of `{"steps": [...]}` dicts, read by the
 /// same reader as a JSON Lines file (the n-th dict is line n), or from a dict of columns (one
 /// row per step), checked for what `estimator` reads.
-fn logged_data(trajectories: &Bound<'_, PyAny>, estimator: Estimator) -> PyResult<LoggedData> {
+pub(crate) fn logged_data(
+    trajectories: &Bound<'_, PyAny>,
+    estimator: Estimator,
+) -> PyResult<LoggedData> {
     let py = trajectories.py();
     if let Ok(columns) = trajectories.cast::<PyDict>() {
         return columnar::columnar_data(columns, estimator);
@@ -430,6 +434,9 @@ fn bps_module(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<PySoftmaxTable>()?;
     m.add_class::<PyGaussianMlp>()?;
     m.add_class::<categorical::PyCategoricalMlp>()?;
+    m.add_class::<ask_tell::PyBehaviorSearch>()?;
+    m.add_class::<ask_tell::PyBehavior>()?;
+    m.add_class::<ask_tell::PyGenerator>()?;
     m.add_function(wrap_pyfunction!(estimate, m)?)?;
     m.add_function(wrap_pyfunction!(load_policy, m)?)?;
     m.add_function(wrap_pyfunction!(search::search, m)?)?;
