@@ -389,7 +389,8 @@ impl Regression {
         for i in 0..p {
             gram[i * p + i] += self.config.ridge;
         }
-        let (theta, solver) = solve_symmetric(&gram, &rhs, self.config.ridge)?;
+        // Hats j and j + 1 only overlap: the matrix is block tridiagonal, m blocks of q.
+        let (theta, solver) = solve_symmetric(&gram, &rhs, self.config.ridge, q)?;
         if let Some(i) = theta.iter().position(|x| !x.is_finite()) {
             return Err(Error::InvalidModel {
                 reason: format!("the ridge solve gave a non-finite coefficient {i}"),
@@ -582,8 +583,11 @@ pub(crate) fn dot(x: &[f64], y: &[f64]) -> f64 {
         + tail
 }
 
-/// θ = A⁻¹ b for symmetric positive semi-definite A = ΦᵀΦ + λI: by Cholesky (faer's LLᵀ),
-/// accepted when its solution solves the system ([`solves`]).
+/// θ = A⁻¹ b for symmetric positive semi-definite A = ΦᵀΦ + λI: by Cholesky, accepted when
+/// its solution solves the system ([`solves`]). A is block tridiagonal with blocks of `block`
+/// (the hats of the time basis overlap their neighbours only): the block Cholesky of
+/// [`solve_block_tridiagonal`] does m(q³/3 + 2q³) operations where faer's dense LLᵀ does
+/// (mq)³/3, 3.6 times fewer at m = 5; the dense one is the fallback.
 ///
 /// When it does not (A is not numerically positive definite, or so ill-conditioned that
 /// rounding swamps the solution):
@@ -592,9 +596,19 @@ pub(crate) fn dot(x: &[f64], y: &[f64]) -> f64 {
 /// - with λ = 0, where a singular A is expected (fewer independent rows than features), the
 ///   eigendecomposition A = U diag(s) Uᵀ gives θ = Σ_{s_i > τ} u_i (u_iᵀ b) / s_i,
 ///   τ = p·ε·max|s|, the minimum-norm least-squares solution ([`LinearSolver::Eigen`]).
-fn solve_symmetric(gram: &[f64], b: &[f64], ridge: f64) -> Result<(Vec<f64>, LinearSolver)> {
+fn solve_symmetric(
+    gram: &[f64],
+    b: &[f64],
+    ridge: f64,
+    block: usize,
+) -> Result<(Vec<f64>, LinearSolver)> {
     let p = b.len();
     let a = MatRef::from_column_major_slice(gram, p, p);
+    if let Some(theta) = solve_block_tridiagonal(a, b, block)
+        && solves(gram, &theta, b)
+    {
+        return Ok((theta, LinearSolver::Cholesky));
+    }
     let rhs = MatRef::from_column_major_slice(b, p, 1);
     if let Ok(llt) = a.llt(Side::Lower) {
         let solution = llt.solve(rhs);
@@ -631,6 +645,88 @@ fn solve_symmetric(gram: &[f64], b: &[f64], ridge: f64) -> Result<(Vec<f64>, Lin
     Ok((theta, LinearSolver::Eigen))
 }
 
+/// θ = A⁻¹ b by the block Cholesky factorisation of a symmetric A whose only nonzero blocks
+/// (q × q, q = `block`) are the diagonal ones D_j and their neighbours B_j = A_{j+1,j} (the
+/// lower triangle of each block is read): L_0 = chol(D_0), Cᵀ_j = L_j⁻¹ B_jᵀ,
+/// L_{j+1} = chol(D_{j+1} − C_j C_jᵀ), then the two block triangular solves. Sequential, in a
+/// fixed order: the same bits for the same A on one machine. `None` when a block is not
+/// numerically positive definite (or `block` does not divide A).
+fn solve_block_tridiagonal(a: MatRef<'_, f64>, b: &[f64], block: usize) -> Option<Vec<f64>> {
+    use faer::Mat;
+    use faer::linalg::triangular_solve::{
+        solve_lower_triangular_in_place, solve_upper_triangular_in_place,
+    };
+    let (p, q) = (b.len(), block);
+    if q == 0 || p % q != 0 {
+        return None;
+    }
+    let m = p / q;
+    // L_j, and Cᵀ_j = L_j⁻¹ B_jᵀ (q × q each).
+    let mut factors: Vec<Mat<f64>> = Vec::with_capacity(m);
+    let mut couplings: Vec<Mat<f64>> = Vec::with_capacity(m.saturating_sub(1));
+    let mut diagonal = a.submatrix(0, 0, q, q).to_owned();
+    for j in 0..m {
+        let l = diagonal.as_ref().llt(Side::Lower).ok()?.L().to_owned();
+        if j + 1 < m {
+            let mut coupling = a.submatrix((j + 1) * q, j * q, q, q).transpose().to_owned();
+            solve_lower_triangular_in_place(l.as_ref(), coupling.as_mut(), Par::Seq);
+            // D_{j+1} − C_j C_jᵀ, lower triangle only (what the next factorisation reads).
+            diagonal = a.submatrix((j + 1) * q, (j + 1) * q, q, q).to_owned();
+            triangular::matmul(
+                diagonal.as_mut(),
+                BlockStructure::TriangularLower,
+                Accum::Add,
+                coupling.transpose(),
+                BlockStructure::Rectangular,
+                coupling.as_ref(),
+                BlockStructure::Rectangular,
+                -1.0,
+                Par::Seq,
+            );
+            couplings.push(coupling);
+        }
+        factors.push(l);
+    }
+    // L y = b, block by block: y_j = L_j⁻¹ (b_j − C_{j−1} y_{j−1}).
+    let mut y: Vec<Mat<f64>> = (0..m)
+        .map(|j| Mat::from_fn(q, 1, |i, _| b[j * q + i]))
+        .collect();
+    for j in 0..m {
+        if j > 0 {
+            let (before, after) = y.split_at_mut(j);
+            matmul(
+                after[0].as_mut(),
+                Accum::Add,
+                couplings[j - 1].transpose(),
+                before[j - 1].as_ref(),
+                -1.0,
+                Par::Seq,
+            );
+        }
+        solve_lower_triangular_in_place(factors[j].as_ref(), y[j].as_mut(), Par::Seq);
+    }
+    // Lᵀ θ = y, backwards: θ_j = L_j⁻ᵀ (y_j − Cᵀ_j θ_{j+1}).
+    for j in (0..m).rev() {
+        if j + 1 < m {
+            let (before, after) = y.split_at_mut(j + 1);
+            matmul(
+                before[j].as_mut(),
+                Accum::Add,
+                couplings[j].as_ref(),
+                after[0].as_ref(),
+                -1.0,
+                Par::Seq,
+            );
+        }
+        solve_upper_triangular_in_place(factors[j].transpose(), y[j].as_mut(), Par::Seq);
+    }
+    let theta: Vec<f64> = y
+        .iter()
+        .flat_map(|block| block.col(0).iter().copied().collect::<Vec<_>>())
+        .collect();
+    theta.iter().all(|x| x.is_finite()).then_some(theta)
+}
+
 /// Whether θ is finite and ‖Aθ − b‖∞ ≤ 10⁻⁸ (‖A‖∞‖θ‖∞ + ‖b‖∞) for the column-major
 /// symmetric A: a Cholesky factorisation of a nearly singular matrix can succeed with tiny
 /// positive pivots and give a θ that does not.
@@ -653,4 +749,82 @@ fn solves(a: &[f64], theta: &[f64], b: &[f64]) -> bool {
     }
     let b_norm = b.iter().map(|x| x.abs()).fold(0.0, f64::max);
     residual <= 1e-8 * (a_norm * theta_norm + b_norm)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A symmetric positive definite block tridiagonal matrix (m blocks of q), column-major:
+    /// Σ_r x_r x_rᵀ over rows x_r that are nonzero on two neighbouring blocks only, plus λI.
+    fn block_tridiagonal(m: usize, q: usize, ridge: f64) -> Vec<f64> {
+        let p = m * q;
+        let mut a = vec![0.0; p * p];
+        for r in 0..4 * p {
+            let j = r % (m - 1).max(1);
+            let x: Vec<f64> = (0..p)
+                .map(|i| {
+                    if i / q == j || i / q == j + 1 {
+                        ((r * 31 + i * 17) % 23) as f64 / 11.0 - 1.0
+                    } else {
+                        0.0
+                    }
+                })
+                .collect();
+            for c in 0..p {
+                for i in 0..p {
+                    a[c * p + i] += x[i] * x[c];
+                }
+            }
+        }
+        for i in 0..p {
+            a[i * p + i] += ridge;
+        }
+        a
+    }
+
+    /// The block Cholesky solves the system: ‖Aθ − b‖∞ within 10⁻¹⁰ of the system's scale,
+    /// and θ within 10⁻⁹ of faer's dense LLᵀ solution (the same factorisation in exact
+    /// arithmetic, rounded in another order).
+    #[test]
+    fn the_block_cholesky_matches_the_dense_one() {
+        for (m, q) in [(1, 4), (2, 3), (5, 7)] {
+            let p = m * q;
+            let a = block_tridiagonal(m, q, 0.5);
+            let b: Vec<f64> = (0..p).map(|i| (i as f64 * 0.37).sin()).collect();
+            let matrix = MatRef::from_column_major_slice(&a, p, p);
+            let theta = solve_block_tridiagonal(matrix, &b, q).expect("positive definite");
+            let dense = matrix
+                .llt(Side::Lower)
+                .unwrap()
+                .solve(MatRef::from_column_major_slice(&b, p, 1));
+            let scale = theta.iter().map(|t| t.abs()).fold(1.0, f64::max);
+            for (i, t) in theta.iter().enumerate() {
+                assert!(
+                    (t - dense[(i, 0)]).abs() <= 1e-9 * scale,
+                    "m {m} q {q} entry {i}"
+                );
+            }
+            assert!(solves(&a, &theta, &b));
+        }
+    }
+
+    /// A block that is not positive definite (a zero matrix without ridge) gives `None`, and
+    /// the dense path then decides (here: the minimum-norm solution 0 by eigendecomposition).
+    #[test]
+    fn a_singular_block_falls_back_to_the_dense_path() {
+        let (m, q) = (3, 2);
+        let p = m * q;
+        let a = vec![0.0; p * p];
+        let b = vec![0.0; p];
+        let matrix = MatRef::from_column_major_slice(&a, p, p);
+        assert!(solve_block_tridiagonal(matrix, &b, q).is_none());
+        let (theta, solver) = solve_symmetric(&a, &b, 0.0, q).unwrap();
+        assert_eq!(solver, LinearSolver::Eigen);
+        assert!(theta.iter().all(|&t| t == 0.0));
+        assert!(
+            solve_block_tridiagonal(matrix, &b, 4).is_none(),
+            "4 does not divide 6"
+        );
+    }
 }
