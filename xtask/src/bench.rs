@@ -77,6 +77,10 @@ pub(crate) struct Args {
     /// Print the time per iteration against batch size and horizon instead.
     #[arg(long)]
     scaling: bool,
+    /// Print only DR's cost per iteration against MC's and BPG's (the last table), in
+    /// a minute instead of the whole bench.
+    #[arg(long, conflicts_with = "scaling")]
+    dr_cost: bool,
 }
 
 /// One domain's measurements, as printed by `--json`.
@@ -164,6 +168,15 @@ pub(crate) fn run(args: &Args) -> Result<()> {
         return scaling(args);
     }
     let (threads, one, all) = pools()?;
+    if args.dr_cost {
+        let dr_cost = one.install(dr_costs)?;
+        if args.json {
+            println!("{}", serde_json::to_string(&dr_cost)?);
+        } else {
+            print_dr_costs(&dr_cost);
+        }
+        return Ok(());
+    }
     let mut results = Vec::new();
     for domain in domains()? {
         if !args.json {
