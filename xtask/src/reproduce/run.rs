@@ -63,7 +63,8 @@ pub(crate) struct TrialRecord {
     #[serde(default)]
     pub(crate) model_r_squared: Vec<Option<f64>>,
     /// The final estimate's 95% interval and one-sided 95% lower bound by every interval
-    /// method that applies to the method's values (SPEC §1.7), by the method's name.
+    /// method that applies to the method's values (SPEC §1.7), by the method's name; empty on
+    /// the continuous domains, whose truth is not exact and whose coverage is not reported.
     #[serde(default)]
     pub(crate) intervals: BTreeMap<String, TrialInterval>,
 }
@@ -250,7 +251,13 @@ pub(crate) fn run_trial(
         }
         Err(error) => return Err(error.into()),
     };
-    let intervals = final_intervals(loaded, &method.kind, &report)?;
+    // Coverage needs an exact ρ: where the truth is a Monte Carlo estimate (the continuous
+    // domains) no interval is reported, and the bootstrap's 2,000 resamples of 7,500–15,000
+    // values would only cost time.
+    let intervals = match loaded {
+        Loaded::Tabular { .. } => final_intervals(loaded, &method.kind, &report)?,
+        _ => BTreeMap::new(),
+    };
     Ok(TrialRecord {
         experiment: experiment.name.clone(),
         method: method.key.clone(),

@@ -31,7 +31,8 @@ use super::run::TrialRecord;
 /// 3: files carry a checksum; the diagnostics test E\[OPE²\] ≥ ρ² batch by batch.
 /// 4: files carry each iteration's held-out R² of DR's model (`model_r_squared`).
 /// 5: files carry every interval method's final interval and lower bound (`intervals`).
-const TRIAL_FORMAT: u32 = 5;
+/// 6: `intervals` is empty on the continuous domains (no exact ρ, so no coverage to report).
+const TRIAL_FORMAT: u32 = 6;
 
 /// xtask's source files (below `xtask/`) whose code decides a trial's numbers: the experiments'
 /// definitions, the trial runner and the loading of domains and policies. They are hashed into
