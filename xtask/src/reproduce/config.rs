@@ -90,7 +90,7 @@ impl Profile {
     /// (trials, iterations) of the comparison experiments on `domain`.
     fn comparison_budget(self, domain: Domain) -> (usize, usize) {
         match (self, domain.is_tabular()) {
-            (Profile::Quick, true) => (40, 100),
+            (Profile::Quick, true) => (20, 100),
             (Profile::Quick, false) => (6, 30),
             (Profile::Full, true) => (200, 300),
             (Profile::Full, false) => (50, 150),
