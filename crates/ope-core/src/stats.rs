@@ -235,6 +235,53 @@ pub fn wilson_interval(successes: usize, trials: usize, level: f64) -> Result<[f
     Ok([lower, upper])
 }
 
+/// P(X ≤ `successes`) for X ~ Binomial(`trials`, `p`): the exact one-sided test of a coverage.
+/// A coverage of k in n trials is significantly below a nominal level p at 2.5% (the lower side
+/// of a two-sided 5% test) when `binomial_cdf(k, n, p) < 0.025`; unlike the Wilson interval's
+/// upper end this never flags more often than its level says (17 of 20 at 0.95 has
+/// P = 0.0755, not significant, although its Wilson interval ends at 0.948).
+///
+/// Summed in log space from the pmf's recurrence, so n in the millions does not underflow.
+///
+/// ```
+/// use ope_core::stats::binomial_cdf;
+/// // P(X ≤ 3) for X ~ Binomial(10, 1/2) = (1 + 10 + 45 + 120) / 1024 = 0.171875.
+/// assert!((binomial_cdf(3, 10, 0.5)? - 0.171875).abs() < 1e-14);
+/// # Ok::<(), ope_core::Error>(())
+/// ```
+///
+/// # Errors
+/// [`Error::InvalidParameter`] for more successes than trials or `p` outside [0, 1].
+pub fn binomial_cdf(successes: usize, trials: usize, p: f64) -> Result<f64> {
+    if successes > trials || !(0.0..=1.0).contains(&p) {
+        return Err(Error::InvalidParameter {
+            name: "binomial_cdf",
+            reason: format!(
+                "need 0 ≤ successes ≤ trials and p in [0, 1], got {successes} of {trials} at p = {p}"
+            ),
+        });
+    }
+    if successes == trials || p == 0.0 {
+        return Ok(1.0);
+    }
+    if p == 1.0 {
+        return Ok(0.0);
+    }
+    // ln pmf(i + 1) = ln pmf(i) + ln((n − i)/(i + 1)) + ln(p/(1 − p)), from ln pmf(0) = n ln(1 − p).
+    let n = trials as f64;
+    let log_odds = p.ln() - (-p).ln_1p();
+    let mut log_pmf = n * (-p).ln_1p();
+    let mut log_terms = Vec::with_capacity(successes + 1);
+    for i in 0..=successes {
+        log_terms.push(log_pmf);
+        let i = i as f64;
+        log_pmf += ((n - i) / (i + 1.0)).ln() + log_odds;
+    }
+    let largest = log_terms.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+    let sum: f64 = log_terms.iter().map(|t| (t - largest).exp()).sum();
+    Ok((largest + sum.ln()).exp().min(1.0))
+}
+
 /// The Pareto k̂ of importance weights given by their logarithms: the shape of a generalized
 /// Pareto distribution fitted to the largest weights, as in Pareto smoothed importance sampling
 /// (Vehtari, Simpson, Gelman, Yao and Gabry, *Pareto Smoothed Importance Sampling*, JMLR 2024).
@@ -425,6 +472,33 @@ fn students_t(degrees_of_freedom: f64) -> Result<StudentsT> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_binomial_cdf_matches_exact_rational_sums() {
+        // Σ_{i ≤ k} C(n, i) pⁱ (1 − p)ⁿ⁻ⁱ in exact rationals (Python's fractions), rounded.
+        for (k, n, p, exact) in [
+            (17, 20, 0.95, 0.07548367378849634),
+            (16, 20, 0.95, 0.01590152601976356),
+            (276, 300, 0.95, 0.0168440744170063),
+            (277, 300, 0.95, 0.029182858472293068),
+            (278, 300, 0.95, 0.04857871686135896),
+        ] {
+            let cdf = binomial_cdf(k, n, p).unwrap();
+            assert!(
+                (cdf / exact - 1.0).abs() < 1e-10,
+                "{k}/{n}: {cdf} vs {exact}"
+            );
+        }
+        assert_eq!(binomial_cdf(20, 20, 0.95).unwrap(), 1.0);
+        assert_eq!(binomial_cdf(0, 20, 1.0).unwrap(), 0.0);
+        assert_eq!(binomial_cdf(0, 20, 0.0).unwrap(), 1.0);
+        // 0.95^{10^6} underflows f64; its log does not.
+        let large = binomial_cdf(950_000, 1_000_000, 0.95).unwrap();
+        assert!((large - 0.5).abs() < 0.01, "{large}");
+        assert!(binomial_cdf(3, 2, 0.5).is_err());
+        assert!(binomial_cdf(1, 2, 1.5).is_err());
+        assert!(binomial_cdf(1, 2, f64::NAN).is_err());
+    }
 
     #[test]
     fn p_values_and_quantiles_match_tabulated_values() {

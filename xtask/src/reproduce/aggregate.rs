@@ -3,7 +3,7 @@
 
 use std::collections::BTreeMap;
 
-use ope_core::stats::{Summary, Z_95, wilson_interval};
+use ope_core::stats::{Summary, Z_95, binomial_cdf, wilson_interval};
 use serde::{Deserialize, Serialize};
 
 use super::config::{Experiment, Purpose};
@@ -99,6 +99,12 @@ pub(crate) struct Coverage {
     pub(crate) mean_width: f64,
 }
 
+/// Whether `covered` of `n` is significantly below 0.95: the exact one-sided binomial test at
+/// 2.5%, P(X ≤ covered) < 0.025 for X ~ Binomial(n, 0.95) (SPEC §7.6).
+fn significantly_below(covered: usize, n: usize) -> anyhow::Result<bool> {
+    Ok(binomial_cdf(covered, n, 0.95)? < 0.025)
+}
+
 /// The coverage of every interval method recorded in every trial, against an exact `truth`.
 fn coverage(records: &[TrialRecord], truth: f64) -> anyhow::Result<BTreeMap<String, Coverage>> {
     let mut all = BTreeMap::new();
@@ -131,11 +137,11 @@ fn coverage(records: &[TrialRecord], truth: f64) -> anyhow::Result<BTreeMap<Stri
                 covered,
                 coverage: covered as f64 / n as f64,
                 coverage_ci95,
-                below_level: coverage_ci95[1] < 0.95,
+                below_level: significantly_below(covered, n)?,
                 lower_bound_holds: holds,
                 lower_bound_coverage: holds as f64 / n as f64,
                 lower_bound_ci95,
-                lower_bound_below_level: lower_bound_ci95[1] < 0.95,
+                lower_bound_below_level: significantly_below(holds, n)?,
                 mean_width: intervals.iter().map(|i| i.ci95[1] - i.ci95[0]).sum::<f64>() / n as f64,
             },
         );
@@ -665,6 +671,10 @@ mod tests {
             "{lo} {hi}"
         );
         assert!(!coverage.below_level);
+        // 17 of 20 is not significantly below 0.95 (P(X ≤ 17) = 0.0755), 16 of 20 is
+        // (0.0159), although the Wilson interval of 17/20 ends at 0.948.
+        assert!(!significantly_below(17, 20).unwrap());
+        assert!(significantly_below(16, 20).unwrap());
         // A Monte Carlo truth (std_error > 0) gives no coverage.
         let estimated = Truth {
             value: 1.0,

@@ -242,7 +242,7 @@ pub(crate) fn coverage_table(results: &Results) -> String {
     }
     let default = IntervalMethod::DEFAULT.name();
     let mut text = format!(
-        "**Coverage of ρ.** The share of trials whose final 95% interval contains the exact ρ, with its 95% Wilson interval, per interval method (SPEC §1.7; ↓ marks a coverage significantly below 0.95); the one-sided 95% lower bound and the mean width of `{default}`, the default of `bps`, beside the normal interval's. The bounded methods need bounds on every value, which only MC has (the range of the returns).\n\n| method |"
+        "**Coverage of ρ.** The share of trials whose final 95% interval contains the exact ρ, with its 95% Wilson interval, per interval method (SPEC §1.7; ↓ marks a coverage significantly below 0.95 by the exact one-sided binomial test at 2.5%); the one-sided 95% lower bound and the mean width of `{default}`, the default of `bps`, beside the normal interval's. The bounded methods need bounds on every value, which only MC has (the range of the returns).\n\n| method |"
     );
     for m in IntervalMethod::ALL {
         let _ = write!(text, " {m} |");
