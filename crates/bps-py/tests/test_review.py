@@ -129,6 +129,10 @@ def test_ctrl_c_during_a_search_raises_keyboard_interrupt_promptly(pi1, where):
     # A run of 10⁶ iterations takes hours; SIGINT after 0.5 s must end it within 5 s (the
     # built-in domain checks between batches of 100 trajectories, about 1 ms each; the
     # Python environment at its next step).
+    # Python's own SIGINT handler for the test: a process started in the background by a
+    # non-interactive shell inherits SIGINT ignored, and Python then installs none, so the
+    # signal would never become a KeyboardInterrupt and the search would run for hours.
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
     timer = threading.Timer(0.5, lambda: os.kill(os.getpid(), signal.SIGINT))
     start = time.monotonic()
     timer.start()
@@ -140,6 +144,7 @@ def test_ctrl_c_during_a_search_raises_keyboard_interrupt_promptly(pi1, where):
                 bps.search(Slow(), pi1, iterations=10**6, horizon=100)
     finally:
         timer.cancel()
+        signal.signal(signal.SIGINT, previous)
     assert time.monotonic() - start < 5.5
 
 
