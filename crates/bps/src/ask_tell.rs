@@ -10,8 +10,11 @@
 //! **One code path.** A told batch is the method's own iteration with a logged source
 //! ([`crate::collect::BatchSpec::logged`]): the collector takes the trajectories instead of
 //! rolling them out, in the same chunks and the same lock-step row order, and the method
-//! estimates and updates exactly as in process. Trajectories that an in-process run would have
-//! collected, told here, give the same estimates and the same next behavior to the bit.
+//! estimates and updates exactly as in process. A told batch and an in-process one are the same
+//! step of the same state: the [`Executor`](crate::Executor)'s run is a loop of that step on
+//! batches it rolls out, `tell` is that step on the batch it is given. Trajectories that an
+//! in-process run would have collected, told here, give the same estimates and the same next
+//! behavior to the bit.
 //!
 //! **Checks.** `tell` refuses, naming the trajectory and step:
 //! - a logged `behavior_log_prob` that is not the handed-out behavior's, to within
@@ -86,10 +89,9 @@ use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
 
 use crate::Termination;
-use crate::collect::{Batch, Collector, DEFAULT_N_CHUNKS};
 use crate::diagnostics::{CollapseCriteria, Diagnostics};
-use crate::executor::Totals;
-use crate::method::{BehaviorSearch, Context, stream};
+use crate::executor::SearchState;
+use crate::method::{BehaviorSearch, stream};
 use crate::{Bpg, BpgConfig, BpgEstimator, Error, IterationRecord, OnPolicy, Result, RunReport};
 
 /// How far a logged log-probability may be from the handed-out behavior's:
@@ -287,14 +289,9 @@ pub struct SearchEstimate {
     pub records: Vec<IterationRecord>,
 }
 
-/// The part of a search that is rebuilt by re-telling its batches.
-struct Progress<E: Environment, P: DifferentiablePolicy<E::Observation, E::Action>> {
-    method: Box<dyn BehaviorSearch<E, P>>,
-    collector: Collector<E, P>,
-    batch: Batch<E::Observation, E::Action>,
-    totals: Totals,
-    records: Vec<IterationRecord>,
-}
+/// The part of a search that is rebuilt by re-telling its batches: the state every run
+/// advances ([`SearchState`]), with the method chosen at run time.
+type Progress<E, P> = SearchState<E, P, Box<dyn BehaviorSearch<E, P>>>;
 
 /// A behavior search driven from outside: [`AskTell::behavior`] hands out the policy to run,
 /// [`AskTell::tell`] takes what happened. See the [module documentation](self).
@@ -342,7 +339,7 @@ where
             });
         }
         check_compatible(&environment, &evaluation, "evaluation policy")?;
-        let progress = Progress::start(&method, &evaluation)?;
+        let progress = start(&method, &evaluation)?;
         Ok(Self {
             environment,
             evaluation,
@@ -445,13 +442,12 @@ where
                 "it is batch {earlier} again (the same trajectories were told before)"
             )));
         }
-        let iteration = self.batches.len();
         let told = self.progress.advance(
             &self.environment,
             &self.evaluation,
+            self.batch_size,
             self.seed,
-            iteration,
-            &trajectories,
+            Some(&trajectories),
         );
         if let Err(error) = told {
             // The method may have changed before failing: rebuild it from the batches so far.
@@ -530,14 +526,14 @@ where
 
     /// A fresh start re-told every batch so far.
     fn replay(&self) -> Result<Progress<E, P>> {
-        let mut progress = Progress::start(&self.method, &self.evaluation)?;
-        for (iteration, batch) in self.batches.iter().enumerate() {
+        let mut progress = start(&self.method, &self.evaluation)?;
+        for batch in &self.batches {
             progress.advance(
                 &self.environment,
                 &self.evaluation,
+                self.batch_size,
                 self.seed,
-                iteration,
-                batch,
+                Some(batch),
             )?;
         }
         Ok(progress)
@@ -554,24 +550,12 @@ where
                 "no batch has been told yet: there is no estimate".into(),
             ));
         }
-        let termination = Termination::Open;
-        let diagnostics = Diagnostics::assess(
-            &self.progress.records,
-            &termination,
-            self.batch_size,
-            self.progress.totals.log_weights(),
+        Ok(self.progress.report(
+            Termination::Open,
+            None,
+            self.seed,
             &CollapseCriteria::default(),
-        );
-        Ok(RunReport {
-            method: self.method.name().to_string(),
-            records: self.progress.records.clone(),
-            termination,
-            frozen_at: None,
-            behavior_parameters: self.behavior().parameters().to_vec(),
-            diagnostics,
-            values: self.progress.totals.values().clone(),
-            seed: self.seed,
-        })
+        ))
     }
 
     /// The estimate so far with its default 95% interval, diagnostics and records.
@@ -711,49 +695,15 @@ fn read_payload(mut reader: impl Read) -> Result<String> {
     Ok(file.payload)
 }
 
-impl<E, P> Progress<E, P>
+/// A search by `method` that has been told nothing.
+fn start<E, P>(method: &SearchMethod, evaluation: &P) -> Result<Progress<E, P>>
 where
     E: Environment + 'static,
     E::Observation: 'static,
     E::Action: 'static,
     P: DifferentiablePolicy<E::Observation, E::Action> + Clone + 'static,
 {
-    fn start(method: &SearchMethod, evaluation: &P) -> Result<Self> {
-        Ok(Self {
-            method: method.build(evaluation)?,
-            collector: Collector::new(DEFAULT_N_CHUNKS),
-            batch: Batch::new(),
-            totals: Totals::default(),
-            records: Vec::new(),
-        })
-    }
-
-    /// The method's iteration `iteration` on the logged batch, recorded as the executor
-    /// records it.
-    fn advance(
-        &mut self,
-        environment: &E,
-        evaluation: &P,
-        seed: u64,
-        iteration: usize,
-        logged: &[Trajectory<E::Observation, E::Action>],
-    ) -> Result<()> {
-        let mut context = Context {
-            environment,
-            evaluation_policy: evaluation,
-            batch_size: logged.len(),
-            seed,
-            collector: std::mem::replace(&mut self.collector, Collector::new(DEFAULT_N_CHUNKS)),
-            batch: std::mem::take(&mut self.batch),
-            logged: Some(logged),
-        };
-        let outcome = self.method.iterate(&mut context, iteration);
-        self.collector = context.collector;
-        self.batch = context.batch;
-        let record = self.totals.record(iteration, outcome?, &self.batch.data)?;
-        self.records.push(record);
-        Ok(())
-    }
+    Ok(SearchState::new(method.build(evaluation)?, 0))
 }
 
 /// Why `value` is not in `space`, or `None` when it is (or no space is declared).

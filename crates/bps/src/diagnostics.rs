@@ -213,16 +213,17 @@ pub struct Diagnostics {
 }
 
 impl Diagnostics {
-    /// Examines the records of a run that ended with `termination`, with batches of
-    /// `batch_size` trajectories, and the log-weights of its counted trajectories.
+    /// Examines the records of a run that ended with `termination`, and the log-weights of its
+    /// counted trajectories. Each batch is judged against its own size, the difference of
+    /// consecutive records' `n_trajectories` (an ask/tell Monte Carlo search may be told
+    /// batches of any size).
     pub fn assess(
         records: &[IterationRecord],
         termination: &Termination,
-        batch_size: usize,
         log_weights: &[f64],
         criteria: &CollapseCriteria,
     ) -> Self {
-        let mut warnings = collapse_warnings(records, batch_size, criteria);
+        let mut warnings = collapse_warnings(records, criteria);
         let (mean_weight, mean_weight_std_error) = run_mean_weight(records);
         warnings.extend(mean_weight_warning(records, criteria));
         let unreliable = !warnings.is_empty();
@@ -450,13 +451,22 @@ fn heavy_tail_warning(pareto_k: Option<f64>) -> Option<Warning> {
     })
 }
 
+/// Each record's batch size: the trajectories it added to the count.
+fn batch_sizes(records: &[IterationRecord]) -> Vec<usize> {
+    let mut previous = 0;
+    records
+        .iter()
+        .map(|r| {
+            let size = r.n_trajectories.saturating_sub(previous);
+            previous = r.n_trajectories;
+            size
+        })
+        .collect()
+}
+
 /// The first batch that breaks each collapse criterion (effective sample size, dominant
 /// weight, variance collapse, step KL), as warnings.
-fn collapse_warnings(
-    records: &[IterationRecord],
-    batch_size: usize,
-    criteria: &CollapseCriteria,
-) -> Vec<Warning> {
+fn collapse_warnings(records: &[IterationRecord], criteria: &CollapseCriteria) -> Vec<Warning> {
     let mut warnings = Vec::new();
     let mut first = |kind: WarningKind, found: Option<(usize, String)>| {
         if let Some((iteration, message)) = found {
@@ -467,18 +477,19 @@ fn collapse_warnings(
             });
         }
     };
-    let k = batch_size as f64;
+    let sizes = batch_sizes(records);
     first(
         WarningKind::LowEffectiveSampleSize,
         records
             .iter()
-            .find(|r| r.effective_sample_size < criteria.min_ess_fraction * k)
-            .map(|r| {
+            .zip(&sizes)
+            .find(|(r, size)| r.effective_sample_size < criteria.min_ess_fraction * **size as f64)
+            .map(|(r, size)| {
                 (
                     r.iteration,
                     format!(
                         "iteration {}: the effective sample size of the batch is {:.2} of \
-                         {batch_size} trajectories: the behavior policy has collapsed onto \
+                         {size} trajectories: the behavior policy has collapsed onto \
                          trajectories the evaluation policy rarely takes",
                         r.iteration, r.effective_sample_size
                     ),
@@ -655,7 +666,6 @@ mod tests {
         Diagnostics::assess(
             records,
             &Termination::MaxIterations,
-            100,
             &[],
             &CollapseCriteria::default(),
         )
@@ -775,7 +785,7 @@ mod mean_weight_tests {
     fn a_significant_shortfall_of_the_run_mean_weight_makes_it_unreliable() {
         let criteria = CollapseCriteria::default();
         let assess = |records: &[IterationRecord]| {
-            Diagnostics::assess(records, &Termination::MaxIterations, 100, &[], &criteria)
+            Diagnostics::assess(records, &Termination::MaxIterations, &[], &criteria)
         };
         // Three batches of 100 at 0.999 ± 0.001: the run's mean weight is 0.999 with standard
         // error √3 · 100 · 0.001 / 300 = 0.000577, 1.7 standard errors short: not flagged.
@@ -826,7 +836,6 @@ mod mean_weight_tests {
         let diagnostics = Diagnostics::assess(
             &records,
             &Termination::MaxIterations,
-            100,
             &log_weights,
             &CollapseCriteria::default(),
         );

@@ -5,7 +5,7 @@ use ope_core::estimators::log_weight;
 use ope_core::intervals::{BatchedValues, ConfidenceBounds, IntervalMethod, IntervalOptions};
 use ope_core::space::check_compatible;
 use ope_core::stats::RunningMoments;
-use ope_core::{DifferentiablePolicy, Environment};
+use ope_core::{DifferentiablePolicy, Environment, Trajectory};
 use serde::{Deserialize, Serialize};
 
 use crate::collect::{Batch, Collector, DEFAULT_N_CHUNKS};
@@ -266,7 +266,7 @@ where
 
 /// The running totals of a run.
 #[derive(Default, Clone)]
-pub(crate) struct Totals {
+struct Totals {
     running: RunningMoments,
     n_steps: usize,
     n_extra_trajectories: usize,
@@ -415,7 +415,9 @@ where
         Ok(())
     }
 
-    /// Runs the search.
+    /// Runs the search: a loop of one step on batches it rolls out, the same
+    /// step an ask/tell search ([`crate::AskTell::tell`]) takes on batches it is told, with the
+    /// stopping rules and observers consulted after every iteration.
     ///
     /// A step the method's update rule refuses keeps the behavior policy and the run goes on
     /// (see [`Update::Refused`]); [`RunReport::diagnostics`] counts them and says whether the
@@ -427,25 +429,21 @@ where
     /// numerical overflow in the very first iteration (when there is no estimate to report).
     pub fn run(mut self) -> Result<RunReport> {
         self.validate()?;
-        let mut context = Context {
-            environment: self.problem.environment,
-            evaluation_policy: self.problem.evaluation_policy,
-            batch_size: self.problem.batch_size,
-            seed: self.problem.seed,
-            collector: Collector::new(DEFAULT_N_CHUNKS),
-            batch: Batch::new(),
-            logged: None,
-        };
-        let mut totals = Totals::default();
+        let Problem {
+            environment,
+            evaluation_policy,
+            batch_size,
+            seed,
+        } = self.problem;
         // Reserved up to a bound: a huge iteration limit must not allocate before it runs.
-        let mut records: Vec<IterationRecord> = Vec::with_capacity(self.max_iterations.min(4096));
+        let mut state = SearchState::new(self.method, self.max_iterations.min(4096));
         let mut frozen_at = None;
         let mut termination = Termination::MaxIterations;
         for iteration in 0..self.max_iterations {
-            let collecting_parameters = self.method.behavior_policy().parameters().to_vec();
-            let record = match self.step(&mut context, iteration, &mut totals) {
-                Ok(record) => record,
-                Err(error) if !records.is_empty() => match overflow(error) {
+            let collecting_parameters = state.method.behavior_policy().parameters().to_vec();
+            match state.advance(environment, evaluation_policy, batch_size, seed, None) {
+                Ok(()) => {}
+                Err(error) if !state.records.is_empty() => match overflow(error) {
                     Ok(message) => {
                         termination = Termination::NumericalOverflow { iteration, message };
                         break;
@@ -453,71 +451,173 @@ where
                     Err(error) => return Err(error),
                 },
                 Err(error) => return Err(error),
-            };
-            for observer in &mut self.observers {
-                observer.observe(&record);
             }
-            records.push(record);
-            let record = records.last().expect("just pushed");
-            if let Some(reason) =
-                self.consult_rules(record, &collecting_parameters, iteration, &mut frozen_at)?
-            {
+            let record = state.records.last().expect("just advanced");
+            for observer in &mut self.observers {
+                observer.observe(record);
+            }
+            if let Some(reason) = consult_rules(
+                &mut self.rules,
+                &mut state.method,
+                record,
+                &collecting_parameters,
+                iteration,
+                &mut frozen_at,
+            )? {
                 termination = reason;
                 break;
             }
         }
-        let diagnostics = Diagnostics::assess(
-            &records,
-            &termination,
-            self.problem.batch_size,
-            &totals.log_weights,
-            &self.criteria,
-        );
-        Ok(RunReport {
+        Ok(state.into_report(termination, frozen_at, seed, &self.criteria))
+    }
+}
+
+/// Consults the stopping rules after an iteration; returns the termination if one ends the
+/// run.
+fn consult_rules<E, P, M>(
+    rules: &mut [Box<dyn StoppingRule + '_>],
+    method: &mut M,
+    record: &IterationRecord,
+    collecting_parameters: &[f64],
+    iteration: usize,
+    frozen_at: &mut Option<usize>,
+) -> Result<Option<Termination>>
+where
+    E: Environment,
+    P: DifferentiablePolicy<E::Observation, E::Action>,
+    M: BehaviorSearch<E, P>,
+{
+    for rule in rules {
+        match rule.check(record, collecting_parameters) {
+            Decision::Continue => {}
+            Decision::Freeze(parameters) => {
+                if frozen_at.is_none() {
+                    method.freeze(&parameters)?;
+                    *frozen_at = Some(iteration);
+                }
+            }
+            Decision::Stop(reason) => return Ok(Some(reason)),
+        }
+    }
+    Ok(None)
+}
+
+/// One search in progress: the method, the collection buffers, the running totals and one
+/// record per batch. Every run is a loop over [`SearchState::advance`]: the [`Executor`] on
+/// batches it rolls out, [`crate::AskTell`] on batches it is told. The two differ only in
+/// where a batch's trajectories come from, so the same trajectories give the same estimates
+/// and the same next behavior to the bit.
+pub(crate) struct SearchState<E, P, M>
+where
+    E: Environment,
+    P: DifferentiablePolicy<E::Observation, E::Action>,
+{
+    /// The method, whose behavior policy runs the next batch.
+    pub(crate) method: M,
+    /// Collection buffers, reused across batches.
+    collector: Collector<E, P>,
+    /// The last batch.
+    batch: Batch<E::Observation, E::Action>,
+    totals: Totals,
+    /// One record per batch, in order.
+    pub(crate) records: Vec<IterationRecord>,
+}
+
+impl<E, P, M> SearchState<E, P, M>
+where
+    E: Environment,
+    P: DifferentiablePolicy<E::Observation, E::Action>,
+    M: BehaviorSearch<E, P>,
+{
+    /// A search that has run no batch, with room for `capacity` records.
+    pub(crate) fn new(method: M, capacity: usize) -> Self {
+        Self {
+            method,
+            collector: Collector::new(DEFAULT_N_CHUNKS),
+            batch: Batch::new(),
+            totals: Totals::default(),
+            records: Vec::with_capacity(capacity),
+        }
+    }
+
+    /// Runs the method's next iteration and records it. With `logged`, the batch is those
+    /// trajectories, as they were run with the method's behavior policy; without, the method
+    /// rolls out `batch_size` trajectories in `environment`, trajectory j of iteration i from
+    /// `rng_for(seed, [BATCH, i, j])`. On an error of the record (a sum that overflows) the
+    /// totals and records are unchanged, but the method may have moved.
+    pub(crate) fn advance(
+        &mut self,
+        environment: &E,
+        evaluation_policy: &P,
+        batch_size: usize,
+        seed: u64,
+        logged: Option<&[Trajectory<E::Observation, E::Action>]>,
+    ) -> Result<()> {
+        let iteration = self.records.len();
+        let mut context = Context {
+            environment,
+            evaluation_policy,
+            batch_size: logged.map_or(batch_size, <[_]>::len),
+            seed,
+            collector: std::mem::replace(&mut self.collector, Collector::new(DEFAULT_N_CHUNKS)),
+            batch: std::mem::take(&mut self.batch),
+            logged,
+        };
+        let outcome = self.method.iterate(&mut context, iteration);
+        self.collector = context.collector;
+        self.batch = context.batch;
+        let record = self.totals.record(iteration, outcome?, &self.batch.data)?;
+        self.records.push(record);
+        Ok(())
+    }
+
+    /// The log-weight of every counted trajectory so far.
+    pub(crate) fn log_weights(&self) -> &[f64] {
+        self.totals.log_weights()
+    }
+
+    /// The run so far as a report that ended with `termination`.
+    pub(crate) fn report(
+        &self,
+        termination: Termination,
+        frozen_at: Option<usize>,
+        seed: u64,
+        criteria: &CollapseCriteria,
+    ) -> RunReport {
+        let diagnostics =
+            Diagnostics::assess(&self.records, &termination, self.log_weights(), criteria);
+        RunReport {
             method: self.method.name().to_string(),
-            records,
+            records: self.records.clone(),
             termination,
             frozen_at,
             behavior_parameters: self.method.behavior_policy().parameters().to_vec(),
             diagnostics,
-            values: totals.values,
-            seed: self.problem.seed,
-        })
-    }
-
-    /// Runs one iteration of the method and turns its outcome into a record.
-    fn step(
-        &mut self,
-        context: &mut Context<'a, E, P>,
-        iteration: usize,
-        totals: &mut Totals,
-    ) -> Result<IterationRecord> {
-        let outcome = self.method.iterate(context, iteration)?;
-        totals.record(iteration, outcome, &context.batch.data)
-    }
-
-    /// Consults the stopping rules after an iteration; returns the termination if one ends
-    /// the run.
-    fn consult_rules(
-        &mut self,
-        record: &IterationRecord,
-        collecting_parameters: &[f64],
-        iteration: usize,
-        frozen_at: &mut Option<usize>,
-    ) -> Result<Option<Termination>> {
-        for rule in &mut self.rules {
-            match rule.check(record, collecting_parameters) {
-                Decision::Continue => {}
-                Decision::Freeze(parameters) => {
-                    if frozen_at.is_none() {
-                        self.method.freeze(&parameters)?;
-                        *frozen_at = Some(iteration);
-                    }
-                }
-                Decision::Stop(reason) => return Ok(Some(reason)),
-            }
+            values: self.totals.values().clone(),
+            seed,
         }
-        Ok(None)
+    }
+
+    /// As [`SearchState::report`], without copying the records and values.
+    fn into_report(
+        self,
+        termination: Termination,
+        frozen_at: Option<usize>,
+        seed: u64,
+        criteria: &CollapseCriteria,
+    ) -> RunReport {
+        let diagnostics =
+            Diagnostics::assess(&self.records, &termination, self.log_weights(), criteria);
+        RunReport {
+            method: self.method.name().to_string(),
+            behavior_parameters: self.method.behavior_policy().parameters().to_vec(),
+            records: self.records,
+            termination,
+            frozen_at,
+            diagnostics,
+            values: self.totals.values,
+            seed,
+        }
     }
 }
 

@@ -385,6 +385,30 @@ fn monte_carlo_takes_batches_of_other_sizes() {
 }
 
 #[test]
+fn a_small_monte_carlo_batch_is_judged_against_its_own_size() {
+    // On-policy every weight is 1, so a batch of 3 has an effective sample size of 3: all of
+    // its own size. Judged against k = 100 it would be under the 5% collapse threshold (5).
+    let evaluation = SoftmaxTable::uniform(16, 4).unwrap();
+    let mut search = AskTell::new(
+        Gridworld::deterministic(),
+        evaluation,
+        SearchMethod::Mc,
+        100,
+        3,
+    )
+    .unwrap();
+    let batch = client_batch(&search, &Gridworld::deterministic());
+    search.tell(batch[..3].to_vec()).unwrap();
+    let estimate = search.estimate().unwrap();
+    assert_eq!(estimate.records[0].effective_sample_size, 3.0);
+    assert!(
+        estimate.diagnostics.reliable && estimate.diagnostics.warnings.is_empty(),
+        "{:?}",
+        estimate.diagnostics.warnings
+    );
+}
+
+#[test]
 fn methods_that_need_a_simulator_or_a_model_are_refused() {
     let evaluation = SoftmaxTable::uniform(16, 4).unwrap();
     let dr = SearchMethod::Bpg(BpgConfig {
