@@ -748,9 +748,10 @@ fn duration(seconds: f64) -> String {
 }
 
 /// Seconds per iteration of `work(iterations)` (which returns its steps) and steps per
-/// iteration: the best of [`REPEATS`] differences between runs of n + 1 and 1 iterations
-/// (so that set-up and the first iteration's allocations do not count), n making a run last
-/// about 0.2 s.
+/// iteration: the difference between the fastest of [`REPEATS`] runs of n + 1 iterations and
+/// the fastest of as many runs of 1 (so that set-up and the first iteration's allocations do
+/// not count), over n, n making a run last about 0.2 s. Each minimum is taken on its own: the
+/// minimum of paired differences let one slow run of 1 iteration make the difference near 0.
 fn seconds_per_iteration(work: &dyn Fn(usize) -> Result<usize>) -> Result<(f64, f64)> {
     let time = |iterations: usize| -> Result<(f64, usize)> {
         let start = Instant::now();
@@ -759,15 +760,16 @@ fn seconds_per_iteration(work: &dyn Fn(usize) -> Result<usize>) -> Result<(f64, 
     };
     let (first, _) = time(2)?;
     let n = ((0.2 / first.max(1e-6)).ceil() as usize).clamp(1, 200);
-    let mut best = f64::INFINITY;
+    let (mut one, mut many) = (f64::INFINITY, f64::INFINITY);
     let mut steps_per_iteration = 0.0;
-    for _ in 0..REPEATS.min(3) {
-        let (one, one_steps) = time(1)?;
-        let (many, many_steps) = time(n + 1)?;
-        best = best.min((many - one) / n as f64);
+    for _ in 0..REPEATS {
+        let (one_seconds, one_steps) = time(1)?;
+        let (many_seconds, many_steps) = time(n + 1)?;
+        one = one.min(one_seconds);
+        many = many.min(many_seconds);
         steps_per_iteration = (many_steps - one_steps) as f64 / n as f64;
     }
-    Ok((best.max(0.0), steps_per_iteration))
+    Ok((((many - one) / n as f64).max(0.0), steps_per_iteration))
 }
 
 /// A Gaussian MLP (two hidden layers of 32) for observations of `observation_dim`, from
