@@ -352,8 +352,11 @@ class Behavior:
 class BehaviorSearch:
     """Ask/tell behavior search for batches run in your own system (SPEC §3.14): ``behavior()``
     is the policy to run, ``tell(batch)`` takes the batch as it was run, ``estimate()`` the
-    estimate so far. Methods ``mc``, ``bpg`` and ``pdis-bpg`` (others need a simulator or a
-    model and are refused), with ``bps.search``'s defaults for the update rule.
+    estimate so far. Methods ``mc``, ``bpg`` and ``pdis-bpg``, and with a ``SoftmaxTable`` and a
+    ``horizon`` also ``dr`` and ``dr-bpg`` (the maximum-likelihood model ``bps.search`` fits on a
+    Discrete environment, refitted from the batches on ``load``; each trajectory must then carry
+    its ``"final_state"``). Oracle-CEM and the designs need a simulator and are refused.
+    ``bps.search``'s defaults for the update rule.
 
     A client that runs trajectory j of each batch with ``generator(j)`` (``reset_seed()``, then
     ``behavior.sample(obs, generator)`` for each action) on the environment ``bps.search`` would
@@ -363,7 +366,7 @@ class BehaviorSearch:
     def __init__(
         self,
         policy: Policy,
-        method: Literal["mc", "bpg", "pdis-bpg"] = "bpg",
+        method: Literal["mc", "dr", "bpg", "pdis-bpg", "dr-bpg"] = "bpg",
         batch: int = 100,
         seed: int = 0,
         *,
@@ -374,8 +377,9 @@ class BehaviorSearch:
         kl_radius: Optional[float] = None,
         kappa: Optional[float] = None,
     ) -> None:
-        """``policy`` is πe; ``batch`` is k (BPG takes batches of exactly k, MC of any size
-        from 2); ``horizon`` the most steps a told episode may have (default: no limit);
+        """``policy`` is πe; ``batch`` is k (BPG takes batches of exactly k, MC and DR of any
+        size from 2); ``horizon`` the most steps a told episode may have (default: no limit;
+        required by ``dr`` and ``dr-bpg``);
         ``gamma`` the discount; the update flags as in ``search``."""
     def behavior(self) -> Behavior:
         """The policy to run next; after the last batch, the behavior the search ended with."""

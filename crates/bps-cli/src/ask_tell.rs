@@ -1,9 +1,9 @@
 //! `bps ask` and `bps tell`: a behavior search whose batches run in the user's own system, one
 //! command per step, its state in a file ([`bps::ask_tell`]).
 //!
-//! - `bps ask --init --state S --domain D --policy P [--method mc|bpg|pdis-bpg] [--batch K]
-//!   [update flags] [--seed N] --out behavior.json` creates S (which must not exist) and
-//!   writes the first behavior policy to run.
+//! - `bps ask --init --state S --domain D --policy P [--method mc|dr|bpg|pdis-bpg|dr-bpg]
+//!   [--model state|action] [--batch K] [update flags] [--seed N] --out behavior.json` creates
+//!   S (which must not exist) and writes the first behavior policy to run.
 //! - `bps ask --state S --out behavior.json [--force]` writes the behavior policy to run next
 //!   (after the last batch: the behavior the search ended with), as a policy file.
 //! - `bps tell --state S --data batch.jsonl [--json]` reads the batch as it was run (`ope-data`
@@ -19,7 +19,9 @@ use std::io::Write;
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result, bail};
-use bps::ask_tell::{AskTell, SearchMethod, saved_metadata};
+use std::sync::Arc;
+
+use bps::ask_tell::{AskTell, ModelFactory, SearchMethod, saved_metadata};
 use bps::{BpgConfig, BpgEstimator, UpdateConfig};
 use ope_core::{DifferentiablePolicy, Environment};
 use ope_data::{Loggable, LoggedData};
@@ -32,7 +34,10 @@ use crate::bpg::{Method, RunLabels, UpdateFlags, to_json, update_rule};
 use crate::domains::{self, Domain, Loaded, ShippedPolicies};
 use crate::intervals::IntervalFlags;
 use crate::output::six;
-use crate::search::{batch_size, default_step_size, default_update};
+use crate::search::{
+    ValueModelKind, batch_size, continuous_model_config, default_step_size, default_update,
+    default_value_model,
+};
 
 /// The flags of `bps ask`.
 #[derive(clap::Args)]
@@ -58,9 +63,14 @@ pub struct AskArgs {
     /// With --init: the evaluation policy (as `bps bpg --policy`).
     #[arg(long)]
     policy: Option<String>,
-    /// With --init: mc, bpg or pdis-bpg (the default: bpg).
+    /// With --init: mc, dr, bpg, pdis-bpg or dr-bpg (the default: bpg). dr and dr-bpg run
+    /// without the start-state control variate, which needs a simulator.
     #[arg(long, value_enum)]
     method: Option<Method>,
+    /// With --init, for dr and dr-bpg on the continuous domains: the value model (as `bps bpg
+    /// --model`; default action). The gridworlds use the maximum-likelihood model.
+    #[arg(long, value_enum)]
+    model: Option<ValueModelKind>,
     /// With --init: k, trajectories per batch (default: 100 on the gridworlds, 500 on the
     /// continuous domains). BPG takes batches of exactly k, MC of any size from 2.
     #[arg(long, value_parser = parse_count)]
@@ -88,11 +98,52 @@ pub struct TellArgs {
     json: bool,
 }
 
-/// What a state file's metadata records: which domain's types to load it with.
+/// What a state file's metadata records: which domain's types to load it with, and for DR on
+/// a continuous domain the value model to refit.
 #[derive(serde::Serialize, serde::Deserialize)]
 struct Metadata {
     domain: Domain,
     policy: String,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    model: Option<ValueModelKind>,
+}
+
+/// DR's model on a gridworld: the maximum-likelihood model of the MDP's shape (as `bps bpg`).
+fn tabular_model(gridworld: &ope_envs::Gridworld) -> ModelFactory<usize, usize, SoftmaxTable> {
+    let config = ope_models::MaximumLikelihoodConfig::for_mdp(gridworld.mdp());
+    Arc::new(move |policy| {
+        Ok(Box::new(ope_models::MaximumLikelihoodModel::with_policy(
+            config, policy,
+        )?))
+    })
+}
+
+/// DR's model on a continuous domain: the ridge regression `kind` (as `bps bpg --model`),
+/// action by default.
+fn continuous_model<E>(
+    environment: &E,
+    evaluation: &GaussianMlp,
+    kind: Option<ValueModelKind>,
+) -> ModelFactory<E::Observation, E::Action, GaussianMlp>
+where
+    E: Environment,
+    E::Observation: AsRef<[f64]> + 'static,
+    E::Action: ope_policies::ContinuousAction + 'static,
+{
+    let config = continuous_model_config(environment, evaluation);
+    match kind.unwrap_or(ValueModelKind::Action) {
+        ValueModelKind::State => Arc::new(move |_| {
+            Ok(Box::new(ope_models::RidgeStateValueModel::new(
+                config.clone(),
+            )?))
+        }),
+        ValueModelKind::Action => Arc::new(move |policy: &GaussianMlp| {
+            Ok(Box::new(ope_models::RidgeActionValueModel::new(
+                config.clone(),
+                policy.clone(),
+            )?))
+        }),
+    }
 }
 
 /// Runs `bps ask`.
@@ -110,6 +161,7 @@ pub fn ask(args: &AskArgs) -> Result<()> {
             ("--domain", args.domain.is_some()),
             ("--policy", args.policy.is_some()),
             ("--method", args.method.is_some()),
+            ("--model", args.model.is_some()),
             ("--batch", args.batch.is_some()),
             ("--seed", args.seed.is_some()),
         ];
@@ -120,17 +172,28 @@ pub fn ask(args: &AskArgs) -> Result<()> {
     let (metadata, bytes) = read_state(&args.state)?;
     match Loaded::new(metadata.domain, domains::uniform_policy(metadata.domain))? {
         Loaded::Tabular { gridworld, .. } => {
-            let search = AskTell::<_, SoftmaxTable>::load(&bytes[..], gridworld)?;
+            let model = tabular_model(&gridworld);
+            let search = AskTell::<_, SoftmaxTable>::load_with_model(&bytes[..], gridworld, model)?;
             write_atomically(&args.out, search.behavior().to_json().as_bytes())?;
             announce(&search, &args.out, &args.state)
         }
-        Loaded::CartPole { environment, .. } => {
-            let search = AskTell::<_, GaussianMlp>::load(&bytes[..], environment)?;
+        Loaded::CartPole {
+            environment,
+            policy,
+        } => {
+            let model = continuous_model(&environment, &policy, metadata.model);
+            let search =
+                AskTell::<_, GaussianMlp>::load_with_model(&bytes[..], environment, model)?;
             write_atomically(&args.out, &serde_json::to_vec(search.behavior())?)?;
             announce(&search, &args.out, &args.state)
         }
-        Loaded::Acrobot { environment, .. } => {
-            let search = AskTell::<_, GaussianMlp>::load(&bytes[..], environment)?;
+        Loaded::Acrobot {
+            environment,
+            policy,
+        } => {
+            let model = continuous_model(&environment, &policy, metadata.model);
+            let search =
+                AskTell::<_, GaussianMlp>::load_with_model(&bytes[..], environment, model)?;
             write_atomically(&args.out, &serde_json::to_vec(search.behavior())?)?;
             announce(&search, &args.out, &args.state)
         }
@@ -150,25 +213,30 @@ fn init(args: &AskArgs) -> Result<()> {
     };
     let method = args.method.unwrap_or(Method::Bpg);
     let estimator = match method {
-        Method::Mc => None,
+        Method::Mc | Method::Dr => None,
         Method::Bpg => Some(BpgEstimator::Is),
         Method::PdisBpg => Some(BpgEstimator::Pdis),
+        Method::DrBpg => Some(BpgEstimator::Dr),
         other => bail!(
-            "--method {} is not available in ask/tell, which runs mc, bpg and pdis-bpg: {}",
+            "--method {} is not available in ask/tell, which runs mc, dr, bpg, pdis-bpg and \
+             dr-bpg: {}",
             other.name(),
             match other {
-                Method::DrBpg | Method::Dr =>
-                    "DR's learned model is not yet part of the saved state",
                 Method::OracleCem => "Oracle-CEM scores candidates with extra simulator roll-outs",
                 _ => "the closed-form designs need the MDP's model",
             }
         ),
     };
+    let model = crate::bpg::value_model(method, args.model, domain)?;
     let update = update_rule(
         &args.update,
         method,
         default_update(domain),
-        default_step_size(domain, policy, estimator == Some(BpgEstimator::Pdis)),
+        default_step_size(
+            domain,
+            policy,
+            matches!(estimator, Some(BpgEstimator::Pdis | BpgEstimator::Dr)),
+        ),
     )?;
     let search_method = match (estimator, update) {
         (Some(estimator), Some(update)) => SearchMethod::Bpg(BpgConfig {
@@ -176,6 +244,7 @@ fn init(args: &AskArgs) -> Result<()> {
             update,
             ..BpgConfig::default()
         }),
+        _ if method == Method::Dr => SearchMethod::Dr,
         _ => SearchMethod::Mc,
     };
     let batch = args.batch.unwrap_or_else(|| batch_size(domain));
@@ -183,27 +252,35 @@ fn init(args: &AskArgs) -> Result<()> {
     let metadata = serde_json::to_value(Metadata {
         domain,
         policy: policy.to_string(),
+        model: model.filter(|_| default_value_model(domain).is_some()),
     })?;
     let resolved = domains::resolve_policy(domain, policy, ShippedPolicies::Embedded)?;
     let mut bytes = Vec::new();
     match Loaded::new(domain, resolved)? {
         Loaded::Tabular { gridworld, policy } => {
-            AskTell::new(gridworld, policy, search_method, batch, seed)?
+            let factory = tabular_model(&gridworld);
+            AskTell::new_with_model(gridworld, policy, search_method, batch, seed, factory)?
                 .with_metadata(metadata)
                 .save(&mut bytes)?
         }
         Loaded::CartPole {
             environment,
             policy,
-        } => AskTell::new(environment, policy, search_method, batch, seed)?
-            .with_metadata(metadata)
-            .save(&mut bytes)?,
+        } => {
+            let factory = continuous_model(&environment, &policy, model);
+            AskTell::new_with_model(environment, policy, search_method, batch, seed, factory)?
+                .with_metadata(metadata)
+                .save(&mut bytes)?
+        }
         Loaded::Acrobot {
             environment,
             policy,
-        } => AskTell::new(environment, policy, search_method, batch, seed)?
-            .with_metadata(metadata)
-            .save(&mut bytes)?,
+        } => {
+            let factory = continuous_model(&environment, &policy, model);
+            AskTell::new_with_model(environment, policy, search_method, batch, seed, factory)?
+                .with_metadata(metadata)
+                .save(&mut bytes)?
+        }
     }
     create_new(&args.state, &bytes)
 }
@@ -232,18 +309,33 @@ pub fn tell(args: &TellArgs) -> Result<()> {
     let (metadata, bytes) = read_state(&args.state)?;
     match Loaded::new(metadata.domain, domains::uniform_policy(metadata.domain))? {
         Loaded::Tabular { gridworld, .. } => {
-            tell_one::<_, SoftmaxTable>(args, &metadata, &bytes, gridworld)
+            let model = tabular_model(&gridworld);
+            tell_one(args, &metadata, &bytes, gridworld, model)
         }
-        Loaded::CartPole { environment, .. } => {
-            tell_one::<_, GaussianMlp>(args, &metadata, &bytes, environment)
+        Loaded::CartPole {
+            environment,
+            policy,
+        } => {
+            let model = continuous_model(&environment, &policy, metadata.model);
+            tell_one(args, &metadata, &bytes, environment, model)
         }
-        Loaded::Acrobot { environment, .. } => {
-            tell_one::<_, GaussianMlp>(args, &metadata, &bytes, environment)
+        Loaded::Acrobot {
+            environment,
+            policy,
+        } => {
+            let model = continuous_model(&environment, &policy, metadata.model);
+            tell_one(args, &metadata, &bytes, environment, model)
         }
     }
 }
 
-fn tell_one<E, P>(args: &TellArgs, metadata: &Metadata, state: &[u8], environment: E) -> Result<()>
+fn tell_one<E, P>(
+    args: &TellArgs,
+    metadata: &Metadata,
+    state: &[u8],
+    environment: E,
+    model: ModelFactory<E::Observation, E::Action, P>,
+) -> Result<()>
 where
     E: Environment + 'static,
     E::Observation: Loggable + Serialize + DeserializeOwned + 'static,
@@ -254,7 +346,7 @@ where
         + DeserializeOwned
         + 'static,
 {
-    let mut search = AskTell::<E, P>::load(state, environment)
+    let mut search = AskTell::<E, P>::load_with_model(state, environment, model)
         .with_context(|| format!("cannot load {}", args.state.display()))?;
     if let Some(path) = &args.data {
         let shown = path.display();
@@ -286,8 +378,14 @@ where
     let report = search.report()?;
     let update = match search.method() {
         SearchMethod::Bpg(config) => Some(config.update),
-        SearchMethod::Mc => None,
+        SearchMethod::Mc | SearchMethod::Dr => None,
     };
+    let model = search.method().needs_model().then(|| {
+        match (metadata.domain.is_tabular(), metadata.model) {
+            (true, _) => "maximum-likelihood",
+            (false, kind) => kind.unwrap_or(ValueModelKind::Action).name(),
+        }
+    });
     let labels = RunLabels {
         method: search.method().name(),
         domain: metadata.domain.name(),
@@ -295,7 +393,7 @@ where
         update,
         initial_state_draws: None,
         epsilon: None,
-        model: None,
+        model,
         seed: search.seed(),
         batch_size: search.batch_size(),
         intervals: IntervalFlags::default(),

@@ -5,14 +5,17 @@
 use std::path::Path;
 use std::process::{Command, Output, Stdio};
 
-use bps::ask_tell::{AskTell, SearchMethod};
+use std::sync::Arc;
+
+use bps::ask_tell::{AskTell, ModelFactory, SearchMethod};
 use bps::{BpgConfig, BpgEstimator};
 use bps_cli::domains::{Domain, DomainPolicy, ShippedPolicies, resolve_policy};
 use ope_core::seeding::rng_for;
-use ope_core::{Dataset, DifferentiablePolicy, Trajectory, rollout};
+use ope_core::{Dataset, DifferentiablePolicy, Policy, Trajectory, rollout};
 use ope_data::LoggedData;
-use ope_envs::Gridworld;
-use ope_policies::SoftmaxTable;
+use ope_envs::{CartPoleSwingUp, Gridworld};
+use ope_models::{MaximumLikelihoodConfig, MaximumLikelihoodModel, RidgeActionValueModel};
+use ope_policies::{GaussianMlp, SoftmaxTable};
 
 fn run(args: &[&str]) -> Output {
     Command::new(env!("CARGO_BIN_EXE_bps"))
@@ -75,6 +78,52 @@ fn read_behavior(path: &Path) -> SoftmaxTable {
 
 #[test]
 fn ask_and_tell_round_trip_a_search_through_files_with_the_in_process_estimate() {
+    let method = SearchMethod::Bpg(BpgConfig {
+        estimator: BpgEstimator::Is,
+        update: bps_cli::search::default_update(Domain::Gridworld),
+        ..BpgConfig::default()
+    });
+    let in_process = AskTell::new(Gridworld::deterministic(), pi1(), method, 20, 4).unwrap();
+    round_trip("bpg", in_process);
+}
+
+#[test]
+fn dr_bpg_round_trips_through_files_refitting_its_model_from_the_state() {
+    // The state holds no model: each `bps tell` and `bps ask` refits it from the batches.
+    let method = SearchMethod::Bpg(BpgConfig {
+        estimator: BpgEstimator::Dr,
+        update: bps_cli::search::default_update(Domain::Gridworld),
+        ..BpgConfig::default()
+    });
+    let gridworld = Gridworld::deterministic();
+    let config = MaximumLikelihoodConfig::for_mdp(gridworld.mdp());
+    let model: ModelFactory<usize, usize, SoftmaxTable> = Arc::new(move |policy| {
+        Ok(Box::new(MaximumLikelihoodModel::with_policy(
+            config, policy,
+        )?))
+    });
+    let in_process = AskTell::new_with_model(gridworld, pi1(), method, 20, 4, model).unwrap();
+    let json = round_trip("dr-bpg", in_process);
+    assert_eq!(json["method"], "dr-bpg");
+    assert_eq!(json["model"], "maximum-likelihood");
+    // The model was used: every batch after the first was estimated with it.
+    let iterations = json["iterations"].as_array().unwrap();
+    assert!(
+        iterations[1..]
+            .iter()
+            .all(|r| r["model_r_squared"].is_number()),
+        "{json}"
+    );
+}
+
+/// Runs `method_flag` on the 4x4 gridworld with π1, k = 20 and seed 4 through `bps ask` and
+/// `bps tell` for three batches, and `in_process` (the same search) on the same batches:
+/// checks that both give the same estimate, interval and final behavior to the bit, and
+/// returns the last `bps tell --json`.
+fn round_trip(
+    method_flag: &str,
+    mut in_process: AskTell<Gridworld, SoftmaxTable>,
+) -> serde_json::Value {
     let dir = tempfile::tempdir().unwrap();
     let at = |name: &str| dir.path().join(name).to_str().unwrap().to_string();
     let state = at("search.json");
@@ -88,7 +137,7 @@ fn ask_and_tell_round_trip_a_search_through_files_with_the_in_process_estimate()
         "--policy",
         "pi1",
         "--method",
-        "bpg",
+        method_flag,
         "--batch",
         "20",
         "--seed",
@@ -96,12 +145,6 @@ fn ask_and_tell_round_trip_a_search_through_files_with_the_in_process_estimate()
         "--out",
         &at("behavior-0.json"),
     ]);
-    let method = SearchMethod::Bpg(BpgConfig {
-        estimator: BpgEstimator::Is,
-        update: bps_cli::search::default_update(Domain::Gridworld),
-        ..BpgConfig::default()
-    });
-    let mut in_process = AskTell::new(Gridworld::deterministic(), pi1(), method, 20, 4).unwrap();
     let mut told = String::new();
     for i in 0..3u64 {
         let behavior = read_behavior(Path::new(&at(&format!("behavior-{i}.json"))));
@@ -156,6 +199,7 @@ fn ask_and_tell_round_trip_a_search_through_files_with_the_in_process_estimate()
         summary.contains("after 3 batches, 60 trajectories"),
         "{summary}"
     );
+    json
 }
 
 #[test]
@@ -270,4 +314,94 @@ fn on_a_continuous_domain_ask_writes_a_gaussian_mlp_policy_file() {
         }
         _ => panic!("not a Gaussian MLP"),
     }
+}
+
+#[test]
+fn dr_bpg_on_cart_pole_round_trips_with_the_ridge_model_refitted_from_the_state() {
+    let dir = tempfile::tempdir().unwrap();
+    let at = |name: &str| dir.path().join(name).to_str().unwrap().to_string();
+    let state = at("s.json");
+    let pie = match resolve_policy(Domain::CartPoleSwingUp, "pie", ShippedPolicies::Embedded) {
+        Ok(DomainPolicy::Gaussian(mlp)) => mlp,
+        _ => panic!("cart-pole's πe is a Gaussian MLP"),
+    };
+    let cartpole = CartPoleSwingUp::default();
+    let config = bps_cli::search::continuous_model_config(&cartpole, &pie);
+    let model: ModelFactory<[f64; 4], [f64; 1], GaussianMlp> = Arc::new(move |policy| {
+        Ok(Box::new(RidgeActionValueModel::new(
+            config.clone(),
+            policy.clone(),
+        )?))
+    });
+    let method = SearchMethod::Bpg(BpgConfig {
+        estimator: BpgEstimator::Dr,
+        update: bps_cli::search::default_update(Domain::CartPoleSwingUp),
+        ..BpgConfig::default()
+    });
+    let mut in_process =
+        AskTell::new_with_model(cartpole.clone(), pie.clone(), method, 8, 2, model).unwrap();
+    let init = [
+        "ask",
+        "--init",
+        "--state",
+        &state,
+        "--domain",
+        "cartpole-swingup",
+        "--policy",
+        "pie",
+        "--method",
+        "dr-bpg",
+        "--batch",
+        "8",
+        "--seed",
+        "2",
+        "--out",
+    ];
+    ok(&[&init[..], &[&at("behavior-0.json")]].concat());
+    let mut told = String::new();
+    for i in 0..3u64 {
+        let behavior =
+            match bps_cli::domains::read_policy_file(Path::new(&at(&format!("behavior-{i}.json"))))
+            {
+                Ok(DomainPolicy::Gaussian(mlp)) => mlp,
+                _ => panic!("not a Gaussian MLP"),
+            };
+        assert_eq!(behavior.parameters(), in_process.behavior().parameters());
+        let mut workspace = Policy::<[f64; 4], [f64; 1]>::workspace(&behavior);
+        let batch: Vec<Trajectory<[f64; 4], [f64; 1]>> = (0..8)
+            .map(|j| {
+                rollout(
+                    &cartpole,
+                    &behavior,
+                    &mut rng_for(77, &[i, j]),
+                    &mut workspace,
+                )
+                .unwrap()
+            })
+            .collect();
+        let data = at(&format!("batch-{i}.jsonl"));
+        let dataset: Dataset<[f64; 4], [f64; 1]> = batch.iter().cloned().collect();
+        LoggedData::from_dataset(&dataset, &pie)
+            .unwrap()
+            .save(Path::new(&data))
+            .unwrap();
+        told = ok(&["tell", "--state", &state, "--data", &data, "--json"]);
+        in_process.tell(batch).unwrap();
+        let next = at(&format!("behavior-{}.json", i + 1));
+        ok(&["ask", "--state", &state, "--out", &next]);
+    }
+    let json: serde_json::Value = serde_json::from_str(&told).unwrap();
+    let estimate = in_process.estimate().unwrap();
+    assert_eq!(
+        json["estimate"].as_f64().unwrap().to_bits(),
+        estimate.estimate.to_bits()
+    );
+    assert_eq!(json["model"], "action");
+    let iterations = json["iterations"].as_array().unwrap();
+    assert!(
+        iterations[1..]
+            .iter()
+            .all(|r| r["model_r_squared"].is_number()),
+        "{json}"
+    );
 }

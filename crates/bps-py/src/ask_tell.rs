@@ -7,15 +7,16 @@
 //! give the same estimate and the same next behavior.
 
 use std::path::PathBuf;
-use std::sync::Mutex;
+use std::sync::{Arc, Mutex};
 
-use bps::ask_tell::{AskTell, LoggedSystem, SearchMethod, saved_metadata};
+use bps::ask_tell::{AskTell, LoggedSystem, ModelFactory, SearchMethod, saved_metadata};
 use bps::{BpgConfig, BpgEstimator};
 use bps_cli::bpg::{self, Method, Rule, RunLabels, UpdateFlags};
 use bps_cli::domains::{Domain, DomainPolicy};
 use bps_cli::search::{default_step_size, default_update};
 use ope_core::seeding::SeedRng;
 use ope_core::{DifferentiablePolicy, Policy};
+use ope_models::{MaximumLikelihoodConfig, MaximumLikelihoodModel};
 use ope_policies::{CategoricalMlp, GaussianMlp, SoftmaxTable};
 use pyo3::exceptions::{PyTypeError, PyValueError};
 use pyo3::prelude::*;
@@ -89,6 +90,27 @@ fn system<O, A>(horizon: Option<usize>, gamma: f64) -> PyResult<LoggedSystem<O, 
     LoggedSystem::new(horizon.unwrap_or(usize::MAX), gamma, None, None).map_err(rust_error)
 }
 
+/// DR's model for a softmax table, as `bps.search` fits it on a Discrete environment: the
+/// maximum-likelihood model of the MDP with the table's states and actions, the horizon and γ.
+/// It needs a horizon (its values are indexed by steps left); without one, the DR methods are
+/// refused when the search is made, and this is never called.
+fn table_model(
+    horizon: Option<usize>,
+    gamma: f64,
+) -> ModelFactory<usize, usize, Sequential<SoftmaxTable>> {
+    Arc::new(move |policy: &Sequential<SoftmaxTable>| {
+        let horizon = horizon.ok_or_else(|| ope_models::Error::InvalidParameter {
+            name: "horizon",
+            reason: "DR's maximum-likelihood model needs a horizon".into(),
+        })?;
+        let config =
+            MaximumLikelihoodConfig::new(policy.0.n_states(), policy.0.n_actions(), horizon, gamma);
+        Ok(Box::new(MaximumLikelihoodModel::with_policy(
+            config, policy,
+        )?))
+    })
+}
+
 impl AnySearch {
     fn metadata(&self) -> PyResult<Metadata> {
         let value = each!(self, s => s.metadata().clone());
@@ -140,23 +162,43 @@ impl PyBehaviorSearch {
             _ => Domain::CartPoleSwingUp,
         };
         let estimator = match method_arg {
-            Method::Mc => None,
+            Method::Mc | Method::Dr => None,
             Method::Bpg => Some(BpgEstimator::Is),
             Method::PdisBpg => Some(BpgEstimator::Pdis),
+            Method::DrBpg => Some(BpgEstimator::Dr),
             other => {
                 return Err(PyValueError::new_err(format!(
-                    "method=\"{}\" is not available in ask/tell, which runs mc, bpg and \
-                     pdis-bpg (DR's model is not part of the saved state; Oracle-CEM and the \
-                     designs need a simulator or the MDP)",
+                    "method=\"{}\" is not available in ask/tell, which runs mc, dr, bpg, \
+                     pdis-bpg and dr-bpg (Oracle-CEM and the designs need a simulator or the \
+                     MDP)",
                     other.name()
                 )));
             }
         };
+        let dr = matches!(method_arg, Method::Dr | Method::DrBpg);
+        if dr && !matches!(policy, BehaviorPolicy::Table(_)) {
+            return Err(PyValueError::new_err(format!(
+                "method=\"{}\" takes a SoftmaxTable, as in bps.search: its model is the \
+                 maximum-likelihood model of a Discrete environment",
+                method_arg.name()
+            )));
+        }
+        if dr && horizon.is_none() {
+            return Err(PyValueError::new_err(format!(
+                "method=\"{}\" needs horizon=...: its maximum-likelihood model's values are \
+                 indexed by steps left",
+                method_arg.name()
+            )));
+        }
         let update = bpg::update_rule(
             &flags,
             method_arg,
             default_update(like),
-            default_step_size(like, "", estimator == Some(BpgEstimator::Pdis)),
+            default_step_size(
+                like,
+                "",
+                matches!(estimator, Some(BpgEstimator::Pdis | BpgEstimator::Dr)),
+            ),
         )
         .map_err(|e| rust_error(e).rename_flags())?;
         let method = match (estimator, update) {
@@ -165,14 +207,22 @@ impl PyBehaviorSearch {
                 update,
                 ..BpgConfig::default()
             }),
+            _ if method_arg == Method::Dr => SearchMethod::Dr,
             _ => SearchMethod::Mc,
         };
         let (class, search) = match policy {
             BehaviorPolicy::Table(p) => (
                 "softmax-table",
                 AnySearch::Table(
-                    AskTell::new(system(horizon, gamma)?, Sequential(p), method, batch, seed)
-                        .map_err(rust_error)?,
+                    AskTell::new_with_model(
+                        system(horizon, gamma)?,
+                        Sequential(p),
+                        method,
+                        batch,
+                        seed,
+                        table_model(horizon, gamma),
+                    )
+                    .map_err(rust_error)?,
                 ),
             ),
             BehaviorPolicy::Gaussian(p) => (
@@ -273,7 +323,7 @@ impl PyBehaviorSearch {
                 let report = s.report().map_err(rust_error)?;
                 let update = match s.method() {
                     SearchMethod::Bpg(config) => Some(config.update),
-                    SearchMethod::Mc => None,
+                    SearchMethod::Mc | SearchMethod::Dr => None,
                 };
                 let labels = RunLabels {
                     method: s.method().name(),
@@ -282,7 +332,8 @@ impl PyBehaviorSearch {
                     update,
                     initial_state_draws: None,
                     epsilon: None,
-                    model: None,
+                    // Only a table's search has DR, with the maximum-likelihood model.
+                    model: s.method().needs_model().then_some("maximum-likelihood"),
                     seed: s.seed(),
                     batch_size: s.batch_size(),
                     intervals: bps_cli::intervals::IntervalFlags::default(),
@@ -332,9 +383,10 @@ impl PyBehaviorSearch {
         let (h, g) = (metadata.horizon, metadata.gamma);
         let failed = |e: bps::Error| rust_error(anyhow::anyhow!("{shown}: {e}"));
         let search = match metadata.policy_class.as_str() {
-            "softmax-table" => {
-                AnySearch::Table(AskTell::load(&bytes[..], system(h, g)?).map_err(failed)?)
-            }
+            "softmax-table" => AnySearch::Table(
+                AskTell::load_with_model(&bytes[..], system(h, g)?, table_model(h, g))
+                    .map_err(failed)?,
+            ),
             "gaussian-mlp" => {
                 AnySearch::Gaussian(AskTell::load(&bytes[..], system(h, g)?).map_err(failed)?)
             }

@@ -77,7 +77,8 @@ def client_loop(env, search, batches, horizon):
                 obs = next_obs
                 if terminated or truncated:
                     break
-            batch.append({"steps": steps, "terminated": bool(terminated)})
+            # DR's model of a Discrete environment needs the state the last step led to.
+            batch.append({"steps": steps, "final_state": obs, "terminated": bool(terminated)})
         search.tell(batch)
 
 
@@ -103,6 +104,36 @@ def test_a_client_following_the_generators_gets_bps_search_to_the_bit(method, ca
     final = told["behavior"].get_params()
     assert np.array_equal(final, search.behavior().get_params())
     assert np.array_equal(final, policy.get_params()) == (method == "mc")
+
+
+@pytest.mark.parametrize("method", ["dr", "dr-bpg"])
+def test_dr_with_a_table_gets_bps_search_to_the_bit_and_refits_its_model_on_load(method, tmp_path):
+    # bps.search fits the maximum-likelihood model of the Discrete environment after each
+    # batch; ask/tell fits the same model on the batches told, and again when it is loaded.
+    horizon = 12
+    policy, env = bps.SoftmaxTable(np.zeros((5, 2))), Corridor()
+    ran = bps.search(env, policy, method=method, iterations=4, batch=10, seed=5, horizon=horizon)
+    search = bps.BehaviorSearch(policy, method=method, batch=10, seed=5, horizon=horizon)
+    client_loop(env, search, 3, horizon)
+    path = tmp_path / "search.json"
+    search.save(path)
+    loaded = bps.BehaviorSearch.load(path)
+    client_loop(env, search, 1, horizon)
+    client_loop(env, loaded, 1, horizon)
+    told = search.estimate()
+    for key in ["estimate", "std_error", "ci95", "n_trajectories", "diagnostics", "iterations", "model"]:
+        assert told[key] == ran[key], key
+        assert loaded.estimate()[key] == ran[key], key
+    assert told["model"] == "maximum-likelihood"
+    # The model was used: every batch after the first has its held-out R².
+    assert all(r["model_r_squared"] is not None for r in told["iterations"][1:])
+
+
+def test_dr_needs_a_table_and_a_horizon():
+    with pytest.raises(ValueError, match="takes a SoftmaxTable"):
+        bps.BehaviorSearch(bps.GaussianMlp(2, 1, hidden=[4], seed=3), method="dr-bpg", horizon=5)
+    with pytest.raises(ValueError, match="needs horizon"):
+        bps.BehaviorSearch(bps.SoftmaxTable(np.zeros((5, 2))), method="dr")
 
 
 def test_ask_tell_over_seeds_is_unbiased_with_the_clients_own_generator():

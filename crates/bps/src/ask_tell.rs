@@ -26,10 +26,14 @@
 //! batch of another size than k where the method needs k ([`SearchMethod::accepts_size`]).
 //! `tell` is transactional: on any error the search is as it was.
 //!
+//! **DR.** On-policy DR and DR-BPG run with a learned model made by the caller's
+//! [`ModelFactory`] ([`AskTell::new_with_model`], [`AskTell::load_with_model`]). The model is
+//! not saved: it is refitted as the batches are re-told, so a loaded search has the same model
+//! to the bit.
+//!
 //! **Not here:** methods that need a simulator or the MDP — Oracle-CEM (extra scoring
 //! roll-outs), DR's start-state control variate (draws from the reset), the closed-form
-//! designs (the tabular model) — and DR-BPG, whose learned model is not yet part of the saved
-//! state. Stopping rules are the user's: they stop telling.
+//! designs (the tabular model). Stopping rules are the user's: they stop telling.
 //!
 //! **State.** [`AskTell::save`] writes JSON: a format name, [`STATE_VERSION`], a CRC-32 of the
 //! payload and the payload (the method, k, the seed, πe, a user's metadata and every batch
@@ -85,6 +89,7 @@ use ope_core::seeding::{SeedRng, rng_for};
 use ope_core::space::{Space, check_compatible};
 use ope_core::{DifferentiablePolicy, Environment, Trajectory, Transition};
 use ope_data::{Loggable, LoggedValue};
+use ope_models::LearnedModel;
 use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
 
@@ -106,22 +111,35 @@ pub const STATE_VERSION: u32 = 1;
 /// The `format` field of a saved state.
 const STATE_FORMAT: &str = "bps-ask-tell";
 
-/// The methods an ask/tell search can run: those that need nothing but the batches.
+/// The methods an ask/tell search can run: those that need nothing but the batches (and, for
+/// DR, a learned model of them: [`AskTell::new_with_model`]).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(tag = "method", rename_all = "snake_case")]
 pub enum SearchMethod {
     /// On-policy Monte Carlo: the behavior is πe throughout.
     Mc,
-    /// BPG on IS or PDIS ([`BpgConfig::estimator`]); DR-BPG and DR's start-state control
-    /// variate are refused.
+    /// On-policy DR: the behavior is πe throughout, each batch estimated with the model fitted
+    /// on the batches before it. Needs a model.
+    Dr,
+    /// BPG on IS, PDIS or DR ([`BpgConfig::estimator`]); DR-BPG needs a model. DR's start-state
+    /// control variate is refused (it draws initial states from a simulator).
     Bpg(BpgConfig),
 }
+
+/// Makes a fresh, unfitted learned model of the evaluation policy `P`'s values for the DR
+/// methods, given πe: an ask/tell search makes one when it starts, and again whenever it
+/// rebuilds itself by re-telling its batches (on load, and after a refused `tell`), so the
+/// model is never part of the saved state.
+pub type ModelFactory<O, A, P> = std::sync::Arc<
+    dyn Fn(&P) -> std::result::Result<Box<dyn LearnedModel<O, A>>, ope_models::Error> + Send + Sync,
+>;
 
 impl SearchMethod {
     /// The method's name as on the command line (`mc`, `bpg`, `pdis-bpg`).
     pub fn name(&self) -> &'static str {
         match self {
             SearchMethod::Mc => "mc",
+            SearchMethod::Dr => "dr",
             SearchMethod::Bpg(config) => match config.estimator {
                 BpgEstimator::Is => "bpg",
                 BpgEstimator::Pdis => "pdis-bpg",
@@ -131,26 +149,38 @@ impl SearchMethod {
     }
 
     /// Whether a batch of `size` trajectories may be told to a search of batch size `k`.
-    /// Monte Carlo takes any batch of at least 2 (its values are independent draws of the
-    /// return whatever the batch); BPG takes exactly k, since its gradient estimate, its
-    /// baseline and its update rule's step were set for k.
+    /// Monte Carlo and on-policy DR take any batch of at least 2 (the behavior never changes,
+    /// and each value is an unbiased draw whatever the batch); BPG takes exactly k, since its
+    /// gradient estimate, its baseline and its update rule's step were set for k.
     pub fn accepts_size(&self, size: usize, k: usize) -> bool {
         match self {
-            SearchMethod::Mc => size >= 2,
+            SearchMethod::Mc | SearchMethod::Dr => size >= 2,
             SearchMethod::Bpg(_) => size == k,
         }
     }
 
-    fn validate(&self) -> Result<()> {
+    /// Whether the method needs a learned model ([`AskTell::new_with_model`]): `dr` and
+    /// `dr-bpg`.
+    pub fn needs_model(&self) -> bool {
+        match self {
+            SearchMethod::Mc => false,
+            SearchMethod::Dr => true,
+            SearchMethod::Bpg(config) => config.estimator == BpgEstimator::Dr,
+        }
+    }
+
+    fn validate(&self, has_model: bool) -> Result<()> {
+        if self.needs_model() && !has_model {
+            return Err(Error::InvalidConfig {
+                name: "method",
+                reason: format!(
+                    "{} needs a learned model of v̂ and q̂: build the search with \
+                     AskTell::new_with_model (and load it with AskTell::load_with_model)",
+                    self.name()
+                ),
+            });
+        }
         if let SearchMethod::Bpg(config) = self {
-            if config.estimator == BpgEstimator::Dr {
-                return Err(Error::InvalidConfig {
-                    name: "method",
-                    reason: "dr-bpg is not available in ask/tell (its learned model is not part \
-                             of the saved state); use bpg or pdis-bpg"
-                        .into(),
-                });
-            }
             if config.initial_state_draws > 0 {
                 return Err(Error::InvalidConfig {
                     name: "initial_state_draws",
@@ -164,16 +194,29 @@ impl SearchMethod {
         Ok(())
     }
 
-    fn build<E, P>(&self, evaluation: &P) -> Result<Box<dyn BehaviorSearch<E, P>>>
+    fn build<E, P>(
+        &self,
+        evaluation: &P,
+        model: Option<&ModelFactory<E::Observation, E::Action, P>>,
+    ) -> Result<Box<dyn BehaviorSearch<E, P>>>
     where
         E: Environment + 'static,
         P: DifferentiablePolicy<E::Observation, E::Action> + Clone + 'static,
         E::Observation: 'static,
         E::Action: 'static,
     {
-        self.validate()?;
+        self.validate(model.is_some())?;
+        let fresh = || -> Result<Box<dyn LearnedModel<E::Observation, E::Action>>> {
+            Ok(model.expect("validated: the method has a model")(
+                evaluation,
+            )?)
+        };
         Ok(match self {
             SearchMethod::Mc => Box::new(OnPolicy::monte_carlo(evaluation)),
+            SearchMethod::Dr => Box::new(OnPolicy::doubly_robust(evaluation, fresh()?)),
+            SearchMethod::Bpg(config) if config.estimator == BpgEstimator::Dr => {
+                Box::new(Bpg::with_model(evaluation, *config, fresh()?)?)
+            }
             SearchMethod::Bpg(config) => Box::new(Bpg::new(evaluation, *config)?),
         })
     }
@@ -305,6 +348,7 @@ where
     method: SearchMethod,
     batch_size: usize,
     seed: u64,
+    model: Option<ModelFactory<E::Observation, E::Action, P>>,
     metadata: serde_json::Value,
     batches: Vec<Vec<Trajectory<E::Observation, E::Action>>>,
     hashes: Vec<u64>,
@@ -323,14 +367,50 @@ where
     /// trajectories per batch, every random number of the method from `seed`.
     ///
     /// # Errors
-    /// [`Error::InvalidConfig`] for k < 2 or a method ask/tell cannot run;
-    /// [`ope_core::Error::ShapeMismatch`] for a policy that does not fit the environment.
+    /// [`Error::InvalidConfig`] for k < 2, a method ask/tell cannot run or one that needs a
+    /// model ([`AskTell::new_with_model`]); [`ope_core::Error::ShapeMismatch`] for a policy
+    /// that does not fit the environment.
     pub fn new(
         environment: E,
         evaluation: P,
         method: SearchMethod,
         batch_size: usize,
         seed: u64,
+    ) -> Result<Self> {
+        Self::start_search(environment, evaluation, method, batch_size, seed, None)
+    }
+
+    /// [`AskTell::new`] for any method, the DR ones included: `model` makes the fresh model
+    /// that `dr` and `dr-bpg` fit after each batch (each batch is estimated with the model of
+    /// the batches before it; SPEC §3.14). The other methods never call it.
+    ///
+    /// # Errors
+    /// As [`AskTell::new`], or a model that cannot be made.
+    pub fn new_with_model(
+        environment: E,
+        evaluation: P,
+        method: SearchMethod,
+        batch_size: usize,
+        seed: u64,
+        model: ModelFactory<E::Observation, E::Action, P>,
+    ) -> Result<Self> {
+        Self::start_search(
+            environment,
+            evaluation,
+            method,
+            batch_size,
+            seed,
+            Some(model),
+        )
+    }
+
+    fn start_search(
+        environment: E,
+        evaluation: P,
+        method: SearchMethod,
+        batch_size: usize,
+        seed: u64,
+        model: Option<ModelFactory<E::Observation, E::Action, P>>,
     ) -> Result<Self> {
         if batch_size < 2 {
             return Err(Error::InvalidConfig {
@@ -339,13 +419,14 @@ where
             });
         }
         check_compatible(&environment, &evaluation, "evaluation policy")?;
-        let progress = start(&method, &evaluation)?;
+        let progress = start(&method, &evaluation, model.as_ref())?;
         Ok(Self {
             environment,
             evaluation,
             method,
             batch_size,
             seed,
+            model,
             metadata: serde_json::Value::Null,
             batches: Vec::new(),
             hashes: Vec::new(),
@@ -473,7 +554,7 @@ where
                 trajectories.len(),
                 self.method.name(),
                 match self.method {
-                    SearchMethod::Mc => "batches of at least 2".to_string(),
+                    SearchMethod::Mc | SearchMethod::Dr => "batches of at least 2".to_string(),
                     SearchMethod::Bpg(_) => format!("exactly the batch size, {}", self.batch_size),
                 }
             )));
@@ -526,7 +607,7 @@ where
 
     /// A fresh start re-told every batch so far.
     fn replay(&self) -> Result<Progress<E, P>> {
-        let mut progress = start(&self.method, &self.evaluation)?;
+        let mut progress = start(&self.method, &self.evaluation, self.model.as_ref())?;
         for batch in &self.batches {
             progress.advance(
                 &self.environment,
@@ -625,15 +706,38 @@ where
     /// whose checksum does not match; any error of [`AskTell::new`] or [`AskTell::tell`] for
     /// contents that do not fit together.
     pub fn load(reader: impl Read, environment: E) -> Result<Self> {
+        Self::load_search(reader, environment, None)
+    }
+
+    /// [`AskTell::load`] for a search made by [`AskTell::new_with_model`], with `model` making
+    /// the same fresh model as there: the batches are re-told, so the model is refitted as it
+    /// was.
+    ///
+    /// # Errors
+    /// As [`AskTell::load`].
+    pub fn load_with_model(
+        reader: impl Read,
+        environment: E,
+        model: ModelFactory<E::Observation, E::Action, P>,
+    ) -> Result<Self> {
+        Self::load_search(reader, environment, Some(model))
+    }
+
+    fn load_search(
+        reader: impl Read,
+        environment: E,
+        model: Option<ModelFactory<E::Observation, E::Action, P>>,
+    ) -> Result<Self> {
         let text = read_payload(reader)?;
         let payload: OwnedPayload<E::Observation, E::Action, P> = serde_json::from_str(&text)
             .map_err(|e| Error::State(format!("the payload does not parse: {e}")))?;
-        let mut search = Self::new(
+        let mut search = Self::start_search(
             environment,
             payload.evaluation_policy,
             payload.method,
             payload.batch_size,
             payload.seed,
+            model,
         )?
         .with_metadata(payload.metadata);
         for (i, batch) in payload.batches.into_iter().enumerate() {
@@ -696,14 +800,18 @@ fn read_payload(mut reader: impl Read) -> Result<String> {
 }
 
 /// A search by `method` that has been told nothing.
-fn start<E, P>(method: &SearchMethod, evaluation: &P) -> Result<Progress<E, P>>
+fn start<E, P>(
+    method: &SearchMethod,
+    evaluation: &P,
+    model: Option<&ModelFactory<E::Observation, E::Action, P>>,
+) -> Result<Progress<E, P>>
 where
     E: Environment + 'static,
     E::Observation: 'static,
     E::Action: 'static,
     P: DifferentiablePolicy<E::Observation, E::Action> + Clone + 'static,
 {
-    Ok(SearchState::new(method.build(evaluation)?, 0))
+    Ok(SearchState::new(method.build(evaluation, model)?, 0))
 }
 
 /// Why `value` is not in `space`, or `None` when it is (or no space is declared).

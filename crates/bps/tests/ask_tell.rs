@@ -2,11 +2,16 @@
 //! softmax table (trajectory by trajectory) and a Gaussian MLP (lock-step); and every refusal
 //! names what is wrong and leaves the search unchanged.
 
-use bps::ask_tell::{AskTell, STATE_VERSION, SearchMethod};
+use std::sync::Arc;
+
+use bps::ask_tell::{AskTell, ModelFactory, STATE_VERSION, SearchMethod};
 use bps::{BpgConfig, BpgEstimator, Error, Executor, OnPolicy, Problem, RunReport};
 use ope_core::seeding::rng_for;
 use ope_core::{DifferentiablePolicy, Environment, Trajectory, rollout};
 use ope_envs::{CartPoleSwingUp, Gridworld};
+use ope_models::{
+    MaximumLikelihoodConfig, MaximumLikelihoodModel, RidgeActionValueModel, ValueRegressionConfig,
+};
 use ope_policies::{GaussianMlp, MlpConfig, SoftmaxTable};
 use serde::Serialize;
 use serde::de::DeserializeOwned;
@@ -61,6 +66,27 @@ fn assert_same_as_in_process<E, P>(
         + DeserializeOwned
         + 'static,
 {
+    assert_same_with_model(environment, evaluation, method, batch, iterations, None);
+}
+
+/// [`assert_same_as_in_process`] with DR's model from `model`, when given.
+fn assert_same_with_model<E, P>(
+    environment: E,
+    evaluation: P,
+    method: SearchMethod,
+    batch: usize,
+    iterations: usize,
+    model: Option<ModelFactory<E::Observation, E::Action, P>>,
+) where
+    E: Environment + Clone + 'static,
+    E::Observation: ope_data::Loggable + Serialize + DeserializeOwned + 'static,
+    E::Action: ope_data::Loggable + Serialize + DeserializeOwned + 'static,
+    P: DifferentiablePolicy<E::Observation, E::Action>
+        + Clone
+        + Serialize
+        + DeserializeOwned
+        + 'static,
+{
     let seed = 11;
     let problem = Problem {
         environment: &environment,
@@ -68,10 +94,23 @@ fn assert_same_as_in_process<E, P>(
         batch_size: batch,
         seed,
     };
+    let fresh = || model.as_ref().expect("a DR method has a model")(&evaluation).unwrap();
     let in_process = match method {
         SearchMethod::Mc => {
             Executor::new(problem, OnPolicy::monte_carlo(&evaluation), iterations).run()
         }
+        SearchMethod::Dr => Executor::new(
+            problem,
+            OnPolicy::doubly_robust(&evaluation, fresh()),
+            iterations,
+        )
+        .run(),
+        SearchMethod::Bpg(config) if config.estimator == BpgEstimator::Dr => Executor::new(
+            problem,
+            bps::Bpg::with_model(&evaluation, config, fresh()).unwrap(),
+            iterations,
+        )
+        .run(),
         SearchMethod::Bpg(config) => Executor::new(
             problem,
             bps::Bpg::new(&evaluation, config).unwrap(),
@@ -80,14 +119,34 @@ fn assert_same_as_in_process<E, P>(
         .run(),
     }
     .unwrap();
-    let mut search =
-        AskTell::new(environment.clone(), evaluation.clone(), method, batch, seed).unwrap();
+    let start = |environment: E| match &model {
+        Some(model) => AskTell::new_with_model(
+            environment,
+            evaluation.clone(),
+            method,
+            batch,
+            seed,
+            model.clone(),
+        ),
+        None => AskTell::new(environment, evaluation.clone(), method, batch, seed),
+    };
+    let mut search = start(environment.clone()).unwrap();
     for _ in 0..iterations {
         let trajectories = client_batch(&search, &environment);
         search.tell(trajectories).unwrap();
     }
     let told = search.report().unwrap();
     assert_eq!(bits(&told), bits(&in_process), "{}", method.name());
+    if model.is_some() {
+        // The model was fitted and used: every batch after the first has its held-out R².
+        assert!(
+            told.records[1..]
+                .iter()
+                .all(|r| r.model_r_squared.is_some()),
+            "{}",
+            method.name()
+        );
+    }
     // The behavior handed out after the last batch is the one the run ended with.
     let ended: Vec<u64> = in_process
         .behavior_parameters
@@ -108,7 +167,13 @@ fn assert_same_as_in_process<E, P>(
     // Saved and loaded, the search is the same to the bit, and goes on the same.
     let mut file = Vec::new();
     search.save(&mut file).unwrap();
-    let mut loaded = AskTell::<E, P>::load(&file[..], environment.clone()).unwrap();
+    let mut loaded = match &model {
+        Some(model) => {
+            AskTell::<E, P>::load_with_model(&file[..], environment.clone(), model.clone())
+        }
+        None => AskTell::<E, P>::load(&file[..], environment.clone()),
+    }
+    .unwrap();
     assert_eq!(bits(&loaded.report().unwrap()), bits(&told));
     let next = client_batch(&search, &environment);
     let a = search.tell(next.clone()).unwrap().clone();
@@ -167,6 +232,51 @@ fn a_told_gaussian_mlp_batch_is_the_in_process_lock_step_iteration_to_the_bit() 
     ] {
         assert_same_as_in_process(cartpole.clone(), evaluation.clone(), method, 24, 3);
     }
+}
+
+#[test]
+fn told_dr_batches_are_the_in_process_iterations_to_the_bit() {
+    // The model is refitted after every batch told, and again from the batches on load.
+    let gridworld = Gridworld::deterministic();
+    let mdp = gridworld.mdp().clone();
+    let tabular: ModelFactory<usize, usize, SoftmaxTable> = Arc::new(move |policy| {
+        Ok(Box::new(MaximumLikelihoodModel::with_policy(
+            MaximumLikelihoodConfig::for_mdp(&mdp),
+            policy,
+        )?))
+    });
+    let evaluation = SoftmaxTable::uniform(16, 4).unwrap();
+    for method in [SearchMethod::Dr, bpg(BpgEstimator::Dr)] {
+        assert_same_with_model(
+            gridworld.clone(),
+            evaluation.clone(),
+            method,
+            20,
+            4,
+            Some(tabular.clone()),
+        );
+    }
+    // Cart-pole in lock-step, with the ridge action-value model.
+    let mlp = GaussianMlp::new(
+        MlpConfig::new(4, 1).with_hidden_sizes(vec![8]),
+        &mut rng_for(5, &[0]),
+    )
+    .unwrap();
+    let ridge: ModelFactory<[f64; 4], [f64; 1], GaussianMlp> = Arc::new(|policy| {
+        let config = ValueRegressionConfig::new(4, 50, 1.0).with_ridge(1e-3);
+        Ok(Box::new(RidgeActionValueModel::new(
+            config,
+            policy.clone(),
+        )?))
+    });
+    assert_same_with_model(
+        CartPoleSwingUp::default(),
+        mlp,
+        bpg(BpgEstimator::Dr),
+        24,
+        3,
+        Some(ridge),
+    );
 }
 
 /// A BPG search on the gridworld after two batches, and the third batch its client ran.
@@ -420,7 +530,7 @@ fn methods_that_need_a_simulator_or_a_model_are_refused() {
         .unwrap()
         .to_string();
     assert!(
-        message.contains("dr-bpg is not available in ask/tell"),
+        message.contains("dr-bpg needs a learned model") && message.contains("new_with_model"),
         "{message}"
     );
     let small = AskTell::new(

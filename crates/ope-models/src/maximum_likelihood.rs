@@ -507,7 +507,8 @@ impl MaximumLikelihoodModel {
         let Some(final_state) = trajectory.final_observation else {
             return Err(invalid(
                 "has no final observation S_T; a tabular model needs the state the last \
-                 step led to (roll-outs always record it)"
+                 step led to (roll-outs always record it; in logged data it is the \
+                 trajectory's `final_state`)"
                     .into(),
             ));
         };
