@@ -20,7 +20,6 @@
 //! are [`CollapseCriteria`], with defaults set far from what healthy runs reach (SPEC §3).
 
 use ope_core::OffPolicyData;
-use ope_core::estimators::log_weight;
 use ope_core::stats::RunningMoments;
 use ope_core::stats::compact;
 use serde::{Deserialize, Serialize};
@@ -46,10 +45,16 @@ impl WeightSummary {
     /// The summary of the trajectory weights of `data`, computed in log space (the largest
     /// log-weight is subtracted first, so no weight overflows or underflows to a wrong ratio).
     pub fn of(data: &OffPolicyData) -> Self {
-        let mut max = f64::NEG_INFINITY;
-        for steps in data.trajectories() {
-            max = max.max(log_weight(steps));
-        }
+        Self::of_log_weights(&data.log_weights())
+    }
+
+    /// The summary of a batch whose trajectories have the log-weights `log_weights`
+    /// ([`ope_core::estimators::log_weight`]).
+    pub fn of_log_weights(log_weights: &[f64]) -> Self {
+        let max = log_weights
+            .iter()
+            .copied()
+            .fold(f64::NEG_INFINITY, f64::max);
         if !max.is_finite() {
             return Self {
                 effective_sample_size: 0.0,
@@ -60,8 +65,8 @@ impl WeightSummary {
         }
         let (mut sum, mut sum_sq) = (0.0, 0.0);
         let mut moments = RunningMoments::new();
-        for steps in data.trajectories() {
-            let w = libm::exp(log_weight(steps) - max);
+        for &log_weight in log_weights {
+            let w = libm::exp(log_weight - max);
             sum += w;
             sum_sq += w * w;
             moments.push(w);

@@ -1,7 +1,6 @@
 //! The executor: owns the iteration loop of a [`BehaviorSearch`] method, the stopping rules,
 //! the observers and the accounting, and turns what happened into a [`RunReport`].
 
-use ope_core::estimators::log_weight;
 use ope_core::intervals::{BatchedValues, ConfidenceBounds, IntervalMethod, IntervalOptions};
 use ope_core::space::check_compatible;
 use ope_core::stats::RunningMoments;
@@ -317,11 +316,12 @@ impl Totals {
             self.running.push(v);
         }
         self.values.push_batch(&outcome.values);
-        self.log_weights.extend(data.trajectories().map(log_weight));
+        let log_weights = data.log_weights();
+        self.log_weights.extend_from_slice(&log_weights);
         self.n_steps += outcome.n_steps;
         self.n_extra_trajectories += outcome.n_extra_trajectories;
         self.n_extra_steps += outcome.n_extra_steps;
-        let weights = WeightSummary::of(data);
+        let weights = WeightSummary::of_log_weights(&log_weights);
         Ok(IterationRecord {
             iteration,
             n_trajectories: self.running.count() as usize,

@@ -139,6 +139,10 @@ pub struct OffPolicyData {
     discount: f64,
 }
 
+/// Below this many steps, [`OffPolicyData::concatenate`] and [`OffPolicyData::log_weights`]
+/// run on the calling thread: handing the work to other threads costs more than it saves.
+const PARALLEL_MIN_STEPS: usize = 1 << 15;
+
 impl OffPolicyData {
     /// An empty collection for returns discounted by `discount` (γ in \[0, 1\]).
     pub fn new(discount: f64) -> Result<Self> {
@@ -241,6 +245,71 @@ impl OffPolicyData {
         self.bounds
             .extend(other.bounds[1..].iter().map(|&bound| bound + offset));
         Ok(())
+    }
+
+    /// Replaces the contents with every trajectory of `parts`, in order, without checking them
+    /// again (they were checked when each part was built): [`OffPolicyData::clear`] and
+    /// [`OffPolicyData::append`] of each part, with the steps copied by all threads at once
+    /// (a batch's chunks collected in parallel are merged without a serial copy). The result is
+    /// the same whatever the number of threads.
+    ///
+    /// # Errors
+    /// [`Error::InvalidParameter`] if a part's discount differs; the data is then empty.
+    pub fn concatenate(&mut self, parts: &[&OffPolicyData]) -> Result<()> {
+        use rayon::prelude::*;
+        self.bounds.truncate(1);
+        if let Some(part) = parts.iter().find(|part| part.discount != self.discount) {
+            self.steps.clear();
+            return Err(Error::InvalidParameter {
+                name: "discount",
+                reason: format!(
+                    "cannot append data discounted by {} to data discounted by {}",
+                    part.discount, self.discount
+                ),
+            });
+        }
+        let total: usize = parts.iter().map(|part| part.steps.len()).sum();
+        // Every step is overwritten below, so the steps already there are kept as they are and
+        // only those beyond them initialised: refilling data of the same size writes it once.
+        self.steps.resize(total, OffPolicyStep::default());
+        let mut destinations = Vec::with_capacity(parts.len());
+        let mut rest = &mut self.steps[..];
+        for part in parts {
+            let (head, tail) = rest.split_at_mut(part.steps.len());
+            destinations.push(head);
+            rest = tail;
+        }
+        let copy = |(destination, part): (&mut [OffPolicyStep], &&OffPolicyData)| {
+            destination.copy_from_slice(&part.steps)
+        };
+        if total >= PARALLEL_MIN_STEPS {
+            destinations
+                .into_par_iter()
+                .zip(parts.par_iter())
+                .for_each(copy);
+        } else {
+            destinations.into_iter().zip(parts).for_each(copy);
+        }
+        let mut offset = 0;
+        for part in parts {
+            self.bounds
+                .extend(part.bounds[1..].iter().map(|&bound| bound + offset));
+            offset += part.steps.len();
+        }
+        Ok(())
+    }
+
+    /// log w of every trajectory ([`log_weight`]), in order, computed by all threads at once.
+    pub fn log_weights(&self) -> Vec<f64> {
+        use rayon::prelude::*;
+        if self.n_steps() < PARALLEL_MIN_STEPS {
+            return self.trajectories().map(log_weight).collect();
+        }
+        (0..self.len())
+            .into_par_iter()
+            .with_min_len(256)
+            .map(|j| log_weight(self.trajectory(j)))
+            .collect()
     }
 
     /// How well the model values predict the returns-to-go of these steps: the pooled
@@ -848,4 +917,48 @@ pub struct Estimate {
     pub ci95: Option<[f64; 2]>,
     /// The number of trajectories used.
     pub n_trajectories: usize,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn data_of(trajectories: &[&[(f64, f64)]]) -> OffPolicyData {
+        let mut data = OffPolicyData::new(0.9).unwrap();
+        for steps in trajectories {
+            data.push(steps.iter().map(|&(reward, log_ratio)| OffPolicyStep {
+                reward,
+                log_ratio,
+                ..OffPolicyStep::default()
+            }))
+            .unwrap();
+        }
+        data
+    }
+
+    #[test]
+    fn concatenating_parts_is_appending_them_in_order_whatever_was_there() {
+        let a = data_of(&[&[(1.0, 0.5), (2.0, -0.25)], &[(3.0, 0.0)]]);
+        let b = data_of(&[&[]]);
+        let c = data_of(&[&[(4.0, 1.0), (5.0, 2.0), (6.0, -3.0)]]);
+        let mut expected = OffPolicyData::new(0.9).unwrap();
+        for part in [&a, &b, &c] {
+            expected.append(part).unwrap();
+        }
+        // Into empty data, into data with more steps than the result, and with fewer.
+        let longer = data_of(&[&[(9.0, 0.0); 10]]);
+        for mut data in [OffPolicyData::new(0.9).unwrap(), longer, a.clone()] {
+            data.concatenate(&[&a, &b, &c]).unwrap();
+            assert_eq!(data, expected);
+        }
+        assert_eq!(expected.len(), 4);
+        assert_eq!(expected.trajectory(3).len(), 3);
+        // log w of each trajectory: the sums of its log-ratios, 0 for the empty one.
+        assert_eq!(expected.log_weights(), vec![0.25, 0.0, 0.0, 0.0]);
+        let other = OffPolicyData::new(1.0).unwrap();
+        let mut data = a.clone();
+        let error = data.concatenate(&[&a, &other]).unwrap_err().to_string();
+        assert!(error.contains("discounted by 1"), "{error}");
+        assert!(data.is_empty());
+    }
 }

@@ -150,10 +150,10 @@ pub struct Collector<E: Environment, P: Policy<E::Observation, E::Action>> {
 
 /// A batch whose previous batch took less than this to collect runs its chunks one after the
 /// other on the calling thread: waking another thread costs more than such work (a
-/// 4x4-gridworld batch of 100 trajectories takes about 0.3 ms, a cart-pole batch of 500 about
-/// 20 ms). Only the scheduling depends on it: the chunks and the order of every sum are the
+/// 4x4-gridworld batch of 100 trajectories takes about 0.2 ms, one of 1,000 about 2 ms, which
+/// two threads collect 1.9× as fast; a cart-pole batch of 500 about 5 ms). Only the scheduling depends on it: the chunks and the order of every sum are the
 /// same either way, and so are the results.
-pub const PARALLEL_MIN_DURATION: Duration = Duration::from_millis(2);
+pub const PARALLEL_MIN_DURATION: Duration = Duration::from_micros(500);
 
 /// The number of chunks a batch is split into unless configured otherwise: enough to keep a few
 /// cores busy, few enough that each chunk's batched policy calls stay large.
@@ -290,11 +290,11 @@ where
         if data.discount() != discount {
             *data = OffPolicyData::new(discount)?;
         }
-        data.clear();
-        for chunk in &self.chunks[..n_chunks] {
-            data.append(&chunk.data)?;
-        }
-        Ok(())
+        let parts: Vec<&OffPolicyData> = self.chunks[..n_chunks]
+            .iter()
+            .map(|chunk| &chunk.data)
+            .collect();
+        Ok(data.concatenate(&parts)?)
     }
 }
 
