@@ -516,12 +516,16 @@ pub fn run(args: &Args) -> Result<()> {
         intervals: args.intervals,
         value_bounds,
     };
-    if args.json {
-        crate::outln!("{}", to_json(&labels, &report)?)?;
-        return Ok(());
-    }
-    let intervals = intervals::of_run(&report, &args.intervals, value_bounds, labels.method)?;
-    print_summary(&labels, &report, &intervals)
+    // The final interval's bootstrap runs on the same threads as the search: --threads bounds
+    // the whole command.
+    pool.install(|| {
+        if args.json {
+            crate::outln!("{}", to_json(&labels, &report)?)?;
+            return Ok(());
+        }
+        let intervals = intervals::of_run(&report, &args.intervals, value_bounds, labels.method)?;
+        print_summary(&labels, &report, &intervals)
+    })
 }
 
 /// What a run was, as the `--json` output names it.
