@@ -3,7 +3,9 @@
 //!
 //! - `bps ask --init --state S --domain D --policy P [--method mc|dr|bpg|pdis-bpg|dr-bpg]
 //!   [--model state|action] [--batch K] [update flags] [--seed N] --out behavior.json` creates
-//!   S (which must not exist) and writes the first behavior policy to run.
+//!   S (which must not exist) and writes the first behavior policy to run. For your own system,
+//!   `--policy FILE --horizon L [--discount γ]` instead of `--domain`: the policy file (a
+//!   softmax table or a Gaussian MLP) gives the states and actions.
 //! - `bps ask --state S --out behavior.json [--force]` writes the behavior policy to run next
 //!   (after the last batch: the behavior the search ended with), as a policy file.
 //! - `bps tell --state S --data batch.jsonl [--json]` reads the batch as it was run (`ope-data`
@@ -21,7 +23,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{Context, Result, bail};
 use std::sync::Arc;
 
-use bps::ask_tell::{AskTell, ModelFactory, SearchMethod, saved_metadata};
+use bps::ask_tell::{AskTell, LoggedSystem, ModelFactory, SearchMethod, saved_metadata};
 use bps::{BpgConfig, BpgEstimator, UpdateConfig};
 use ope_core::{DifferentiablePolicy, Environment};
 use ope_data::{Loggable, LoggedData};
@@ -31,12 +33,11 @@ use serde::de::DeserializeOwned;
 
 use crate::args::{parse_count, parse_seed};
 use crate::bpg::{Method, RunLabels, UpdateFlags, to_json, update_rule};
-use crate::domains::{self, Domain, Loaded, ShippedPolicies};
+use crate::domains::{self, Domain, DomainPolicy, Loaded, ShippedPolicies};
 use crate::intervals::IntervalFlags;
 use crate::output::six;
 use crate::search::{
-    ValueModelKind, batch_size, continuous_model_config, default_step_size, default_update,
-    default_value_model,
+    ValueModelKind, batch_size, default_step_size, default_update, default_value_model,
 };
 
 /// The flags of `bps ask`.
@@ -57,12 +58,22 @@ pub struct AskArgs {
     /// --batch, the update flags and --seed.
     #[arg(long)]
     init: bool,
-    /// With --init: the domain whose shape (spaces, horizon, discount) the batches have.
+    /// With --init: the domain whose shape (spaces, horizon, discount) the batches have. For
+    /// your own system, leave it out and give --policy FILE and --horizon.
     #[arg(long, value_enum)]
     domain: Option<Domain>,
-    /// With --init: the evaluation policy (as `bps bpg --policy`).
+    /// With --init: the evaluation policy (as `bps bpg --policy`); without --domain, a policy
+    /// file (a softmax table or a Gaussian MLP, JSON or checkpoint) whose states and actions
+    /// are your system's.
     #[arg(long)]
     policy: Option<String>,
+    /// With --init, without --domain: the most steps an episode of your system has (a longer
+    /// trajectory is refused).
+    #[arg(long, value_parser = parse_count)]
+    horizon: Option<usize>,
+    /// With --init, without --domain: the discount γ in [0, 1] (default 1).
+    #[arg(long)]
+    discount: Option<f64>,
     /// With --init: mc, dr, bpg, pdis-bpg or dr-bpg (the default: bpg). dr and dr-bpg run
     /// without the start-state control variate, which needs a simulator.
     #[arg(long, value_enum)]
@@ -98,51 +109,178 @@ pub struct TellArgs {
     json: bool,
 }
 
-/// What a state file's metadata records: which domain's types to load it with, and for DR on
-/// a continuous domain the value model to refit.
+/// What a state file's metadata records: which domain's types to load it with (or, for your
+/// own system, the policy class, horizon and discount), and for DR on a continuous domain the
+/// value model to refit.
 #[derive(serde::Serialize, serde::Deserialize)]
 struct Metadata {
-    domain: Domain,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    domain: Option<Domain>,
     policy: String,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     model: Option<ValueModelKind>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    own_system: Option<OwnSystem>,
 }
 
-/// DR's model on a gridworld: the maximum-likelihood model of the MDP's shape (as `bps bpg`).
-fn tabular_model(gridworld: &ope_envs::Gridworld) -> ModelFactory<usize, usize, SoftmaxTable> {
-    let config = ope_models::MaximumLikelihoodConfig::for_mdp(gridworld.mdp());
-    Arc::new(move |policy| {
+/// The shape of a system that is not a built-in domain: the spaces are the policy's.
+#[derive(Clone, Copy, serde::Serialize, serde::Deserialize)]
+struct OwnSystem {
+    class: PolicyClass,
+    horizon: usize,
+    discount: f64,
+}
+
+#[derive(Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+enum PolicyClass {
+    SoftmaxTable,
+    GaussianMlp,
+}
+
+impl Metadata {
+    /// The domain's name, or `own-system`.
+    fn system_name(&self) -> &'static str {
+        self.domain.map_or("own-system", |domain| domain.name())
+    }
+
+    /// Whether DR's model is the tabular maximum-likelihood one.
+    fn tabular(&self) -> bool {
+        match (self.domain, self.own_system) {
+            (Some(domain), _) => domain.is_tabular(),
+            (None, Some(own)) => own.class == PolicyClass::SoftmaxTable,
+            (None, None) => false,
+        }
+    }
+}
+
+/// DR's model of a table: the maximum-likelihood model of an MDP with the table's states and
+/// actions, `horizon` and `discount` (on a gridworld, `bps bpg`'s model of its MDP).
+fn tabular_model(horizon: usize, discount: f64) -> ModelFactory<usize, usize, SoftmaxTable> {
+    Arc::new(move |policy: &SoftmaxTable| {
+        let config = ope_models::MaximumLikelihoodConfig::new(
+            policy.n_states(),
+            policy.n_actions(),
+            horizon,
+            discount,
+        );
         Ok(Box::new(ope_models::MaximumLikelihoodModel::with_policy(
             config, policy,
         )?))
     })
 }
 
-/// DR's model on a continuous domain: the ridge regression `kind` (as `bps bpg --model`),
-/// action by default.
-fn continuous_model<E>(
-    environment: &E,
-    evaluation: &GaussianMlp,
+/// DR's model of a Gaussian MLP: the ridge regression `kind` (as `bps bpg --model`), action by
+/// default, on the policy's observations with `horizon` and `discount`.
+fn continuous_model<O, A>(
+    horizon: usize,
+    discount: f64,
     kind: Option<ValueModelKind>,
-) -> ModelFactory<E::Observation, E::Action, GaussianMlp>
+) -> ModelFactory<O, A, GaussianMlp>
 where
-    E: Environment,
-    E::Observation: AsRef<[f64]> + 'static,
-    E::Action: ope_policies::ContinuousAction + 'static,
+    O: AsRef<[f64]> + 'static,
+    A: ope_policies::ContinuousAction + 'static,
 {
-    let config = continuous_model_config(environment, evaluation);
+    let config = move |policy: &GaussianMlp| {
+        ope_models::ValueRegressionConfig::new(policy.observation_dim(), horizon, discount)
+    };
     match kind.unwrap_or(ValueModelKind::Action) {
-        ValueModelKind::State => Arc::new(move |_| {
-            Ok(Box::new(ope_models::RidgeStateValueModel::new(
-                config.clone(),
-            )?))
+        ValueModelKind::State => Arc::new(move |policy: &GaussianMlp| {
+            Ok(Box::new(ope_models::RidgeStateValueModel::new(config(
+                policy,
+            ))?))
         }),
         ValueModelKind::Action => Arc::new(move |policy: &GaussianMlp| {
             Ok(Box::new(ope_models::RidgeActionValueModel::new(
-                config.clone(),
+                config(policy),
                 policy.clone(),
             )?))
         }),
+    }
+}
+
+/// A policy class whose behavior `bps ask` writes as a policy file.
+trait PolicyFile {
+    fn file_bytes(&self) -> Result<Vec<u8>>;
+}
+
+impl PolicyFile for SoftmaxTable {
+    fn file_bytes(&self) -> Result<Vec<u8>> {
+        Ok(self.to_json().into_bytes())
+    }
+}
+
+impl PolicyFile for GaussianMlp {
+    fn file_bytes(&self) -> Result<Vec<u8>> {
+        Ok(serde_json::to_vec(self)?)
+    }
+}
+
+/// What to do with a loaded search, whatever its environment and policy types.
+trait WithSearch {
+    fn run<E, P>(self, search: AskTell<E, P>) -> Result<()>
+    where
+        E: Environment + 'static,
+        E::Observation: Loggable + Serialize + DeserializeOwned + 'static,
+        E::Action: Loggable + Serialize + DeserializeOwned + 'static,
+        P: DifferentiablePolicy<E::Observation, E::Action>
+            + Clone
+            + Serialize
+            + DeserializeOwned
+            + PolicyFile
+            + 'static;
+}
+
+/// Loads the state `bytes` with its system's types and DR's model, and runs `then` on it.
+fn with_loaded<W: WithSearch>(metadata: &Metadata, bytes: &[u8], then: W) -> Result<()> {
+    if let Some(domain) = metadata.domain {
+        let kind = metadata.model;
+        return match Loaded::new(domain, domains::uniform_policy(domain))? {
+            Loaded::Tabular { gridworld, .. } => {
+                let model = tabular_model(gridworld.horizon(), gridworld.discount());
+                then.run(AskTell::<_, SoftmaxTable>::load_with_model(
+                    bytes, gridworld, model,
+                )?)
+            }
+            Loaded::CartPole { environment, .. } => {
+                let model = continuous_model(environment.horizon(), environment.discount(), kind);
+                then.run(AskTell::<_, GaussianMlp>::load_with_model(
+                    bytes,
+                    environment,
+                    model,
+                )?)
+            }
+            Loaded::Acrobot { environment, .. } => {
+                let model = continuous_model(environment.horizon(), environment.discount(), kind);
+                then.run(AskTell::<_, GaussianMlp>::load_with_model(
+                    bytes,
+                    environment,
+                    model,
+                )?)
+            }
+        };
+    }
+    let Some(own) = metadata.own_system else {
+        bail!("the state's metadata names neither a domain nor a system of your own");
+    };
+    match own.class {
+        PolicyClass::SoftmaxTable => {
+            let system = LoggedSystem::<usize, usize>::new(own.horizon, own.discount, None, None)?;
+            then.run(AskTell::<_, SoftmaxTable>::load_with_model(
+                bytes,
+                system,
+                tabular_model(own.horizon, own.discount),
+            )?)
+        }
+        PolicyClass::GaussianMlp => {
+            let system =
+                LoggedSystem::<Vec<f64>, Vec<f64>>::new(own.horizon, own.discount, None, None)?;
+            then.run(AskTell::<_, GaussianMlp>::load_with_model(
+                bytes,
+                system,
+                continuous_model(own.horizon, own.discount, metadata.model),
+            )?)
+        }
     }
 }
 
@@ -164,40 +302,33 @@ pub fn ask(args: &AskArgs) -> Result<()> {
             ("--model", args.model.is_some()),
             ("--batch", args.batch.is_some()),
             ("--seed", args.seed.is_some()),
+            ("--horizon", args.horizon.is_some()),
+            ("--discount", args.discount.is_some()),
         ];
         if let Some((flag, _)) = given.iter().find(|(_, given)| *given) {
             bail!("{flag} is read only with --init; the state file holds the search's settings");
         }
     }
     let (metadata, bytes) = read_state(&args.state)?;
-    match Loaded::new(metadata.domain, domains::uniform_policy(metadata.domain))? {
-        Loaded::Tabular { gridworld, .. } => {
-            let model = tabular_model(&gridworld);
-            let search = AskTell::<_, SoftmaxTable>::load_with_model(&bytes[..], gridworld, model)?;
-            write_atomically(&args.out, search.behavior().to_json().as_bytes())?;
-            announce(&search, &args.out, &args.state)
-        }
-        Loaded::CartPole {
-            environment,
-            policy,
-        } => {
-            let model = continuous_model(&environment, &policy, metadata.model);
-            let search =
-                AskTell::<_, GaussianMlp>::load_with_model(&bytes[..], environment, model)?;
-            write_atomically(&args.out, &serde_json::to_vec(search.behavior())?)?;
-            announce(&search, &args.out, &args.state)
-        }
-        Loaded::Acrobot {
-            environment,
-            policy,
-        } => {
-            let model = continuous_model(&environment, &policy, metadata.model);
-            let search =
-                AskTell::<_, GaussianMlp>::load_with_model(&bytes[..], environment, model)?;
-            write_atomically(&args.out, &serde_json::to_vec(search.behavior())?)?;
-            announce(&search, &args.out, &args.state)
+    struct WriteBehavior<'a>(&'a AskArgs);
+    impl WithSearch for WriteBehavior<'_> {
+        fn run<E, P>(self, search: AskTell<E, P>) -> Result<()>
+        where
+            E: Environment + 'static,
+            E::Observation: Loggable + Serialize + DeserializeOwned + 'static,
+            E::Action: Loggable + Serialize + DeserializeOwned + 'static,
+            P: DifferentiablePolicy<E::Observation, E::Action>
+                + Clone
+                + Serialize
+                + DeserializeOwned
+                + PolicyFile
+                + 'static,
+        {
+            write_atomically(&self.0.out, &search.behavior().file_bytes()?)?;
+            announce(&search, &self.0.out, &self.0.state)
         }
     }
+    with_loaded(&metadata, &bytes, WriteBehavior(args))
 }
 
 /// `bps ask --init`: a new state file.
@@ -208,8 +339,39 @@ fn init(args: &AskArgs) -> Result<()> {
             args.state.display()
         );
     }
-    let (Some(domain), Some(policy)) = (args.domain, args.policy.as_deref()) else {
-        bail!("--init needs --domain and --policy");
+    let Some(policy) = args.policy.as_deref() else {
+        bail!("--init needs --policy, and --domain or (for your own system) --horizon");
+    };
+    // Your own system: the policy file gives the spaces, --horizon and --discount the rest.
+    let (resolved, own_system, like) = match (args.domain, args.horizon, args.discount) {
+        (Some(domain), None, None) => (
+            domains::resolve_policy(domain, policy, ShippedPolicies::Embedded)?,
+            None,
+            domain,
+        ),
+        (Some(_), _, _) => {
+            bail!("--horizon and --discount are for your own system; a --domain has its own")
+        }
+        (None, None, _) => {
+            bail!("--init needs --domain, or for your own system --horizon (and --policy FILE)")
+        }
+        (None, Some(horizon), discount) => {
+            let discount = discount.unwrap_or(1.0);
+            if !(0.0..=1.0).contains(&discount) {
+                bail!("--discount must lie in [0, 1], got {discount}");
+            }
+            let resolved = domains::read_policy_file(Path::new(policy))?;
+            let (class, like) = match resolved {
+                DomainPolicy::Table(_) => (PolicyClass::SoftmaxTable, Domain::Gridworld),
+                DomainPolicy::Gaussian(_) => (PolicyClass::GaussianMlp, Domain::CartPoleSwingUp),
+            };
+            let own = OwnSystem {
+                class,
+                horizon,
+                discount,
+            };
+            (resolved, Some(own), like)
+        }
     };
     let method = args.method.unwrap_or(Method::Bpg);
     let estimator = match method {
@@ -227,14 +389,16 @@ fn init(args: &AskArgs) -> Result<()> {
             }
         ),
     };
-    let model = crate::bpg::value_model(method, args.model, domain)?;
+    // On your own system, the defaults of the built-in domain of the same policy class (as
+    // Python's bps.BehaviorSearch).
+    let model = crate::bpg::value_model(method, args.model, like)?;
     let update = update_rule(
         &args.update,
         method,
-        default_update(domain),
+        default_update(like),
         default_step_size(
-            domain,
-            policy,
+            like,
+            if own_system.is_some() { "" } else { policy },
             matches!(estimator, Some(BpgEstimator::Pdis | BpgEstimator::Dr)),
         ),
     )?;
@@ -247,38 +411,59 @@ fn init(args: &AskArgs) -> Result<()> {
         _ if method == Method::Dr => SearchMethod::Dr,
         _ => SearchMethod::Mc,
     };
-    let batch = args.batch.unwrap_or_else(|| batch_size(domain));
+    let batch = args.batch.unwrap_or_else(|| batch_size(like));
     let seed = args.seed.unwrap_or(0);
-    let metadata = serde_json::to_value(Metadata {
-        domain,
+    let metadata = Metadata {
+        domain: own_system.is_none().then_some(like),
         policy: policy.to_string(),
-        model: model.filter(|_| default_value_model(domain).is_some()),
-    })?;
-    let resolved = domains::resolve_policy(domain, policy, ShippedPolicies::Embedded)?;
+        model: model.filter(|_| default_value_model(like).is_some()),
+        own_system,
+    };
+    let value = serde_json::to_value(&metadata)?;
     let mut bytes = Vec::new();
-    match Loaded::new(domain, resolved)? {
-        Loaded::Tabular { gridworld, policy } => {
-            let factory = tabular_model(&gridworld);
-            AskTell::new_with_model(gridworld, policy, search_method, batch, seed, factory)?
-                .with_metadata(metadata)
+    match (own_system, resolved) {
+        (None, resolved) => match Loaded::new(like, resolved)? {
+            Loaded::Tabular { gridworld, policy } => {
+                let factory = tabular_model(gridworld.horizon(), gridworld.discount());
+                AskTell::new_with_model(gridworld, policy, search_method, batch, seed, factory)?
+                    .with_metadata(value)
+                    .save(&mut bytes)?
+            }
+            Loaded::CartPole {
+                environment,
+                policy,
+            } => {
+                let factory =
+                    continuous_model(environment.horizon(), environment.discount(), model);
+                AskTell::new_with_model(environment, policy, search_method, batch, seed, factory)?
+                    .with_metadata(value)
+                    .save(&mut bytes)?
+            }
+            Loaded::Acrobot {
+                environment,
+                policy,
+            } => {
+                let factory =
+                    continuous_model(environment.horizon(), environment.discount(), model);
+                AskTell::new_with_model(environment, policy, search_method, batch, seed, factory)?
+                    .with_metadata(value)
+                    .save(&mut bytes)?
+            }
+        },
+        (Some(own), DomainPolicy::Table(policy)) => {
+            let (horizon, discount) = (own.horizon, own.discount);
+            let system = LoggedSystem::<usize, usize>::new(horizon, discount, None, None)?;
+            let factory = tabular_model(horizon, discount);
+            AskTell::new_with_model(system, policy, search_method, batch, seed, factory)?
+                .with_metadata(value)
                 .save(&mut bytes)?
         }
-        Loaded::CartPole {
-            environment,
-            policy,
-        } => {
-            let factory = continuous_model(&environment, &policy, model);
-            AskTell::new_with_model(environment, policy, search_method, batch, seed, factory)?
-                .with_metadata(metadata)
-                .save(&mut bytes)?
-        }
-        Loaded::Acrobot {
-            environment,
-            policy,
-        } => {
-            let factory = continuous_model(&environment, &policy, model);
-            AskTell::new_with_model(environment, policy, search_method, batch, seed, factory)?
-                .with_metadata(metadata)
+        (Some(own), DomainPolicy::Gaussian(policy)) => {
+            let (horizon, discount) = (own.horizon, own.discount);
+            let system = LoggedSystem::<Vec<f64>, Vec<f64>>::new(horizon, discount, None, None)?;
+            let factory = continuous_model(horizon, discount, model);
+            AskTell::new_with_model(system, policy, search_method, batch, seed, factory)?
+                .with_metadata(value)
                 .save(&mut bytes)?
         }
     }
@@ -307,35 +492,28 @@ where
 /// Runs `bps tell`.
 pub fn tell(args: &TellArgs) -> Result<()> {
     let (metadata, bytes) = read_state(&args.state)?;
-    match Loaded::new(metadata.domain, domains::uniform_policy(metadata.domain))? {
-        Loaded::Tabular { gridworld, .. } => {
-            let model = tabular_model(&gridworld);
-            tell_one(args, &metadata, &bytes, gridworld, model)
-        }
-        Loaded::CartPole {
-            environment,
-            policy,
-        } => {
-            let model = continuous_model(&environment, &policy, metadata.model);
-            tell_one(args, &metadata, &bytes, environment, model)
-        }
-        Loaded::Acrobot {
-            environment,
-            policy,
-        } => {
-            let model = continuous_model(&environment, &policy, metadata.model);
-            tell_one(args, &metadata, &bytes, environment, model)
+    struct Tell<'a>(&'a TellArgs, &'a Metadata);
+    impl WithSearch for Tell<'_> {
+        fn run<E, P>(self, search: AskTell<E, P>) -> Result<()>
+        where
+            E: Environment + 'static,
+            E::Observation: Loggable + Serialize + DeserializeOwned + 'static,
+            E::Action: Loggable + Serialize + DeserializeOwned + 'static,
+            P: DifferentiablePolicy<E::Observation, E::Action>
+                + Clone
+                + Serialize
+                + DeserializeOwned
+                + PolicyFile
+                + 'static,
+        {
+            tell_one(self.0, self.1, search)
         }
     }
+    with_loaded(&metadata, &bytes, Tell(args, &metadata))
+        .with_context(|| format!("cannot load {}", args.state.display()))
 }
 
-fn tell_one<E, P>(
-    args: &TellArgs,
-    metadata: &Metadata,
-    state: &[u8],
-    environment: E,
-    model: ModelFactory<E::Observation, E::Action, P>,
-) -> Result<()>
+fn tell_one<E, P>(args: &TellArgs, metadata: &Metadata, mut search: AskTell<E, P>) -> Result<()>
 where
     E: Environment + 'static,
     E::Observation: Loggable + Serialize + DeserializeOwned + 'static,
@@ -346,8 +524,6 @@ where
         + DeserializeOwned
         + 'static,
 {
-    let mut search = AskTell::<E, P>::load_with_model(state, environment, model)
-        .with_context(|| format!("cannot load {}", args.state.display()))?;
     if let Some(path) = &args.data {
         let shown = path.display();
         let logged = LoggedData::load(path).with_context(|| format!("cannot read {shown}"))?;
@@ -380,15 +556,16 @@ where
         SearchMethod::Bpg(config) => Some(config.update),
         SearchMethod::Mc | SearchMethod::Dr => None,
     };
-    let model = search.method().needs_model().then(|| {
-        match (metadata.domain.is_tabular(), metadata.model) {
+    let model = search
+        .method()
+        .needs_model()
+        .then(|| match (metadata.tabular(), metadata.model) {
             (true, _) => "maximum-likelihood",
             (false, kind) => kind.unwrap_or(ValueModelKind::Action).name(),
-        }
-    });
+        });
     let labels = RunLabels {
         method: search.method().name(),
-        domain: metadata.domain.name(),
+        domain: metadata.system_name(),
         policy: &metadata.policy,
         update,
         initial_state_draws: None,
@@ -441,6 +618,9 @@ fn read_state(path: &Path) -> Result<(Metadata, Vec<u8>)> {
     let metadata: Metadata = serde_json::from_value(metadata).with_context(|| {
         format!("{shown} is not a `bps ask` state: its metadata names no domain and policy")
     })?;
+    if metadata.domain.is_none() && metadata.own_system.is_none() {
+        bail!("{shown} is not a `bps ask` state: its metadata names no domain and no system");
+    }
     Ok((metadata, bytes))
 }
 

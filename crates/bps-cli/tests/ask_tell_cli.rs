@@ -15,7 +15,7 @@ use ope_core::{Dataset, DifferentiablePolicy, Policy, Trajectory, rollout};
 use ope_data::LoggedData;
 use ope_envs::{CartPoleSwingUp, Gridworld};
 use ope_models::{MaximumLikelihoodConfig, MaximumLikelihoodModel, RidgeActionValueModel};
-use ope_policies::{GaussianMlp, SoftmaxTable};
+use ope_policies::{GaussianMlp, MlpConfig, SoftmaxTable};
 
 fn run(args: &[&str]) -> Output {
     Command::new(env!("CARGO_BIN_EXE_bps"))
@@ -404,4 +404,265 @@ fn dr_bpg_on_cart_pole_round_trips_with_the_ridge_model_refitted_from_the_state(
             .all(|r| r["model_r_squared"].is_number()),
         "{json}"
     );
+}
+
+/// The user's own system, which bps knows nothing of: a 5-cell corridor, actions left and
+/// right, −1 a step, cell 4 ends the episode; at most 12 steps.
+fn corridor_batch(behavior: &SoftmaxTable, batch: u64, n: u64) -> Vec<Trajectory<usize, usize>> {
+    use rand::RngExt;
+    (0..n)
+        .map(|j| {
+            let mut rng = rng_for(4321, &[batch, j]);
+            let (mut cell, mut steps) = (0usize, Vec::new());
+            while cell < 4 && steps.len() < 12 {
+                let (action, behavior_log_prob) =
+                    Policy::sample(behavior, &cell, &mut rng, &mut ());
+                steps.push(ope_core::Step {
+                    observation: cell,
+                    action,
+                    reward: -1.0,
+                    behavior_log_prob,
+                });
+                // A move slips the other way with probability 0.2.
+                let right = (action == 1) != (rng.random::<f64>() < 0.2);
+                cell = if right {
+                    cell + 1
+                } else {
+                    cell.saturating_sub(1)
+                };
+            }
+            Trajectory {
+                steps,
+                final_observation: Some(cell),
+                terminated: cell == 4,
+            }
+        })
+        .collect()
+}
+
+#[test]
+fn your_own_system_round_trips_with_the_spaces_of_the_policy_file() {
+    // No --domain: the policy file gives 5 states and 2 actions, --horizon 12 the rest. MC,
+    // BPG and DR-BPG (its maximum-likelihood model of a 5-state MDP) each give the in-process
+    // search's estimate to the bit.
+    let dir = tempfile::tempdir().unwrap();
+    let at = |name: &str| dir.path().join(name).to_str().unwrap().to_string();
+    let evaluation =
+        SoftmaxTable::new(5, 2, 1.0, (0..10).map(|i| 0.1 * i as f64).collect()).unwrap();
+    let policy_file = at("pie.json");
+    std::fs::write(&policy_file, evaluation.to_json()).unwrap();
+    let model: ModelFactory<usize, usize, SoftmaxTable> = Arc::new(|policy| {
+        let config = MaximumLikelihoodConfig::new(policy.n_states(), policy.n_actions(), 12, 1.0);
+        Ok(Box::new(MaximumLikelihoodModel::with_policy(
+            config, policy,
+        )?))
+    });
+    let update = bps_cli::search::default_update(Domain::Gridworld);
+    for (flag, method) in [
+        ("mc", SearchMethod::Mc),
+        (
+            "bpg",
+            SearchMethod::Bpg(BpgConfig {
+                update,
+                ..BpgConfig::default()
+            }),
+        ),
+        (
+            "dr-bpg",
+            SearchMethod::Bpg(BpgConfig {
+                estimator: BpgEstimator::Dr,
+                update,
+                ..BpgConfig::default()
+            }),
+        ),
+    ] {
+        let state = at(&format!("{flag}.json"));
+        let system = bps::LoggedSystem::<usize, usize>::new(12, 1.0, None, None).unwrap();
+        let mut in_process =
+            AskTell::new_with_model(system, evaluation.clone(), method, 10, 3, model.clone())
+                .unwrap();
+        let out = |i: usize| at(&format!("{flag}-behavior-{i}.json"));
+        ok(&[
+            "ask",
+            "--init",
+            "--state",
+            &state,
+            "--policy",
+            &policy_file,
+            "--horizon",
+            "12",
+            "--method",
+            flag,
+            "--batch",
+            "10",
+            "--seed",
+            "3",
+            "--out",
+            &out(0),
+        ]);
+        let mut told = String::new();
+        for i in 0..3 {
+            let behavior = read_behavior(Path::new(&out(i)));
+            assert_eq!(
+                behavior.parameters(),
+                in_process.behavior().parameters(),
+                "{flag}"
+            );
+            let batch = corridor_batch(&behavior, i as u64, 10);
+            let data = at(&format!("{flag}-batch-{i}.jsonl"));
+            let dataset: Dataset<usize, usize> = batch.iter().cloned().collect();
+            LoggedData::from_dataset(&dataset, &evaluation)
+                .unwrap()
+                .save(Path::new(&data))
+                .unwrap();
+            told = ok(&["tell", "--state", &state, "--data", &data, "--json"]);
+            in_process.tell(batch).unwrap();
+            ok(&["ask", "--state", &state, "--out", &out(i + 1)]);
+        }
+        let json: serde_json::Value = serde_json::from_str(&told).unwrap();
+        assert_eq!(
+            json["estimate"].as_f64().unwrap().to_bits(),
+            in_process.estimate().unwrap().estimate.to_bits(),
+            "{flag}"
+        );
+        assert_eq!(json["domain"], "own-system");
+        if flag == "dr-bpg" {
+            assert_eq!(json["model"], "maximum-likelihood");
+        }
+    }
+    // A trajectory longer than --horizon is refused, naming its line.
+    let state = at("mc.json");
+    let mut long = corridor_batch(&evaluation, 9, 2);
+    long[1].steps = vec![long[1].steps[0].clone(); 13];
+    let data = at("long.jsonl");
+    let dataset: Dataset<usize, usize> = long.into_iter().collect();
+    LoggedData::from_dataset(&dataset, &evaluation)
+        .unwrap()
+        .save(Path::new(&data))
+        .unwrap();
+    let message = refused(&["tell", "--state", &state, "--data", &data]);
+    assert!(
+        message.contains("line 2") && message.contains("horizon of 12"),
+        "{message}"
+    );
+    // Bad --init combinations are refused before anything is written.
+    let message = refused(&[
+        "ask",
+        "--init",
+        "--state",
+        &at("x.json"),
+        "--policy",
+        &policy_file,
+        "--out",
+        &at("x0.json"),
+    ]);
+    assert!(message.contains("--horizon"), "{message}");
+    let message = refused(&[
+        "ask",
+        "--init",
+        "--state",
+        &at("y.json"),
+        "--domain",
+        "gridworld",
+        "--policy",
+        "pi1",
+        "--horizon",
+        "5",
+        "--out",
+        &at("y0.json"),
+    ]);
+    assert!(message.contains("your own system"), "{message}");
+    assert!(!Path::new(&at("x.json")).exists() && !Path::new(&at("y.json")).exists());
+}
+
+#[test]
+fn your_own_continuous_system_round_trips_with_a_gaussian_mlp_policy_file() {
+    // x_{t+1} = x_t + a_t + noise, reward −x², 5 steps: continuous states and actions of
+    // dimension 1, from the policy file.
+    use rand::RngExt;
+    let dir = tempfile::tempdir().unwrap();
+    let at = |name: &str| dir.path().join(name).to_str().unwrap().to_string();
+    let config = MlpConfig::new(1, 1).with_hidden_sizes(vec![4]);
+    let evaluation = GaussianMlp::new(config, &mut rng_for(8, &[])).unwrap();
+    let policy_file = at("pie.json");
+    std::fs::write(&policy_file, serde_json::to_vec(&evaluation).unwrap()).unwrap();
+    let state = at("s.json");
+    ok(&[
+        "ask",
+        "--init",
+        "--state",
+        &state,
+        "--policy",
+        &policy_file,
+        "--horizon",
+        "5",
+        "--method",
+        "pdis-bpg",
+        "--batch",
+        "6",
+        "--out",
+        &at("b0.json"),
+    ]);
+    let method = SearchMethod::Bpg(BpgConfig {
+        estimator: BpgEstimator::Pdis,
+        update: bps_cli::search::default_update(Domain::CartPoleSwingUp),
+        ..BpgConfig::default()
+    });
+    let system = bps::LoggedSystem::<Vec<f64>, Vec<f64>>::new(5, 1.0, None, None).unwrap();
+    let mut in_process = AskTell::new(system, evaluation.clone(), method, 6, 0).unwrap();
+    let mut told = String::new();
+    for i in 0..2u64 {
+        let behavior =
+            match bps_cli::domains::read_policy_file(Path::new(&at(&format!("b{i}.json")))) {
+                Ok(DomainPolicy::Gaussian(mlp)) => mlp,
+                _ => panic!("not a Gaussian MLP"),
+            };
+        let mut workspace = Policy::<Vec<f64>, Vec<f64>>::workspace(&behavior);
+        let batch: Vec<Trajectory<Vec<f64>, Vec<f64>>> = (0..6)
+            .map(|j| {
+                let mut rng = rng_for(55, &[i, j]);
+                let mut x = rng.random::<f64>() - 0.5;
+                let steps = (0..5)
+                    .map(|_| {
+                        let observation = vec![x];
+                        let (action, behavior_log_prob): (Vec<f64>, f64) =
+                            Policy::sample(&behavior, &observation, &mut rng, &mut workspace);
+                        x += action[0] + 0.1 * (rng.random::<f64>() - 0.5);
+                        ope_core::Step {
+                            observation,
+                            action,
+                            reward: -x * x,
+                            behavior_log_prob,
+                        }
+                    })
+                    .collect();
+                Trajectory {
+                    steps,
+                    final_observation: Some(vec![x]),
+                    terminated: false,
+                }
+            })
+            .collect();
+        let data = at(&format!("batch-{i}.jsonl"));
+        let dataset: Dataset<Vec<f64>, Vec<f64>> = batch.iter().cloned().collect();
+        LoggedData::from_dataset(&dataset, &evaluation)
+            .unwrap()
+            .save(Path::new(&data))
+            .unwrap();
+        told = ok(&["tell", "--state", &state, "--data", &data, "--json"]);
+        in_process.tell(batch).unwrap();
+        ok(&[
+            "ask",
+            "--state",
+            &state,
+            "--out",
+            &at(&format!("b{}.json", i + 1)),
+        ]);
+    }
+    let json: serde_json::Value = serde_json::from_str(&told).unwrap();
+    assert_eq!(
+        json["estimate"].as_f64().unwrap().to_bits(),
+        in_process.estimate().unwrap().estimate.to_bits()
+    );
+    assert_ne!(in_process.behavior().parameters(), evaluation.parameters());
 }
