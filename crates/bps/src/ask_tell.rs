@@ -135,7 +135,7 @@ pub type ModelFactory<O, A, P> = std::sync::Arc<
 >;
 
 impl SearchMethod {
-    /// The method's name as on the command line (`mc`, `bpg`, `pdis-bpg`).
+    /// The method's name as on the command line (`mc`, `dr`, `bpg`, `pdis-bpg`, `dr-bpg`).
     pub fn name(&self) -> &'static str {
         match self {
             SearchMethod::Mc => "mc",

@@ -22,7 +22,6 @@
 //! nothing (it sits in an absorbing state where πe and πb agree), so the normaliser at every
 //! time counts all n trajectories.
 
-use rand::RngExt;
 use serde::{Deserialize, Serialize};
 
 use crate::intervals::quantile_sorted;
@@ -855,7 +854,7 @@ impl Estimator {
         let mut estimates = Vec::with_capacity(n_resamples);
         for _ in 0..n_resamples {
             for index in indices.iter_mut() {
-                *index = rng.random_range(0..n);
+                *index = crate::seeding::index_below(&mut rng, n);
             }
             let estimate = match &per_trajectory {
                 Some(values) => Some(indices.iter().map(|&i| values[i]).sum::<f64>() / n as f64),

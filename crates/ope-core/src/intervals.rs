@@ -46,7 +46,6 @@
 
 use std::cell::OnceCell;
 
-use rand::RngExt;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
@@ -448,7 +447,7 @@ impl<'a> ConfidenceBounds<'a> {
                     let k = deviations.len();
                     let (mut sum, mut sum_sq) = (0.0, 0.0);
                     for _ in 0..k {
-                        let d = deviations[rng.random_range(0..k)];
+                        let d = deviations[crate::seeding::index_below(&mut rng, k)];
                         sum += d;
                         sum_sq += d * d;
                     }
