@@ -232,7 +232,13 @@ trait WithSearch {
 }
 
 /// Loads the state `bytes` with its system's types and DR's model, and runs `then` on it.
-fn with_loaded<W: WithSearch>(metadata: &Metadata, bytes: &[u8], then: W) -> Result<()> {
+fn with_loaded<W: WithSearch>(
+    metadata: &Metadata,
+    bytes: &[u8],
+    state: &Path,
+    then: W,
+) -> Result<()> {
+    let cannot = || format!("cannot load {}", state.display());
     if let Some(domain) = metadata.domain {
         let kind = metadata.model;
         return match Loaded::new(domain, domains::uniform_policy(domain))? {
@@ -266,20 +272,26 @@ fn with_loaded<W: WithSearch>(metadata: &Metadata, bytes: &[u8], then: W) -> Res
     match own.class {
         PolicyClass::SoftmaxTable => {
             let system = LoggedSystem::<usize, usize>::new(own.horizon, own.discount, None, None)?;
-            then.run(AskTell::<_, SoftmaxTable>::load_with_model(
-                bytes,
-                system,
-                tabular_model(own.horizon, own.discount),
-            )?)
+            then.run(
+                AskTell::<_, SoftmaxTable>::load_with_model(
+                    bytes,
+                    system,
+                    tabular_model(own.horizon, own.discount),
+                )
+                .with_context(cannot)?,
+            )
         }
         PolicyClass::GaussianMlp => {
             let system =
                 LoggedSystem::<Vec<f64>, Vec<f64>>::new(own.horizon, own.discount, None, None)?;
-            then.run(AskTell::<_, GaussianMlp>::load_with_model(
-                bytes,
-                system,
-                continuous_model(own.horizon, own.discount, metadata.model),
-            )?)
+            then.run(
+                AskTell::<_, GaussianMlp>::load_with_model(
+                    bytes,
+                    system,
+                    continuous_model(own.horizon, own.discount, metadata.model),
+                )
+                .with_context(cannot)?,
+            )
         }
     }
 }
@@ -328,7 +340,7 @@ pub fn ask(args: &AskArgs) -> Result<()> {
             announce(&search, &self.0.out, &self.0.state)
         }
     }
-    with_loaded(&metadata, &bytes, WriteBehavior(args))
+    with_loaded(&metadata, &bytes, &args.state, WriteBehavior(args))
 }
 
 /// `bps ask --init`: a new state file.
@@ -391,6 +403,15 @@ fn init(args: &AskArgs) -> Result<()> {
     };
     // On your own system, the defaults of the built-in domain of the same policy class (as
     // Python's bps.BehaviorSearch).
+    if let (Some(own), Some(kind)) = (own_system, args.model) {
+        if own.class == PolicyClass::SoftmaxTable {
+            bail!(
+                "--model {} is for Gaussian MLP policies: with a softmax table, dr and dr-bpg \
+                 use the maximum-likelihood model of your system's states and actions",
+                kind.name()
+            );
+        }
+    }
     let model = crate::bpg::value_model(method, args.model, like)?;
     let update = update_rule(
         &args.update,
@@ -509,8 +530,7 @@ pub fn tell(args: &TellArgs) -> Result<()> {
             tell_one(self.0, self.1, search)
         }
     }
-    with_loaded(&metadata, &bytes, Tell(args, &metadata))
-        .with_context(|| format!("cannot load {}", args.state.display()))
+    with_loaded(&metadata, &bytes, &args.state, Tell(args, &metadata))
 }
 
 fn tell_one<E, P>(args: &TellArgs, metadata: &Metadata, mut search: AskTell<E, P>) -> Result<()>

@@ -545,6 +545,8 @@ fn your_own_system_round_trips_with_the_spaces_of_the_policy_file() {
         message.contains("line 2") && message.contains("horizon of 12"),
         "{message}"
     );
+    // A refused batch is not a state that failed to load.
+    assert!(!message.contains("cannot load"), "{message}");
     // Bad --init combinations are refused before anything is written.
     let message = refused(&[
         "ask",
@@ -572,7 +574,45 @@ fn your_own_system_round_trips_with_the_spaces_of_the_policy_file() {
         &at("y0.json"),
     ]);
     assert!(message.contains("your own system"), "{message}");
-    assert!(!Path::new(&at("x.json")).exists() && !Path::new(&at("y.json")).exists());
+    // DR's model of a horizon too long to hold is an error, not an allocation that aborts.
+    let message = refused(&[
+        "ask",
+        "--init",
+        "--state",
+        &at("z.json"),
+        "--policy",
+        &policy_file,
+        "--horizon",
+        "1e12",
+        "--method",
+        "dr",
+        "--out",
+        &at("z0.json"),
+    ]);
+    assert!(message.contains("shorter horizon"), "{message}");
+    let message = refused(&[
+        "ask",
+        "--init",
+        "--state",
+        &at("w.json"),
+        "--policy",
+        &policy_file,
+        "--horizon",
+        "12",
+        "--method",
+        "dr",
+        "--model",
+        "state",
+        "--out",
+        &at("w0.json"),
+    ]);
+    assert!(
+        message.contains("maximum-likelihood model of your system"),
+        "{message}"
+    );
+    for name in ["x", "y", "z", "w"] {
+        assert!(!Path::new(&at(&format!("{name}.json"))).exists(), "{name}");
+    }
 }
 
 #[test]

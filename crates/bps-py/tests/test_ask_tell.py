@@ -134,6 +134,9 @@ def test_dr_needs_a_table_and_a_horizon():
         bps.BehaviorSearch(bps.GaussianMlp(2, 1, hidden=[4], seed=3), method="dr-bpg", horizon=5)
     with pytest.raises(ValueError, match="needs horizon"):
         bps.BehaviorSearch(bps.SoftmaxTable(np.zeros((5, 2))), method="dr")
+    # A model too large to hold is an error, not an allocation that aborts the interpreter.
+    with pytest.raises(bps.BpsError, match="shorter horizon"):
+        bps.BehaviorSearch(bps.SoftmaxTable(np.zeros((5, 2))), method="dr", horizon=10**12)
 
 
 def test_ask_tell_over_seeds_is_unbiased_with_the_clients_own_generator():

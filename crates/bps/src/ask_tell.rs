@@ -1,7 +1,8 @@
 //! Ask/tell: a behavior search whose batches are run by the user, in their own system.
 //!
-//! [`AskTell`] holds πe, the method ([`SearchMethod`]: Monte Carlo or BPG with IS or PDIS), the
-//! batch size k and the seed. [`AskTell::behavior`] is the policy to run next;
+//! [`AskTell`] holds πe, the method ([`SearchMethod`]: Monte Carlo, on-policy DR, or BPG with
+//! IS, PDIS or DR), the batch size k and the seed. [`AskTell::behavior`] is the policy to run
+//! next;
 //! [`AskTell::tell`] takes the batch as it was run (observations, actions, rewards and the
 //! behavior's log-probabilities at the time) and runs the method's iteration on it;
 //! [`AskTell::report`] and [`AskTell::estimate`] give the estimate, its interval, the

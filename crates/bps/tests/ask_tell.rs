@@ -279,6 +279,55 @@ fn told_dr_batches_are_the_in_process_iterations_to_the_bit() {
     );
 }
 
+#[test]
+fn a_batch_dr_s_model_refuses_leaves_the_search_and_its_model_as_they_were() {
+    // The maximum-likelihood model needs each trajectory's final state; a batch without one
+    // passes every check before the iteration and fails in the model's refit, after the method
+    // has begun. The search is then rebuilt from its batches with a fresh model: it reports
+    // and goes on exactly as a search never told the bad batch.
+    let gridworld = Gridworld::deterministic();
+    let mdp = gridworld.mdp().clone();
+    let model: ModelFactory<usize, usize, SoftmaxTable> = Arc::new(move |policy| {
+        Ok(Box::new(MaximumLikelihoodModel::with_policy(
+            MaximumLikelihoodConfig::for_mdp(&mdp),
+            policy,
+        )?))
+    });
+    let evaluation = SoftmaxTable::uniform(16, 4).unwrap();
+    let start = || {
+        AskTell::new_with_model(
+            Gridworld::deterministic(),
+            evaluation.clone(),
+            bpg(BpgEstimator::Dr),
+            10,
+            2,
+            model.clone(),
+        )
+        .unwrap()
+    };
+    let (mut search, mut clean) = (start(), start());
+    for _ in 0..2 {
+        let batch = client_batch(&search, &gridworld);
+        search.tell(batch.clone()).unwrap();
+        clean.tell(batch).unwrap();
+    }
+    let before = bits(&search.report().unwrap());
+    let good = client_batch(&search, &gridworld);
+    let mut bad = good.clone();
+    bad[3].final_observation = None;
+    let message = search.tell(bad).unwrap_err().to_string();
+    assert!(message.contains("final observation"), "{message}");
+    assert_eq!(bits(&search.report().unwrap()), before);
+    assert_eq!(search.n_batches(), 2);
+    let a = search.tell(good.clone()).unwrap().clone();
+    let b = clean.tell(good).unwrap().clone();
+    assert_eq!(
+        serde_json::to_string(&a).unwrap(),
+        serde_json::to_string(&b).unwrap()
+    );
+    assert!(a.model_r_squared.is_some());
+}
+
 /// A BPG search on the gridworld after two batches, and the third batch its client ran.
 fn gridworld_search() -> (
     AskTell<Gridworld, SoftmaxTable>,

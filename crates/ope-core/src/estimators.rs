@@ -954,6 +954,29 @@ mod tests {
         assert_eq!(expected.trajectory(3).len(), 3);
         // log w of each trajectory: the sums of its log-ratios, 0 for the empty one.
         assert_eq!(expected.log_weights(), vec![0.25, 0.0, 0.0, 0.0]);
+        // Above 2¹⁵ steps the copy and the log-weights run on all threads: the same data.
+        let long: Vec<(f64, f64)> = (0..3_000)
+            .map(|i| (i as f64, 1e-3 * (i % 7) as f64))
+            .collect();
+        let parts: Vec<OffPolicyData> = (0..12)
+            .map(|p| data_of(&[&long[p..], &long[..p + 1], &[]]))
+            .collect();
+        let mut appended = OffPolicyData::new(0.9).unwrap();
+        for part in &parts {
+            appended.append(part).unwrap();
+        }
+        assert!(appended.n_steps() >= PARALLEL_MIN_STEPS);
+        let mut concatenated = a.clone();
+        concatenated
+            .concatenate(&parts.iter().collect::<Vec<_>>())
+            .unwrap();
+        assert_eq!(concatenated, appended);
+        let serial: Vec<f64> = appended.trajectories().map(log_weight).collect();
+        let parallel = concatenated.log_weights();
+        assert_eq!(
+            parallel.iter().map(|x| x.to_bits()).collect::<Vec<_>>(),
+            serial.iter().map(|x| x.to_bits()).collect::<Vec<_>>()
+        );
         let other = OffPolicyData::new(1.0).unwrap();
         let mut data = a.clone();
         let error = data.concatenate(&[&a, &other]).unwrap_err().to_string();

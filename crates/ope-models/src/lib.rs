@@ -180,6 +180,12 @@ pub use continuous::{
     RidgeStateValueModel, Standardisation, ValueRegressionConfig,
 };
 pub use error::{Error, Result};
+
+/// The most f64 values a model may hold in one table (2²⁷, 1 GiB): the maximum-likelihood
+/// model's q̂ for every steps-left count, state and action, or the ridge models' Gram matrices
+/// for every steps-left count. A configuration that needs more is an error naming the horizon,
+/// not an allocation that aborts the process.
+pub const MAX_TABLE_VALUES: usize = 1 << 27;
 pub use exact::ExactModel;
 pub use maximum_likelihood::{
     MaximumLikelihoodConfig, MaximumLikelihoodModel, TransitionCount, UnvisitedPairs,

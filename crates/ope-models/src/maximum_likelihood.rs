@@ -127,6 +127,25 @@ impl MaximumLikelihoodConfig {
         if self.horizon == 0 {
             return invalid("horizon", "must allow at least one action, got 0".into());
         }
+        // q̂ for every steps-left count 0..=L, state (and the sink) and action.
+        let values = self
+            .horizon
+            .checked_add(1)
+            .and_then(|steps| steps.checked_mul(self.n_states + 1))
+            .and_then(|rows| rows.checked_mul(self.n_actions));
+        if values.is_none_or(|values| values > crate::MAX_TABLE_VALUES) {
+            return invalid(
+                "horizon",
+                format!(
+                    "a horizon of {} with {} states and {} actions needs (L + 1)(S + 1)A values \
+                     of q̂, more than the {} a model may hold: use a shorter horizon",
+                    self.horizon,
+                    self.n_states,
+                    self.n_actions,
+                    crate::MAX_TABLE_VALUES
+                ),
+            );
+        }
         if !(0.0..=1.0).contains(&self.discount) {
             return invalid(
                 "discount",

@@ -188,6 +188,22 @@ impl Regression {
     /// An empty model whose rows are `width` long (at least the observation features).
     pub(crate) fn new(config: ValueRegressionConfig, width: usize) -> Result<Self> {
         config.validate()?;
+        // A Gram matrix of width² for every steps-left count.
+        let values = width
+            .checked_mul(width)
+            .and_then(|gram| gram.checked_mul(config.horizon));
+        if values.is_none_or(|values| values > crate::MAX_TABLE_VALUES) {
+            return Err(Error::InvalidParameter {
+                name: "horizon",
+                reason: format!(
+                    "a horizon of {} with {width} features per step needs a {width}×{width} \
+                     Gram matrix for every steps-left count, more than the {} values a model \
+                     may hold: use a shorter horizon or fewer features",
+                    config.horizon,
+                    crate::MAX_TABLE_VALUES
+                ),
+            });
+        }
         let features = ObservationFeatures::new(&config);
         let basis = TimeBasis::new(&config);
         let statistics = SufficientStatistics::new(width, config.horizon);
