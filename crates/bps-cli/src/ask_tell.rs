@@ -603,7 +603,7 @@ where
     let estimate = search.estimate()?;
     let [lo, hi] = estimate.ci95;
     crate::outln!(
-        "{} on {} with πe = {}{}: estimate {}, 95% interval [{}, {}] (bootstrap) after {} \
+        "{} on {} with πe = {}{}: estimate {}, 95% interval [{}, {}] ({}) after {} \
          batches, {} trajectories",
         labels.method,
         labels.domain,
@@ -612,6 +612,14 @@ where
         six(estimate.estimate),
         six(lo),
         six(hi),
+        if estimate.ci_method == ope_core::intervals::IntervalMethod::DEFAULT {
+            "bootstrap".to_string()
+        } else {
+            format!(
+                "{}: the bootstrap's is unbounded with so few distinct values",
+                estimate.ci_method
+            )
+        },
         search.n_batches(),
         estimate.n_trajectories
     )?;

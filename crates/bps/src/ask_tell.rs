@@ -323,8 +323,10 @@ pub struct SearchEstimate {
     /// Its naive standard error.
     pub std_error: f64,
     /// The 95% interval by the default method ([`IntervalMethod::DEFAULT`], the bootstrap
-    /// within batches).
+    /// within batches), or by the t interval where the bootstrap's is unbounded.
     pub ci95: [f64; 2],
+    /// The method `ci95` was computed by.
+    pub ci_method: IntervalMethod,
     /// Trajectories told.
     pub n_trajectories: usize,
     /// Whether to trust the estimate, and why not.
@@ -640,20 +642,30 @@ where
         ))
     }
 
-    /// The estimate so far with its default 95% interval, diagnostics and records.
+    /// The estimate so far with its default 95% interval, diagnostics and records. The
+    /// bootstrap's interval has an infinite end when the values have too few distinct ones
+    /// (tiny batches, or nearly all values equal); the t interval then takes its place, and
+    /// [`SearchEstimate::ci_method`] says so, as `bps bpg` and `bps.search` do.
     ///
     /// # Errors
     /// As [`AskTell::report`], or an interval that cannot be computed.
     pub fn estimate(&self) -> Result<SearchEstimate> {
         let report = self.report()?;
-        let ci95 = report
-            .confidence_bounds(IntervalMethod::DEFAULT, None)?
-            .interval(0.95)?;
+        let interval = |method| -> Result<[f64; 2]> {
+            Ok(report.confidence_bounds(method, None)?.interval(0.95)?)
+        };
+        let mut ci_method = IntervalMethod::DEFAULT;
+        let mut ci95 = interval(ci_method)?;
+        if !ci95.iter().all(|end| end.is_finite()) {
+            ci_method = IntervalMethod::T;
+            ci95 = interval(ci_method)?;
+        }
         let last = report.last();
         Ok(SearchEstimate {
             estimate: last.estimate,
             std_error: last.std_error,
             ci95,
+            ci_method,
             n_trajectories: last.n_trajectories,
             diagnostics: report.diagnostics,
             records: report.records,

@@ -6,6 +6,7 @@ use std::sync::Arc;
 
 use bps::ask_tell::{AskTell, ModelFactory, STATE_VERSION, SearchMethod};
 use bps::{BpgConfig, BpgEstimator, Error, Executor, OnPolicy, Problem, RunReport};
+use ope_core::intervals::IntervalMethod;
 use ope_core::seeding::rng_for;
 use ope_core::{DifferentiablePolicy, Environment, Trajectory, rollout};
 use ope_envs::{CartPoleSwingUp, Gridworld};
@@ -565,6 +566,43 @@ fn a_small_monte_carlo_batch_is_judged_against_its_own_size() {
         "{:?}",
         estimate.diagnostics.warnings
     );
+}
+
+#[test]
+fn an_unbounded_bootstrap_interval_gives_way_to_the_t_interval() {
+    // Batches of 2: a resample within a batch repeats one value half the time, so far more
+    // than 2.5% of the resamples have no spread and the bootstrap's ends are infinite.
+    let mut search = AskTell::new(
+        Gridworld::deterministic(),
+        SoftmaxTable::uniform(16, 4).unwrap(),
+        SearchMethod::Mc,
+        2,
+        5,
+    )
+    .unwrap();
+    for _ in 0..3 {
+        let batch = client_batch(&search, &Gridworld::deterministic());
+        search.tell(batch).unwrap();
+    }
+    let report = search.report().unwrap();
+    let bootstrap = report
+        .confidence_bounds(IntervalMethod::Bootstrap, None)
+        .unwrap()
+        .interval(0.95)
+        .unwrap();
+    assert!(
+        bootstrap.iter().any(|end| end.is_infinite()),
+        "{bootstrap:?}"
+    );
+    let t = report
+        .confidence_bounds(IntervalMethod::T, None)
+        .unwrap()
+        .interval(0.95)
+        .unwrap();
+    let estimate = search.estimate().unwrap();
+    assert_eq!(estimate.ci_method, IntervalMethod::T);
+    assert_eq!(estimate.ci95, t);
+    assert!(t[0] < estimate.estimate && estimate.estimate < t[1]);
 }
 
 #[test]
