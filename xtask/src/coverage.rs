@@ -135,7 +135,7 @@ struct RunResult {
 
 /// Runs `run` with seed `seed` and computes every interval that applies.
 fn one_run(run: &RunType, loaded: &Loaded, seed: u64, iterations: usize) -> Result<RunResult> {
-    let per_decision = matches!(run.method, Method::PdisBpg | Method::DrBpg);
+    let per_decision = run.method.is_per_decision();
     let update = run.method.has_update_rule().then(|| match run.rule {
         Rule::Default => default_update(run.domain),
         Rule::Sgd => UpdateConfig::sgd(default_step_size(run.domain, run.policy, per_decision)),

@@ -199,100 +199,151 @@ where
     }
 }
 
-/// A policy class whose behavior `bps ask` writes as a policy file.
-trait PolicyFile {
+/// The policy classes a state can hold: how `bps ask` writes the behavior, and πe taken from a
+/// resolved policy.
+trait StatePolicy: Sized {
     fn file_bytes(&self) -> Result<Vec<u8>>;
+    fn from_resolved(policy: DomainPolicy) -> Result<Self>;
 }
 
-impl PolicyFile for SoftmaxTable {
+impl StatePolicy for SoftmaxTable {
     fn file_bytes(&self) -> Result<Vec<u8>> {
         Ok(self.to_json().into_bytes())
     }
-}
 
-impl PolicyFile for GaussianMlp {
-    fn file_bytes(&self) -> Result<Vec<u8>> {
-        Ok(serde_json::to_vec(self)?)
+    fn from_resolved(policy: DomainPolicy) -> Result<Self> {
+        match policy {
+            DomainPolicy::Table(table) => Ok(table),
+            DomainPolicy::Gaussian(_) => bail!("a Gaussian MLP where a softmax table was needed"),
+        }
     }
 }
 
-/// What to do with a loaded search, whatever its environment and policy types.
-trait WithSearch {
-    fn run<E, P>(self, search: AskTell<E, P>) -> Result<()>
-    where
-        E: Environment + 'static,
-        E::Observation: Loggable + Serialize + DeserializeOwned + 'static,
-        E::Action: Loggable + Serialize + DeserializeOwned + 'static,
-        P: DifferentiablePolicy<E::Observation, E::Action>
-            + Clone
-            + Serialize
-            + DeserializeOwned
-            + PolicyFile
-            + 'static;
+impl StatePolicy for GaussianMlp {
+    fn file_bytes(&self) -> Result<Vec<u8>> {
+        Ok(serde_json::to_vec(self)?)
+    }
+
+    fn from_resolved(policy: DomainPolicy) -> Result<Self> {
+        match policy {
+            DomainPolicy::Gaussian(mlp) => Ok(mlp),
+            DomainPolicy::Table(_) => bail!("a softmax table where a Gaussian MLP was needed"),
+        }
+    }
 }
 
-/// Loads the state `bytes` with its system's types and DR's model, and runs `then` on it.
-fn with_loaded<W: WithSearch>(
-    metadata: &Metadata,
-    bytes: &[u8],
-    state: &Path,
-    then: W,
-) -> Result<()> {
-    let cannot = || format!("cannot load {}", state.display());
+/// A search of each kind a state can hold: a built-in domain, or your own system with a table
+/// or a Gaussian MLP.
+enum Search {
+    Gridworld(AskTell<ope_envs::Gridworld, SoftmaxTable>),
+    CartPole(AskTell<ope_envs::CartPoleSwingUp, GaussianMlp>),
+    Acrobot(AskTell<ope_envs::Acrobot, GaussianMlp>),
+    OwnTable(AskTell<LoggedSystem<usize, usize>, SoftmaxTable>),
+    OwnGaussian(AskTell<LoggedSystem<Vec<f64>, Vec<f64>>, GaussianMlp>),
+}
+
+/// `$body` with `$s` bound to the search, whatever its kind.
+macro_rules! each {
+    ($search:expr, $s:ident => $body:expr) => {
+        match $search {
+            Search::Gridworld($s) => $body,
+            Search::CartPole($s) => $body,
+            Search::Acrobot($s) => $body,
+            Search::OwnTable($s) => $body,
+            Search::OwnGaussian($s) => $body,
+        }
+    };
+}
+
+/// How a search is opened: made from its settings (`bps ask --init`), or loaded from a state.
+enum Opening<'a> {
+    New {
+        evaluation: Box<DomainPolicy>,
+        method: SearchMethod,
+        batch: usize,
+        seed: u64,
+        metadata: serde_json::Value,
+    },
+    Saved {
+        bytes: &'a [u8],
+        state: &'a Path,
+    },
+}
+
+/// Opens the search whose system `metadata` describes, with that system's types and DR's
+/// model: the one place that maps a state's metadata to its types.
+fn open(metadata: &Metadata, opening: Opening<'_>) -> Result<Search> {
+    let kind = metadata.model;
     if let Some(domain) = metadata.domain {
-        let kind = metadata.model;
-        return match Loaded::new(domain, domains::uniform_policy(domain))? {
-            Loaded::Tabular { gridworld, .. } => {
-                let model = tabular_model(gridworld.horizon(), gridworld.discount());
-                then.run(AskTell::<_, SoftmaxTable>::load_with_model(
-                    bytes, gridworld, model,
-                )?)
-            }
-            Loaded::CartPole { environment, .. } => {
-                let model = continuous_model(environment.horizon(), environment.discount(), kind);
-                then.run(AskTell::<_, GaussianMlp>::load_with_model(
-                    bytes,
-                    environment,
-                    model,
-                )?)
-            }
-            Loaded::Acrobot { environment, .. } => {
-                let model = continuous_model(environment.horizon(), environment.discount(), kind);
-                then.run(AskTell::<_, GaussianMlp>::load_with_model(
-                    bytes,
-                    environment,
-                    model,
-                )?)
-            }
-        };
+        return Ok(
+            match Loaded::new(domain, domains::uniform_policy(domain))? {
+                Loaded::Tabular { gridworld, .. } => {
+                    let model = tabular_model(gridworld.horizon(), gridworld.discount());
+                    Search::Gridworld(open_one(gridworld, model, opening)?)
+                }
+                Loaded::CartPole { environment, .. } => {
+                    let model =
+                        continuous_model(environment.horizon(), environment.discount(), kind);
+                    Search::CartPole(open_one(environment, model, opening)?)
+                }
+                Loaded::Acrobot { environment, .. } => {
+                    let model =
+                        continuous_model(environment.horizon(), environment.discount(), kind);
+                    Search::Acrobot(open_one(environment, model, opening)?)
+                }
+            },
+        );
     }
     let Some(own) = metadata.own_system else {
         bail!("the state's metadata names neither a domain nor a system of your own");
     };
-    match own.class {
+    let (horizon, discount) = (own.horizon, own.discount);
+    Ok(match own.class {
         PolicyClass::SoftmaxTable => {
-            let system = LoggedSystem::<usize, usize>::new(own.horizon, own.discount, None, None)?;
-            then.run(
-                AskTell::<_, SoftmaxTable>::load_with_model(
-                    bytes,
-                    system,
-                    tabular_model(own.horizon, own.discount),
-                )
-                .with_context(cannot)?,
-            )
+            let system = LoggedSystem::new(horizon, discount, None, None)?;
+            let model = tabular_model(horizon, discount);
+            Search::OwnTable(open_one(system, model, opening)?)
         }
         PolicyClass::GaussianMlp => {
-            let system =
-                LoggedSystem::<Vec<f64>, Vec<f64>>::new(own.horizon, own.discount, None, None)?;
-            then.run(
-                AskTell::<_, GaussianMlp>::load_with_model(
-                    bytes,
-                    system,
-                    continuous_model(own.horizon, own.discount, metadata.model),
-                )
-                .with_context(cannot)?,
+            let system = LoggedSystem::new(horizon, discount, None, None)?;
+            let model = continuous_model(horizon, discount, kind);
+            Search::OwnGaussian(open_one(system, model, opening)?)
+        }
+    })
+}
+
+fn open_one<E, P>(
+    environment: E,
+    model: ModelFactory<E::Observation, E::Action, P>,
+    opening: Opening<'_>,
+) -> Result<AskTell<E, P>>
+where
+    E: Environment + 'static,
+    E::Observation: Loggable + Serialize + DeserializeOwned + 'static,
+    E::Action: Loggable + Serialize + DeserializeOwned + 'static,
+    P: DifferentiablePolicy<E::Observation, E::Action>
+        + Clone
+        + Serialize
+        + DeserializeOwned
+        + StatePolicy
+        + 'static,
+{
+    match opening {
+        Opening::New {
+            evaluation,
+            method,
+            batch,
+            seed,
+            metadata,
+        } => {
+            let evaluation = P::from_resolved(*evaluation)?;
+            Ok(
+                AskTell::new_with_model(environment, evaluation, method, batch, seed, model)?
+                    .with_metadata(metadata),
             )
         }
+        Opening::Saved { bytes, state } => AskTell::load_with_model(bytes, environment, model)
+            .with_context(|| format!("cannot load {}", state.display())),
     }
 }
 
@@ -322,25 +373,14 @@ pub fn ask(args: &AskArgs) -> Result<()> {
         }
     }
     let (metadata, bytes) = read_state(&args.state)?;
-    struct WriteBehavior<'a>(&'a AskArgs);
-    impl WithSearch for WriteBehavior<'_> {
-        fn run<E, P>(self, search: AskTell<E, P>) -> Result<()>
-        where
-            E: Environment + 'static,
-            E::Observation: Loggable + Serialize + DeserializeOwned + 'static,
-            E::Action: Loggable + Serialize + DeserializeOwned + 'static,
-            P: DifferentiablePolicy<E::Observation, E::Action>
-                + Clone
-                + Serialize
-                + DeserializeOwned
-                + PolicyFile
-                + 'static,
-        {
-            write_atomically(&self.0.out, &search.behavior().file_bytes()?)?;
-            announce(&search, &self.0.out, &self.0.state)
-        }
-    }
-    with_loaded(&metadata, &bytes, &args.state, WriteBehavior(args))
+    let opening = Opening::Saved {
+        bytes: &bytes,
+        state: &args.state,
+    };
+    each!(open(&metadata, opening)?, search => {
+        write_atomically(&args.out, &search.behavior().file_bytes()?)?;
+        announce(&search, &args.out, &args.state)
+    })
 }
 
 /// `bps ask --init`: a new state file.
@@ -420,7 +460,7 @@ fn init(args: &AskArgs) -> Result<()> {
         default_step_size(
             like,
             if own_system.is_some() { "" } else { policy },
-            matches!(estimator, Some(BpgEstimator::Pdis | BpgEstimator::Dr)),
+            method.is_per_decision(),
         ),
     )?;
     let search_method = match (estimator, update) {
@@ -440,54 +480,15 @@ fn init(args: &AskArgs) -> Result<()> {
         model: model.filter(|_| default_value_model(like).is_some()),
         own_system,
     };
-    let value = serde_json::to_value(&metadata)?;
+    let opening = Opening::New {
+        evaluation: Box::new(resolved),
+        method: search_method,
+        batch,
+        seed,
+        metadata: serde_json::to_value(&metadata)?,
+    };
     let mut bytes = Vec::new();
-    match (own_system, resolved) {
-        (None, resolved) => match Loaded::new(like, resolved)? {
-            Loaded::Tabular { gridworld, policy } => {
-                let factory = tabular_model(gridworld.horizon(), gridworld.discount());
-                AskTell::new_with_model(gridworld, policy, search_method, batch, seed, factory)?
-                    .with_metadata(value)
-                    .save(&mut bytes)?
-            }
-            Loaded::CartPole {
-                environment,
-                policy,
-            } => {
-                let factory =
-                    continuous_model(environment.horizon(), environment.discount(), model);
-                AskTell::new_with_model(environment, policy, search_method, batch, seed, factory)?
-                    .with_metadata(value)
-                    .save(&mut bytes)?
-            }
-            Loaded::Acrobot {
-                environment,
-                policy,
-            } => {
-                let factory =
-                    continuous_model(environment.horizon(), environment.discount(), model);
-                AskTell::new_with_model(environment, policy, search_method, batch, seed, factory)?
-                    .with_metadata(value)
-                    .save(&mut bytes)?
-            }
-        },
-        (Some(own), DomainPolicy::Table(policy)) => {
-            let (horizon, discount) = (own.horizon, own.discount);
-            let system = LoggedSystem::<usize, usize>::new(horizon, discount, None, None)?;
-            let factory = tabular_model(horizon, discount);
-            AskTell::new_with_model(system, policy, search_method, batch, seed, factory)?
-                .with_metadata(value)
-                .save(&mut bytes)?
-        }
-        (Some(own), DomainPolicy::Gaussian(policy)) => {
-            let (horizon, discount) = (own.horizon, own.discount);
-            let system = LoggedSystem::<Vec<f64>, Vec<f64>>::new(horizon, discount, None, None)?;
-            let factory = continuous_model(horizon, discount, model);
-            AskTell::new_with_model(system, policy, search_method, batch, seed, factory)?
-                .with_metadata(value)
-                .save(&mut bytes)?
-        }
-    }
+    each!(open(&metadata, opening)?, search => search.save(&mut bytes)?);
     create_new(&args.state, &bytes)
 }
 
@@ -513,24 +514,11 @@ where
 /// Runs `bps tell`.
 pub fn tell(args: &TellArgs) -> Result<()> {
     let (metadata, bytes) = read_state(&args.state)?;
-    struct Tell<'a>(&'a TellArgs, &'a Metadata);
-    impl WithSearch for Tell<'_> {
-        fn run<E, P>(self, search: AskTell<E, P>) -> Result<()>
-        where
-            E: Environment + 'static,
-            E::Observation: Loggable + Serialize + DeserializeOwned + 'static,
-            E::Action: Loggable + Serialize + DeserializeOwned + 'static,
-            P: DifferentiablePolicy<E::Observation, E::Action>
-                + Clone
-                + Serialize
-                + DeserializeOwned
-                + PolicyFile
-                + 'static,
-        {
-            tell_one(self.0, self.1, search)
-        }
-    }
-    with_loaded(&metadata, &bytes, &args.state, Tell(args, &metadata))
+    let opening = Opening::Saved {
+        bytes: &bytes,
+        state: &args.state,
+    };
+    each!(open(&metadata, opening)?, search => tell_one(args, &metadata, search))
 }
 
 fn tell_one<E, P>(args: &TellArgs, metadata: &Metadata, mut search: AskTell<E, P>) -> Result<()>

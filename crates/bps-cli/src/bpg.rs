@@ -70,6 +70,12 @@ impl Method {
     pub fn has_update_rule(self) -> bool {
         matches!(self, Method::Bpg | Method::PdisBpg | Method::DrBpg)
     }
+
+    /// Whether its gradient coefficients are per-decision (PDIS-BPG and DR-BPG), whose default
+    /// sgd step ([`crate::search::default_step_size`]) is set apart from IS-BPG's.
+    pub fn is_per_decision(self) -> bool {
+        matches!(self, Method::PdisBpg | Method::DrBpg)
+    }
 }
 
 /// An update rule, as on the command line.
@@ -453,7 +459,7 @@ pub fn method_kind(
 /// Runs `bps bpg`.
 pub fn run(args: &Args) -> Result<()> {
     let domain = args.domain;
-    let per_decision = matches!(args.method, Method::PdisBpg | Method::DrBpg);
+    let per_decision = args.method.is_per_decision();
     let update = update_rule(
         &args.update,
         args.method,

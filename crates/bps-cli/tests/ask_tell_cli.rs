@@ -547,69 +547,47 @@ fn your_own_system_round_trips_with_the_spaces_of_the_policy_file() {
     );
     // A refused batch is not a state that failed to load.
     assert!(!message.contains("cannot load"), "{message}");
-    // Bad --init combinations are refused before anything is written.
-    let message = refused(&[
-        "ask",
-        "--init",
-        "--state",
-        &at("x.json"),
-        "--policy",
-        &policy_file,
-        "--out",
-        &at("x0.json"),
-    ]);
-    assert!(message.contains("--horizon"), "{message}");
-    let message = refused(&[
-        "ask",
-        "--init",
-        "--state",
-        &at("y.json"),
-        "--domain",
-        "gridworld",
-        "--policy",
-        "pi1",
-        "--horizon",
-        "5",
-        "--out",
-        &at("y0.json"),
-    ]);
-    assert!(message.contains("your own system"), "{message}");
-    // DR's model of a horizon too long to hold is an error, not an allocation that aborts.
-    let message = refused(&[
-        "ask",
-        "--init",
-        "--state",
-        &at("z.json"),
-        "--policy",
-        &policy_file,
-        "--horizon",
-        "1e12",
-        "--method",
-        "dr",
-        "--out",
-        &at("z0.json"),
-    ]);
-    assert!(message.contains("shorter horizon"), "{message}");
-    let message = refused(&[
-        "ask",
-        "--init",
-        "--state",
-        &at("w.json"),
-        "--policy",
-        &policy_file,
-        "--horizon",
-        "12",
-        "--method",
-        "dr",
-        "--model",
-        "state",
-        "--out",
-        &at("w0.json"),
-    ]);
-    assert!(
-        message.contains("maximum-likelihood model of your system"),
-        "{message}"
-    );
+    // Bad --init combinations are refused before anything is written: each (state name, flags
+    // beside --init, --state and --out, what the message must say).
+    let p = policy_file.as_str();
+    let bad: [(&str, &[&str], &str); 4] = [
+        ("x", &["--policy", p], "--horizon"),
+        (
+            "y",
+            &["--domain", "gridworld", "--policy", "pi1", "--horizon", "5"],
+            "your own system",
+        ),
+        // DR's model of a horizon too long to hold is an error, not an allocation that aborts.
+        (
+            "z",
+            &["--policy", p, "--horizon", "1e12", "--method", "dr"],
+            "shorter horizon",
+        ),
+        (
+            "w",
+            &[
+                "--policy",
+                p,
+                "--horizon",
+                "12",
+                "--method",
+                "dr",
+                "--model",
+                "state",
+            ],
+            "maximum-likelihood model of your system",
+        ),
+    ];
+    for (name, flags, expected) in bad {
+        let (state, out) = (at(&format!("{name}.json")), at(&format!("{name}0.json")));
+        let args = [
+            &["ask", "--init", "--state", &state, "--out", &out][..],
+            flags,
+        ]
+        .concat();
+        let message = refused(&args);
+        assert!(message.contains(expected), "{name}: {message}");
+    }
     for name in ["x", "y", "z", "w"] {
         assert!(!Path::new(&at(&format!("{name}.json"))).exists(), "{name}");
     }

@@ -11,7 +11,7 @@ use std::sync::{Arc, Mutex};
 
 use bps::ask_tell::{AskTell, LoggedSystem, ModelFactory, SearchMethod, saved_metadata};
 use bps::{BpgConfig, BpgEstimator};
-use bps_cli::bpg::{self, Method, Rule, RunLabels, UpdateFlags};
+use bps_cli::bpg::{self, Method, RunLabels};
 use bps_cli::domains::{Domain, DomainPolicy};
 use bps_cli::search::{default_step_size, default_update};
 use ope_core::seeding::SeedRng;
@@ -146,14 +146,7 @@ impl PyBehaviorSearch {
         if horizon == Some(0) {
             return Err(PyValueError::new_err("horizon must be at least 1"));
         }
-        let flags = UpdateFlags {
-            update: update
-                .map(|u| parse_choice::<Rule>(u, "update"))
-                .transpose()?,
-            step_size,
-            kl_radius,
-            kappa,
-        };
+        let flags = crate::update_flags(update, step_size, kl_radius, kappa)?;
         let policy = any_policy(policy)?;
         // The defaults of bps.search on a Python environment: the gridworlds' for a table, the
         // neural domains' for a network.
@@ -194,11 +187,7 @@ impl PyBehaviorSearch {
             &flags,
             method_arg,
             default_update(like),
-            default_step_size(
-                like,
-                "",
-                matches!(estimator, Some(BpgEstimator::Pdis | BpgEstimator::Dr)),
-            ),
+            default_step_size(like, "", method_arg.is_per_decision()),
         )
         .map_err(|e| rust_error(e).rename_flags())?;
         let method = match (estimator, update) {

@@ -116,6 +116,23 @@ pub(crate) fn json_to_python<'py>(py: Python<'py>, json: &str) -> PyResult<Bound
     py.import("json")?.call_method1("loads", (json,))
 }
 
+/// The update flags of `bps.search` and `bps.BehaviorSearch`, as `bps bpg` takes them.
+pub(crate) fn update_flags(
+    update: Option<&str>,
+    step_size: Option<f64>,
+    kl_radius: Option<f64>,
+    kappa: Option<f64>,
+) -> PyResult<bps_cli::bpg::UpdateFlags> {
+    Ok(bps_cli::bpg::UpdateFlags {
+        update: update
+            .map(|u| parse_choice::<bps_cli::bpg::Rule>(u, "update"))
+            .transpose()?,
+        step_size,
+        kl_radius,
+        kappa,
+    })
+}
+
 /// A name among a clap value enum's values, or a `ValueError` listing them.
 pub(crate) fn parse_choice<T: clap::ValueEnum>(name: &str, what: &str) -> PyResult<T> {
     T::from_str(name, false).map_err(|_| {

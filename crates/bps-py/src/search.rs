@@ -5,7 +5,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Condvar, Mutex};
 use std::time::Duration;
 
-use bps_cli::bpg::{self, Method, Rule, RunLabels, UpdateFlags};
+use bps_cli::bpg::{self, Method, RunLabels};
 use bps_cli::domains::{Domain, DomainPolicy, Loaded};
 use bps_cli::search::{
     MethodKind, RunSpec, ValueModelKind, default_step_size, default_update, no_model,
@@ -97,14 +97,7 @@ pub(crate) fn search<'py>(
     let batch: Option<usize> = optional_whole(batch, "batch")?;
     let seed: u64 = optional_whole(seed, "seed")?.unwrap_or(0);
     let horizon: Option<usize> = optional_whole(horizon, "horizon")?;
-    let flags = UpdateFlags {
-        update: update
-            .map(|u| parse_choice::<Rule>(u, "update"))
-            .transpose()?,
-        step_size,
-        kl_radius,
-        kappa,
-    };
+    let flags = crate::update_flags(update, step_size, kl_radius, kappa)?;
     if let Some(callback) = &callback {
         if !callback.bind(py).is_callable() {
             return Err(PyTypeError::new_err("callback must be callable"));
@@ -114,7 +107,7 @@ pub(crate) fn search<'py>(
         function: callback,
         error: Mutex::new(None),
     };
-    let per_decision = matches!(method, Method::PdisBpg | Method::DrBpg);
+    let per_decision = method.is_per_decision();
     let (json, behavior) = if let Ok(name) = env.extract::<String>() {
         let domain = Domain::from_name(&name).map_err(rust_error)?;
         for (given, what) in [(horizon.is_some(), "horizon"), (gamma.is_some(), "gamma")] {

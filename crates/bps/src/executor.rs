@@ -468,7 +468,7 @@ where
                 break;
             }
         }
-        Ok(state.into_report(termination, frozen_at, seed, &self.criteria))
+        Ok(state.report(termination, frozen_at, seed, &self.criteria))
     }
 }
 
@@ -594,28 +594,6 @@ where
             behavior_parameters: self.method.behavior_policy().parameters().to_vec(),
             diagnostics,
             values: self.totals.values().clone(),
-            seed,
-        }
-    }
-
-    /// As [`SearchState::report`], without copying the records and values.
-    fn into_report(
-        self,
-        termination: Termination,
-        frozen_at: Option<usize>,
-        seed: u64,
-        criteria: &CollapseCriteria,
-    ) -> RunReport {
-        let diagnostics =
-            Diagnostics::assess(&self.records, &termination, self.log_weights(), criteria);
-        RunReport {
-            method: self.method.name().to_string(),
-            behavior_parameters: self.method.behavior_policy().parameters().to_vec(),
-            records: self.records,
-            termination,
-            frozen_at,
-            diagnostics,
-            values: self.totals.values,
             seed,
         }
     }

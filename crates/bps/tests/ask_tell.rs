@@ -185,6 +185,30 @@ fn assert_same_with_model<E, P>(
     );
 }
 
+/// DR's model on the 4x4 gridworld, as `bps bpg` fits it: the maximum-likelihood model of the
+/// MDP's shape.
+fn gridworld_model() -> ModelFactory<usize, usize, SoftmaxTable> {
+    let config = MaximumLikelihoodConfig::for_mdp(Gridworld::deterministic().mdp());
+    Arc::new(move |policy| {
+        Ok(Box::new(MaximumLikelihoodModel::with_policy(
+            config, policy,
+        )?))
+    })
+}
+
+/// A Monte Carlo search for the uniform policy's value on the 4x4 gridworld.
+fn gridworld_mc(batch: usize, seed: u64) -> AskTell<Gridworld, SoftmaxTable> {
+    let evaluation = SoftmaxTable::uniform(16, 4).unwrap();
+    AskTell::new(
+        Gridworld::deterministic(),
+        evaluation,
+        SearchMethod::Mc,
+        batch,
+        seed,
+    )
+    .unwrap()
+}
+
 fn bpg(estimator: BpgEstimator) -> SearchMethod {
     SearchMethod::Bpg(BpgConfig {
         estimator,
@@ -239,13 +263,7 @@ fn a_told_gaussian_mlp_batch_is_the_in_process_lock_step_iteration_to_the_bit() 
 fn told_dr_batches_are_the_in_process_iterations_to_the_bit() {
     // The model is refitted after every batch told, and again from the batches on load.
     let gridworld = Gridworld::deterministic();
-    let mdp = gridworld.mdp().clone();
-    let tabular: ModelFactory<usize, usize, SoftmaxTable> = Arc::new(move |policy| {
-        Ok(Box::new(MaximumLikelihoodModel::with_policy(
-            MaximumLikelihoodConfig::for_mdp(&mdp),
-            policy,
-        )?))
-    });
+    let tabular = gridworld_model();
     let evaluation = SoftmaxTable::uniform(16, 4).unwrap();
     for method in [SearchMethod::Dr, bpg(BpgEstimator::Dr)] {
         assert_same_with_model(
@@ -287,13 +305,7 @@ fn a_batch_dr_s_model_refuses_leaves_the_search_and_its_model_as_they_were() {
     // has begun. The search is then rebuilt from its batches with a fresh model: it reports
     // and goes on exactly as a search never told the bad batch.
     let gridworld = Gridworld::deterministic();
-    let mdp = gridworld.mdp().clone();
-    let model: ModelFactory<usize, usize, SoftmaxTable> = Arc::new(move |policy| {
-        Ok(Box::new(MaximumLikelihoodModel::with_policy(
-            MaximumLikelihoodConfig::for_mdp(&mdp),
-            policy,
-        )?))
-    });
+    let model = gridworld_model();
     let evaluation = SoftmaxTable::uniform(16, 4).unwrap();
     let start = || {
         AskTell::new_with_model(
@@ -445,15 +457,7 @@ fn client_batch_of(
 #[test]
 fn a_batch_told_twice_is_refused() {
     // Monte Carlo's behavior never changes, so only the repeat itself can be caught.
-    let evaluation = SoftmaxTable::uniform(16, 4).unwrap();
-    let mut search = AskTell::new(
-        Gridworld::deterministic(),
-        evaluation,
-        SearchMethod::Mc,
-        10,
-        3,
-    )
-    .unwrap();
+    let mut search = gridworld_mc(10, 3);
     let batch = client_batch(&search, &Gridworld::deterministic());
     search.tell(batch.clone()).unwrap();
     let before = saved(&search);
@@ -518,15 +522,7 @@ fn bad_batches_are_refused_and_leave_the_search_unchanged() {
 #[test]
 fn monte_carlo_takes_batches_of_other_sizes() {
     // The running estimate is the mean of every return told: checked by hand here.
-    let evaluation = SoftmaxTable::uniform(16, 4).unwrap();
-    let mut search = AskTell::new(
-        Gridworld::deterministic(),
-        evaluation,
-        SearchMethod::Mc,
-        10,
-        3,
-    )
-    .unwrap();
+    let mut search = gridworld_mc(10, 3);
     let first = client_batch(&search, &Gridworld::deterministic());
     search.tell(first[..4].to_vec()).unwrap();
     let second = client_batch(&search, &Gridworld::deterministic());
@@ -548,15 +544,7 @@ fn monte_carlo_takes_batches_of_other_sizes() {
 fn a_small_monte_carlo_batch_is_judged_against_its_own_size() {
     // On-policy every weight is 1, so a batch of 3 has an effective sample size of 3: all of
     // its own size. Judged against k = 100 it would be under the 5% collapse threshold (5).
-    let evaluation = SoftmaxTable::uniform(16, 4).unwrap();
-    let mut search = AskTell::new(
-        Gridworld::deterministic(),
-        evaluation,
-        SearchMethod::Mc,
-        100,
-        3,
-    )
-    .unwrap();
+    let mut search = gridworld_mc(100, 3);
     let batch = client_batch(&search, &Gridworld::deterministic());
     search.tell(batch[..3].to_vec()).unwrap();
     let estimate = search.estimate().unwrap();
@@ -572,14 +560,7 @@ fn a_small_monte_carlo_batch_is_judged_against_its_own_size() {
 fn an_unbounded_bootstrap_interval_gives_way_to_the_t_interval() {
     // Batches of 2: a resample within a batch repeats one value half the time, so far more
     // than 2.5% of the resamples have no spread and the bootstrap's ends are infinite.
-    let mut search = AskTell::new(
-        Gridworld::deterministic(),
-        SoftmaxTable::uniform(16, 4).unwrap(),
-        SearchMethod::Mc,
-        2,
-        5,
-    )
-    .unwrap();
+    let mut search = gridworld_mc(2, 5);
     for _ in 0..3 {
         let batch = client_batch(&search, &Gridworld::deterministic());
         search.tell(batch).unwrap();
